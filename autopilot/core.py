@@ -257,7 +257,7 @@ class AutopilotCore:
         """
         code, time_usec, v = hil.decode_state(data, self.sim_sysid, self.sim_compid)
         if code:
-            if code == hil.HEARTBEAT_CODE:
+            if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
                 self.last_drop = None
                 return None
             return self._refuse(hil.DROP_OF_CODE[code])

@@ -44,6 +44,7 @@ from sitl.parameters import ParamBlock, param
 MSG_HIL_STATE = mavlink2.MAVLink_hil_state_message
 MSG_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLink_hil_actuator_controls_message
 MSG_HEARTBEAT = mavlink2.MAVLink_heartbeat_message
+MSG_TIMESYNC = mavlink2.MAVLink_timesync_message
 
 MODE_ARMED_HIL = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 FLAG_LOCKSTEP = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
@@ -204,16 +205,19 @@ def layout_of(cls: type) -> MessageLayout:
 HIL_STATE = layout_of(MSG_HIL_STATE)
 HIL_ACTUATOR_CONTROLS = layout_of(MSG_HIL_ACTUATOR_CONTROLS)
 HEARTBEAT = layout_of(MSG_HEARTBEAT)
+TIMESYNC = layout_of(MSG_TIMESYNC)
 _HIL_STATE_PACK = struct.Struct("<Q6f3i6h")  # = pymavlink's '<Qffffffiiihhhhhh' (wire order = declaration order)
 # The compiled codec below reads and writes these layouts at fixed offsets; pymavlink's
 # generated format is the contract, checked here at import:
 assert HIL_STATE.packer.format == "<Qffffffiiihhhhhh" and HIL_STATE.wire_order == tuple(range(16))
 assert HIL_ACTUATOR_CONTROLS.packer.format == "<QQ16fB"  # time_usec, flags, controls[16], mode
+assert TIMESYNC.packer.format.startswith("<qq")  # tc1, ts1 [ns] (newer definitions append target ids)
 
 # Compile-time constants of the compiled codec (msgid, CRC_EXTRA, payload length).
 _ST_ID, _ST_CRC, _ST_LEN = HIL_STATE.msgid, HIL_STATE.crc_extra, HIL_STATE.length
 _AC_ID, _AC_CRC, _AC_LEN = HIL_ACTUATOR_CONTROLS.msgid, HIL_ACTUATOR_CONTROLS.crc_extra, HIL_ACTUATOR_CONTROLS.length
 _HB_ID, _HB_CRC, _HB_LEN = HEARTBEAT.msgid, HEARTBEAT.crc_extra, HEARTBEAT.length
+_TS_ID, _TS_CRC, _TS_LEN = TIMESYNC.msgid, TIMESYNC.crc_extra, TIMESYNC.length
 #: Longest frame the compiled encoders write [bytes] (header 10 + payload + CRC 2).
 FRAME_MAX = 10 + max(_ST_LEN, _AC_LEN) + 2
 
@@ -315,6 +319,8 @@ def controls_frame_into(buf: np.ndarray, time_usec: int, controls: np.ndarray, m
 # the 1-based index of a Drop kind in DROP_OF_CODE.
 OK = 0
 HEARTBEAT_CODE = -1
+#: A TIMESYNC (#111) from the expected peer: fields[0] = tc1, fields[1] = ts1 [ns].
+TIMESYNC_CODE = -2
 (C_TOO_SHORT, C_NOT_MAVLINK2, C_BAD_LENGTH, C_BAD_CRC, C_SIGNED, C_UNKNOWN_MSG, C_WRONG_SOURCE,
  C_NOT_FINITE, C_OUT_OF_RANGE, C_STALE_TIME) = range(1, 11)
 
@@ -343,6 +349,8 @@ def parse_frame(data) -> tuple:
         crc_extra, length = _AC_CRC, _AC_LEN
     elif msgid == _HB_ID:
         crc_extra, length = _HB_CRC, _HB_LEN
+    elif msgid == _TS_ID:
+        crc_extra, length = _TS_CRC, _TS_LEN
     else:
         return C_UNKNOWN_MSG, msgid, 0, 0, 0, empty
     crc = np.int64(data[10 + n]) | (np.int64(data[11 + n]) << 8)
@@ -382,6 +390,29 @@ def unpack_controls(pl: np.ndarray):
     q = pl[0:16].view(np.uint64)
     c = pl[16:80].view(np.float32).astype(np.float64)
     return q[0], q[1], c, np.int64(pl[80])
+
+
+@njit(cache=True)
+def _other_message(msgid: int, pl: np.ndarray, sy: int, co: int, sysid: int, compid: int, v: np.ndarray) -> int:
+    """Receive-path code of a HIL-link frame that is not the expected message: a heartbeat
+    (ignored), a TIMESYNC from the expected peer (tc1, ts1 written to v[0], v[1]) or a Drop code."""
+    if msgid == _HB_ID:
+        return HEARTBEAT_CODE
+    if msgid != _TS_ID:
+        return C_UNKNOWN_MSG
+    if sy != sysid or co != compid:
+        return C_WRONG_SOURCE
+    q = pl[0:16].view(np.int64)
+    v[0] = q[0]
+    v[1] = q[1]
+    return TIMESYNC_CODE
+
+
+def encode_timesync(tc1_ns: int, ts1_ns: int, seq: int, sysid: int, compid: int) -> bytes:
+    """TIMESYNC (#111) frame: a request has tc1 = 0 and ts1 = the sender's clock; the answer
+    carries tc1 = the answerer's clock and ts1 echoed (MAVLink's time synchronisation)."""
+    payload = TIMESYNC.packer.pack(int(tc1_ns), int(ts1_ns), *([0] * (len(TIMESYNC.wire_order) - 2)))
+    return frame(TIMESYNC, payload, seq, sysid, compid)
 
 
 def x25_crc(data: bytes) -> int:
@@ -448,7 +479,7 @@ class Frame(NamedTuple):
 
 
 _LAYOUTS = {HIL_STATE.msgid: HIL_STATE, HIL_ACTUATOR_CONTROLS.msgid: HIL_ACTUATOR_CONTROLS,
-            MSG_HEARTBEAT.id: HEARTBEAT}
+            MSG_HEARTBEAT.id: HEARTBEAT, MSG_TIMESYNC.id: TIMESYNC}
 
 
 def decode(data: bytes) -> Frame | Drop:
@@ -542,14 +573,15 @@ def check_controls(v: tuple) -> Drop | None:
 @njit(cache=True)
 def decode_state(data, sysid: int, compid: int):
     """A datagram on the autopilot's HIL link → (code, time_usec, float64[16] fields in wire
-    order). ``code``: 0 a sound HIL_STATE from (sysid, compid); HEARTBEAT_CODE; else the Drop
-    code, checked in the order of :func:`decode`, then message, source, content."""
+    order). ``code``: 0 a sound HIL_STATE from (sysid, compid); HEARTBEAT_CODE; TIMESYNC_CODE
+    (fields[0:2] = tc1, ts1); else the Drop code, checked in the order of :func:`decode`, then
+    message, source, content."""
     code, msgid, _, sy, co, pl = parse_frame(data)
     none = np.zeros(16)
     if code != OK:
         return code, np.uint64(0), none
     if msgid != _ST_ID:
-        return (HEARTBEAT_CODE if msgid == _HB_ID else C_UNKNOWN_MSG), np.uint64(0), none
+        return _other_message(msgid, pl, sy, co, sysid, compid, none), np.uint64(0), none
     if sy != sysid or co != compid:
         return C_WRONG_SOURCE, np.uint64(0), none
     t, v = unpack_state(pl)
@@ -565,7 +597,7 @@ def decode_controls(data, sysid: int, compid: int):
     if code != OK:
         return code, np.uint64(0), none
     if msgid != _AC_ID:
-        return (HEARTBEAT_CODE if msgid == _HB_ID else C_UNKNOWN_MSG), np.uint64(0), none
+        return _other_message(msgid, pl, sy, co, sysid, compid, none), np.uint64(0), none
     if sy != sysid or co != compid:
         return C_WRONG_SOURCE, np.uint64(0), none
     t, _, c, _ = unpack_controls(pl)

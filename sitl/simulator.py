@@ -207,7 +207,7 @@ class SimulatorCore:
         code, time_usec, controls = hil.decode_controls(data, self.autopilot_sysid,
                                                         self.autopilot_compid)
         if code:
-            if code == hil.HEARTBEAT_CODE:
+            if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
                 self.last_drop = None
                 return False
             return self._refuse(hil.DROP_OF_CODE[code])

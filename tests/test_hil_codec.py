@@ -360,3 +360,18 @@ def test_wire_to_measurement_units():
     assert abs(back[1] - 21.9 * math.cos(0.0345)) <= 0.5e-2
     assert abs(back[3] + 21.9 * math.sin(0.0345)) <= 0.5e-2
     assert abs(back[6] - 0.83) <= 0.5e-3 * 9.80665 and abs(back[7] + 9.61) <= 0.5e-3 * 9.80665
+
+
+def test_timesync_frames_are_pymavlinks_and_decode_on_both_links():
+    """TIMESYNC (#111) is the link-measurement message of both HIL ends (issue 10, item 3)."""
+    for tc1, ts1, seq in [(0, 123_456_789, 0), (10**12, -5, 255), (0, 2**62, 17)]:
+        mav = _mav(1, 200, seq)
+        ours = hil.encode_timesync(tc1, ts1, seq, 1, 200)
+        assert ours == mav.timesync_encode(tc1, ts1).pack(mav)
+        assert decode(ours).fields[:2] == (tc1, ts1)
+        for fn in (hil.decode_state, hil.decode_controls):
+            code, _, v = fn(ours, 1, 200)
+            assert code == hil.TIMESYNC_CODE and (v[0], v[1]) == (float(tc1), float(ts1))
+            assert hil.DROP_OF_CODE[fn(ours, 2, 200)[0]] is Drop.WRONG_SOURCE
+        broken = ours[:-1] + bytes((ours[-1] ^ 1,))
+        assert hil.DROP_OF_CODE[hil.decode_state(broken, 1, 200)[0]] is Drop.BAD_CRC
