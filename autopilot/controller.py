@@ -28,6 +28,7 @@ from autopilot.differentiator import FTCDParams
 from autopilot.eso import ESO_MU_SECTION5, ESO_Q_SECTION5, ESOParams
 from autopilot.estimator import EstimatorParams, estimator_step
 from autopilot.pid import PIDParams
+from autopilot.predictor import LinkParams
 from autopilot.reference import ReferenceParams
 from autopilot.reference import discretise as ref_discretise
 from sitl.aircraft import AircraftParams
@@ -50,13 +51,13 @@ class ControllerKind(enum.IntEnum):
 
 
 # Flat layout (hard-coded so compiled caches never see a stale layout; checked below).
-O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, N_FLAT = (
-    0, 6, 11, 16, 21, 27, 34, 45, 51, 65, 89)
+O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, O_LINK, N_FLAT = (
+    0, 6, 11, 16, 21, 27, 34, 45, 51, 65, 89, 92)
 N_CTRL_STATE = max(eso_backstepping.N_STATE, acfb.N_STATE, pid.N_STATE)
 
 #: (attribute, MAVLink prefix) of the tunable blocks, in parameter-index order.
 BLOCKS = (("law", ""), ("eso_mu", "EMU_"), ("eso_q", "EQ_"), ("ftcd", ""), ("reference", ""),
-          ("estimator", ""), ("acfb", ""), ("pid", ""))
+          ("estimator", ""), ("acfb", ""), ("pid", ""), ("link", ""))
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,7 @@ class ControllerParams:
     acfb: ACFBParams = field(default_factory=ACFBParams)
     pid: PIDParams = field(default_factory=PIDParams)
     nominal: AircraftParams = field(default_factory=AircraftParams)
+    link: LinkParams = field(default_factory=LinkParams)
 
     def flatten(self, period_s: float) -> np.ndarray:
         """The kernel array for control period ``period_s`` (filters discretised for it)."""
@@ -80,7 +82,7 @@ class ControllerParams:
                  self.ftcd.to_array(), ref_discretise(self.reference, period_s),
                  self.estimator.to_array(), self.acfb.to_array(),
                  cf_discretise(self.acfb.omega_rad_s, self.acfb.zeta, period_s),
-                 self.pid.to_array(), self.nominal.to_array()]
+                 self.pid.to_array(), self.nominal.to_array(), self.link.to_array()]
         flat = np.concatenate(parts)
         assert flat.size == N_FLAT
         return flat
@@ -114,9 +116,10 @@ def _check_layout() -> None:
     sizes = [len(dataclasses.fields(LawParams)), len(dataclasses.fields(ESOParams)),
              len(dataclasses.fields(ESOParams)), len(dataclasses.fields(FTCDParams)), 6,
              len(dataclasses.fields(EstimatorParams)), len(dataclasses.fields(ACFBParams)), 6,
-             len(dataclasses.fields(PIDParams)), len(dataclasses.fields(AircraftParams))]
+             len(dataclasses.fields(PIDParams)), len(dataclasses.fields(AircraftParams)),
+             len(dataclasses.fields(LinkParams))]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    expected = (O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, N_FLAT)
+    expected = (O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, O_LINK, N_FLAT)
     if tuple(int(o) for o in offsets) != expected:
         raise RuntimeError(f"controller flat layout out of date: {offsets} != {expected}")
 
@@ -128,7 +131,7 @@ _check_layout()
 def controller_step(kind: int, pc: np.ndarray, s: np.ndarray, est: np.ndarray, h_cmd: float,
                     period_s: float):
     """(new controller state, output vector) for the selected controller."""
-    nominal = pc[O_NOM:N_FLAT]
+    nominal = pc[O_NOM:O_LINK]
     ref_zoh = pc[O_REFZ:O_REFZ + 6]
     if kind == 0:
         ns, out = eso_backstepping.step(pc[O_LAW:O_EMU], pc[O_EMU:O_EQ], pc[O_EQ:O_FTCD],

@@ -37,9 +37,12 @@ from numba import njit
 
 from autopilot import acfb, eso_backstepping, pid
 from autopilot import signals as sig
-from autopilot.controller import N_CTRL_STATE, O_REFZ, ControllerParams, controller_step, estimate
+from autopilot.controller import N_CTRL_STATE, O_LINK, O_NOM, O_REFZ, ControllerParams, controller_step, estimate
+from autopilot.eso import DHAT
 from autopilot.estimator import M_H, M_VD, M_VE, M_VN, S_H, S_MU, path_angle
 from autopilot.estimator import N_STATE as N_EST_STATE
+from autopilot.link_monitor import LinkMonitor
+from autopilot.predictor import P_USE_DHAT, RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import reference_step
 from sitl import hil
 from sitl.aircraft import control_model
@@ -49,9 +52,21 @@ from sitl.scenario import Scenario
 @njit(cache=True)
 def autopilot_compute(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray,
                       m: np.ndarray, h_cmd: float, u_fixed: np.ndarray, cmap: np.ndarray,
-                      period_s: float):
-    """(estimator state, controller state, outputs, 16 controls) for one wire measurement."""
+                      period_s: float, ring: np.ndarray, pos: int, n_pred: int):
+    """(estimator state, controller state, outputs, 16 controls) for one wire measurement.
+
+    With ``n_pred`` > 0 the controller flies on the estimate predicted ``n_pred`` periods
+    ahead over the elevators held in ``ring`` (:func:`autopilot.predictor.predict`; the ESO
+    law's disturbance estimates are held over the horizon when PRED_USE_DHAT is 1).
+    """
     s_est, est = estimate(pc, s_est, m, period_s)
+    if n_pred > 0:
+        d_mu = 0.0
+        d_q = 0.0
+        if kind == 0 and pc[O_LINK + P_USE_DHAT] >= 0.5:
+            d_mu = s_ctrl[eso_backstepping.S_ESO_MU + DHAT]
+            d_q = s_ctrl[eso_backstepping.S_ESO_Q + DHAT]
+        est = predict(pc[O_NOM:O_LINK], est, ring, pos, n_pred, period_s, d_mu, d_q)
     s_ctrl, out = controller_step(kind, pc, s_ctrl, est, h_cmd, period_s)
     cmd = np.empty(4)
     cmd[0] = out[sig.DELTA1]
@@ -112,14 +127,14 @@ def numeric_fault(s_est: np.ndarray, s_ctrl: np.ndarray, out: np.ndarray, m: np.
 @njit(cache=True)
 def guarded_compute(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray,
                     m: np.ndarray, h_cmd: float, u_fixed: np.ndarray, cmap: np.ndarray,
-                    period_s: float):
+                    period_s: float, ring: np.ndarray, pos: int, n_pred: int):
     """:func:`autopilot_compute` and the numerical guard: (…, controls, fault code).
 
     The elevator in ``out`` is clamped to the effector limit of the channel map (the
     controls already are, by :func:`sitl.hil.actuators_to_controls`).
     """
     s_est, s_ctrl, out, controls = autopilot_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
-                                                     cmap, period_s)
+                                                     cmap, period_s, ring, pos, n_pred)
     fault = numeric_fault(s_est, s_ctrl, out, m)
     lim = cmap[4]
     if abs(out[sig.DELTA1]) > lim:
@@ -131,12 +146,13 @@ def guarded_compute(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.nda
 def autopilot_step(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.ndarray,
                    t: float, cmds: np.ndarray, h0: float, h_cmd_override: float, u_fixed: np.ndarray,
                    cmap: np.ndarray, period_s: float, buf: np.ndarray, time_usec: int, seq: int,
-                   wire: np.ndarray):
+                   wire: np.ndarray, ring: np.ndarray, pos: int, n_pred: int):
     """One control step from HIL_STATE wire fields ``v`` (float64[16], wire order) to the
     framed reply, in one compiled call (the hot path): :func:`sitl.hil.wire_to_measurement`,
     :func:`command_at` (``h_cmd_override`` NaN: the schedule), :func:`guarded_compute` and
     :func:`sitl.hil.controls_frame_into` (``wire`` = [mode, flags, sysid, compid]).
-    Returns (outputs, reply length, fault code).
+    ``t`` [s] is the time the command schedule is read at (the state's time plus the
+    predicted horizon). Returns (outputs, reply length, fault code).
 
     The new estimator and controller states and the reply are written into ``s_est``,
     ``s_ctrl`` and ``buf`` in place: output arguments, against the house style, because
@@ -147,7 +163,7 @@ def autopilot_step(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndar
     m = hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15])
     h_cmd = command_at(cmds, t, h0) if math.isnan(h_cmd_override) else h_cmd_override
     s_e, s_c, out, controls, fault = guarded_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
-                                                     cmap, period_s)
+                                                     cmap, period_s, ring, pos, n_pred)
     s_est[:] = s_e
     s_ctrl[:] = s_c
     n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3])
@@ -158,27 +174,23 @@ def autopilot_step(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndar
 #: the command of its previous step.
 REF_SLOTS = {0: (eso_backstepping.S_REF, eso_backstepping.S_CMD_PREV), 1: (acfb.S_REF, acfb.S_CMD_PREV),
              2: (pid.S_REF, pid.S_CMD_PREV)}
+
+
+@njit(cache=True)
+def reference_lead(ref_zoh: np.ndarray, s_ctrl: np.ndarray, i_ref: int, i_cmd: int, n: int) -> None:
+    """Step the controller's reference filter n periods ahead on its current command (in
+    place): the filter is time-invariant, so from then on it gives h_d(t + n T), the
+    reference the predicted state at t + n T is to meet."""
+    for _ in range(n):
+        s_ctrl[i_ref:i_ref + 2] = reference_step(ref_zoh, s_ctrl[i_ref:i_ref + 2], s_ctrl[i_cmd])
+
+
 #: Where a controller's observer reads the elevator held over the last period (the ESO of
 #: Eq. (27) takes φ4 δ as a known input). While the output is held or fading, the elevator
 #: actually sent goes there (back-calculation): otherwise the ESO books the difference
 #: between its law's δ and the applied one as disturbance, fights the fade, and the
 #: recovery from a 1 s outage diverges (measured). The comparators have no such input.
 APPLIED_ELEVATOR_SLOT = {0: eso_backstepping.S_DELTA_PREV}
-
-
-@njit(cache=True)
-def reference_catch_up(ref_zoh: np.ndarray, s_ctrl: np.ndarray, i_ref: int, i_cmd: int,
-                       cmds: np.ndarray, t_last_s: float, period_s: float, n: int, h0: float,
-                       h_cmd_override: float) -> np.ndarray:
-    """Controller state with its reference filter stepped the n − 1 periods of lost states
-    after ``t_last_s`` (the step's own period is the controller's), so h_d keeps to the
-    simulation clock. ``h_cmd_override`` NaN: the command schedule."""
-    s = s_ctrl.copy()
-    for j in range(1, n):
-        s[i_ref:i_ref + 2] = reference_step(ref_zoh, s[i_ref:i_ref + 2], s[i_cmd])
-        t = t_last_s + j * period_s
-        s[i_cmd] = command_at(cmds, t, h0) if math.isnan(h_cmd_override) else h_cmd_override
-    return s
 
 
 def trim_elevator_rad(sc: Scenario) -> float:
@@ -194,15 +206,32 @@ class AutopilotCore:
                  compid: int = hil.AUTOPILOT_COMPID, sim_sysid: int = hil.SIM_SYSID,
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
                  sim_compid: int = hil.SIM_COMPID, stale_timeout_s: float = 0.5,
-                 reinit_gap_s: float = 0.1, recovery_s: float = 2.0) -> None:
+                 reinit_gap_s: float = 0.25, recovery_s: float = 2.0, engage_hold_s: float = 0.02,
+                 engage_fade_s: float = 0.1) -> None:
         """``stale_timeout_s`` [s of the shell's clock]: no new state for this long → stale;
         ``reinit_gap_s`` [s of simulation time]: a longer jump in time_usec re-initialises;
         ``recovery_s`` [s of simulation time]: fade from the held output to the law's (2 s: the
-        ESO law recovers from a 3 s outage in the paper scenario, 0.5 s only from 1 s)."""
-        if not (stale_timeout_s > 0 and reinit_gap_s > 0 and recovery_s >= 0):
-            raise ValueError("stale_timeout_s and reinit_gap_s must be > 0, recovery_s >= 0")
+        ESO law recovers from a 3 s outage in the paper scenario, 0.5 s only from 1 s);
+        ``engage_hold_s`` [s of simulation time]: real time, on the first state and after each
+        re-initialisation, trim (or the held output) is kept this long while the observers and
+        differentiators converge, before the fade to the law's output begins; ``engage_fade_s``
+        [s]: the fade at engagement (first state), shorter than a recovery's: the reference
+        filter starts with the law, and a long fade leaves the aircraft behind it."""
+        if not (stale_timeout_s > 0 and reinit_gap_s > 0 and recovery_s >= 0 and engage_hold_s >= 0):
+            raise ValueError("stale_timeout_s and reinit_gap_s must be > 0, recovery_s and engage_hold_s >= 0")
         self.period_us = sc.period_us
         self.period_s = sc.period_us * 1e-6
+        self.lockstep = lockstep
+        self.delay_s = 0.0                     # loop delay predicted over [s of sim time]
+        self.n_pred = 0                        # ... in periods
+        self._lead_pending = 0                 # periods the reference filter is still to lead by
+        self.beyond_delay_margin = False
+        self.link = LinkMonitor()
+        self._delay_candidate: tuple[int, int] = (0, 0)   # (n, answers in a row that asked for it)
+        self._out: list[bytes] = []            # frames for the shell to send besides replies
+        self._ring = np.zeros(RING)            # elevator sent per state [rad] (the predictor's input)
+        self._pos = 0
+        self._v_last: np.ndarray | None = None  # wire fields of the last state answered
         self.set_params(params)
         self.cmds = sc.command_array()
         self.h0 = sc.h0_m
@@ -240,12 +269,61 @@ class AutopilotCore:
         self._trim_sent_s: float | None = None
         self._fade_from = 0.0
         self._fade_left = 0
+        self._fade_steps = self.recovery_steps
+        self._hold_left = 0
+        self.engage_hold_steps = 0 if lockstep else int(round(engage_hold_s / self.period_s))
+        self.engage_fade_steps = int(round(engage_fade_s / self.period_s))
+        self.gap_steps = 0                     # states stepped through (interpolated) over gaps
 
     def set_params(self, params: ControllerParams) -> None:
         """Take new parameters; they apply from the next control step."""
         self.params = params
         self.kind = int(params.kind)
-        self.pc = params.flatten(self.period_s)
+        self._set_delay(self._configured_delay_s())
+
+    def _configured_delay_s(self) -> float:
+        """Loop delay [s]: none in lockstep (each reply flies its own period); else
+        LINK_DELAY_MS, or the measured one (-1, the default; 0 before the first TIMESYNC)."""
+        if self.lockstep:
+            return 0.0
+        if self.params.link.delay_ms >= 0.0:
+            return self.params.link.delay_ms * 1e-3
+        measured = self.link.loop_delay_s(self.period_s)
+        return self.delay_s if measured is None else measured
+
+    def _set_delay(self, delay_s: float) -> None:
+        """Predict over ``delay_s`` and fly the law scheduled for it (:mod:`autopilot.predictor`);
+        the reference filter is stepped ahead by the periods the horizon grew."""
+        n = delay_periods(delay_s, self.period_s)
+        self._lead_pending = max(self._lead_pending + n - self.n_pred, 0)
+        self.n_pred = n
+        self.delay_s = self.n_pred * self.period_s
+        self.pc = self.params.flatten(self.period_s)
+        margin = delay_margin_s(self.params)
+        if self.delay_s >= margin and not self.beyond_delay_margin:
+            self._event(f"loop delay {self.delay_s * 1e3:.0f} ms is beyond the predictor's margin "
+                        f"{margin * 1e3:.0f} ms (1 / (PRED_UNCERT x fastest ESO bandwidth)): the law may not hold")
+        self.beyond_delay_margin = self.delay_s >= margin
+
+    def datagrams_to_send(self) -> list[bytes]:
+        """Frames for the simulator other than the replies (TIMESYNC requests); drains."""
+        out, self._out = self._out, []
+        return out
+
+    def _on_timesync(self, v: np.ndarray, now: float | None) -> None:
+        """A TIMESYNC answer: measure; in automatic mode re-schedule once the delay has asked
+        for the same horizon 3 answers in a row (one late answer does not move it)."""
+        if now is None or not self.link.on_answer(v[0], v[1], now):
+            return
+        if self.lockstep or self.params.link.delay_ms >= 0.0:
+            return
+        n = delay_periods(self._configured_delay_s(), self.period_s)
+        seen = self._delay_candidate[1] + 1 if self._delay_candidate[0] == n else 1
+        self._delay_candidate = (n, seen)
+        if n != self.n_pred and (seen >= 3 or self.link.requests <= 3):
+            self._set_delay(n * self.period_s)
+            self._event(f"loop delay {self.delay_s * 1e3:.0f} ms (TIMESYNC round trip "
+                        f"{self.link.rtt_s[-1] * 1e3:.2f} ms): predicting {self.n_pred} periods ahead")
 
     def receive(self, data: bytes, now: float | None = None) -> bytes | None:
         """Take one datagram; return the HIL_ACTUATOR_CONTROLS reply to a new (or repeated) state.
@@ -259,6 +337,8 @@ class AutopilotCore:
         if code:
             if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
                 self.last_drop = None
+                if code == hil.TIMESYNC_CODE:
+                    self._on_timesync(v, now)
                 return None
             return self._refuse(hil.DROP_OF_CODE[code])
         self.last_drop = None
@@ -269,35 +349,33 @@ class AutopilotCore:
         if time_usec < self.last_time_usec:
             return self._refuse(hil.Drop.STALE_TIME)
         was_stale = self._alive(now, time_usec)
-        dt = self.period_s
+        if now is not None and not self.lockstep:
+            self.link.on_state(time_usec, now)
+            ts1 = self.link.request_due(now)
+            if ts1 is not None:
+                self._out.append(hil.encode_timesync(0, ts1, self.seq, self.sysid, self.compid))
         gap_us = time_usec - self.last_time_usec
         if self.last_time_usec < 0:
             if time_usec > self.reinit_gap_us:     # joining a flight in progress
                 self._reinit(self.trim_delta_rad, f"joined the flight at time_usec={time_usec}")
-        elif (was_stale and not self.flags & hil.FLAG_LOCKSTEP) or gap_us > self.reinit_gap_us:
+            elif not self.lockstep:                # engage: hold trim while the observers converge
+                self._reinit(self.trim_delta_rad, "engaging", count=False, fade_steps=self.engage_fade_steps)
+        elif (was_stale and not self.lockstep) or gap_us > self.reinit_gap_us:
             held = self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
             self._reinit(held, f"states resumed at time_usec={time_usec} (gap {gap_us * 1e-6:.3f} s)")
         elif gap_us > self.period_us:
-            # lost states (real time): step over the whole gap, and keep the reference
-            # filter on the simulation clock instead of one period behind per lost state
-            dt = gap_us * 1e-6
-            i_ref, i_cmd = REF_SLOTS[self.kind]
-            self.s_ctrl = reference_catch_up(
-                self.pc[O_REFZ:O_REFZ + 6], self.s_ctrl, i_ref, i_cmd, self.cmds,
-                self.last_time_usec * 1e-6, self.period_s, int(round(gap_us / self.period_us)), self.h0,
-                math.nan if self.h_cmd_override is None else self.h_cmd_override)
-        out, n, fault = autopilot_step(
-            self.kind, self.pc, self.s_est, self.s_ctrl, v, time_usec * 1e-6, self.cmds, self.h0,
-            math.nan if self.h_cmd_override is None else self.h_cmd_override, self.u_fixed,
-            self.cmap, dt, self._buf, time_usec, self.seq, self._wire)
+            self._fly_gap(v, int(round(gap_us / self.period_us)))
+        self._v_last = v
+        out, n, fault = self._step(v, time_usec)
         controls = None
         if fault:
             out, controls = self._on_fault(Fault(fault), out, time_usec)
-        elif self._fade_left:
+        elif self._fade_left or self._hold_left:
             controls = self._fade(out)
         if self.fault:
             out[sig.FAULT] = float(self.fault)
         self.delta_out_rad = float(out[sig.DELTA1])
+        self._sent(self.delta_out_rad)
         self.rows.append(out)
         self.times_us.append(time_usec)
         if controls is None:       # the law's output, framed by the compiled step
@@ -330,27 +408,76 @@ class AutopilotCore:
         if len(self._events) < MAX_PENDING_EVENTS:
             self._events.append(line)
 
-    def _reinit(self, held_rad: float, why: str) -> None:
+    def _reinit(self, held_rad: float, why: str, count: bool = True, fade_steps: int | None = None) -> None:
         """Estimator, observers and differentiators restart from the next measurement;
-        the elevator fades from ``held_rad`` to the law's output."""
+        the elevator is held at ``held_rad`` for ``engage_hold_steps`` (real time), then fades
+        to the law's output. The predictor's record says ``held_rad`` has been held."""
         self.s_est = np.zeros(N_EST_STATE)
         self.s_ctrl = np.zeros(N_CTRL_STATE)
         self._applied(held_rad)
-        self.reinits += 1
+        self._ring[:] = held_rad
+        if count:
+            self.reinits += 1
         self._fade_from = held_rad
-        self._fade_left = self.recovery_steps
+        self._hold_left = self.engage_hold_steps
+        self._lead_pending = self.n_pred       # the reference restarts at rest at the next step
+        self._fade_steps = self.recovery_steps if fade_steps is None else fade_steps
+        self._fade_left = self._fade_steps
         self._event(f"{why}: estimator, observers and differentiators re-initialised from the "
-                    f"measured state; elevator fades from {math.degrees(held_rad):.2f} deg over "
-                    f"{self.recovery_steps} steps")
+                    f"measured state; elevator held at {math.degrees(held_rad):.2f} deg for "
+                    f"{self.engage_hold_steps} steps, then fades to the law's over {self._fade_steps}")
+
+    def _step(self, v: np.ndarray, time_usec: int):
+        """One compiled control step at the state with wire fields ``v``. With a predicted
+        horizon the reference leads by it as the state does: the command is read at its end,
+        and the filter is stepped ahead (:func:`reference_lead`) once it has started."""
+        res = autopilot_step(
+            self.kind, self.pc, self.s_est, self.s_ctrl, v, time_usec * 1e-6 + self.delay_s, self.cmds,
+            self.h0, math.nan if self.h_cmd_override is None else self.h_cmd_override, self.u_fixed,
+            self.cmap, self.period_s, self._buf, time_usec, self.seq, self._wire, self._ring, self._pos,
+            self.n_pred)
+        if self._lead_pending and not res[2]:
+            i_ref, i_cmd = REF_SLOTS[self.kind]
+            reference_lead(self.pc[O_REFZ:O_REFZ + 6], self.s_ctrl, i_ref, i_cmd, self._lead_pending)
+            self._lead_pending = 0
+        return res
+
+    def _sent(self, delta_rad: float) -> None:
+        """Book the elevator the simulator will hold from this state on (predictor input)."""
+        self._ring[self._pos % RING] = delta_rad
+        self._pos += 1
+
+    def _fly_gap(self, v: np.ndarray, m: int) -> None:
+        """States lost (real time): step the estimator, observers, differentiators, reference
+        and predictor through the m − 1 missing periods on the wire fields interpolated between
+        the last state and this one, with the elevator the simulator held (nothing is sent), so
+        every block advances over the real elapsed time in its own period and the law's
+        output does not jump when states resume. A fault on the way re-initialises instead."""
+        v0 = self._v_last
+        held = self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
+        for j in range(1, m):
+            vj = v0 + (v - v0) * (j / m)
+            _, _, fault = self._step(vj, self.last_time_usec + j * self.period_us)
+            if fault:
+                self._reinit(held, f"fault {Fault(fault).name} while stepping over a gap of {m} periods")
+                return
+            self._applied(held)
+            self._sent(held)
+            self.gap_steps += 1
 
     def _cmd_controls(self, delta_rad: float) -> np.ndarray:
         cmd = np.array([delta_rad, self.u_fixed[0], self.u_fixed[1], self.u_fixed[2]])
         return hil.actuators_to_controls(cmd, self.cmap)
 
     def _fade(self, out: np.ndarray) -> np.ndarray:
-        """Bumpless transfer: δ = δ_law + w (δ_held − δ_law), w = n_left / n falling to 1/n."""
-        w = self._fade_left / self.recovery_steps
-        self._fade_left -= 1
+        """Bumpless transfer: δ = δ_law + w (δ_held − δ_law), w = 1 while held, then
+        n_left / n falling to 1/n."""
+        if self._hold_left:
+            self._hold_left -= 1
+            w = 1.0
+        else:
+            w = self._fade_left / self._fade_steps
+            self._fade_left -= 1
         d = out[sig.DELTA1] + w * (self._fade_from - out[sig.DELTA1])
         out[sig.DELTA1] = d
         self._applied(d)
@@ -424,7 +551,14 @@ class AutopilotCore:
         return {"repeats": self.repeats, "stale": self.stale, "stale_events": self.stale_events,
                 "reinits": self.reinits, "fault": self.fault.name.lower(),
                 "faults": {k.name.lower(): v for k, v in self.faults.items()},
-                "trim_elevator_rad": self.trim_delta_rad}
+                "trim_elevator_rad": self.trim_delta_rad, "gap_steps": self.gap_steps}
+
+    def link_report(self) -> dict:
+        """The loop delay flown with and what the link measured (:mod:`autopilot.link_monitor`)."""
+        return {"delay_ms": self.delay_s * 1e3, "predicted_periods": self.n_pred,
+                "configured_delay_ms": self.params.link.delay_ms,
+                "delay_margin_ms": delay_margin_s(self.params) * 1e3,
+                "beyond_delay_margin": self.beyond_delay_margin} | self.link.report()
 
     def history(self) -> np.ndarray:
         return np.array(self.rows) if self.rows else np.zeros((0, sig.N_OUT))

@@ -97,7 +97,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     conv = (t(lambda: hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15]))
             + t(lambda: hil.controls_to_actuators(c, sim.cmap)))
     controller = t(lambda: guarded_compute(ap.kind, ap.pc, ap.s_est, ap.s_ctrl, m, 450.0, ap.u_fixed,
-                                           ap.cmap, ap.period_s))
+                                           ap.cmap, ap.period_s, ap._ring, 0, 0))
     plant = (t(lambda: sim_advance(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.period_us, sim.h_max_s))
              + t(lambda: sim_sense(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.geo)))
     ids = np.array([sim.k, 1, 200])
@@ -106,7 +106,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
                                             sim.period_us, sim.h_max_s, row, buf, ids)) - copies / 3
     ap_kernel = t(lambda: autopilot_step(ap.kind, ap.pc, s_est.copy(), s_ctrl.copy(), v, 0.3, ap.cmds, ap.h0,
                                          math.nan, ap.u_fixed, ap.cmap, ap.period_s, buf, t_us, 0,
-                                         ap._wire)) - copies * 2 / 3
+                                         ap._wire, ap._ring, 0, 0)) - copies * 2 / 3
     long = dataclasses.replace(sc, duration_s=max(sc.duration_s, 10 * n * sc.period_us * 1e-6))
     sim2, ap2 = SimulatorCore(long), AutopilotCore(ControllerParams(), long)
     whole = t(lambda: sim2.receive(ap2.receive(sim2.state_frame())))

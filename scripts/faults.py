@@ -104,13 +104,14 @@ def tracking(sc, params, sim_hist: np.ndarray) -> dict:
             "sim_seconds": n * sc.period_us * 1e-6}
 
 
-def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5) -> dict:
+def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5, **core_options) -> dict:
     """Fly the real-time protocol in memory through :class:`scripts.relay.RelayCore`.
 
     Both cores run as in the processes (simulator in real-time mode, autopilot without the
     lockstep flag, its stale-stream timer driven), on the simulation clock with exact
     delays: a discrete-event loop, deterministic for a seed, no sockets and no machine load.
-    A datagram due exactly at a tick is delivered before it.
+    A datagram due exactly at a tick is delivered before it. ``core_options`` go to
+    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``).
     """
     import heapq
 
@@ -119,7 +120,7 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     from sitl.simulator import SimulatorCore
 
     sim = SimulatorCore(sc, lockstep=False)
-    ap = AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s)
+    ap = AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
     relay = RelayCore(up, down, seed)
     period = sc.period_us * 1e-6
     heap: list = []

@@ -80,6 +80,7 @@ def _run(kind, pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_m
     x = x0.copy()
     s_ctrl = np.zeros(N_CTRL_STATE)
     s_est = np.zeros(N_EST_STATE)
+    ring = np.zeros(1)   # no predictor: lockstep has no loop delay
     u = np.zeros(4)
     u[1] = u_fixed[0]
     u[2] = u_fixed[1]
@@ -94,7 +95,7 @@ def _run(kind, pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_m
             f = sim_sense(t_us, x, u, p, w, pn, geo)
             m = hil.wire_to_measurement(f[2], f[5], f[9], f[10], f[11], f[12], f[13], f[15])
             s_est, s_ctrl, out, c = autopilot_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
-                                                      cmap, period)
+                                                      cmap, period, ring, 0, 0)
             u = hil.controls_to_actuators(c, cmap)
         else:
             s_ctrl, out = controller_step(kind, pc, s_ctrl, x[:4].copy(), h_cmd, period)

@@ -85,6 +85,7 @@ def test_stale_timeout_fires_at_the_configured_time_and_holds_trim():
     rt = RealTime(5.0, stale_timeout_s=0.25)
     rt.fly_until(2.0)
     ap, sim = rt.ap, rt.sim
+    assert [e.split(":")[0] for e in ap.pop_events()] == ["engaging"]   # real time engages the law
     t_last = 1.999                                   # wall time of the last state
     assert ap.last_rx_s == pytest.approx(t_last, abs=1e-12)
     assert ap.get_timer() == pytest.approx(t_last + 0.25, abs=1e-12)

@@ -138,7 +138,7 @@ def test_udp_shell_forwards_both_ways_with_the_core_decisions():
 def test_in_memory_link_without_faults_is_the_lockstep_flight():
     sc = dataclasses.replace(scenario.load(), duration_s=3.0)
     clean = flight.fly(sc)
-    got = faults.fly_link(sc, ControllerParams(), LinkFaults())
+    got = faults.fly_link(sc, ControllerParams(), LinkFaults(), engage_hold_s=0.0, engage_fade_s=0.0)
     assert got["max_abs_error_m"] == clean.metrics["max_abs_error_m"]
     assert got["rms_error_m"] == clean.metrics["rms_error_m"]
     assert got["sim_report"]["held_periods"] == 0 and not got["diverged"]
