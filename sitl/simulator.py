@@ -141,6 +141,16 @@ class SimulatorCore:
     Real time: :meth:`receive` takes the newest actuator; :meth:`advance_holding` advances
     one period on the wall clock's tick, with the last actuator when no new one came.
     Every refused datagram is counted in ``rejected`` under its :class:`sitl.hil.Drop` kind.
+
+    TIMESYNC (MAVLink time synchronisation, as PX4's simulator answers it): a request
+    (tc1 = 0) from the autopilot is answered at once with tc1 = the simulation clock [ns] and
+    ts1 echoed; the answer waits in :meth:`datagrams_to_send`, which the shell drains and sends
+    after each datagram the core did not take as an actuator (a TIMESYNC never is one).
+    Answers change nothing else: a flight is the same to the bit with or without requests.
+
+    Control age: each period flown records ``t_k − time_usec`` of the actuator flown over it
+    [µs] in ``control_age_us`` (a held actuator keeps ageing; lockstep: 0 by construction);
+    :meth:`control_age_report` summarises it.
     """
 
     def __init__(self, sc: Scenario, h_max_s: float = H_MAX_S, sysid: int = hil.SIM_SYSID,
@@ -176,6 +186,11 @@ class SimulatorCore:
         self._frame: bytes | None = None    # HIL_STATE of the current step, once framed
         self._buf = np.empty(hil.FRAME_MAX, np.uint8)   # the compiled step frames into it
         self._ids = np.array([0, sysid, compid], dtype=np.int64)   # [k, sysid, compid]
+        self.timesync_answered = 0   # TIMESYNC requests answered
+        self._outbox: list[bytes] = []   # TIMESYNC answers the shell has not sent yet
+        # age of the actuator flown over each period [µs]; lockstep flies the reply to its own
+        # state, so 0 without a write per step; real time: NaN until an actuator is flown
+        self.control_age_us = np.zeros(self.steps) if lockstep else np.full(self.steps, np.nan)
 
     @property
     def t_us(self) -> int:
@@ -192,8 +207,12 @@ class SimulatorCore:
             self._frame = hil.encode_hil_state(fields, self.k, self.sysid, self.compid)
         return self._frame
 
-    def receive(self, data: bytes) -> bool:
+    def receive(self, data: bytes, now_sim_ns: int | None = None) -> bool:
         """Take one datagram; True when it was taken as the actuator (never raises).
+
+        ``now_sim_ns``: the simulation clock at arrival [ns], the tc1 of a TIMESYNC answer
+        (real time: the shell's continuous clock between ticks); None: t_k, the time of the
+        current step (lockstep, where simulation time moves only with the steps).
 
         Checks, in order, each refusal counted under its :class:`sitl.hil.Drop` kind: framing
         (:func:`sitl.hil.decode`), message (HIL_ACTUATOR_CONTROLS; a heartbeat is ignored
@@ -207,6 +226,8 @@ class SimulatorCore:
         code, time_usec, controls = hil.decode_controls(data, self.autopilot_sysid,
                                                         self.autopilot_compid)
         if code:
+            if code == hil.TIMESYNC_CODE:
+                self._timesync(data, now_sim_ns)
             if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
                 self.last_drop = None
                 return False
@@ -234,6 +255,26 @@ class SimulatorCore:
             self._fresh = True
         return True
 
+    def _timesync(self, data: bytes, now_sim_ns: int | None) -> None:
+        """Answer a TIMESYNC request (tc1 = 0) from the autopilot; an answer (tc1 ≠ 0) is ignored.
+
+        tc1 and ts1 are read again with the Python codec: the compiled path gives them as
+        float64, which rounds nanosecond clocks past 2^53 ns (104 days), and ts1 must come back
+        exactly (the requester matches it). The answer carries the current state's sequence
+        number (a separate count would renumber the HIL_STATEs), and a clock of 0 goes out as
+        1 ns, since tc1 = 0 marks a request."""
+        tc1, ts1 = hil.decode(data).fields[:2]
+        if tc1 != 0:
+            return
+        now = self.t_us * 1000 if now_sim_ns is None else int(now_sim_ns)
+        self._outbox.append(hil.encode_timesync(max(now, 1), ts1, self.k, self.sysid, self.compid))
+        self.timesync_answered += 1
+
+    def datagrams_to_send(self) -> list[bytes]:
+        """TIMESYNC answers due since the last call, oldest first (the shell sends them now)."""
+        out, self._outbox = self._outbox, []
+        return out
+
     def _refuse(self, kind: hil.Drop) -> bool:
         self.rejected.counts[kind] += 1
         self.last_drop = kind
@@ -250,6 +291,8 @@ class SimulatorCore:
         if not fresh:
             self.held += 1
         self._fresh = False
+        if self._taken_us >= 0:
+            self.control_age_us[self.k] = self.t_us - self._taken_us
         self._advance()
         return fresh
 
@@ -270,3 +313,21 @@ class SimulatorCore:
     def flown(self) -> np.ndarray:
         """History rows flown so far."""
         return self.history[: self.k]
+
+    def control_age_report(self, bins: int = 8) -> dict:
+        """Age of the actuator flown in each period so far: ms percentiles, mean, std, jitter
+        (p99 − p50) and a histogram in whole periods (``bins`` values, then ``">=bins"``).
+        Periods flown before any actuator arrived are left out."""
+        a = self.control_age_us[: self.k]
+        a = a[np.isfinite(a)]
+        if not a.size:
+            return {"control_age_ms": None, "control_age_jitter_ms": None, "control_age_periods": {}}
+        ms = a * 1e-3
+        pct = {f"p{q}": float(np.percentile(ms, q)) for q in (50, 90, 99)}
+        periods = np.minimum(a // self.period_us, bins).astype(np.int64)
+        hist = np.bincount(periods, minlength=bins + 1)
+        return {"control_age_ms": pct | {"max": float(ms.max()), "mean": float(ms.mean()),
+                                         "std": float(ms.std())},
+                "control_age_jitter_ms": pct["p99"] - pct["p50"],
+                "control_age_periods": {(str(i) if i < bins else f">={bins}"): int(n)
+                                        for i, n in enumerate(hist)}}
