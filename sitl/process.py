@@ -6,15 +6,23 @@ re-sends the state every ``resend_s`` (a late-starting autopilot still gets it; 
 autopilot answers repeats idempotently) and gives up after ``timeout_s`` with a message
 that names who waits for what.
 
-Real time: once the autopilot has answered the first state, step on the wall clock
-(``time.perf_counter``: uvloop's ``loop.time()`` has millisecond resolution) at the control
-rate × ``speed``; the newest actuator is flown, one that has not arrived by the next tick is
-held and counted; tick lateness is recorded and reported as percentiles, and the final drift
-of simulated vs wall time is reported. The simulated clock is held to the wall clock: ticks
+Real time: once the autopilot has answered the first state, re-send the then-current state
+and start the clock at that moment (an autopilot that starts slowly never begins the flight
+behind a backlog of ticks; the wait is reported as ``startup_wait_seconds``); then step on
+the wall clock (``time.perf_counter``: uvloop's ``loop.time()`` has millisecond resolution)
+at the control rate × ``speed``; the newest actuator is flown, one that has not arrived by
+the next tick is held and counted; tick lateness is recorded and reported as percentiles,
+and the final drift of simulated vs wall time is reported. The simulated clock is held to the wall clock: ticks
 missed while the process was not scheduled are flown back to back (each still sends its
 state; replies that miss them are held periods) until the clock has caught up, as a real
 vehicle's time does not stop. Only a stall longer than ``max_catchup_s`` re-bases the clock
 (a "slip", counted, its length reported): the machine, not the link, is then the problem.
+
+TIMESYNC requests from the autopilot are answered from the same callback (the core's
+:meth:`~sitl.simulator.SimulatorCore.datagrams_to_send`), with the simulation clock: lockstep
+t_k; real time the continuous clock on the line the ticks are scheduled on,
+k0 T + (wall − clock start) × speed (re-based with each slip), so a late tick's state reads
+as old as it is.
 
 Refused datagrams are counted per kind in the report and logged once per burst
 (:class:`sitl.ratelimit.BurstLog`). ``out_dir/hil.tlog`` records every frame sent and every
@@ -28,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import signal
 import sys
 import time
@@ -76,7 +85,7 @@ class SimulatorShell:
         self.sock = None          # the HIL socket (non-blocking; read from loop.add_reader)
         self.core_s = 0.0         # wall time spent in the core (receive + state_frame) [s]
         self.first_sent = float("nan")   # when the first state was last (re-)sent [perf_counter s]
-        self.startup_wait_s = float("nan")   # lockstep: from the link opening to that send [s]
+        self.link_open = float("nan")    # when the first state was sent [perf_counter s]
         self.finished: asyncio.Future | None = None
         self.send_errors = 0
         self.lateness_s: list[float] = []
@@ -88,10 +97,15 @@ class SimulatorShell:
         self.receive_errors = 0
         self.resends = 0
         self.local = None
-        self.startup_wait_s = float("nan")         # lockstep: first state sent -> first reply
+        # from the link opening to the state the first reply answered (lockstep) or to the
+        # clock start (real time) [s]
+        self.startup_wait_s = float("nan")
         self.slips = 0            # real time: stalls longer than max_catchup_s, clock re-based
         self.catchup_ticks = 0    # real time: ticks flown more than one period late (catching up)
         self.slipped_s = 0.0
+        self.clock_start = float("nan")   # real time: wall time [perf_counter s] of simulated k0·T
+        self.clock_k0 = 0
+        self._first_reply: asyncio.Future | None = None   # real time: set by the first actuator
 
     # -- lockstep ---------------------------------------------------------------------------
     def send_state(self) -> None:
@@ -101,12 +115,26 @@ class SimulatorShell:
             t0 = _clock()
             frame = self.core.state_frame()
             self.core_s += _clock() - t0
-            try:
-                self.sock.sendto(frame, self.peer)
-            except OSError:       # a full send buffer, a pending ICMP error: lockstep re-sends
-                self.send_errors += 1
-            if self.tlog is not None:
-                self.tlog.write(frame)
+            self._send(frame)
+
+    def _send(self, frame: bytes) -> None:
+        """Send one frame to the peer now (if known) and log it."""
+        if self.peer is None or self.sock is None:
+            return
+        try:
+            self.sock.sendto(frame, self.peer)
+        except OSError:       # a full send buffer, a pending ICMP error: lockstep re-sends
+            self.send_errors += 1
+        if self.tlog is not None:
+            self.tlog.write(frame)
+
+    def sim_now_ns(self, wall: float) -> int | None:
+        """Real time: the simulation clock at ``wall`` [perf_counter s] → [ns]; None before the
+        clock starts (the core then uses t_k: simulated time has not moved)."""
+        if math.isnan(self.clock_start):
+            return None
+        return int(round((self.clock_k0 * self.core.period_us * 1e-6
+                          + (wall - self.clock_start) * self.speed) * 1e9))
 
     def _on_readable(self) -> None:
         """The HIL socket is readable: take one datagram (the loop calls again while more wait).
@@ -128,7 +156,7 @@ class SimulatorShell:
         core = self.core
         try:
             t0 = _clock()
-            accepted = core.receive(data)
+            accepted = core.receive(data, self.sim_now_ns(t0)) if self.realtime else core.receive(data)
             self.core_s += _clock() - t0
         except Exception as exc:  # never let a bad datagram kill the loop
             self.receive_errors += 1
@@ -140,6 +168,10 @@ class SimulatorShell:
             else:
                 self.tlog.write_dropped(data)
         if not accepted:
+            # a TIMESYNC answer is due now (only a datagram not taken can be a request; the
+            # actuator path stays one call)
+            for reply in core.datagrams_to_send():
+                self._send(reply)
             if core.last_drop is not None:
                 line = self.burst.note(core.last_drop.value, time.monotonic())
                 if line:
@@ -148,6 +180,8 @@ class SimulatorShell:
                 self.peer = addr
             return
         self.last_progress_wall = time.monotonic()
+        if self._first_reply is not None and not self._first_reply.done():
+            self._first_reply.set_result(None)
         for tap in self.taps:
             tap.on_step(core)
         if core.k % self.progress_every == 0 and core.k:
@@ -199,11 +233,21 @@ class SimulatorShell:
         core = self.core
         period_wall = core.period_us * 1e-6 / self.speed
         slip_s = self.max_catchup_s
+        self._first_reply = asyncio.get_running_loop().create_future()
         while not core.fresh:                  # the clock starts with the first actuator
             self.send_state()
-            await asyncio.sleep(min(self.resend_s, 0.05))
+            try:
+                await asyncio.wait_for(asyncio.shield(self._first_reply), min(self.resend_s, 0.05))
+            except asyncio.TimeoutError:
+                pass
+        # re-base on the first reply: send the then-current state again (the autopilot answers
+        # it as a repeat) and start the clock now, not at the re-send before the reply (which
+        # may be 50 ms or a slow start's whole backlog of re-sends ago)
+        self.send_state()
         t0 = t_start = clock()
+        self.startup_wait_s = t0 - self.link_open
         k0 = core.k
+        self.clock_start, self.clock_k0 = t0, k0
         while not core.done:
             deadline = t0 + (core.k - k0 + 1) * period_wall
             now = clock()
@@ -221,6 +265,7 @@ class SimulatorShell:
                 # stalled for longer than catching up is worth (a suspended or starved
                 # process): re-base the clock; the slip shows in the drift and is counted
                 t0 += late
+                self.clock_start = t0
                 self.slips += 1
                 self.slipped_s += late
             elif late > period_wall:
@@ -248,7 +293,7 @@ class SimulatorShell:
         if line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0]):
             print(line, file=sys.stderr, flush=True)
         tasks = [asyncio.ensure_future(self._watchdog())]
-        t0 = time.perf_counter()
+        t0 = self.link_open = time.perf_counter()
         if self.realtime:
             tasks.append(asyncio.ensure_future(self._realtime_loop()))
         else:
@@ -278,7 +323,9 @@ class SimulatorShell:
              "local_port": self.local[1] if self.local else None,
              "send_errors": self.send_errors, "wall_seconds": self.wall_s,
              "core_seconds": self.core_s, "startup_wait_seconds": self.startup_wait_s,
+             "timesync_answered": self.core.timesync_answered,
              "mode": "realtime" if self.realtime else "lockstep"}
+        r.update(self.core.control_age_report())
         if self.tlog is not None:
             r["tlog"] = self.tlog.stats()
         if self.realtime and self.lateness_s:
