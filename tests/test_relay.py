@@ -198,3 +198,94 @@ def test_real_time_loop_stays_bounded_through_a_lossy_relay(tmp_path):
     by_index = run["ap"][:n, sig.H_EST] - run["sim"][:n, hc.C_H]
     assert np.max(np.abs(by_index)) > 0.5          # the oracle tells the two pairings apart
     assert summary["max_abs_error_m"] < 0.5
+
+
+# ---------------------------------------------------------------- jitter and the serial line
+
+FRAME_AC, FRAME_ST = 93, 68          # HIL_ACTUATOR_CONTROLS and HIL_STATE frames as flown [bytes]
+LINE_AC = FRAME_AC * 10 / 921600     # 1.009 ms on a 921600 baud line (8N1) [s]
+
+
+@pytest.mark.parametrize("bad", [dict(baud=-1.0), dict(baud=math.nan), dict(usb_frame_s=2.0),
+                                 dict(tx_buffer_bytes=100), dict(tx_buffer_bytes=4096.5),
+                                 dict(jitter_dist="gauss"), dict(baud=921600, reorder=0.1),
+                                 dict(usb_frame_s=1e-3, duplicate=0.1), dict(in_order=True, reorder=0.1)])
+def test_link_model_is_validated(bad):
+    with pytest.raises(ValueError):
+        LinkFaults(**bad)
+
+
+def test_a_frame_occupies_the_line_for_bytes_times_10_over_baud():
+    assert LINE_AC == pytest.approx(1.009115e-3, rel=1e-6)
+    core = RelayCore(LinkFaults(baud=921600, delay_s=0.002), seed=0)
+    assert core.plan(UP, 1.0, FRAME_AC) == [pytest.approx(1.0 + LINE_AC + 0.002, abs=1e-12)]
+    assert core.plan(DOWN, 1.0, FRAME_ST) == [pytest.approx(1.0 + FRAME_ST * 10 / 921600 + 0.002, abs=1e-12)]
+    assert core.report()["line"][UP]["busy_s"] == pytest.approx(LINE_AC, abs=1e-15)
+
+
+def test_back_to_back_frames_queue_fifo_and_a_slower_stream_does_not():
+    burst = RelayCore(LinkFaults(baud=921600), seed=0)
+    assert [burst.plan(UP, 0.0, FRAME_AC)[0] for _ in range(5)] == pytest.approx(
+        [(i + 1) * LINE_AC for i in range(5)], abs=1e-12)
+    # one frame a millisecond needs 1.009 ms of line each: the k-th waits k x 9.1 µs more
+    fast = RelayCore(LinkFaults(baud=921600), seed=0)
+    added = [fast.plan(UP, k * 1e-3, FRAME_AC)[0] - k * 1e-3 for k in range(200)]
+    assert added == pytest.approx([LINE_AC + k * (LINE_AC - 1e-3) for k in range(200)], abs=1e-12)
+    slow = RelayCore(LinkFaults(baud=921600), seed=0)           # one every 2 ms: never waits
+    assert [slow.plan(UP, k * 2e-3, FRAME_AC)[0] - k * 2e-3 for k in range(50)] == pytest.approx([LINE_AC] * 50)
+    assert slow.report()["line"][UP]["max_wait_ms"] == 0.0
+
+
+def test_a_full_transmit_buffer_loses_the_frame():
+    core = RelayCore(LinkFaults(baud=921600), seed=0)           # 4096 bytes: 44 frames of 93
+    got = [core.plan(UP, 0.0, FRAME_AC) for _ in range(50)]
+    assert sum(bool(p) for p in got) == 4096 // FRAME_AC == 44 and not any(got[44:])
+    assert core.counts[UP]["overflowed"] == 6 and core.counts[UP]["forwarded"] == 44
+    # once the line has sent one frame's worth, one more fits
+    assert core.plan(UP, LINE_AC, FRAME_AC) == [pytest.approx(45 * LINE_AC, abs=1e-12)]
+
+
+def test_usb_frames_deliver_on_the_next_boundary():
+    usb = RelayCore(LinkFaults(usb_frame_s=1e-3), seed=0)      # USB alone: no line time
+    assert usb.plan(UP, 0.0003, FRAME_AC) == [pytest.approx(0.001)]
+    assert usb.plan(UP, 0.002, FRAME_AC) == [pytest.approx(0.002)]   # on a boundary: at once
+    both = RelayCore(LinkFaults(baud=921600, usb_frame_s=1e-3, delay_s=0.0005), seed=0)
+    assert both.plan(UP, 0.0, FRAME_AC) == [pytest.approx(0.0025)]   # 1.009 ms -> 2 ms, + 0.5 ms
+
+
+@pytest.mark.parametrize("dist, mean_over_j, median_over_j", [
+    ("uniform", 0.5, 0.5),
+    # truncated exponential, scale J/4: mean 1/4 - e^-4/(1 - e^-4), median -ln(1 - (1 - e^-4)/2)/4
+    ("exp", 0.25 - math.exp(-4) / (1 - math.exp(-4)), -math.log(1 - (1 - math.exp(-4)) / 2) / 4)])
+def test_jitter_stays_in_its_bounds_with_the_documented_mean(dist, mean_over_j, median_over_j):
+    j, n = 0.004, 40_000
+    core = RelayCore(LinkFaults(delay_s=0.001, jitter_s=j, jitter_dist=dist), seed=11)
+    extra = np.array([core.plan(UP, k * 1e-3)[0] - k * 1e-3 - 0.001 for k in range(n)])
+    assert extra.min() >= -1e-15 and extra.max() < j
+    assert abs(extra.mean() - mean_over_j * j) < 5 * extra.std() / math.sqrt(n)
+    assert np.median(extra) == pytest.approx(median_over_j * j, rel=0.03)
+    assert core.report()["added_delay_ms"][UP]["mean"] == pytest.approx((0.001 + extra.mean()) * 1e3)
+
+
+def test_jitter_reorders_a_udp_link_unless_in_order_and_never_a_serial_line():
+    def releases(**kw):
+        core = RelayCore(LinkFaults(jitter_s=0.003, **kw), seed=2)
+        return np.array([core.plan(UP, k * 1e-3, FRAME_AC)[0] for k in range(5000)])
+
+    assert np.any(np.diff(releases()) < 0)                    # 3 ms of jitter, 1 ms apart: overtakes
+    for kw in (dict(in_order=True), dict(baud=921600 * 2), dict(usb_frame_s=1e-3)):
+        r = releases(**kw)
+        assert np.all(np.diff(r) >= 0), kw
+    # in order, each leaves at its own time or right behind the one before it
+    core = RelayCore(LinkFaults(jitter_s=0.003), seed=2)
+    free = np.array([core.plan(UP, k * 1e-3)[0] for k in range(5000)])
+    assert np.array_equal(releases(in_order=True), np.maximum.accumulate(free))
+
+
+def test_jitter_and_line_are_reproducible_by_the_seed():
+    f = LinkFaults(drop=0.1, jitter_s=0.002, jitter_dist="exp", baud=460800, usb_frame_s=1e-3)
+    a, b = RelayCore(f, seed=3), RelayCore(f, seed=3)
+    plan = [a.plan(UP, k * 1e-3, FRAME_ST) for k in range(3000)]
+    assert plan == [b.plan(UP, k * 1e-3, FRAME_ST) for k in range(3000)]
+    assert plan != [RelayCore(f, seed=4).plan(UP, k * 1e-3, FRAME_ST) for k in range(3000)]
+
