@@ -15,7 +15,7 @@ import pytest
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from scripts import faults, flight, launcher
-from scripts.relay import DOWN, UP, LinkFaults, Relay, RelayCore, parse_hostport
+from scripts.relay import DIRECTIONS, DOWN, UP, LinkFaults, Relay, RelayCore, parse_hostport
 from sitl import scenario
 
 
@@ -289,3 +289,72 @@ def test_jitter_and_line_are_reproducible_by_the_seed():
     assert plan == [b.plan(UP, k * 1e-3, FRAME_ST) for k in range(3000)]
     assert plan != [RelayCore(f, seed=4).plan(UP, k * 1e-3, FRAME_ST) for k in range(3000)]
 
+
+def test_in_memory_serial_line_ages_the_control_as_the_line_says():
+    """921600 baud each way at 1 kHz: a state (68 B) takes 0.738 ms up, its reply (93 B) 1.009 ms
+    down, and the down line, needing 1.009 ms per 1 ms period, falls 9.1 µs further behind
+    each period. The age of every period follows from that arithmetic alone."""
+    sc = dataclasses.replace(scenario.load(), duration_s=1.0)
+    line = LinkFaults(baud=921600)
+    got = faults.fly_link(sc, ControllerParams(), line, line)
+    up, down, T = FRAME_ST * 10 / 921600, FRAME_AC * 10 / 921600, sc.period_us * 1e-6
+    rep = got["sim_report"]
+    assert rep["startup_wait_seconds"] == pytest.approx(up + down, abs=1e-12)   # first round trip
+    # the clock starts (t0) as step 0's reply arrives; state 0 is re-sent then, state k >= 1
+    # leaves at t0 + kT, and the replies queue on the down line behind the duplicate answer
+    # to the re-send: reply k ends at t0 + up + (k + 1) down. Period m flies the newest reply
+    # in by its tick at t0 + (m + 1) T
+    k = np.arange(sc.steps + 1)
+    arrive = np.where(k == 0, 0.0, up + (k + 1) * down)
+    ages = [m - (np.searchsorted(arrive, (m + 1) * T, side="right") - 1) for m in range(sc.steps)]
+    want = np.bincount(np.minimum(ages, 8), minlength=9)
+    assert list(rep["control_age_periods"].values()) == want.tolist()
+    assert rep["control_age_ms"]["max"] == max(ages) * T * 1e3 > 2 * T * 1e3
+    assert got["relay_report"]["line"][DOWN]["max_wait_ms"] > 5.0      # the queue grew
+    assert got["relay_report"]["counts"][DOWN].get("overflowed", 0) == 0
+    # at 500 Hz the same line has room: the round trip (1.75 ms) fits in a period, age 0 throughout
+    slow = faults.fly_link(sc.with_rate(500.0), ControllerParams(), line, line)["sim_report"]
+    assert slow["control_age_ms"]["max"] == 0.0 and slow["held_periods"] == 0
+
+
+def test_udp_shell_puts_each_datagram_on_the_line_by_its_size():
+    """Five 1000-byte datagrams at once on a 1 Mbit/s line (an 8 KiB transmit buffer holds
+    them): 10 ms each, queued (10 ... 50 ms); the relay can release them late, never early."""
+    target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target.bind(("127.0.0.1", 0))
+    target.settimeout(2.0)
+    relay = Relay(RelayCore(LinkFaults(baud=1e6, tx_buffer_bytes=8192), LinkFaults(), seed=0), ("127.0.0.1", 0),
+                  target.getsockname())
+    relay.start()
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.bind(("127.0.0.1", 0))
+    for i in range(5):
+        client.sendto(bytes([i]) * 1000, ("127.0.0.1", relay.port))
+    got = [target.recv(2048)[0] for _ in range(5)]
+    relay.close()
+    rep = relay.report()
+    assert got == [0, 1, 2, 3, 4]                                   # FIFO
+    assert rep["line"][UP]["busy_s"] == pytest.approx(0.05)
+    planned, measured = rep["added_delay_ms"][UP], rep["measured_delay_ms"][UP]
+    assert 29.0 < planned["mean"] <= 30.0 + 1e-9 and 49.0 < planned["max"] <= 50.0 + 1e-9   # arrivals µs apart
+    assert measured["mean"] >= planned["mean"] and measured["max"] >= planned["max"]
+
+
+@pytest.mark.e2e
+def test_real_time_table_passes_jitter_and_the_serial_line_to_the_relay(tmp_path):
+    """The model reaches the relay process in wall time (whether this short flight survives
+    the link is the control law's matter, issue 10 item 4, not asserted here)."""
+    sc = dataclasses.replace(scenario.load(), duration_s=2.0)
+    (row,) = faults.run_table(sc, ControllerParams(), [0.0], [0.5], 2.0, 1, str(tmp_path), 20.0, log=lambda _: None,
+                              jitter_ms=[0.2], baud=[2e6], link={"jitter_dist": "exp", "usb_frame_s": 1e-3})
+    import json
+
+    rep = json.loads((tmp_path / "loss0_delay0.5ms_jitter0.2ms_baud2e+06" / "relay_report.json").read_text())
+    # durations / speed, line rate x speed
+    want = dict(delay_s=0.00025, jitter_s=0.0001, baud=4e6, usb_frame_s=0.0005, jitter_dist="exp", in_order=False)
+    for d in DIRECTIONS:
+        assert {k: rep["faults"][d][k] for k in want} == want
+        assert rep["line"][d]["busy_s"] > 0 and rep["counts"][d]["forwarded"] > 0
+    # at least the fixed delay and a line time each way, in simulated ms
+    assert min(row["measured_delay_ms"].values()) >= 0.5 + 68 * 10 / 2e6 * 1e3 - 0.01
+    assert row["control_age_p50_ms"] >= 1.0 and row["control_age_p99_ms"] >= row["control_age_p50_ms"]
