@@ -155,3 +155,132 @@ def test_real_time_clock_catches_up_after_a_stall_and_re_bases_after_a_long_one(
     else:
         assert rep["catchup_ticks"] >= 0.8 * stall_s * 1000      # the missed ticks, flown late
         assert abs(rep["drift_ms"]) < 10
+
+
+class FakeAutopilot:
+    """An autopilot in a thread of the test: AutopilotCore on a udpin socket that sends a
+    TIMESYNC request every ``every`` states (lockstep: before the state's reply; real time:
+    after it), and in real time answers no state before ``first_delay_s`` and sends its first
+    reply 20 ms after the state-0 copy it answers (between the simulator's 50 ms re-sends)."""
+
+    def __init__(self, sc, realtime: bool, every: int = 100, first_delay_s: float = 0.0) -> None:
+        import socket
+        import threading
+
+        from autopilot.core import AutopilotCore
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.ap = AutopilotCore(ControllerParams(), sc, lockstep=not realtime)
+        self.realtime, self.every, self.first_delay_s = realtime, every, first_delay_s
+        self.log: list[tuple] = []      # ("state", time_usec, bytes) | ("answer", tc1, ts1) | ("reply", t)
+        self.requests: dict[int, int] = {}   # ts1 -> time_usec of the newest state before the request
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        from sitl import hil
+
+        first_seen = None
+        answered = 0
+        while not self.stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(2048)
+            except TimeoutError:
+                continue
+            f = hil.decode(data)
+            if f.msgid == hil.TIMESYNC.msgid:
+                self.log.append(("answer", f.fields[0], f.fields[1]))
+                continue
+            t_us = f.fields[0]
+            self.log.append(("state", t_us, data))
+            now = time.monotonic()
+            first_seen = first_seen or now
+            reply = self.ap.receive(data, now)
+            if answered == 0 and self.realtime:
+                if now - first_seen < self.first_delay_s:
+                    continue
+                time.sleep(0.02)
+            ts1 = 2**60 + answered                           # unique, and past a float64's exact range
+            request = answered % self.every == 1
+            if request and not self.realtime:
+                self._request(ts1, t_us, addr)
+            self.sock.sendto(reply, addr)
+            self.log.append(("reply", t_us))
+            if request and self.realtime:
+                self._request(ts1, t_us, addr)
+            answered += 1
+
+    def _request(self, ts1: int, t_us: int, addr) -> None:
+        from sitl import hil
+
+        self.requests[ts1] = t_us
+        self.sock.sendto(hil.encode_timesync(0, ts1, 0, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID), addr)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def _fly_sim_against(fake, sc, tmp_path, procs, env, *extra):
+    sim = subprocess.Popen(cli("sim", "--hil", f"udpout:127.0.0.1:{fake.port}", "--duration", repr(sc.duration_s),
+                               "--timeout", "20", "--out", str(tmp_path), *extra),
+                           stderr=subprocess.PIPE, text=True, env=env)
+    procs.append(sim)
+    _, err = sim.communicate(timeout=120)
+    time.sleep(0.2)                               # the last answers in flight
+    fake.close()
+    assert sim.returncode == 0, err
+    return json.loads((tmp_path / "sim_report.json").read_text())
+
+
+def test_lockstep_simulator_answers_timesync_with_t_k_and_flies_the_same_flight(tmp_path, procs, env):
+    sc = short(0.6)
+    fake = FakeAutopilot(sc, realtime=False)
+    rep = _fly_sim_against(fake, sc, tmp_path, procs, env)
+    answers = [(tc1, ts1) for kind, tc1, *rest in fake.log if kind == "answer" for ts1 in rest]
+    assert len(answers) == len(fake.requests) == rep["timesync_answered"] == 6
+    # asked before the reply to state k: the simulator is still at t_k (1 ns for t = 0)
+    assert sorted(answers, key=lambda a: a[1]) == [(fake.requests[ts1] * 1000 or 1, ts1)
+                                                   for ts1 in sorted(fake.requests)]
+    assert np.array_equal(rundir.read_csv(tmp_path / "sim.csv")[1], flight.fly(sc).sim)   # requests change nothing
+    assert rep["control_age_ms"]["max"] == 0.0 and rep["rejected"] == {}
+
+
+def test_real_time_simulator_re_bases_on_the_first_reply_and_answers_timesync_on_its_clock(tmp_path, procs, env):
+    sc = short(1.0)
+    fake = FakeAutopilot(sc, realtime=True, first_delay_s=0.5)
+    rep = _fly_sim_against(fake, sc, tmp_path, procs, env, "--real-time")
+    first_reply = fake.log.index(("reply", 0))
+    before = [e[1] for e in fake.log[:first_reply] if e[0] == "state"]
+    after = [e[1] for e in fake.log[first_reply + 1:] if e[0] == "state"]
+    assert set(before) == {0} and len(before) >= 5          # re-sent every 50 ms while waiting
+    # the first reply makes it send the current state again and start the clock at once (a
+    # re-send due later would come 30 ms after the reply; a 50 ms stall of the simulator could
+    # add one), then step 1 one period on: no backlog
+    assert after[:1] == [0] and after.count(0) <= 2 and after[after.count(0)] == sc.period_us
+    assert rep["startup_wait_seconds"] >= 0.5 and rep["steps"] == sc.steps
+    assert rep["wall_seconds"] < sc.duration_s + rep["slipped_ms"] * 1e-3 + 0.25     # the wait is apart
+    # answers on the simulation clock: not before the newest state the request followed, and
+    # (without a slip) not past the first state sent after the answer by more than --max-catchup
+    answers = {}
+    newest, pending = -1, []
+    for e in fake.log:
+        if e[0] == "state":
+            newest = max(newest, e[1])
+            for ts1 in pending:
+                answers[ts1] = (answers[ts1][0], e[1])
+            pending = []
+        elif e[0] == "answer":
+            answers[e[2]] = (e[1], None)
+            pending.append(e[2])
+    assert len(answers) == rep["timesync_answered"] >= 8 and set(answers) <= set(fake.requests)
+    for ts1, (tc1, next_state_us) in answers.items():
+        assert tc1 >= fake.requests[ts1] * 1000
+        if next_state_us is not None and rep["slips"] == 0:
+            assert tc1 <= (next_state_us + 20_000) * 1000 + 1_000_000
+    assert rep["control_age_ms"]["p50"] >= 0.0 and sum(rep["control_age_periods"].values()) == sc.steps
