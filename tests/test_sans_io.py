@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CORE = [
     "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.hil",
-    "sitl.scenario", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
+    "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
     "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing",
 ]
