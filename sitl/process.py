@@ -381,7 +381,10 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         (d / "sim_report.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"
-             if 'drift_ms' in report else ""), file=sys.stderr, flush=True)
+             if 'drift_ms' in report else "")
+          + (f", control age p50 {age['p50']:.1f} / p99 {age['p99']:.1f} ms, started after "
+             f"{report['startup_wait_seconds']:.3f} s" if realtime and (age := report["control_age_ms"]) else ""),
+          file=sys.stderr, flush=True)
     if core.diverged:
         status = status or 1
     return status
