@@ -110,3 +110,17 @@ def test_predictor_keeps_20_ms_each_way_in_band_and_without_it_the_law_diverges(
     assert with_pred["max_abs_error_m"] < 0.5 and with_pred["max_abs_error_after_20s_m"] < 0.2
     without = fly_link(dataclasses.replace(sc, duration_s=5.0), _with_delay(0.0), link, link)
     assert without["diverged"]
+
+
+def test_automatic_mode_measures_the_loop_delay_with_timesync_and_flies_in_band():
+    """Default LINK_DELAY_MS = -1: the TIMESYNC round trip through the link (20 ms at
+    10 ms each way) gives the horizon, 19 periods, the age at which the simulator flies
+    each control (its own measurement)."""
+    sc = dataclasses.replace(scenario.load(), duration_s=25.0)
+    link = LinkFaults(delay_s=0.010)
+    got = fly_link(sc, ControllerParams(), link, link)
+    assert not got["diverged"] and got["max_abs_error_after_20s_m"] < 0.2
+    ap = got["autopilot_link"]
+    assert ap["predicted_periods"] == 19 and ap["rtt_ms"]["p50"] == pytest.approx(20.0, abs=1e-6)
+    assert got["sim_report"]["control_age_ms"]["p50"] == pytest.approx(19.0)
+    assert ap["timesync_answers"] > 200 and not ap["beyond_delay_margin"]
