@@ -399,8 +399,11 @@ def test_hostile_flood_at_both_running_processes_changes_nothing(tmp_path, procs
     assert total[AP] >= 100_000 and total[SIM] >= 100_000
     assert sim.poll() is None, f"the flight ended before the flood did ({fuzz_s:.1f} s)"
     time.sleep(0.5)
+    # a socket whose process has finished meanwhile is gone from the table (a fast lockstep
+    # flight may end in this pause); the counters below, equal to what was sent, cover it
     q = _udp_sockets()
-    assert q[port][1] == 0 and q[sim_port][1] == 0, f"kernel dropped datagrams: {q[port]}, {q[sim_port]}"
+    assert q.get(port, (0, 0))[1] == 0 and q.get(sim_port, (0, 0))[1] == 0, \
+        f"kernel dropped datagrams: {q.get(port)}, {q.get(sim_port)}"
 
     assert sim.wait(timeout=300) == 0, "".join(sim_lines[-20:])     # no hang, no crash
     ap.terminate()
