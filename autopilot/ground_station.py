@@ -6,7 +6,8 @@ It never touches a socket or a clock, in the style of aioquic:
 
     gcs.receive_datagram(link, data, addr, now, snap)   # bytes from a client
     gcs.handle_timer(now, snap)                          # at gcs.get_timer()
-    gcs.datagrams_to_send() -> [(link, bytes, addr)]     # what the shell sends
+    gcs.datagrams_to_send(limit) -> [(link, bytes, addr)]  # what the shell sends, ≤ limit at a time
+    gcs.has_output() -> bool                             # more waits to be sent
     gcs.next_event() -> ParamsChanged | AltitudeTarget | StoreParams | LoadParams | None
 
 ``now`` is wall time [s] (heartbeats, stream rates, link and HIL timeouts); ``snap`` is a
@@ -14,6 +15,11 @@ It never touches a socket or a clock, in the style of aioquic:
 HIL_STATE, the controller outputs). Telemetry is stamped with sim time (``time_boot_ms``).
 Events are requests for the autopilot core, which the shell applies between control steps,
 never inside one: a flight is deterministic given the (logged) times at which they applied.
+
+Outgoing messages are queued and framed (packed, signed) only when the shell takes them
+with :meth:`GroundStation.datagrams_to_send`, and a PARAM_REQUEST_LIST is a cursor that
+yields one PARAM_VALUE at a time, so the shell can spread the work over event-loop turns
+and serve its HIL link in between (PX4 also streams the list rather than bursting it).
 
 Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILOT1):
 
@@ -320,6 +326,8 @@ class _Link:
     heard: bool = False
     upload: dict | None = None    # mission upload in progress
     last_list: float = -math.inf  # when the whole parameter list was last sent [s wall]
+    list_next: int = -1           # next parameter index of a list being sent (-1: none)
+    list_addr: tuple | None = None
     stats: Counter = field(default_factory=Counter)
 
 
@@ -336,7 +344,8 @@ class GroundStation:
         self._rows = params.parameter_table()
         self._index = {r[0]: i for i, r in enumerate(self._rows)}
         self.links: list[_Link] = []
-        self._out: list[tuple[int, bytes, tuple]] = []
+        self._out: deque = deque()    # (link, message, destination), framed when taken
+        self._list_turn = 0           # link whose parameter list goes next (round robin)
         self._events: deque = deque()
         self._next_hb = -math.inf
         self._statustext_id = 0
@@ -478,9 +487,26 @@ class GroundStation:
             t = min(t, (self._last_now or 0.0) + (0.02 if self.mission_active else 0.1))
         return t
 
-    def datagrams_to_send(self) -> list[tuple[int, bytes, tuple]]:
-        out, self._out = self._out, []
+    def datagrams_to_send(self, limit: int | None = None) -> list[tuple[int, bytes, tuple]]:
+        """Up to ``limit`` (None: all) framed datagrams (link, bytes, destination), oldest first;
+        the messages queued come before the parameter lists in progress."""
+        out = []
+        n = math.inf if limit is None else limit
+        while len(out) < n:
+            if self._out:
+                link_id, msg, dest = self._out.popleft()
+            elif (item := self._next_list_item()) is not None:
+                link_id, msg, dest = item
+            else:
+                break
+            buf = self._frame(link_id, msg)
+            if buf is not None:
+                out.append((link_id, buf, dest))
         return out
+
+    def has_output(self) -> bool:
+        """Datagrams wait for :meth:`datagrams_to_send`."""
+        return bool(self._out) or any(ln.list_next >= 0 for ln in self.links)
 
     def next_event(self):
         return self._events.popleft() if self._events else None
@@ -610,8 +636,25 @@ class GroundStation:
             link.stats["param_list_throttled"] += 1
             return
         link.last_list = now if now is not None else -math.inf
-        for i in range(len(self._rows)):
-            self._send(link_id, self._param_value(i), addr)
+        link.list_next, link.list_addr = 0, addr    # (re)start the list: sent as it is taken
+
+    def _next_list_item(self):
+        """(link, PARAM_VALUE, destination) of the next list entry, links taken in turn; None when done."""
+        n = len(self.links)
+        for j in range(n):
+            i = (self._list_turn + j) % n
+            link = self.links[i]
+            k = link.list_next
+            if k < 0:
+                continue
+            link.list_next = k + 1 if k + 1 < len(self._rows) else -1
+            dest = link.list_addr if link.list_addr is not None else link.peer
+            if dest is None:
+                link.list_next = -1
+                continue
+            self._list_turn = i + 1
+            return i, self._param_value(k), dest
+        return None
 
     def _on_param_request_read(self, link_id, link, m, addr, snap, src):
         name = _cstr(m.param_id)
@@ -979,17 +1022,27 @@ class GroundStation:
 
     # -- outgoing messages ------------------------------------------------------------------
     def _send(self, link_id: int, msg, addr: tuple | None = None) -> None:
+        """Queue ``msg`` for ``addr`` (default: the link's peer); framed when the shell takes it."""
+        dest = addr if addr is not None else self.links[link_id].peer
+        if dest is not None:
+            self._out.append((link_id, msg, dest))
+
+    def _frame(self, link_id: int, msg) -> bytes | None:
+        """The MAVLink 2 frame of ``msg`` on ``link_id`` (next sequence number, signed if signing);
+        None if it cannot be packed (counted as a handler error: a field out of its range)."""
         link = self.links[link_id]
-        dest = addr if addr is not None else link.peer
-        if dest is None:
-            return
         tx = link.tx
         if self.signing is not None:
             self.signing.stamp(tx, self._last_now)
-        buf = msg.pack(tx)
+        try:
+            buf = msg.pack(tx)
+        except Exception as exc:   # e.g. struct.error: a value outside its field
+            link.stats["handler_errors"] += 1
+            self.stats[f"handler_error:{type(exc).__name__}"] += 1
+            return None
         tx.seq = (tx.seq + 1) & 0xFF
         link.stats["tx"] += 1
-        self._out.append((link_id, bytes(buf), dest))
+        return bytes(buf)
 
     def _broadcast(self, msg) -> None:
         for i, link in enumerate(self.links):
