@@ -1,17 +1,34 @@
 """The autopilot process: an asyncio shell around :class:`autopilot.core.AutopilotCore` and
 :class:`autopilot.ground_station.GroundStation`.
 
-HIL link: each HIL_STATE is answered with one HIL_ACTUATOR_CONTROLS from the datagram
-callback (no task switch on the hot path; the callback only also keeps a reference to the
-state frame for the ground stations).
+HIL link: each HIL_STATE is answered with one HIL_ACTUATOR_CONTROLS from the socket's
+reader callback (no task switch on the hot path; the callback only also keeps a reference
+to the state frame for the ground stations). Lockstep: one datagram per callback (one is in
+flight at a time). Real time (``newest_only``): each wake-up drains the socket (at most
+HIL_DRAIN_MAX datagrams) and answers only the newest sound HIL_STATE (largest time_usec);
+the older ones are counted as ``superseded`` and never answered, so a backlog after a stall
+is not answered late, state by state. Datagrams that are not sound states still go through
+``core.receive``, in arrival order, so they are counted and logged as in lockstep. Each
+answered state is timed from the wake-up to the reply's ``sendto`` (``reply_latency_ms``).
 
 Ground-station links (default: send to 127.0.0.1:14550 for ground stations and
-127.0.0.1:14540 for API clients, as PX4 does; one socket per link): their datagrams and a
-wall-clock timer (``loop.call_at`` at ``gcs.get_timer()``) feed the sans-IO core; what it
-asks of the autopilot (parameters, altitude targets) is applied here, in a callback, so
-always between two control steps. In lockstep the event loop still polls every socket
-and runs due timers between two HIL datagrams (one datagram is in flight at a time), so
-heartbeats and streams keep their wall-clock rates however fast the loop runs.
+127.0.0.1:14540 for API clients, as PX4 does; one socket per link): their datagrams are
+queued (at most GCS_BACKLOG) and a wall-clock timer (``loop.call_at`` at
+``gcs.get_timer()``) runs ``gcs.handle_timer``; the work itself (handling a datagram,
+applying what it asks of the autopilot, framing and sending replies, the tlog) is done in
+turns of at most GCS_TURN_BUDGET_S plus one unit of work, each a ``loop.call_soon``
+callback, so the loop polls the HIL socket between two turns and no ground-station event
+holds a HIL reply back for longer than one turn (``gcs_turn_ms`` reports them). What a
+ground station asks of the core (parameters, altitude targets) is applied between two
+control steps. In lockstep the event loop still polls every socket and runs due callbacks
+between two HIL datagrams, so heartbeats and streams keep their wall-clock rates however
+fast the loop runs.
+
+Before it opens its HIL socket the process compiles or loads every compiled function it can
+reach (:func:`warm_up`), and freezes what was allocated so far out of the garbage
+collector's reach (``gc.freeze``: a full collection of the ~120 000 objects numba, scipy and
+pymavlink leave behind took 40 ms); ``compiled_after_ready`` and ``gc`` in the report say
+whether a compile or a collection happened in flight anyway.
 
 With a signing key (:func:`load_signing_key`: ``--signing-key-file`` or
 ``$SAUCER_SITL_SIGNING_KEY``) the core signs and verifies every ground-station frame; the
@@ -27,6 +44,7 @@ after which each applied to ``out_dir/gcs_events.json``, and counters to
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import math
 import os
@@ -34,8 +52,11 @@ import signal
 import stat
 import sys
 import time
+from collections import deque
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+import numpy as np
 
 from autopilot import ground_station as gs
 from autopilot import signals as sig
@@ -51,10 +72,70 @@ from telemetry import rundir
 #: PX4's defaults: QGroundControl listens on 14550, MAVSDK / API clients on 14540.
 DEFAULT_GCS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 _clock = time.perf_counter
+_thread_time = time.thread_time   # CPU time of this thread: a turn's own cost, without preemption
 
 
 #: HIL receive size [bytes] (a MAVLink 2 frame is at most 280; longer ones are refused anyway).
 RECV_SIZE = 2048
+#: Real time: datagrams read per HIL wake-up at most (a flood cannot hold the loop).
+HIL_DRAIN_MAX = 64
+#: Ground-station work per event-loop turn [s]: units of work (a datagram handled, an event
+#: applied, a few datagrams sent) are started until this is spent (measured: one unit takes
+#: 10-250 µs here, a parameter list of 56 replies 0.7 ms when sent in one go).
+GCS_TURN_BUDGET_S = 100e-6
+#: Datagrams sent per unit of ground-station work.
+GCS_SEND_CHUNK = 4
+#: Ground-station datagrams queued at most; further ones are dropped and counted.
+GCS_BACKLOG = 512
+
+
+class DurationLog:
+    """Durations [s] kept in a preallocated array (one store per sample on the hot path);
+    :meth:`summary` gives percentiles in ms."""
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self.buf = np.empty(max(capacity, 16))
+        self.n = 0
+
+    def add(self, dt_s: float) -> None:
+        n = self.n
+        if n == self.buf.size:
+            self.buf = np.concatenate((self.buf, np.empty(n)))
+        self.buf[n] = dt_s
+        self.n = n + 1
+
+    def summary(self) -> dict:
+        """{"n", "p50", "p99", "p99.9", "max"} [ms] (only "n" when empty)."""
+        if not self.n:
+            return {"n": 0}
+        ms = self.buf[:self.n] * 1e3
+        p50, p99, p999 = np.percentile(ms, (50, 99, 99.9))
+        return {"n": self.n, "p50": float(p50), "p99": float(p99), "p99.9": float(p999), "max": float(ms.max())}
+
+
+class GcWatch:
+    """Garbage-collector pauses per generation (``gc.callbacks``), for the report."""
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.max_s = [0.0, 0.0, 0.0]
+        self.total_s = 0.0
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = _clock()
+            return
+        dt = _clock() - self._t0
+        g = info["generation"]
+        self.count[g] += 1
+        self.total_s += dt
+        if dt > self.max_s[g]:
+            self.max_s[g] = dt
+
+    def report(self) -> dict:
+        return {"collections": self.count, "max_pause_ms": [round(x * 1e3, 4) for x in self.max_s],
+                "total_ms": round(self.total_s * 1e3, 3), "frozen": gc.get_freeze_count()}
 
 
 class _GcsProtocol(asyncio.DatagramProtocol):
@@ -72,8 +153,19 @@ class _GcsProtocol(asyncio.DatagramProtocol):
 class AutopilotShell:
     def __init__(self, core: AutopilotCore, ep: endpoints.Endpoint, idle_exit_s: float = 0.0,
                  taps=(), gcs: gs.GroundStation | None = None,
-                 gcs_endpoints: Sequence[endpoints.Endpoint] = (), param_file: Path | None = None) -> None:
+                 gcs_endpoints: Sequence[endpoints.Endpoint] = (), param_file: Path | None = None,
+                 newest_only: bool = False, expected_states: int = 1 << 16) -> None:
+        """``newest_only``: real time, drain the HIL socket and answer the newest state only
+        (module docstring); ``expected_states``: room preallocated for reply latencies."""
         self.core = core
+        self.newest_only = newest_only
+        self.superseded = 0      # real time: sound states skipped for a newer one of the same wake-up
+        self.reply_latency = DurationLog(expected_states + 16)   # wake-up -> reply sendto [s]
+        self.gcs_turns = DurationLog()   # each ground-station callback (turn or timer), wall time [s]
+        self.gcs_turns_cpu = DurationLog()   # ... and its CPU time [s] (wall minus preemption)
+        self._gcs_in: deque = deque()    # (link, datagram, address) waiting for a turn
+        self._gcs_soon = False           # a turn is scheduled
+        self.gcs_backlog_dropped = 0
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each reply; tap.close()
         self.burst = BurstLog("autopilot")   # at most one log line per drop kind per second
         self.hil_peer = None
@@ -115,25 +207,67 @@ class AutopilotShell:
         print(line, file=sys.stderr, flush=True)
         if self.gcs is not None and self.gcs_ready:
             self.gcs.notify(gs.mav.MAV_SEVERITY_WARNING, "HIL link: " + line.removeprefix("autopilot: "))
-            self._pump()
+            self._schedule_gcs()
 
     # -- HIL link ------------------------------------------------------------------------------
     def on_hil_readable(self) -> None:
-        """Answer one HIL datagram (the loop calls again while more wait).
+        """Lockstep: answer one HIL datagram (the loop calls again while more wait). Real
+        time: :meth:`_drain_hil`.
 
         A plain ``recvfrom`` from ``loop.add_reader`` rather than a DatagramProtocol: the
         transport machinery around each datagram was a measurable share of a lockstep step
         (scripts/bench.py). No task switch on the hot path.
         """
-        sock = self.hil_sock
+        if self.newest_only:
+            self._drain_hil()
+            return
+        t_wake = _clock()
         try:
-            data, addr = sock.recvfrom(RECV_SIZE)
+            data, addr = self.hil_sock.recvfrom(RECV_SIZE)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:           # e.g. ICMP port unreachable from an earlier send
             self.hil_send_errors += 1
             return
+        self._answer(data, addr, time.monotonic(), t_wake)
+
+    def _drain_hil(self) -> None:
+        """Read what waits (at most HIL_DRAIN_MAX datagrams) and answer the newest sound state.
+
+        The time is peeked with the core's own compiled decode (:func:`sitl.hil.decode_state`);
+        only the newest sound state reaches ``core.receive`` (so a superseded state never steps
+        the law), while every datagram that is not a sound state does, in arrival order, to be
+        counted as a drop (or ignored, a heartbeat) as in lockstep."""
+        t_wake = _clock()
         now = time.monotonic()
+        sock = self.hil_sock
+        core = self.core
+        best = best_addr = None
+        best_t = 0
+        for _ in range(HIL_DRAIN_MAX):
+            try:
+                data, addr = sock.recvfrom(RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:       # e.g. ICMP port unreachable from an earlier send
+                self.hil_send_errors += 1
+                continue
+            code, t_us, _ = hil.decode_state(data, core.sim_sysid, core.sim_compid)
+            if code != hil.OK:
+                self._answer(data, addr, now, t_wake, state=False)
+                continue
+            if best is not None:
+                self.superseded += 1
+                if t_us <= best_t:
+                    continue
+            best, best_addr, best_t = data, addr, t_us
+        if best is not None:
+            self._answer(best, best_addr, now, t_wake)
+
+    def _answer(self, data: bytes, addr, now: float, t_wake: float, state: bool = True) -> None:
+        """``core.receive`` one datagram; send the reply, or log the drop (once per burst).
+        ``state`` False: ``data`` is known not to be a sound HIL_STATE (a reply to it, if the
+        core has one, is sent but is not a control step)."""
         t0 = _clock()
         try:
             reply = self.core.receive(data, now)   # `now` arms the stale-stream timer
@@ -147,11 +281,16 @@ class AutopilotShell:
             if kind is not None and (line := self.burst.note(kind.value, now)):
                 self.hil_drop_line(line)
             return
+        if not state:
+            if reply:
+                self._send_hil(reply, addr)
+            return
         if reply:  # a reply to a new or repeated state
             self.last_state_wall = now
             self.last_state = data
             self.hil_peer = addr
             self._send_hil(reply, addr)
+            self.reply_latency.add(_clock() - t_wake)
             for tap in self.taps:
                 tap.on_step(self.core)
             if self.core.last_time_usec >= self.next_progress_us:
@@ -169,21 +308,29 @@ class AutopilotShell:
         return gs.snapshot_of(self.core, self.last_state, silent)
 
     def on_gcs_datagram(self, link_id: int, data: bytes, addr) -> None:
-        now = self._loop.time()
+        """Queue a ground-station datagram for a turn (:meth:`_gcs_turn`)."""
+        if len(self._gcs_in) >= GCS_BACKLOG:
+            self.gcs_backlog_dropped += 1
+            return
+        self._gcs_in.append((link_id, data, addr))
+        self._schedule_gcs()
+
+    def _gcs_datagram(self, link_id: int, data: bytes, addr) -> None:
         drop = None
         try:
-            drop = self.gcs.receive_datagram(link_id, data, addr, now, self.snapshot())
+            drop = self.gcs.receive_datagram(link_id, data, addr, self._loop.time(), self.snapshot())
         except Exception as exc:  # the core catches per message; this is a last resort
             self.gcs_errors += 1
             print(f"autopilot: GCS receive error (dropped): {exc!r}", file=sys.stderr)
-        if self.gcs_tlog is not None:   # before the replies _pump logs; drops only up to a budget
+        if self.gcs_tlog is not None:   # before the replies; drops only up to a budget
             if drop is None:
                 self.gcs_tlog.write_datagram(data, link=link_id)
             else:
                 self.gcs_tlog.write_dropped(data, link=link_id)
-        self._pump()
 
     def _on_timer(self) -> None:
+        t0 = _clock()
+        c0 = _thread_time()
         self._timer = None
         self._timer_when = math.inf
         try:
@@ -191,21 +338,49 @@ class AutopilotShell:
         except Exception as exc:
             self.gcs_errors += 1
             print(f"autopilot: GCS timer error: {exc!r}", file=sys.stderr)
-        self._pump()
+        self._rearm()
+        self._schedule_gcs()
+        self.gcs_turns.add(_clock() - t0)
+        self.gcs_turns_cpu.add(_thread_time() - c0)
 
-    def _pump(self) -> None:
+    def _schedule_gcs(self) -> None:
+        if not self._gcs_soon:
+            self._gcs_soon = True
+            self._loop.call_soon(self._gcs_turn)
+
+    def _gcs_turn(self) -> None:
+        """One turn of ground-station work: units (an event applied, a few datagrams sent, one
+        received datagram handled, in that order of priority) until GCS_TURN_BUDGET_S is
+        spent; another turn is scheduled if work is left (the loop polls the HIL socket first)."""
+        t0 = _clock()
+        c0 = _thread_time()
+        self._gcs_soon = False
         gcs = self.gcs
-        for line in gcs.pop_log():
-            print(line, file=sys.stderr, flush=True)
-        while (ev := gcs.next_event()) is not None:
-            self._apply(ev)
-        for line in gcs.pop_log():
-            print(line, file=sys.stderr, flush=True)
-        for link_id, buf, addr in gcs.datagrams_to_send():
-            self.gcs_transports[link_id].sendto(buf, addr)
-            if self.gcs_tlog is not None:
-                self.gcs_tlog.write_datagram(buf, link=link_id)
-        when = max(gcs.get_timer(), self._loop.time())
+        end = t0 + GCS_TURN_BUDGET_S
+        while True:
+            for line in gcs.pop_log():
+                print(line, file=sys.stderr, flush=True)
+            if (ev := gcs.next_event()) is not None:
+                self._apply(ev)
+            elif gcs.has_output():
+                for link_id, buf, addr in gcs.datagrams_to_send(GCS_SEND_CHUNK):
+                    self.gcs_transports[link_id].sendto(buf, addr)
+                    if self.gcs_tlog is not None:
+                        self.gcs_tlog.write_datagram(buf, link=link_id)
+            elif self._gcs_in:
+                self._gcs_datagram(*self._gcs_in.popleft())
+            else:
+                break
+            if _clock() >= end:
+                self._schedule_gcs()
+                break
+        self._rearm()
+        self.gcs_turns.add(_clock() - t0)
+        self.gcs_turns_cpu.add(_thread_time() - c0)
+
+    def _rearm(self) -> None:
+        """Arm the ground-station timer at ``gcs.get_timer()`` if that is sooner than armed."""
+        when = max(self.gcs.get_timer(), self._loop.time())
         if when < self._timer_when:
             if self._timer is not None:
                 self._timer.cancel()
@@ -262,7 +437,7 @@ class AutopilotShell:
                 warnings.append(endpoints.warning("autopilot", f"ground-station link {ep}", host))
             print("autopilot: ground-station links " + ", ".join(names), file=sys.stderr, flush=True)
             self.gcs_ready = True
-            self._pump()
+            self._rearm()
         for line in filter(None, warnings):
             print(line, file=sys.stderr, flush=True)
         try:
@@ -290,6 +465,136 @@ class AutopilotShell:
             self.hil_sock.close()
             for t in self.gcs_transports:
                 t.close()
+
+
+def _client_messages(mav) -> list:
+    """What ground stations send a vehicle (MAVSDK, MAVProxy, QGC): every handler once, and a
+    refusal of each kind, for :func:`warm_up`."""
+    cl, rm, si = mav.MAVLink_command_long_message, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_SET_MESSAGE_INTERVAL
+    msgs = [mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3),
+            mav.MAVLink_param_request_list_message(1, 1),
+            mav.MAVLink_param_request_read_message(1, 1, b"BS_K1", -1),
+            mav.MAVLink_param_request_read_message(1, 1, b"", 3),
+            mav.MAVLink_param_set_message(1, 1, b"BS_K3", 8.5, mav.MAV_PARAM_TYPE_REAL32),
+            mav.MAVLink_param_set_message(1, 1, b"BS_K3", 500.0, mav.MAV_PARAM_TYPE_REAL32),
+            mav.MAVLink_param_set_message(1, 1, b"NO_SUCH", 1.0, mav.MAV_PARAM_TYPE_REAL32),
+            cl(1, 1, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_GET_MESSAGE_INTERVAL, 0, mav.MAVLINK_MSG_ID_ATTITUDE, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 355.0, mav.MAV_FRAME_GLOBAL, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_PREFLIGHT_STORAGE, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_NAV_LOITER_UNLIM, 0, 0, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, rm, 0, math.nan, 0, 0, 0, 0, 0, 0),
+            mav.MAVLink_command_int_message(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_DO_REPOSITION,
+                                            0, 0, -1, 0, 0, 0, 473977420, 85455940, 360.0),
+            mav.MAVLink_set_position_target_global_int_message(0, 1, 1, mav.MAV_FRAME_GLOBAL_INT, 0xFF8, 0, 0,
+                                                               365.0, 0, 0, 0, 0, 0, 0, 0, 0),
+            mav.MAVLink_mission_count_message(1, 1, 1, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_mission_item_int_message(1, 1, 0, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                                 0, 2, 0, 0, 473977420, 85455940, 360.0, 0),
+            mav.MAVLink_mission_request_list_message(1, 1, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_mission_request_list_message(1, 1, mav.MAV_MISSION_TYPE_FENCE),
+            mav.MAVLink_mission_request_int_message(1, 1, 0, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_mission_request_message(1, 1, 0, mav.MAV_MISSION_TYPE_MISSION),
+            cl(1, 1, mav.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0),
+            mav.MAVLink_mission_set_current_message(1, 1, 0),
+            mav.MAVLink_mission_item_message(1, 1, 0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 2, 1,
+                                             0, 0, 0, 0, 47.4, 8.5, 358.0, 0),
+            mav.MAVLink_mission_clear_all_message(1, 1, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_timesync_message(0, 123),
+            mav.MAVLink_file_transfer_protocol_message(0, 1, 1, [0] * 251),
+            mav.MAVLink_setup_signing_message(1, 1, [0] * 32, 0),
+            cl(1, 1, mav.MAV_CMD_PREFLIGHT_STORAGE, 0, 2, 0, 0, 0, 0, 0, 0)]
+    for msgid in gs.STREAM_DEFAULT_HZ:   # every stream on request, and at 50 Hz
+        msgs += [cl(1, 1, rm, 0, msgid, 0, 0, 0, 0, 0, 0), cl(1, 1, si, 0, msgid, 20_000, 0, 0, 0, 0, 0)]
+    msgs.append(cl(1, 1, rm, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+    return msgs
+
+
+def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None = None,
+            signing: bool = False) -> None:
+    """Compile or load from the cache every compiled function the process can reach, on
+    throwaway objects, before the HIL socket opens: both cores' step paths
+    (:func:`sitl.process.warm_up`), the failsafe (stale-stream trim frame, re-initialisation
+    after a gap and the fade back: ``encode_hil_actuator_controls``), and the ground-station
+    link (snapshots, framing, every handler and stream, refused datagrams, signing if
+    ``signing``). A first call of these in flight took up to 0.6 s (a compile) or 12 ms (a
+    cache load), measured. Then collects and freezes the garbage collector's generations."""
+    from sitl.process import warm_up as warm_up_cores
+    from sitl.simulator import SimulatorCore
+
+    warm_up_cores(sc)
+    mav = gs.mav
+    core = AutopilotCore(params, sc, lockstep=False)
+    sim = SimulatorCore(sc, lockstep=False)
+    frame = b""
+    for _ in range(3):
+        frame = sim.state_frame()
+        sim.receive(core.receive(frame, 0.0))
+        sim.advance_holding()
+    core.handle_timer(10.0)                                # stale: trim frame
+    for _ in range(int(core.reinit_gap_us / core.period_us) + 2):
+        sim.advance_holding()                              # a gap: re-initialise, fade back
+    for _ in range(2):
+        frame = sim.state_frame()
+        sim.receive(core.receive(frame, 10.0))
+        sim.advance_holding()
+    core.set_params(params.with_parameter("BS_K3", 8.5))
+    if config is None:
+        return _freeze()
+    sg = sgn.Signing(os.urandom(sgn.KEY_LEN), unix_offset_s=time.time()) if signing else None
+    station = gs.GroundStation(params, config, signing=sg)
+    client = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    if sg is not None:
+        sg.setup_encoder(client, 0)        # a client with the same (throwaway) key
+        sg.stamp(client, 0.0)
+    peer = ("127.0.0.1", 9)
+    station.add_link("warm-up", peer)
+    snap = gs.snapshot_of(core, frame, 0.0)
+    now = 0.0
+    datagrams = [bytes(m.pack(client)) for m in _client_messages(mav)]
+    if sg is not None:
+        datagrams.append(bytes(_client_messages(mav)[0].pack(mav.MAVLink(None, 255, 191))))   # unsigned: rejected
+    datagrams += [datagrams[0][:5], datagrams[0][:-1] + b"\0", b"\xfe\x09" + bytes(15)]   # refused: drops
+    for data in datagrams:
+        now += 0.01
+        station.receive_datagram(0, data, peer, now, snap)
+        while (ev := station.next_event()) is not None:
+            if isinstance(ev, gs.ParamsChanged):
+                core.set_params(ev.params)
+        station.pop_log()
+        station.datagrams_to_send()
+    for _ in range(3):
+        now += 1.0
+        station.handle_timer(now, gs.snapshot_of(core, frame, 0.0))
+        station.datagrams_to_send()
+    station.load_param_text(gs.format_param_file(params.with_parameter("BS_K3", 8.5), params))
+    station.report()
+    _freeze()
+
+
+def _freeze() -> None:
+    """Collect once, then move every object alive into the permanent generation (gc.freeze):
+    later collections only look at what the flight allocates."""
+    gc.collect()
+    gc.freeze()
+
+
+def numba_overloads() -> dict[str, int]:
+    """Compiled signatures loaded per numba function of this project's modules (a count that
+    grows when a function is compiled or loaded from the cache)."""
+    from numba.core.dispatcher import Dispatcher
+
+    out = {}
+    for name, mod in list(sys.modules.items()):
+        if mod is None or name.split(".")[0] not in ("sitl", "autopilot", "telemetry", "scripts"):
+            continue
+        for v in vars(mod).values():
+            if isinstance(v, Dispatcher):
+                out[f"{v.py_func.__module__}.{v.py_func.__qualname__}"] = len(v.overloads)
+    return out
 
 
 def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) -> tuple[bytes, str] | None:
@@ -363,18 +668,29 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         if signing is not None:
             print(f"autopilot: MAVLink 2 signing required on every ground-station link "
                   f"(key {signing.fingerprint} from {signing_key[1]})", file=sys.stderr, flush=True)
-    from sitl.process import warm_up
-
-    warm_up(sc)
     core = AutopilotCore(params, sc, sysid=sysid, sim_sysid=sim_sysid, lockstep=lockstep)
     taps = taps_factory(core) if taps_factory else []
-    shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile)
+    shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
+                           newest_only=not lockstep, expected_states=sc.steps)
     if out_dir and station is not None:
         from telemetry.tlog import TlogWriter
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-        shell.gcs_tlog = TlogWriter(Path(out_dir) / "gcs.tlog")
-    asyncio.run(shell.run())
+        # 64 KiB buffer: each flush (in a ground-station turn) is a short write
+        shell.gcs_tlog = TlogWriter(Path(out_dir) / "gcs.tlog", buffering=1 << 16)
+    t_warm = _clock()
+    warm_up(sc, params, station.config if station is not None else None, signing=station is not None
+            and station.signing is not None)
+    ready = numba_overloads()
+    gc_watch = GcWatch()
+    gc.callbacks.append(gc_watch)
+    print(f"autopilot: warmed up in {_clock() - t_warm:.2f} s ({sum(ready.values())} compiled signatures "
+          f"loaded, {gc.get_freeze_count()} objects frozen)", file=sys.stderr, flush=True)
+    try:
+        asyncio.run(shell.run())
+    finally:
+        gc.callbacks.remove(gc_watch)
+    late = sorted(k for k, n in numba_overloads().items() if n > ready.get(k, 0))
     if shell.gcs_tlog is not None:
         shell.gcs_tlog.close()
     for tap in taps:
@@ -387,12 +703,22 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         report = {"steps": len(core.rows), "rejected": {k.value: v for k, v in core.rejected.items()},
                   "errors": shell.errors,
                   "hil_send_errors": shell.hil_send_errors, "core_seconds": shell.core_s,
+                  "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
+                  "compiled_after_ready": late, "gc": gc_watch.report(),
                   "failsafe": core.failsafe_report()}
         if station is not None:
-            report["gcs"] = station.report() | {"send_errors": shell.gcs_send_errors, "errors": shell.gcs_errors}
+            report["gcs"] = station.report() | {"send_errors": shell.gcs_send_errors, "errors": shell.gcs_errors,
+                                                "backlog_dropped": shell.gcs_backlog_dropped,
+                                                "turn_ms": shell.gcs_turns.summary(),
+                                                "turn_cpu_ms": shell.gcs_turns_cpu.summary()}
             if shell.gcs_tlog is not None:
                 report["gcs"]["tlog"] = shell.gcs_tlog.stats()
             (d / "gcs_events.json").write_text(json.dumps(shell.events, indent=2) + "\n")
         (d / "autopilot_report.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(f"autopilot: answered {len(core.rows)} states", file=sys.stderr, flush=True)
+    lat = shell.reply_latency.summary()
+    print(f"autopilot: answered {len(core.rows)} states" + (
+        f" ({shell.superseded} superseded), reply latency p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / "
+        f"p99.9 {lat['p99.9']:.3f} / max {lat['max']:.3f} ms" if lat["n"] else ""), file=sys.stderr, flush=True)
+    if late:
+        print(f"autopilot: warning: compiled after start-up: {', '.join(late)}", file=sys.stderr, flush=True)
     return 0
