@@ -18,9 +18,11 @@ queued (at most GCS_BACKLOG) and a wall-clock timer (``loop.call_at`` at
 applying what it asks of the autopilot, framing and sending replies, the tlog) is done in
 turns of at most GCS_TURN_BUDGET_S plus one unit of work, each a ``loop.call_soon``
 callback, so the loop polls the HIL socket between two turns and no ground-station event
-holds a HIL reply back for longer than one turn (``gcs_turn_ms`` reports them). What a
+holds a HIL reply back for longer than one turn (the report's ``gcs.turn_ms``,
+``gcs.turn_cpu_ms`` and the costliest unit of each kind, ``gcs.unit_cpu_max_ms``). What a
 ground station asks of the core (parameters, altitude targets) is applied between two
-control steps. In lockstep the event loop still polls every socket and runs due callbacks
+control steps. Telemetry taps (rerun) send a due batch the same way, a few entities per
+turn (``tap.defer``). In lockstep the event loop still polls every socket and runs due callbacks
 between two HIL datagrams, so heartbeats and streams keep their wall-clock rates however
 fast the loop runs.
 
@@ -43,6 +45,7 @@ after which each applied to ``out_dir/gcs_events.json``, and counters to
 
 from __future__ import annotations
 
+import array
 import asyncio
 import gc
 import json
@@ -89,18 +92,32 @@ GCS_SEND_CHUNK = 4
 GCS_BACKLOG = 512
 
 
+def _msg_name(data: bytes) -> str:
+    """The message name of a datagram's first MAVLink frame (for the report), or "?"."""
+    if len(data) >= 10 and data[0] == 0xFD:
+        msgid = data[7] | data[8] << 8 | data[9] << 16
+    elif len(data) >= 6 and data[0] == 0xFE:
+        msgid = data[5]
+    else:
+        return "?"
+    cls = gs.mav.mavlink_map.get(msgid)
+    return cls.msgname if cls is not None else "?"
+
+
 class DurationLog:
-    """Durations [s] kept in a preallocated array (one store per sample on the hot path);
-    :meth:`summary` gives percentiles in ms."""
+    """Durations [s] kept in a preallocated array (one indexed store per sample on the hot
+    path; doubled when full); :meth:`summary` gives percentiles in ms."""
 
     def __init__(self, capacity: int = 1 << 16) -> None:
-        self.buf = np.empty(max(capacity, 16))
+        self.cap = max(capacity, 16)
+        self.buf = array.array("d", bytes(8 * self.cap))
         self.n = 0
 
     def add(self, dt_s: float) -> None:
         n = self.n
-        if n == self.buf.size:
-            self.buf = np.concatenate((self.buf, np.empty(n)))
+        if n == self.cap:
+            self.buf.extend(array.array("d", bytes(8 * n)))
+            self.cap *= 2
         self.buf[n] = dt_s
         self.n = n + 1
 
@@ -108,7 +125,7 @@ class DurationLog:
         """{"n", "p50", "p99", "p99.9", "max"} [ms] (only "n" when empty)."""
         if not self.n:
             return {"n": 0}
-        ms = self.buf[:self.n] * 1e3
+        ms = np.frombuffer(self.buf, np.float64, self.n) * 1e3
         p50, p99, p999 = np.percentile(ms, (50, 99, 99.9))
         return {"n": self.n, "p50": float(p50), "p99": float(p99), "p99.9": float(p999), "max": float(ms.max())}
 
@@ -166,6 +183,9 @@ class AutopilotShell:
         self._gcs_in: deque = deque()    # (link, datagram, address) waiting for a turn
         self._gcs_soon = False           # a turn is scheduled
         self.gcs_backlog_dropped = 0
+        self._taps_soon = False
+        self.gcs_turn_budget_s = GCS_TURN_BUDGET_S   # 0: one unit of work per turn
+        self.gcs_unit_max: dict[str, float] = {}      # costliest unit per kind (message, event, send) [s CPU]
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each reply; tap.close()
         self.burst = BurstLog("autopilot")   # at most one log line per drop kind per second
         self.hil_peer = None
@@ -342,6 +362,7 @@ class AutopilotShell:
         self._schedule_gcs()
         self.gcs_turns.add(_clock() - t0)
         self.gcs_turns_cpu.add(_thread_time() - c0)
+        self._note_unit("timer", _thread_time() - c0)
 
     def _schedule_gcs(self) -> None:
         if not self._gcs_soon:
@@ -356,27 +377,52 @@ class AutopilotShell:
         c0 = _thread_time()
         self._gcs_soon = False
         gcs = self.gcs
-        end = t0 + GCS_TURN_BUDGET_S
+        end = t0 + self.gcs_turn_budget_s
         while True:
+            c = _thread_time()
             for line in gcs.pop_log():
                 print(line, file=sys.stderr, flush=True)
             if (ev := gcs.next_event()) is not None:
                 self._apply(ev)
+                what = type(ev).__name__
             elif gcs.has_output():
                 for link_id, buf, addr in gcs.datagrams_to_send(GCS_SEND_CHUNK):
                     self.gcs_transports[link_id].sendto(buf, addr)
                     if self.gcs_tlog is not None:
                         self.gcs_tlog.write_datagram(buf, link=link_id)
+                what = "send"
             elif self._gcs_in:
-                self._gcs_datagram(*self._gcs_in.popleft())
+                link_id, data, addr = self._gcs_in.popleft()
+                self._gcs_datagram(link_id, data, addr)
+                what = _msg_name(data)
             else:
                 break
+            self._note_unit(what, _thread_time() - c)
             if _clock() >= end:
                 self._schedule_gcs()
                 break
         self._rearm()
         self.gcs_turns.add(_clock() - t0)
         self.gcs_turns_cpu.add(_thread_time() - c0)
+
+    def _note_unit(self, what: str, cpu_s: float) -> None:
+        """Keep the costliest unit of ground-station work of each kind (CPU time) for the report."""
+        if cpu_s > self.gcs_unit_max.get(what, 0.0):
+            self.gcs_unit_max[what] = cpu_s
+
+    def _schedule_taps(self) -> None:
+        """A telemetry tap has a batch due (``tap.defer``): send it a piece per turn."""
+        if not self._taps_soon:
+            self._taps_soon = True
+            self._loop.call_soon(self._taps_turn)
+
+    def _taps_turn(self) -> None:
+        self._taps_soon = False
+        more = False
+        for tap in self.taps:
+            more = tap.send_piece() or more
+        if more:
+            self._schedule_taps()
 
     def _rearm(self) -> None:
         """Arm the ground-station timer at ``gcs.get_timer()`` if that is sooner than armed."""
@@ -417,6 +463,9 @@ class AutopilotShell:
         loop = self._loop = asyncio.get_running_loop()
         for sig_ in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig_, self.stop.set)
+        for tap in self.taps:       # rerun batches: a piece per event-loop turn, not all in a HIL callback
+            if hasattr(tap, "defer"):
+                tap.defer = self._schedule_taps
         self.hil_sock = endpoints.udp_socket(self.ep)
         loop.add_reader(self.hil_sock.fileno(), self.on_hil_readable)
         local = self.hil_sock.getsockname()
@@ -706,11 +755,15 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
                   "compiled_after_ready": late, "gc": gc_watch.report(),
                   "failsafe": core.failsafe_report()}
+        if taps:   # rerun taps: longest uninterrupted send (a piece of a batch) in max_batch_seconds
+            report["taps"] = [tap.stats() for tap in taps if hasattr(tap, "stats")]
         if station is not None:
             report["gcs"] = station.report() | {"send_errors": shell.gcs_send_errors, "errors": shell.gcs_errors,
                                                 "backlog_dropped": shell.gcs_backlog_dropped,
                                                 "turn_ms": shell.gcs_turns.summary(),
-                                                "turn_cpu_ms": shell.gcs_turns_cpu.summary()}
+                                                "turn_cpu_ms": shell.gcs_turns_cpu.summary(),
+                                                "unit_cpu_max_ms": {k: round(v * 1e3, 4) for k, v in
+                                                                    sorted(shell.gcs_unit_max.items())}}
             if shell.gcs_tlog is not None:
                 report["gcs"]["tlog"] = shell.gcs_tlog.stats()
             (d / "gcs_events.json").write_text(json.dumps(shell.events, indent=2) + "\n")

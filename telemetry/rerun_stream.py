@@ -124,6 +124,9 @@ BATCH_WALL_S = 0.1
 BATCH_MAX_ROWS = 20_000
 #: Rows between two wall-clock stamps (rows in between are interpolated).
 STAMP_ROWS = 10
+#: Entities per record batch when a batch is sent in pieces (:attr:`_Tap.defer`): a whole
+#: autopilot batch (17 entities) holds the caller ~1 ms, a piece of 3 ~0.1-0.2 ms (measured).
+PIECE_ENTITIES = 3
 
 SIDES = ("sim", "autopilot")
 
@@ -366,6 +369,12 @@ class _Tap:
     sent with ``rr.send_record_batch`` (rerun cuts it into one chunk per entity, exactly what
     one ``rr.send_columns`` per entity would send). Measured here at 1 kHz: one call per
     batch costs ~0.2 ms + ~6 ns per entity-row, one ``send_columns`` per entity ~5x that.
+
+    ``defer``: None sends a due batch from ``on_step``; a callable is called instead when a
+    batch is due, and whoever it tells then calls :meth:`send_piece` until it returns False,
+    each call sending PIECE_ENTITIES entities (the autopilot shell does, one piece per
+    event-loop turn, so a batch never holds a HIL reply back for long). The data sent is the
+    same either way.
     """
 
     side = ""
@@ -377,7 +386,10 @@ class _Tap:
         self.ents = entities(self.side)
         cols = _COLUMNS[self.side]
         self.col_index = np.array([cols.index(e.column) for e in self.ents])
+        self.schemas = [_schema(self.ents[i:i + PIECE_ENTITIES]) for i in range(0, len(self.ents), PIECE_ENTITIES)]
         self.schema = _schema(self.ents)
+        self.defer = None               # callable: batches are sent in pieces (send_piece)
+        self._job = None                # the pieces of the batch being sent (a generator)
         self.every = max(1, int(round(BATCH_SIM_S * 1e6 / period_us)))
         self.mark_n: list[int] = []     # rows done ...
         self.mark_t: list[int] = []     # ... at this wall time [ns since the epoch]
@@ -399,7 +411,11 @@ class _Tap:
         self.next_mark = n + STAMP_ROWS
         if n >= self.next_check:
             if _perf() - self.last_flush >= BATCH_WALL_S or n - self.n_sent >= BATCH_MAX_ROWS:
-                self._send(n)
+                if self.defer is None:
+                    self._send(n)
+                elif self._job is None:          # (one batch in flight at a time)
+                    self._job = self._pieces(n)
+                    self.defer()
             self.next_check = n + self.every
 
     def wall_ns(self, k0: int, k1: int) -> np.ndarray:
@@ -417,29 +433,67 @@ class _Tap:
         return np.round(y).astype(np.int64) + base
 
     def _send(self, n: int) -> None:
+        """Send rows n_sent..n as one record batch."""
         k0 = self.n_sent
         if n <= k0:
             return
         t0 = _perf()
-        rows, t_ns = self._rows(k0, n)
-        wall = self.wall_ns(k0, n)
+        index, vals = self._arrays(k0, n)
+        rr.send_record_batch(pa.RecordBatch.from_arrays(index + [pa.array(v) for v in vals], schema=self.schema),
+                             recording=self.rec)
+        self._sent(n, _perf() - t0)
+
+    def _pieces(self, n: int):
+        """Send rows n_sent..n in pieces of PIECE_ENTITIES entities, one per ``next()``."""
+        k0 = self.n_sent
+        if n <= k0:
+            return
+        t0 = _perf()
+        index, vals = self._arrays(k0, n)
+        for i, schema in enumerate(self.schemas):
+            cols = vals[i * PIECE_ENTITIES:(i + 1) * PIECE_ENTITIES]
+            rr.send_record_batch(pa.RecordBatch.from_arrays(index + [pa.array(v) for v in cols], schema=schema),
+                                 recording=self.rec)
+            t1 = _perf()
+            self.send_s += t1 - t0
+            self.max_send_s = max(self.max_send_s, t1 - t0)
+            yield
+            t0 = _perf()
+        self._sent(n, 0.0)
+
+    def send_piece(self) -> bool:
+        """Deferred mode: send the next piece of the batch due; False when none is left."""
+        if self._job is None:
+            return False
+        try:
+            next(self._job)
+            return True
+        except StopIteration:
+            self._job = None
+            return False
+
+    def _arrays(self, k0: int, k1: int) -> tuple[list, np.ndarray]:
+        """([sim time, wall time] Arrow arrays, values [entity, row]) of rows k0..k1."""
+        rows, t_ns = self._rows(k0, k1)
+        wall = self.wall_ns(k0, k1)
         vals = np.ascontiguousarray(rows[:, self.col_index].T)   # one contiguous row per entity
-        arrays = [pa.array(t_ns.view("timedelta64[ns]")), pa.array(wall.view("datetime64[ns]"))]
-        arrays += [pa.array(v) for v in vals]
-        rr.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=self.schema), recording=self.rec)
+        return [pa.array(t_ns.view("timedelta64[ns]")), pa.array(wall.view("datetime64[ns]"))], vals
+
+    def _sent(self, n: int, dt_s: float) -> None:
+        """Rows up to n are sent (in ``dt_s`` of one uninterrupted send, 0 when counted per piece)."""
         self.n_sent = n
         keep = max(0, len(self.mark_n) - 2)                   # the last two stamps give the rate
         while keep > 0 and self.mark_n[keep] > n:
             keep -= 1
         del self.mark_n[:keep], self.mark_t[:keep]
         self.batches += 1
-        t1 = _perf()
-        self.send_s += t1 - t0
-        self.max_send_s = max(self.max_send_s, t1 - t0)
-        self.last_flush = t1
+        self.send_s += dt_s
+        self.max_send_s = max(self.max_send_s, dt_s)
+        self.last_flush = _perf()
 
     def stats(self) -> dict:
-        """Rows and batches sent, wall time spent sending (total and the longest batch) [s]."""
+        """Rows and batches sent, wall time spent sending (total, and the longest uninterrupted
+        send: a batch, or a piece of one when deferred) [s]."""
         return {"side": self.side, "rows": self.n_sent, "batches": self.batches,
                 "send_seconds": self.send_s, "max_batch_seconds": self.max_send_s}
 
@@ -448,6 +502,8 @@ class _Tap:
             return
         self.closed = True
         try:
+            while self.send_piece():          # a deferred batch still in flight
+                pass
             n = self._count()
             if n > self.n_sent:
                 if not self.mark_n:
