@@ -130,6 +130,15 @@ def _emit(result: dict, as_json: bool, human: str) -> None:
         print(json.dumps(result, sort_keys=True, default=str))
 
 
+def latency_line(lat: dict, superseded: int | None = None) -> str:
+    """``p50 … / p99 … / p99.9 … / max … ms`` of a latency summary (ms), and states superseded."""
+    if not lat.get("n"):
+        return "no state answered"
+    tail = f" ({superseded} states superseded)" if superseded else ""
+    return (f"p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / p99.9 {lat['p99.9']:.3f} / max {lat['max']:.2f} ms"
+            + tail)
+
+
 def metrics_table(m: dict) -> str:
     nan = float("nan")
     rows = [("max |h - h_d|", f"{m['max_abs_error_m']:.4f} m"),
@@ -146,6 +155,8 @@ def metrics_table(m: dict) -> str:
              f"{m.get('eso_q_max_abs_error_after_2s', nan):.3f} / {m.get('eso_q_rms_error_after_2s', nan):.3f} rad/s²"),
             ("survived t = 60 s pulse", str(m.get("survived_pulse"))),
             ("diverged", str(m["diverged"])),
+            *([("autopilot reply latency", latency_line(lat, m.get("autopilot_superseded")))]
+              if (lat := m.get("autopilot_reply_latency_ms")) else []),
             ("simulated / wall", f"{m['sim_seconds']:.1f} s / {m['wall_seconds']:.2f} s "
                                   f"(real-time factor {m['real_time_factor']:.1f})")]
     w = max(len(r[0]) for r in rows)

@@ -210,6 +210,11 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                    controller=params.kind.name.lower(), rate_hz=sc.rate_hz, scenario=sc.name,
                    mode="realtime" if realtime else "lockstep", processes=2, sim_report=sim_report,
                    cpu_pinning=pinning, pinned_cpu=cpu)
+    ap_report = out / "autopilot_report.json"
+    if ap_report.exists():
+        rep = json.loads(ap_report.read_text())
+        summary["autopilot_reply_latency_ms"] = rep.get("reply_latency_ms")
+        summary["autopilot_superseded"] = rep.get("superseded")
     if relay is not None and (out / "relay_report.json").exists():
         summary["relay_report"] = json.loads((out / "relay_report.json").read_text())
     if not realtime:       # lockstep: both histories row for row
