@@ -12,8 +12,10 @@ is not answered late, state by state. Datagrams that are not sound states still 
 answered state is timed from the wake-up to the reply's ``sendto`` (``reply_latency_ms``).
 
 Ground-station links (default: send to 127.0.0.1:14550 for ground stations and
-127.0.0.1:14540 for API clients, as PX4 does; one socket per link): their datagrams are
-queued (at most GCS_BACKLOG) and a wall-clock timer (``loop.call_at`` at
+127.0.0.1:14540 for API clients, as PX4 does; one socket per link, read with
+``loop.add_reader`` like the HIL socket): their datagrams are queued (at most GCS_BACKLOG:
+then the sockets are not read until the queue drains, so a flood waits in the kernel) and
+a wall-clock timer (``loop.call_at`` at
 ``gcs.get_timer()``) runs ``gcs.handle_timer``; the work itself (handling a datagram,
 applying what it asks of the autopilot, framing and sending replies, the tlog) is done in
 turns of at most GCS_TURN_BUDGET_S plus one unit of work, each a ``loop.call_soon``
@@ -88,8 +90,11 @@ HIL_DRAIN_MAX = 64
 GCS_TURN_BUDGET_S = 100e-6
 #: Datagrams sent per unit of ground-station work.
 GCS_SEND_CHUNK = 4
-#: Ground-station datagrams queued at most; further ones are dropped and counted.
-GCS_BACKLOG = 512
+#: Ground-station datagrams queued at most: the sockets are not read until the queue is down
+#: to a quarter of this, so a flood waits in (and overflows) the kernel's socket buffer.
+GCS_BACKLOG = 64
+#: Ground-station receive size [bytes]: a whole UDP datagram (a long one is refused whole).
+GCS_RECV_SIZE = 65535
 
 
 def _msg_name(data: bytes) -> str:
@@ -155,18 +160,6 @@ class GcWatch:
                 "total_ms": round(self.total_s * 1e3, 3), "frozen": gc.get_freeze_count()}
 
 
-class _GcsProtocol(asyncio.DatagramProtocol):
-    def __init__(self, shell: AutopilotShell, link_id: int) -> None:
-        self.shell = shell
-        self.link_id = link_id
-
-    def datagram_received(self, data: bytes, addr) -> None:
-        self.shell.on_gcs_datagram(self.link_id, data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable: nobody listens yet
-        self.shell.gcs_send_errors += 1
-
-
 class AutopilotShell:
     def __init__(self, core: AutopilotCore, ep: endpoints.Endpoint, idle_exit_s: float = 0.0,
                  taps=(), gcs: gs.GroundStation | None = None,
@@ -182,7 +175,7 @@ class AutopilotShell:
         self.gcs_turns_cpu = DurationLog()   # ... and its CPU time [s] (wall minus preemption)
         self._gcs_in: deque = deque()    # (link, datagram, address) waiting for a turn
         self._gcs_soon = False           # a turn is scheduled
-        self.gcs_backlog_dropped = 0
+        self._gcs_paused = False         # the sockets' readers are off (backlog full)
         self._taps_soon = False
         self.gcs_turn_budget_s = GCS_TURN_BUDGET_S   # 0: one unit of work per turn
         self.gcs_unit_max: dict[str, float] = {}      # costliest unit per kind (message, event, send) [s CPU]
@@ -199,7 +192,7 @@ class AutopilotShell:
         self.gcs = gcs
         self.gcs_endpoints = list(gcs_endpoints)
         self.param_file = param_file
-        self.gcs_transports: list[asyncio.DatagramTransport] = []
+        self.gcs_socks: list = []        # one non-blocking UDP socket per link (read from loop.add_reader)
         self.gcs_send_errors = 0
         self.gcs_errors = 0
         self.events: list[dict] = []     # applied ground-station changes (gcs_events.json)
@@ -327,13 +320,30 @@ class AutopilotShell:
         silent = time.monotonic() - self.last_state_wall if self.last_state_wall > 0 else math.inf
         return gs.snapshot_of(self.core, self.last_state, silent)
 
-    def on_gcs_datagram(self, link_id: int, data: bytes, addr) -> None:
-        """Queue a ground-station datagram for a turn (:meth:`_gcs_turn`)."""
-        if len(self._gcs_in) >= GCS_BACKLOG:
-            self.gcs_backlog_dropped += 1
+    def _on_gcs_readable(self, link_id: int) -> None:
+        try:
+            data, addr = self.gcs_socks[link_id].recvfrom(GCS_RECV_SIZE)
+        except (BlockingIOError, InterruptedError):
             return
+        except OSError:           # e.g. ICMP port unreachable from an earlier send: nobody listens yet
+            self.gcs_send_errors += 1
+            return
+        self.on_gcs_datagram(link_id, data, addr)
+
+    def on_gcs_datagram(self, link_id: int, data: bytes, addr) -> None:
+        """Queue a ground-station datagram for a turn (:meth:`_gcs_turn`); a full queue stops
+        reading the sockets until it has drained."""
         self._gcs_in.append((link_id, data, addr))
+        if len(self._gcs_in) >= GCS_BACKLOG and not self._gcs_paused:
+            self._gcs_paused = True
+            for sock in self.gcs_socks:
+                self._loop.remove_reader(sock.fileno())
         self._schedule_gcs()
+
+    def _resume_gcs(self) -> None:
+        self._gcs_paused = False
+        for link_id, sock in enumerate(self.gcs_socks):
+            self._loop.add_reader(sock.fileno(), self._on_gcs_readable, link_id)
 
     def _gcs_datagram(self, link_id: int, data: bytes, addr) -> None:
         drop = None
@@ -387,7 +397,10 @@ class AutopilotShell:
                 what = type(ev).__name__
             elif gcs.has_output():
                 for link_id, buf, addr in gcs.datagrams_to_send(GCS_SEND_CHUNK):
-                    self.gcs_transports[link_id].sendto(buf, addr)
+                    try:
+                        self.gcs_socks[link_id].sendto(buf, addr)
+                    except OSError:   # a full send buffer, or an ICMP error of an earlier send
+                        self.gcs_send_errors += 1
                     if self.gcs_tlog is not None:
                         self.gcs_tlog.write_datagram(buf, link=link_id)
                 what = "send"
@@ -395,6 +408,8 @@ class AutopilotShell:
                 link_id, data, addr = self._gcs_in.popleft()
                 self._gcs_datagram(link_id, data, addr)
                 what = _msg_name(data)
+                if self._gcs_paused and len(self._gcs_in) <= GCS_BACKLOG // 4:
+                    self._resume_gcs()
             else:
                 break
             self._note_unit(what, _thread_time() - c)
@@ -478,12 +493,13 @@ class AutopilotShell:
             if self.gcs.signing is not None:   # the core's clock is the loop's; signing needs Unix time
                 self.gcs.signing.unix_offset_s = time.time() - loop.time()
             for ep in self.gcs_endpoints:
-                link_id = self.gcs.add_link(str(ep), (ep.host, ep.port) if ep.mode == "out" else None)
-                t, _ = await endpoints.open_datagram(ep, lambda i=link_id: _GcsProtocol(self, i))
-                self.gcs_transports.append(t)
-                host, lport = t.get_extra_info("sockname")[:2]
+                self.gcs.add_link(str(ep), (ep.host, ep.port) if ep.mode == "out" else None)
+                sock = endpoints.udp_socket(ep)
+                self.gcs_socks.append(sock)
+                host, lport = sock.getsockname()[:2]
                 names.append(f"{ep} on {host}:{lport} ({endpoints.exposure(host)})")
                 warnings.append(endpoints.warning("autopilot", f"ground-station link {ep}", host))
+            self._resume_gcs()
             print("autopilot: ground-station links " + ", ".join(names), file=sys.stderr, flush=True)
             self.gcs_ready = True
             self._rearm()
@@ -512,8 +528,10 @@ class AutopilotShell:
                 self._timer.cancel()
             loop.remove_reader(self.hil_sock.fileno())
             self.hil_sock.close()
-            for t in self.gcs_transports:
-                t.close()
+            for sock in self.gcs_socks:
+                if not self._gcs_paused:
+                    loop.remove_reader(sock.fileno())
+                sock.close()
 
 
 def _client_messages(mav) -> list:
@@ -759,7 +777,6 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
             report["taps"] = [tap.stats() for tap in taps if hasattr(tap, "stats")]
         if station is not None:
             report["gcs"] = station.report() | {"send_errors": shell.gcs_send_errors, "errors": shell.gcs_errors,
-                                                "backlog_dropped": shell.gcs_backlog_dropped,
                                                 "turn_ms": shell.gcs_turns.summary(),
                                                 "turn_cpu_ms": shell.gcs_turns_cpu.summary(),
                                                 "unit_cpu_max_ms": {k: round(v * 1e3, 4) for k, v in
