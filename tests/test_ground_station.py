@@ -647,3 +647,31 @@ def test_gain_change_mid_flight_is_bounded_logged_and_replayable():
                 a["done"] = True
         replay.step(1)
     assert np.array_equal(np.array(replay.core.rows), rows)
+
+
+def test_replies_are_framed_as_taken_and_parameter_lists_stream_between_other_messages():
+    # the shell takes a few datagrams per event-loop turn (autopilot.process): a list of 56
+    # PARAM_VALUEs is a cursor, not 56 frames made at once, and what is queued meanwhile
+    # (here a heartbeat and the streams of the first timer) goes out first
+    rig = Rig(links=2)
+    gcs, snap = rig.gcs, rig.snap()
+    for link in (0, 1):
+        buf = bytes(mav.MAVLink_param_request_list_message(1, 1).pack(rig.clients[link]))
+        gcs.receive_datagram(link, buf, rig.addrs[link], rig.now, snap)
+    assert gcs.has_output() and gcs.links[0].stats["tx"] == 0       # nothing framed yet
+    first = gcs.datagrams_to_send(3)
+    assert len(first) == 3 and gcs.links[0].stats["tx"] + gcs.links[1].stats["tx"] == 3
+    gcs.handle_timer(rig.now, snap)
+    rest = gcs.datagrams_to_send()
+    assert not gcs.has_output() and gcs.datagrams_to_send(5) == []
+    msgs = [(link, m) for link, buf, addr in first + rest for m in rig.parsers[link].parse_buffer(buf)]
+    kinds = [m.get_type() for _, m in msgs]
+    j = kinds.index("HEARTBEAT")
+    assert set(kinds[:3]) == {"PARAM_VALUE"} and "PARAM_VALUE" not in kinds[3:j + 1]   # queued first
+    assert kinds[j:].count("HEARTBEAT") == 2 and kinds.count("PARAM_VALUE") == 2 * N_PARAMS
+    for link in (0, 1):                             # each list whole, in order, its own sequence numbers
+        mine = [m for k, m in msgs if k == link]
+        assert [m.param_index for m in mine if m.get_type() == "PARAM_VALUE"] == list(range(N_PARAMS))
+        assert [m.get_seq() for m in mine] == list(range(len(mine)))
+    links = [k for k, m in msgs if m.get_type() == "PARAM_VALUE"]
+    assert links[:6] == [0, 1, 0, 1, 0, 1]         # the two lists take turns
