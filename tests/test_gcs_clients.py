@@ -512,3 +512,75 @@ def test_clients_installed():
     import mavsdk  # noqa: F401
 
     assert os.access(MAVPROXY, os.R_OK)
+
+
+def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_it(tmp_path, procs, env):
+    """Real time, the paper's scenario for 16 s: at t ≈ 5 s MAVSDK and MAVProxy connect (a
+    parameter download each, a parameter set each, an altitude target from MAVSDK). Before
+    issue 10 the loop stalled up to ~60 ms here and the flight could diverge."""
+    duration = 16.0
+    p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
+    out = tmp_path / "run"
+    fly = subprocess.Popen(cli("fly", "--real-time", "--duration", repr(duration), "--out", str(out), "--json",
+                               "--gcs", f"udpout:127.0.0.1:{p_mp}", "--gcs", f"udpout:127.0.0.1:{p_sdk}"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    procs.append(fly)
+    started: queue.Queue = queue.Queue()
+    err: list[str] = []
+
+    def read_err():
+        for line in fly.stderr:
+            err.append(line)
+            if line.startswith("sim: HIL link"):
+                started.put(time.monotonic())
+
+    threading.Thread(target=read_err, daemon=True).start()
+    try:
+        t0 = started.get(timeout=180)                       # both processes warmed up, the clock runs
+    except queue.Empty:
+        raise AssertionError("the flight never started:\n" + "".join(err[-30:])) from None
+    time.sleep(max(0.0, t0 + 3.5 - time.monotonic()))
+    mp = MavProxy(tmp_path, p_mp, procs, env)               # slow to start: connects at ~5 s
+    time.sleep(max(0.0, t0 + 4.5 - time.monotonic()))
+    client = mavsdk_client(tmp_path, procs, env, p_sdk)
+    assert client.reply(30).get("ev") == "connected"
+    allp = client.ask(op="params")
+    mp.expect(r"Received 56 parameters", timeout=30)
+    assert allp["n"] == len(ControllerParams().parameter_table())
+    assert client.ask(op="set", name="BS_K3", value=8.5) == {"op": "set", "ok": True}
+    mark = mp.send("param set BS_K2 8.5")
+    mp.expect(r"AP: param BS_K2 = 8\.5", since=mark)
+    assert client.ask(op="goto", lat=LAT0, lon=LON0, alt=360.0) == {"op": "goto", "ok": True}
+    t_done = time.monotonic() - t0
+    stdout, _ = fly.communicate(timeout=duration + 120)
+    client.close()
+    mp.close()
+    assert fly.returncode == 0, "".join(err[-40:])
+    summary = json.loads(stdout)
+    report = json.loads((out / "autopilot_report.json").read_text())
+    events = json.loads((out / "gcs_events.json").read_text())
+    # the clients did what they asked, mid-flight, and the changes reached the core
+    assert sorted((e["event"], e.get("name"), e.get("alt_m")) for e in events) == [
+        ("altitude", None, 360.0), ("param", "BS_K2", None), ("param", "BS_K3", None)]
+    t_join = min(e["after_time_us"] for e in events) * 1e-6
+    assert 3.0 < t_join < duration - 4.0, t_join
+    # the flight stayed in the paper's band through it (truth h against the reference h_d)
+    _, simh = rundir.read_csv(out / "sim.csv")
+    _, aph = rundir.read_csv(out / "autopilot.csv")
+    ap_t = rundir.read_ap_time(out / "autopilot_time.csv")
+    i_sim, i_ap = hc.pair_rows(len(simh), len(aph), ap_t, 1000)
+    t = simh[i_sim, hc.C_T]
+    err_h = np.abs(simh[i_sim, hc.C_H] - aph[i_ap, sig.H_D])
+    assert not summary["diverged"] and summary["sim_report"]["steps"] == int(duration * 1000)
+    assert np.max(err_h[t > 1.0]) < 0.2 and np.max(err_h[t > t_join]) < 0.2
+    # the autopilot's own account: every reply timed, nothing compiled in flight
+    lat = summary["autopilot_reply_latency_ms"]
+    assert lat == report["reply_latency_ms"] and lat["n"] > 0.5 * duration * 1000
+    assert math.isfinite(lat["p99.9"]) and lat["p50"] <= lat["p99"] <= lat["p99.9"] <= lat["max"]
+    assert report["compiled_after_ready"] == []
+    turns = report["gcs"]["turn_cpu_ms"]
+    print(f"real time, MAVSDK + MAVProxy joined at t={t_join:.2f} s (done {t_done:.1f} s): max|h-h_d| after "
+          f"{np.max(err_h[t > t_join]):.4f} m; reply latency p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / p99.9 "
+          f"{lat['p99.9']:.3f} / max {lat['max']:.2f} ms; {report['superseded']} superseded; GCS turns CPU p99.9 "
+          f"{turns['p99.9']:.3f} / max {turns['max']:.3f} ms, wall max {report['gcs']['turn_ms']['max']:.2f} ms",
+          file=sys.stderr)
