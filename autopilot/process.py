@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import array
 import asyncio
+import dataclasses
 import gc
 import json
 import math
@@ -596,6 +597,16 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
     from sitl.simulator import SimulatorCore
 
     warm_up_cores(sc)
+    # real time over a delayed link: TIMESYNC both ways, the predictor and the reference lead
+    delayed = dataclasses.replace(params, link=params.link.replace(delay_ms=3.0))
+    core, sim = AutopilotCore(delayed, sc, lockstep=False), SimulatorCore(sc, lockstep=False)
+    for i in range(3):
+        sim.receive(core.receive(sim.state_frame(), 0.2 * i))
+        for request in core.datagrams_to_send():
+            sim.receive(request, 1000 * i)
+        for answer in sim.datagrams_to_send():
+            core.receive(answer, 0.2 * i + 1e-3)
+        sim.advance_holding()
     mav = gs.mav
     core = AutopilotCore(params, sc, lockstep=False)
     sim = SimulatorCore(sc, lockstep=False)

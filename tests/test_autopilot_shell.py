@@ -57,7 +57,8 @@ def states(n: int, lockstep: bool = False) -> tuple[SimulatorCore, list[bytes]]:
 
 
 def reply_times(sock: FakeSock) -> list[int]:
-    return [hil.decode(b).fields[0] for b in sock.sent]
+    """time_usec of the HIL_ACTUATOR_CONTROLS sent (not the TIMESYNC requests among them)."""
+    return [f.fields[0] for b in sock.sent if (f := hil.decode(b)).msgid == hil.HIL_ACTUATOR_CONTROLS.msgid]
 
 
 def test_real_time_answers_only_the_newest_state_of_a_wake_up():
@@ -76,7 +77,7 @@ def test_real_time_answers_only_the_newest_state_of_a_wake_up():
     assert shell.reply_latency.n == 2 and shell.last_state == frames[3]
     shell.hil_sock = sock = FakeSock([frames[2]])       # older than one answered: refused, not answered
     shell.on_hil_readable()
-    assert sock.sent == [] and core.rejected[hil.Drop.STALE_TIME] == 1
+    assert reply_times(sock) == [] and core.rejected[hil.Drop.STALE_TIME] == 1
 
 
 def test_real_time_drains_at_most_hil_drain_max_datagrams_per_wake_up():
@@ -192,7 +193,7 @@ station = gs.GroundStation(params, gs.GcsConfig(storage=True), signing=Signing(k
 station.add_link("a", ("127.0.0.1", 9))
 client = mav.MAVLink(None, srcSystem=250, srcComponent=1)
 client.signing.secret_key, client.signing.sign_outgoing, client.signing.timestamp = key, True, 0
-core = AutopilotCore(params, sc, lockstep=False)
+core = AutopilotCore(dataclasses.replace(params, link=params.link.replace(delay_ms=3.0)), sc, lockstep=False)
 sim = SimulatorCore(sc, lockstep=False)
 rng = np.random.default_rng(1)
 msgs = [mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3), mav.MAVLink_param_request_list_message(1, 1),
@@ -204,12 +205,16 @@ msgs = [mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3), mav.MAVLink_param_reque
 now = 0.0
 for k in range(sc.steps):
     frame = sim.state_frame()
-    if 500 <= k < 700:                  # 0.2 s without states: stale, trim frame, re-init, fade
-        now += 1e-3
+    if 300 <= k < 305 or 500 <= k < 800:   # 5 ms without states: stepped through; 0.3 s:
+        now += 1e-3                          # stale, trim frame, re-init, fade
         core.handle_timer(now)
         sim.advance_holding()
         continue
     sim.receive(core.receive(frame, now))
+    for request in core.datagrams_to_send():   # TIMESYNC both ways, the predictor over 3 ms
+        sim.receive(request, int(now * 1e9))
+    for answer in sim.datagrams_to_send():
+        core.receive(answer, now + 1e-4)
     sim.advance_holding()
     now += 1e-3
     if k % 50 == 0:
@@ -223,10 +228,11 @@ for k in range(sc.steps):
                 core.set_params(ev.params)
         station.datagrams_to_send()
 print(json.dumps({"late": sorted(k for k, n in process.numba_overloads().items() if n > ready.get(k, 0)),
-                  "reinits": core.reinits, "rx": station.links[0].stats["rx_messages"]}))
+                  "reinits": core.reinits, "rx": station.links[0].stats["rx_messages"],
+                  "gap_steps": core.gap_steps, "timesync": core.link.report()["timesync_answers"]}))
 '''
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["reinits"] >= 1 and out["rx"] > 30          # the paths were taken ...
+    assert out["reinits"] >= 1 and out["rx"] > 30 and out["gap_steps"] >= 5 and out["timesync"] > 5  # the paths ...
     assert out["late"] == []                                # ... and none compiled after the warm-up
