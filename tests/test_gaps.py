@@ -19,10 +19,10 @@ GAPS = ((5.0, 0.020), (30.0, 0.050), (60.0, 0.100))   # (start [s], length [s])
 def _outages(monkeypatch, gaps):
     plan = relay.RelayCore.plan
 
-    def gapped(self, direction, now):
+    def gapped(self, direction, now, *args, **kwargs):
         if direction == relay.UP and any(t <= now < t + d for t, d in gaps):
             return []
-        return plan(self, direction, now)
+        return plan(self, direction, now, *args, **kwargs)
 
     monkeypatch.setattr(relay.RelayCore, "plan", gapped)
 
