@@ -41,7 +41,7 @@ from autopilot.controller import N_CTRL_STATE, O_LINK, O_NOM, O_REFZ, Controller
 from autopilot.eso import DHAT
 from autopilot.estimator import M_H, M_VD, M_VE, M_VN, S_H, S_MU, path_angle
 from autopilot.estimator import N_STATE as N_EST_STATE
-from autopilot.link_monitor import LinkMonitor
+from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import P_USE_DHAT, RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import reference_step
 from sitl import hil
@@ -207,7 +207,7 @@ class AutopilotCore:
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
                  sim_compid: int = hil.SIM_COMPID, stale_timeout_s: float = 0.5,
                  reinit_gap_s: float = 0.25, recovery_s: float = 2.0, engage_hold_s: float = 0.02,
-                 engage_fade_s: float = 0.1) -> None:
+                 engage_fade_s: float = 0.1, timesync_rate_hz: float = TIMESYNC_RATE_HZ) -> None:
         """``stale_timeout_s`` [s of the shell's clock]: no new state for this long → stale;
         ``reinit_gap_s`` [s of simulation time]: a longer jump in time_usec re-initialises;
         ``recovery_s`` [s of simulation time]: fade from the held output to the law's (2 s: the
@@ -216,7 +216,8 @@ class AutopilotCore:
         re-initialisation, trim (or the held output) is kept this long while the observers and
         differentiators converge, before the fade to the law's output begins; ``engage_fade_s``
         [s]: the fade at engagement (first state), shorter than a recovery's: the reference
-        filter starts with the law, and a long fade leaves the aircraft behind it."""
+        filter starts with the law, and a long fade leaves the aircraft behind it;
+        ``timesync_rate_hz``: TIMESYNC requests per second in real time (0: none)."""
         if not (stale_timeout_s > 0 and reinit_gap_s > 0 and recovery_s >= 0 and engage_hold_s >= 0):
             raise ValueError("stale_timeout_s and reinit_gap_s must be > 0, recovery_s and engage_hold_s >= 0")
         self.period_us = sc.period_us
@@ -226,7 +227,7 @@ class AutopilotCore:
         self.n_pred = 0                        # ... in periods
         self._lead_pending = 0                 # periods the reference filter is still to lead by
         self.beyond_delay_margin = False
-        self.link = LinkMonitor()
+        self.link = LinkMonitor(timesync_rate_hz)
         self._delay_candidate: tuple[int, int] = (0, 0)   # (n, answers in a row that asked for it)
         self._out: list[bytes] = []            # frames for the shell to send besides replies
         self._ring = np.zeros(RING)            # elevator sent per state [rad] (the predictor's input)

@@ -35,7 +35,10 @@ class LinkMonitor:
     """TIMESYNC client and link statistics; the shell's clock comes in as ``now`` [s]."""
 
     def __init__(self, rate_hz: float = TIMESYNC_RATE_HZ) -> None:
-        self.interval_s = 1.0 / rate_hz
+        """``rate_hz``: TIMESYNC requests per second (0: none, the link is not measured)."""
+        if not rate_hz >= 0:
+            raise ValueError("TIMESYNC rate must be >= 0")
+        self.interval_s = 1.0 / rate_hz if rate_hz > 0 else None
         self.next_request_s: float | None = None
         self.rtt_s: list[float] = []           # every accepted round trip [s of the autopilot clock]
         self.state_age_s: list[float] = []     # uplink age of each state on arrival [s of sim time]
@@ -47,7 +50,7 @@ class LinkMonitor:
 
     def request_due(self, now: float) -> int | None:
         """ts1 [ns] of a TIMESYNC request to send now, or None when none is due."""
-        if self.next_request_s is not None and now < self.next_request_s:
+        if self.interval_s is None or self.next_request_s is not None and now < self.next_request_s:
             return None
         self.next_request_s = now + self.interval_s
         self.requests += 1

@@ -36,6 +36,9 @@ from sitl.simulator import SimulatorCore
 from telemetry import history as hc
 from telemetry import rundir
 
+#: Parameters a ground station downloads (the autopilot's whole table).
+N_PARAMS = len(ControllerParams().parameter_table())
+
 pytestmark = pytest.mark.e2e
 
 BIN = Path(sys.executable).parent
@@ -373,7 +376,7 @@ def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
     port = launcher.free_udp_port()
     mp = MavProxy(tmp_path, port, procs, env)
     flight = Flight(tmp_path, procs, env, scenario_file(tmp_path, 30.0, 350.0), [port])
-    mp.expect(r"Received 56 parameters", timeout=90)              # FTP NAKed, parameter protocol at once
+    mp.expect(rf"Received {N_PARAMS} parameters", timeout=90)              # FTP NAKed, parameter protocol at once
     mark = mp.send("status")
     mp.expect(r"HEARTBEAT \{type : 1, autopilot : 0", since=mark)
     mark = mp.send("param set BS_K2 8.5")
@@ -429,7 +432,7 @@ def test_two_ground_stations_share_telemetry_and_parameters_and_retune_mid_fligh
     scn = scenario_file(tmp_path, 30.0, None)                    # the paper's 350 -> 450 m step, 30 s
     flight = Flight(tmp_path, procs, env, scn, [p_mp, p_sdk])
     assert client.reply(90).get("ev") == "connected"
-    mp.expect(r"Received 56 parameters", timeout=90)
+    mp.expect(rf"Received {N_PARAMS} parameters", timeout=90)
     assert client.ask(op="set", name="EMU_W1", value=5.0)["ok"]     # MAVSDK sets ...
     mp.expect(r"AP: param EMU_W1 = 5")
     mark = mp.send("param show EMU_W1")
@@ -486,7 +489,7 @@ def test_two_clients_attached_do_not_change_the_paper_scenario(tmp_path, procs, 
         sc, params, None, str(tmp_path / "watched"), timeout_s=30,
         autopilot_args=["--gcs", f"udpout:127.0.0.1:{p_mp}", "--gcs", f"udpout:127.0.0.1:{p_sdk}"])
     assert client.reply(30).get("ev") == "connected"
-    mp.expect(r"Received 56 parameters", timeout=30)
+    mp.expect(rf"Received {N_PARAMS} parameters", timeout=30)
     tel = client.ask(op="tel")
     client.close()
     mp.close()
@@ -556,7 +559,7 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     client = mavsdk_client(tmp_path, procs, env, p_sdk)
     assert client.reply(30).get("ev") == "connected"
     allp = client.ask(op="params")
-    mp.expect(r"Received 56 parameters", timeout=30)
+    mp.expect(rf"Received {N_PARAMS} parameters", timeout=30)
     assert allp["n"] == len(ControllerParams().parameter_table())
     assert client.ask(op="set", name="BS_K3", value=8.5) == {"op": "set", "ok": True}
     assert client.ask(op="goto", lat=LAT0, lon=LON0, alt=360.0) == {"op": "goto", "ok": True}

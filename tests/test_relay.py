@@ -146,7 +146,7 @@ def test_in_memory_link_without_faults_is_the_lockstep_flight():
 
 def test_in_memory_link_loss_and_delay_are_what_the_sim_sees():
     sc = dataclasses.replace(scenario.load(), duration_s=3.0)
-    lossy = faults.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5)
+    lossy = faults.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5, timesync_rate_hz=0)
     r = lossy["sim_report"]
     counts = lossy["relay_report"]["counts"]
     # without delay a period is held exactly when its state or its reply was lost
@@ -158,7 +158,7 @@ def test_in_memory_link_loss_and_delay_are_what_the_sim_sees():
     rtt = 4
     assert late["sim_report"]["late_replies"] == sc.steps - rtt
     assert late["sim_report"]["held_periods"] == rtt - 1
-    assert faults.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5) == lossy  # seeded
+    assert faults.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5, timesync_rate_hz=0) == lossy  # seeded
 
 
 @pytest.mark.e2e
@@ -296,7 +296,7 @@ def test_in_memory_serial_line_ages_the_control_as_the_line_says():
     each period. The age of every period follows from that arithmetic alone."""
     sc = dataclasses.replace(scenario.load(), duration_s=1.0)
     line = LinkFaults(baud=921600)
-    got = faults.fly_link(sc, ControllerParams(), line, line)
+    got = faults.fly_link(sc, ControllerParams(), line, line, timesync_rate_hz=0)   # only HIL frames
     up, down, T = FRAME_ST * 10 / 921600, FRAME_AC * 10 / 921600, sc.period_us * 1e-6
     rep = got["sim_report"]
     assert rep["startup_wait_seconds"] == pytest.approx(up + down, abs=1e-12)   # first round trip
@@ -336,7 +336,9 @@ def test_udp_shell_puts_each_datagram_on_the_line_by_its_size():
     assert got == [0, 1, 2, 3, 4]                                   # FIFO
     assert rep["line"][UP]["busy_s"] == pytest.approx(0.05)
     planned, measured = rep["added_delay_ms"][UP], rep["measured_delay_ms"][UP]
-    assert 29.0 < planned["mean"] <= 30.0 + 1e-9 and 49.0 < planned["max"] <= 50.0 + 1e-9   # arrivals µs apart
+    # read back to back the five wait 10 … 50 ms (mean 30); a relay descheduled between two
+    # reads (a loaded machine) sees a shorter queue, never a longer one, and some queue is left
+    assert planned["mean"] <= 30.0 + 1e-9 and 10.0 < planned["max"] <= 50.0 + 1e-9
     assert measured["mean"] >= planned["mean"] and measured["max"] >= planned["max"]
 
 

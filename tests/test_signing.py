@@ -25,6 +25,9 @@ from autopilot.controller import ControllerParams
 from autopilot.gcs_filter import GcsDrop
 from scripts import launcher
 
+#: Parameters a ground station downloads (the autopilot's whole table).
+N_PARAMS = len(ControllerParams().parameter_table())
+
 PASSPHRASE = "correct-horse-battery-staple"
 KEY = hashlib.sha256(PASSPHRASE.encode()).digest()
 OTHER_KEY = hashlib.sha256(b"not-the-key").digest()
@@ -375,11 +378,11 @@ def test_mavproxy_without_the_key_is_ignored_with_signing_key_it_tunes_and_comma
         mp.send(f"param forceload {tmp_path / 'bad.parm'}")                  # PARAM_SET without the list
         mp.expect(r"timeout setting BS_K2", since=mark, timeout=30)          # 3 tries, no PARAM_VALUE
         assert "COMMAND_ACK" not in mp.out[mark:] and "AP: param" not in mp.out[mark:]
-        assert "Received 56 parameters" not in mp.out
+        assert f"Received {N_PARAMS} parameters" not in mp.out
         mark = mp.send(f"signing key {PASSPHRASE}")
         mp.expect(r"Setup signing key", since=mark)
         mark = mp.send("param fetch")
-        mp.expect(r"Received 56 parameters", since=mark, timeout=30)
+        mp.expect(rf"Received {N_PARAMS} parameters", since=mark, timeout=30)
         mark = mp.send("param set BS_K2 8.5")
         mp.expect(r"AP: param BS_K2 = 8\.5", since=mark)
         mark = mp.send("long DO_CHANGE_ALTITUDE 360 0")
