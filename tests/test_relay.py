@@ -191,7 +191,8 @@ def test_real_time_loop_stays_bounded_through_a_lossy_relay(tmp_path):
     t_us = rundir.read_ap_time(out / "autopilot_time.csv")
     assert len(t_us) == len(run["ap"]) < len(run["sim"])
     i_sim, i_ap = hc.pair_rows(len(run["sim"]), len(run["ap"]), t_us, sc.period_us)
-    assert len(i_ap) > 0.7 * sc.steps
+    # states that got through were answered, or skipped for a newer one of the same wake-up
+    assert len(i_ap) + summary["autopilot_superseded"] > 0.7 * sc.steps
     est = run["ap"][i_ap, sig.H_EST] - run["sim"][i_sim, hc.C_H]
     assert np.max(np.abs(est[i_sim > 2000])) < 0.05
     n = min(len(run["sim"]), len(run["ap"]))
