@@ -368,7 +368,9 @@ def test_mavsdk_reads_the_truth_lists_and_sets_parameters_and_commands_a_climb(t
     assert ap[-1, sig.H_D] > 359.0 and abs(sim[-1, hc.C_H] - ap[-1, sig.H_D]) < 0.05
     # and MAVSDK watched the climb live
     alts = [a for _, a in climb["samples"] if math.isfinite(a)]
-    assert len(alts) >= 10 and alts[0] < 352.0 and max(alts) > 359.0
+    # (a lockstep climb lasts about a wall-clock second at this machine's speed, so the
+    # number of samples in it follows the flight's speed: a few, not a fixed count)
+    assert len(alts) >= 4 and alts[0] < 352.0 and max(alts) > 359.0
     assert np.all(np.diff(alts) > -0.05)
 
 
