@@ -37,6 +37,19 @@ def _positive(kind):
     return conv
 
 
+def _nice(s: str):
+    """``--nice``: an integer in [-20, 19], ``auto`` or ``none``."""
+    if s in ("auto", "none"):
+        return None if s == "none" else s
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected an integer niceness, auto or none") from None
+    if not -20 <= n <= 19:
+        raise argparse.ArgumentTypeError(f"{n}: niceness is between -20 and 19")
+    return n
+
+
 def _pin_cpu(s: str):
     if s in ("auto", "none"):
         return s
@@ -228,10 +241,11 @@ def cmd_fly(args) -> int:
             ap_args += ["--allow-remote"]
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
-            timeout_s=args.timeout, pin_cpu=args.pin_cpu, child_args=telemetry_passthrough(args),
+            timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
             autopilot_args=ap_args, progress=not args.quiet)
         summary["run_dir"] = str(out)
-        mode = f"two processes over UDP ({summary['mode']}, {summary['cpu_pinning']}), run dir {out}"
+        mode = (f"two processes over UDP ({summary['mode']}, {summary['cpu_pinning']}, "
+                f"{summary['process_priority']}), run dir {out}")
     human = (f"saucer-sitl fly: {sc.name}, controller {params.kind.name.lower()}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
     _emit(summary, args.json, human)
@@ -354,6 +368,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="both processes on one CPU: auto (default) pins a lockstep run to the idlest "
                         "CPU (faster: measured by saucer-sitl bench) and leaves real time to the "
                         "scheduler; none never pins")
+    f.add_argument("--nice", type=_nice, default="auto", metavar="N|auto|none",
+                   help="niceness of both processes: auto (default) runs a real-time flight at -10, ahead "
+                        "of other work on the machine (needs root or CAP_SYS_NICE; without, the headline "
+                        "says so), and leaves lockstep alone; none never changes it")
     f.add_argument("--out", metavar="DIR", help="run directory to write (default: a temporary one)")
     f.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     f.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -93,9 +93,49 @@ def resolve_pin(pin_cpu: int | str | None, realtime: bool) -> tuple[int | None, 
     return cpu, f"pinned to CPU {cpu}"
 
 
+#: Niceness of the processes of a real-time flight by default: ahead of whatever else runs at
+#: the default 0 (measured: with two CPU-bound processes beside a real-time flight at nice 0,
+#: RTT p99 16 ms, half of the periods flown on a held actuator).
+REAL_TIME_NICE = -10
+
+
+def resolve_nice(nice: int | str | None, realtime: bool) -> int | None:
+    """Niceness to start the children at: ``"auto"`` gives a real-time flight
+    :data:`REAL_TIME_NICE` (a flight controller's loop runs ahead of other work: PX4 on Linux
+    runs its tasks SCHED_FIFO when it may) and leaves lockstep alone; None leaves both alone."""
+    if nice == "auto":
+        return REAL_TIME_NICE if realtime else None
+    return None if nice is None else int(nice)
+
+
+def _set_nice(nice: int) -> None:
+    """In the child before exec: lower niceness needs root or CAP_SYS_NICE; without, keep
+    the inherited one (the parent reads what the child got and says so)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        pass
+
+
+def _priority_note(want: int | None, procs: list[subprocess.Popen]) -> str:
+    """What niceness the children run at, and why not the one asked for."""
+    try:
+        got = sorted({os.getpriority(os.PRIO_PROCESS, p.pid) for p in procs})
+    except OSError:          # a child already gone
+        got = []
+    have = "/".join(str(n) for n in got) or "?"
+    if want is None or got == [want]:
+        return f"nice {have}"
+    note = (f"nice {have}, not {want}: lowering niceness needs root or CAP_SYS_NICE; other work on the "
+            f"machine can delay the loop")
+    print(f"launcher: warning: {note}", file=sys.stderr, flush=True)
+    return note
+
+
 def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str | None,
                     out_dir: str | None, *, realtime: bool = False, speed: float = 1.0,
                     timeout_s: float = 10.0, pin_cpu: int | str | None = "auto",
+                    nice: int | str | None = "auto",
                     extra_env: dict | None = None, child_args: list[str] | None = None,
                     autopilot_args: list[str] | None = None, progress: bool = False,
                     relay: dict | None = None) -> tuple[dict, Path, int]:
@@ -103,7 +143,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
     not pinned) or None / ``"none"`` (left to the scheduler); see :func:`resolve_pin`. The
-    choice is in the summary (``cpu_pinning``).
+    choice is in the summary (``cpu_pinning``). ``nice``: niceness of every child, ``"auto"``
+    (:func:`resolve_nice`) or None; what they got is in the summary (``process_priority``).
 
     ``child_args`` go to both children, ``autopilot_args`` to the autopilot only (e.g. ``--gcs URL``,
     ``--signing-key-file PATH``); ``$SAUCER_SITL_SIGNING_KEY`` reaches the autopilot only.
@@ -142,12 +183,17 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         ap_cmd += ["--no-lockstep-flag"]
     env = dict(os.environ, **(extra_env or {}))
     others_env = {k: v for k, v in env.items() if k != KEY_ENV}   # the signing key is the autopilot's only
-    pre = None
     cpu, pinning = resolve_pin(pin_cpu, realtime)
-    if cpu is not None and hasattr(os, "sched_setaffinity"):
-        def pre():  # noqa: E306 - runs in the child before exec
+    want_nice = resolve_nice(nice, realtime) if hasattr(os, "setpriority") else None
+    pin = cpu is not None and hasattr(os, "sched_setaffinity")
+
+    def pre():  # runs in the child before exec
+        if pin:
             os.sched_setaffinity(0, {cpu})
+        if want_nice is not None:
+            _set_nice(want_nice)
     procs: list[subprocess.Popen] = []
+    priority = "nice ?"
     status = 0
     t0 = time.perf_counter()
     bar, followers = (Progress(sc.duration_s) if progress else None), []
@@ -160,6 +206,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         sim = subprocess.Popen(sim_cmd, env=others_env, preexec_fn=pre, **pipe)
         procs.append(sim)
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
+        priority = _priority_note(want_nice, procs)
         while sim.poll() is None:
             if ap.poll() is not None:
                 print(f"launcher: autopilot exited early with status {ap.returncode}", file=sys.stderr)
@@ -209,7 +256,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                    real_time_factor=metrics["sim_seconds"] / flight_wall if flight_wall else float("inf"),
                    controller=params.kind.name.lower(), rate_hz=sc.rate_hz, scenario=sc.name,
                    mode="realtime" if realtime else "lockstep", processes=2, sim_report=sim_report,
-                   cpu_pinning=pinning, pinned_cpu=cpu)
+                   cpu_pinning=pinning, pinned_cpu=cpu, process_priority=priority)
     ap_report = out / "autopilot_report.json"
     if ap_report.exists():
         rep = json.loads(ap_report.read_text())
