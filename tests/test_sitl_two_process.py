@@ -3,6 +3,7 @@ real-time clock. These start real OS processes (marked e2e; they run in CI)."""
 
 import dataclasses
 import json
+import os
 import subprocess
 import time
 
@@ -109,6 +110,19 @@ def test_real_time_mode_follows_the_wall_clock(tmp_path):
     assert rep["lateness_ms"]["p50"] >= 0.0 and "p99" in rep["lateness_ms"]
     assert rep["wall_seconds"] == pytest.approx(sc.duration_s + rep["slipped_ms"] * 1e-3, abs=0.05)
     assert not summary["diverged"]
+    # both ran ahead of other work (nice -10) where the launcher may lower niceness, and say so
+    if os.geteuid() == 0:
+        assert summary["process_priority"] == "nice -10"
+    else:
+        assert summary["process_priority"] == "nice -10" or "CAP_SYS_NICE" in summary["process_priority"]
+
+
+def test_niceness_choice():
+    assert launcher.resolve_nice("auto", realtime=True) == launcher.REAL_TIME_NICE == -10
+    assert launcher.resolve_nice("auto", realtime=False) is None       # lockstep left alone
+    assert launcher.resolve_nice(None, realtime=True) is None and launcher.resolve_nice(5, False) == 5
+    r = subprocess.run(cli("fly", "--nice", "-30", "--in-process"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "niceness is between -20 and 19" in r.stderr
 
 
 @pytest.mark.parametrize("stall_s, slips", [(0.1, 0), (1.0, 1)])
