@@ -83,8 +83,12 @@ _thread_time = time.thread_time   # CPU time of this thread: a turn's own cost, 
 
 #: HIL receive size [bytes] (a MAVLink 2 frame is at most 280; longer ones are refused anyway).
 RECV_SIZE = 2048
-#: Real time: datagrams read per HIL wake-up at most (a flood cannot hold the loop).
-HIL_DRAIN_MAX = 64
+#: Real time: datagrams read per HIL wake-up at most (a flood cannot hold the loop). More
+#: than a full socket buffer of HIL frames (~200 at Linux's default 208 KiB): at 64, a
+#: backlog after a stall was read 64 a wake-up and every state answered was 64 ms old for
+#: over a second (measured, a real-time flight beside two CPU-bound processes), which the
+#: law did not survive. Reading one costs ~1 µs.
+HIL_DRAIN_MAX = 1024
 #: Ground-station work per event-loop turn [s]: units of work (a datagram handled, an event
 #: applied, a few datagrams sent) are started until this is spent (measured: one unit takes
 #: 10-250 µs here, a parameter list of 56 replies 0.7 ms when sent in one go).
