@@ -312,8 +312,9 @@ class AutopilotCore:
         return out
 
     def _on_timesync(self, v: np.ndarray, now: float | None) -> None:
-        """A TIMESYNC answer: measure; in automatic mode re-schedule once the delay has asked
-        for the same horizon 3 answers in a row (one late answer does not move it)."""
+        """A TIMESYNC answer: measure; in automatic mode change the horizon once the median
+        of at least 5 answers has asked for the same one 3 answers in a row (one late answer,
+        or the first ones of a process still starting, do not move it)."""
         if now is None or not self.link.on_answer(v[0], v[1], now):
             return
         if self.lockstep or self.params.link.delay_ms >= 0.0:
@@ -321,7 +322,7 @@ class AutopilotCore:
         n = delay_periods(self._configured_delay_s(), self.period_s)
         seen = self._delay_candidate[1] + 1 if self._delay_candidate[0] == n else 1
         self._delay_candidate = (n, seen)
-        if n != self.n_pred and (seen >= 3 or self.link.requests <= 3):
+        if n != self.n_pred and seen >= 3 and len(self.link.rtt_s) >= 5:
             self._set_delay(n * self.period_s)
             self._event(f"loop delay {self.delay_s * 1e3:.0f} ms (TIMESYNC round trip "
                         f"{self.link.rtt_s[-1] * 1e3:.2f} ms): predicting {self.n_pred} periods ahead")

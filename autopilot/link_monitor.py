@@ -25,6 +25,9 @@ import numpy as np
 
 #: TIMESYNC requests per second of the autopilot's clock (PX4 sends 10 Hz on a fresh link).
 TIMESYNC_RATE_HZ = 10.0
+#: The first requests go out 10× as often, so the loop delay is known within tens of
+#: milliseconds of the first state (the law flies unpredicted until then).
+FAST_REQUESTS = 10
 #: Answers with a round trip beyond this are ignored (a request lost and answered late).
 RTT_MAX_S = 1.0
 #: RTT samples the loop-delay estimate is taken over (the median: robust to one late answer).
@@ -52,7 +55,8 @@ class LinkMonitor:
         """ts1 [ns] of a TIMESYNC request to send now, or None when none is due."""
         if self.interval_s is None or self.next_request_s is not None and now < self.next_request_s:
             return None
-        self.next_request_s = now + self.interval_s
+        fast = self.requests < FAST_REQUESTS
+        self.next_request_s = now + (0.1 * self.interval_s if fast else self.interval_s)
         self.requests += 1
         return int(round(now * 1e9))
 

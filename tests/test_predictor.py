@@ -9,7 +9,7 @@ import pytest
 
 from autopilot.controller import ControllerParams
 from autopilot.core import reference_lead
-from autopilot.link_monitor import LinkMonitor
+from autopilot.link_monitor import FAST_REQUESTS, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import ReferenceParams, discretise
 from scripts.faults import fly_link
@@ -80,12 +80,14 @@ def test_link_monitor_measures_round_trip_clock_rate_and_uplink_age():
     mon = LinkMonitor()
     sim_clock = lambda wall: 2.0 * wall + 5.0   # noqa: E731  [s of simulation time]
     wall = 0.0
-    for _ in range(30):
+    for i in range(30):
         ts1 = mon.request_due(wall)
-        assert ts1 is not None and mon.request_due(wall + 0.05) is None   # 10 Hz
+        gap = 0.01 if i < FAST_REQUESTS else 0.1                        # 100 Hz at first, then 10 Hz
+        assert ts1 is not None and mon.request_due(wall + 0.5 * gap) is None
         answered = wall + 0.006
         assert mon.on_answer(sim_clock(answered) * 1e9, ts1, wall + 0.012)
-        wall += 0.1
+        assert mon.next_request_s == pytest.approx(wall + gap)
+        wall = mon.next_request_s
     assert mon.speed == pytest.approx(2.0, rel=1e-9)
     assert mon.loop_delay_s(1e-3) == pytest.approx(0.023)    # ⌈24 ms / 1 ms⌉ − 1 periods
     mon.on_state(int(round(sim_clock(wall) * 1e6)), wall + 0.006)
