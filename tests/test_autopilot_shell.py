@@ -47,7 +47,7 @@ class FakeSock:
 
 def states(n: int, lockstep: bool = False) -> tuple[SimulatorCore, list[bytes]]:
     """n consecutive HIL_STATE frames of a real-time simulator holding its actuator."""
-    sc = dataclasses.replace(scenario.load(), duration_s=1.0)
+    sc = dataclasses.replace(scenario.load(), duration_s=max(1.0, (n + 1) * 1e-3))
     sim = SimulatorCore(sc, lockstep=lockstep)
     frames = []
     for _ in range(n):
