@@ -520,24 +520,16 @@ def test_clients_installed():
 
 
 def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_it(tmp_path, procs, env):
-    """Real time, 16 s of level flight: at t ≈ 5 s MAVSDK and MAVProxy connect (a parameter
-    download each, a parameter set each, a climb to 360 m from MAVSDK). Before issue 10 the
-    autopilot stalled up to ~60 ms here (and a paper-scenario flight could diverge).
-
-    Calm (no disturbance, no uncertainty): on a loaded 2-core machine the OS alone may keep
-    the autopilot off the CPU for ~60 ms, which the paper scenario's law does not survive
-    at t ≈ 5 s yet (issue 10, items 4-5); the figures with the paper scenario are in the
-    README. The autopilot's own cost is asserted by tests/test_autopilot_shell.py."""
-    duration = 16.0
-    text = resources.files("sitl.scenarios").joinpath(scenario.DEFAULT_SCENARIO).read_text()
-    text = re.sub(r"amplitude = [0-9.]+", "amplitude = 0.0", text).replace("magnitude = 0.15", "magnitude = 0.0")
-    text = text.replace("moment_Nm = 10.0", "moment_Nm = 0.0").replace("altitude_m = 450.0", "altitude_m = 350.0")
-    calm = tmp_path / "calm.toml"
-    calm.write_text(text)
+    """Real time, 30 s of the paper's scenario (its uncertainty and disturbances): at t ≈ 5 s
+    MAVSDK and MAVProxy connect (a parameter download each, a parameter set each, a new
+    altitude target of 460 m from MAVSDK). Before issue 10 the autopilot stalled up to
+    ~60 ms here and the flight could diverge; the law now rides through such stalls
+    (gaps stepped through, newest state only, nice -10)."""
+    duration = 30.0     # the clients join at ~5 s; on a loaded machine they take longer to
+                        # download and set (12.7 s seen), and the flight must outlast that
     p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
     out = tmp_path / "run"
     fly = subprocess.Popen(cli("fly", "--real-time", "--duration", repr(duration), "--out", str(out), "--json",
-                               "--scenario", str(calm),
                                "--gcs", f"udpout:127.0.0.1:{p_mp}", "--gcs", f"udpout:127.0.0.1:{p_sdk}"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
     procs.append(fly)
@@ -564,7 +556,7 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     mp.expect(rf"Received {N_PARAMS} parameters", timeout=30)
     assert allp["n"] == len(ControllerParams().parameter_table())
     assert client.ask(op="set", name="BS_K3", value=8.5) == {"op": "set", "ok": True}
-    assert client.ask(op="goto", lat=LAT0, lon=LON0, alt=360.0) == {"op": "goto", "ok": True}
+    assert client.ask(op="goto", lat=LAT0, lon=LON0, alt=460.0) == {"op": "goto", "ok": True}
     mark = mp.send("param set BS_K2 8.5")
     mp.expect(r"AP: param BS_K2 = 8\.5", since=mark)
     t_done = time.monotonic() - t0
@@ -577,7 +569,7 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     events = json.loads((out / "gcs_events.json").read_text())
     # the clients did what they asked, mid-flight, and the changes reached the core
     assert sorted((e["event"], e.get("name"), e.get("alt_m")) for e in events) == [
-        ("altitude", None, 360.0), ("param", "BS_K2", None), ("param", "BS_K3", None)]
+        ("altitude", None, 460.0), ("param", "BS_K2", None), ("param", "BS_K3", None)]
     t_join = min(e["after_time_us"] for e in events) * 1e-6
     assert 3.0 < t_join < duration - 4.0, t_join
     # the flight stayed in the paper's band through it (truth h against the reference h_d)
@@ -597,7 +589,7 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     assert report["compiled_after_ready"] == []
     turns = report["gcs"]["turn_cpu_ms"]
     t_alt = next(e["after_time_us"] for e in events if e["event"] == "altitude")
-    assert aph[-1, sig.H_D] > aph[np.searchsorted(ap_t, t_alt), sig.H_D] + 0.3   # the climb was flown
+    assert aph[-1, sig.H_D] > aph[np.searchsorted(ap_t, t_alt), sig.H_D] + 0.3   # the new target was flown towards
     print(f"real time, MAVSDK + MAVProxy joined at t={t_join:.2f} s (done {t_done:.1f} s): max|h-h_d| after "
           f"{np.max(err_h[t > t_join]):.4f} m; reply latency p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / p99.9 "
           f"{lat['p99.9']:.3f} / max {lat['max']:.2f} ms; {report['superseded']} superseded; GCS turns CPU p99.9 "
