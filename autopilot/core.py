@@ -280,6 +280,7 @@ class AutopilotCore:
         """Take new parameters; they apply from the next control step."""
         self.params = params
         self.kind = int(params.kind)
+        self.pc = params.flatten(self.period_s)
         self._set_delay(self._configured_delay_s())
 
     def _configured_delay_s(self) -> float:
@@ -293,13 +294,13 @@ class AutopilotCore:
         return self.delay_s if measured is None else measured
 
     def _set_delay(self, delay_s: float) -> None:
-        """Predict over ``delay_s`` and fly the law scheduled for it (:mod:`autopilot.predictor`);
-        the reference filter is stepped ahead by the periods the horizon grew."""
+        """Predict over ``delay_s`` (:mod:`autopilot.predictor`; the law's gains are not
+        retuned) and say so past the delay margin; the reference filter is stepped ahead by
+        the periods the horizon grew."""
         n = delay_periods(delay_s, self.period_s)
         self._lead_pending = max(self._lead_pending + n - self.n_pred, 0)
         self.n_pred = n
         self.delay_s = self.n_pred * self.period_s
-        self.pc = self.params.flatten(self.period_s)
         margin = delay_margin_s(self.params)
         if self.delay_s >= margin and not self.beyond_delay_margin:
             self._event(f"loop delay {self.delay_s * 1e3:.0f} ms is beyond the predictor's margin "

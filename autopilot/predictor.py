@@ -1,4 +1,4 @@
-"""Loop-delay predictor and the delay schedule of the law (issue 10, item 4).
+"""Loop-delay predictor and the delay margin of the law (issue 10, item 4).
 
 Over a real link the elevator computed from the state sampled at t_k takes effect only at
 t_k + D (D = n periods: uplink, computation, downlink, and the wait for the simulator's
@@ -36,7 +36,8 @@ D_max ≈ 83 ms. Inside it the law needs no retuning, and slowing it hurts: at D
 0.31 m, since a slower ESO's held d̂ predicts worse (measured, README). The paper's gains
 therefore fly unchanged at every delay; past D_max the autopilot says so (an event, and
 ``beyond_delay_margin`` in its report): no retuning tried there (k3, k4, ESO ς or w, FTCD
-ε, outer gains, each ×0.5 or ×0.25) kept D = 79 ms from diverging.
+ε, outer gains, each ×0.5 or ×0.25) kept D = 79 ms from diverging. The bound takes
+|T₀| ≤ 1; the loop's resonance makes the real limit lower (in band at 59 ms, not at 79 ms).
 """
 
 from __future__ import annotations
