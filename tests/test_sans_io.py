@@ -29,7 +29,7 @@ CORE = [
     "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.hil",
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
-    "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing",
+    "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing", "sitl.stream",
 ]
 FORBIDDEN = {"asyncio", "socket", "time", "rerun"}
 ABSENT_AFTER_IMPORT = ("asyncio", "rerun")
