@@ -30,6 +30,13 @@ whose own payload carries a complete valid frame while its tail is still on the 
 messages never do (nor does anything but a tunnelled MAVLink stream). It follows that the
 buffer holds at most one incomplete candidate, less than :data:`FRAME_MAX` bytes.
 
+The one ambiguity of the format: the CRC does not cover a signature block, so a signed frame
+cut inside it takes the next frame's first bytes for its signature. When that next frame is
+complete in the same read, it says so (a complete frame starting in the block) and wins;
+when it is not, the signed frame is returned (its signature check then refuses it) and the
+next frame is lost. Waiting instead would hold every genuine signed frame whose signature
+holds a start byte (one in ten) until more bytes came: the lockstep deadlock again.
+
 Drops the parser counts (:meth:`StreamParser.counters`, names as the UDP path's
 :class:`sitl.hil.Drop` values where the kind is the same):
 
@@ -40,7 +47,12 @@ Drops the parser counts (:meth:`StreamParser.counters`, names as the UDP path's
                    than its message (checked from the header, before the CRC, so that such a
                    candidate never waits for bytes)
     unknown_msgid  a message id the dialect does not define: its CRC cannot be checked
-    truncated      an incomplete candidate dropped because a complete frame follows it
+    truncated      an incomplete candidate dropped because a complete frame starts after it;
+                   or a signed frame with a complete frame starting inside its signature block
+                   (the CRC does not cover the block: the frame was cut in it)
+
+Each start byte outside the frames returned is counted once, under one of these four kinds
+(the scan resumes at the byte after it), except the one held for the next read.
 
 and what passes: ``frames`` (``mavlink1`` and ``signed`` of them). The cores still count
 what they judge on every frame, as on UDP: a CRC-valid frame that is MAVLink 1
@@ -136,25 +148,27 @@ def _next_start(buf: np.ndarray, i: int, n: int) -> int:
 
 
 @njit(cache=True)
-def _first_frame_after(buf: np.ndarray, i: int, n: int, crc_extra: np.ndarray, longest: np.ndarray):
-    """(start, length) of the first complete CRC-valid frame starting in ``buf[i:n]``, or (-1, 0)."""
+def _frame_in(buf: np.ndarray, i: int, stop: int, n: int, crc_extra: np.ndarray, longest: np.ndarray) -> int:
+    """Start of the first complete CRC-valid frame of ``buf[:n]`` starting in ``buf[i:stop]``, or -1."""
     while True:
-        i = _next_start(buf, i, n)
-        if i >= n:
-            return -1, 0
-        status, total = _candidate(buf, i, n, crc_extra, longest)
-        if status == _FRAMES:
-            return i, total
+        i = _next_start(buf, i, stop)
+        if i >= stop:
+            return -1
+        if _candidate(buf, i, n, crc_extra, longest)[0] == _FRAMES:
+            return i
         i += 1
 
 
 @njit(cache=True)
 def scan(buf: np.ndarray, n: int, crc_extra: np.ndarray, longest: np.ndarray, counts: np.ndarray):
     """Frames in ``buf[:n]``: (spans int64[k, 2] of [start, stop) in order, index of the first byte
-    to keep for the next read). ``counts`` (int64[len(COUNTERS)]) is incremented in place."""
+    to keep for the next read). ``counts`` (int64[len(COUNTERS)]) is incremented in place: each
+    start byte outside the frames returned is counted once, under one drop kind, when it is
+    judged (the one kept for the next read is not judged yet)."""
     spans = np.empty((n // (HEADER_V1 + CRC_LEN) + 1, 2), np.int64)
     k = 0
     i = 0
+    after = -1      # start of the first complete frame after the incomplete head, once searched
     while True:
         s = _next_start(buf, i, n)
         counts[_GARBAGE] += s - i
@@ -162,12 +176,17 @@ def scan(buf: np.ndarray, n: int, crc_extra: np.ndarray, longest: np.ndarray, co
             return spans[:k], n
         status, total = _candidate(buf, s, n, crc_extra, longest)
         if status == _INCOMPLETE:
-            p, total = _first_frame_after(buf, s + 1, n, crc_extra, longest)
-            if p < 0:
+            if after <= s:
+                after = _frame_in(buf, s + 1, n, n, crc_extra, longest)
+            if after < 0:
                 return spans[:k], s          # wait for the rest of the head candidate
-            counts[_TRUNCATED] += 1
-            counts[_GARBAGE] += p - s
-            s, status = p, _FRAMES
+            status = _TRUNCATED              # the candidates up to ``after`` are judged in turn
+        if status == _FRAMES and buf[s] == STX_V2 and buf[s + 2] & IFLAG_SIGNED:
+            # the CRC does not cover the signature: a signed frame cut inside its block takes the
+            # next frame's first bytes for it; a complete frame starting in the block says so
+            end = s + total
+            if _frame_in(buf, end - SIGNATURE_LEN, end, n, crc_extra, longest) >= 0:
+                status = _TRUNCATED
         if status == _FRAMES:
             spans[k, 0] = s
             spans[k, 1] = s + total
