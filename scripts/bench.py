@@ -6,6 +6,8 @@
                                           scheduler) with each core's share, and the
                                           transport alone (ping-pong through both shells)
     saucer-sitl bench --what udp --pin    also with both processes pinned to CPU 0
+    saucer-sitl bench --what stream       the byte-stream receive path (serial links: parser,
+                                          then the core) beside the UDP path (the core alone)
 
 Each figure is the median of ``--repeat`` runs; ratios are taken within the same run.
 """
@@ -24,13 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-WHAT = ("inprocess", "breakdown", "udp", "transport", "telemetry")
+WHAT = ("inprocess", "breakdown", "stream", "udp", "transport", "telemetry")
 #: CPU placements of the two processes compared side by side (name, launcher ``pin_cpu``).
 PLACEMENTS = (("default (auto)", "auto"), ("scheduler", None))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--what", default="inprocess,breakdown,udp,transport",
+    p.add_argument("--what", default="inprocess,breakdown,stream,udp,transport",
                    help=f"comma-separated sections: {', '.join(WHAT)}")
     p.add_argument("--duration", type=float, default=100.0, help="simulated seconds per flight")
     p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
@@ -113,6 +115,79 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     return {"codec_us": codec, "wire_conversions_us": conv, "controller_us": controller, "plant_us": plant,
             "decode_x2_us": dec, "sim_kernel_us": sim_kernel, "autopilot_kernel_us": ap_kernel,
             "glue_us": whole - dec - sim_kernel - ap_kernel, "cores_step_us": whole}
+
+
+def bench_stream(sc, repeat: int, steps: int = 5000) -> dict:
+    """Per-frame cost of the byte-stream receive path (:class:`sitl.stream.StreamParser`, then
+    the core) beside the UDP path (the core's receive alone), in memory, interleaved runs.
+
+    The traffic is a lockstep flight's own frames (HIL_STATE 68 bytes, HIL_ACTUATOR_CONTROLS
+    93). Parser alone: one frame per read (a datagram-like read), 16-byte reads (a USB serial
+    driver's chunks at low load) and one read of the whole flight. Core: the autopilot's
+    receive of each new state (the UDP path's receive, law step included). Loop: both cores
+    exchanging the frames per step, as :func:`scripts.flight.fly`, directly and through one
+    parser per direction; the difference is the stream path's cost of the step's two frames."""
+    from autopilot.controller import ControllerParams
+    from autopilot.core import AutopilotCore
+    from sitl.simulator import SimulatorCore
+    from sitl.stream import StreamParser
+
+    sc = dataclasses.replace(sc, duration_s=steps * sc.period_us * 1e-6)
+    sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
+    states, replies = [], []
+    while not sim.done:
+        states.append(sim.state_frame())
+        replies.append(ap.receive(states[-1]))
+        sim.receive(replies[-1])
+    frames = [f for pair in zip(states, replies, strict=True) for f in pair]
+    wire = b"".join(frames)
+    chunks16 = [wire[i:i + 16] for i in range(0, len(wire), 16)]
+    n = len(frames)
+
+    def parse(reads) -> float:
+        p = StreamParser()
+        t0 = time.perf_counter()
+        got = sum(len(p.feed(r)) for r in reads)
+        dt = time.perf_counter() - t0
+        assert got == n, "the stream parser lost frames of a clean flight"
+        return dt / n * 1e6
+
+    def core() -> float:
+        a = AutopilotCore(ControllerParams(), sc)
+        t0 = time.perf_counter()
+        for f in states:
+            a.receive(f)
+        return (time.perf_counter() - t0) / len(states) * 1e6
+
+    def loop(stream: bool) -> float:
+        s, a = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
+        pa, ps = StreamParser(), StreamParser()
+        t0 = time.perf_counter()
+        if stream:
+            while not s.done:
+                for g in pa.feed(s.state_frame()):
+                    r = a.receive(g)
+                for g in ps.feed(r):
+                    s.receive(g)
+        else:
+            while not s.done:
+                s.receive(a.receive(s.state_frame()))
+        return (time.perf_counter() - t0) / s.k * 1e6
+
+    StreamParser().feed(wire[:200])                      # compile outside the timing
+    runs = {k: [] for k in ("frame_reads", "reads_16_bytes", "one_read", "core_receive", "loop_udp", "loop_stream")}
+    for _ in range(repeat):                              # interleaved: same machine state
+        runs["frame_reads"].append(parse(frames))
+        runs["reads_16_bytes"].append(parse(chunks16))
+        runs["one_read"].append(parse([wire]))
+        runs["core_receive"].append(core())
+        runs["loop_udp"].append(loop(False))
+        runs["loop_stream"].append(loop(True))
+    r = {f"{k}_us": statistics.median(v) for k, v in runs.items()}
+    r["parser_over_core_receive"] = r["frame_reads_us"] / r["core_receive_us"]
+    r["loop_stream_over_udp"] = r["loop_stream_us"] / r["loop_udp_us"]
+    r["frames"] = n
+    return r
 
 
 def bench_udp(sc, repeat: int, placements) -> dict:
@@ -302,6 +377,15 @@ def run_cli(args) -> int:
                      + ", ".join(f"{k[:-3]} {r[k]:.2f}" for k in parts))
         lines.append("  per step in memory [µs], as the cores run: "
                      + ", ".join(f"{k[:-3]} {v:.2f}" for k, v in r.items() if k not in parts))
+    if "stream" in what:
+        r = res["stream"] = bench_stream(sc, args.repeat)
+        lines.append(f"  stream receive path (serial), {r['frames']} frames of a flight, per frame [µs]: parser "
+                     f"{r['frame_reads_us']:.2f} (a frame per read), {r['reads_16_bytes_us']:.2f} (16-byte reads), "
+                     f"{r['one_read_us']:.2f} (one read); autopilot core receive (the UDP path) "
+                     f"{r['core_receive_us']:.2f}; parser/core {r['parser_over_core_receive']:.2f}")
+        lines.append(f"  cores' step in memory [µs]: UDP path {r['loop_udp_us']:.2f}, stream path "
+                     f"{r['loop_stream_us']:.2f} (two frames through parsers); "
+                     f"stream/UDP {r['loop_stream_over_udp']:.3f}")
     if "udp" in what:
         r = res["udp"] = bench_udp(sc, args.repeat, placements)
         for name, v in r.items():

@@ -159,27 +159,34 @@ def _frame_in(buf: np.ndarray, i: int, stop: int, n: int, crc_extra: np.ndarray,
         i += 1
 
 
+#: Frames one compiled call returns at most (a longer read takes another call).
+SPANS = 64
+
+
 @njit(cache=True)
-def scan(buf: np.ndarray, n: int, crc_extra: np.ndarray, longest: np.ndarray, counts: np.ndarray):
-    """Frames in ``buf[:n]``: (spans int64[k, 2] of [start, stop) in order, index of the first byte
-    to keep for the next read). ``counts`` (int64[len(COUNTERS)]) is incremented in place: each
-    start byte outside the frames returned is counted once, under one drop kind, when it is
-    judged (the one kept for the next read is not judged yet)."""
-    spans = np.empty((n // (HEADER_V1 + CRC_LEN) + 1, 2), np.int64)
+def scan(buf, i: int, n: int, crc_extra: np.ndarray, longest: np.ndarray, counts: np.ndarray,
+         spans: np.ndarray):
+    """Frames in ``buf[i:n]`` (bytes, bytearray or uint8 array), scanned from ``i`` (a start or the
+    end of a frame): (k, keep) with the frames' [start, stop) in ``spans[:k]`` (int64[SPANS, 2]),
+    in order; scan again from ``keep`` if ``k`` = SPANS, else bytes from ``keep`` on are kept for
+    the next read. ``counts`` (int64[len(COUNTERS)]) is incremented: each start byte outside the
+    frames returned is counted once, under one drop kind, when it is judged (the one kept for
+    the next read is not judged yet). ``spans`` and ``counts`` are the parser's state, written in
+    place as the cores' step kernels write theirs: no array is made or returned per read
+    (measured: that was a third of a read's cost)."""
     k = 0
-    i = 0
     after = -1      # start of the first complete frame after the incomplete head, once searched
-    while True:
+    while k < spans.shape[0]:
         s = _next_start(buf, i, n)
         counts[_GARBAGE] += s - i
         if s >= n:
-            return spans[:k], n
+            return k, n
         status, total = _candidate(buf, s, n, crc_extra, longest)
         if status == _INCOMPLETE:
             if after <= s:
                 after = _frame_in(buf, s + 1, n, n, crc_extra, longest)
             if after < 0:
-                return spans[:k], s          # wait for the rest of the head candidate
+                return k, s                  # wait for the rest of the head candidate
             status = _TRUNCATED              # the candidates up to ``after`` are judged in turn
         if status == _FRAMES and buf[s] == STX_V2 and buf[s + 2] & IFLAG_SIGNED:
             # the CRC does not cover the signature: a signed frame cut inside its block takes the
@@ -201,26 +208,40 @@ def scan(buf: np.ndarray, n: int, crc_extra: np.ndarray, longest: np.ndarray, co
             counts[status] += 1
             counts[_GARBAGE] += 1
             i = s + 1
+    return k, i
 
 
 class StreamParser:
     """Whole MAVLink frames out of a byte stream (one per link direction; never raises)."""
 
     def __init__(self) -> None:
-        self._buf = bytearray()
+        self._buf = bytearray()         # the bytes held from earlier reads (< FRAME_MAX)
         self._counts = np.zeros(len(COUNTERS), np.int64)
+        self._spans = np.empty((SPANS, 2), np.int64)
 
     def feed(self, data: bytes) -> list[bytes]:
         """Every complete, CRC-valid frame completed by ``data``, oldest first, exactly as on the wire."""
-        buf = self._buf
-        buf += data
-        if not buf:
+        held = self._buf
+        if held:
+            held += data
+            data = held
+        elif not data:
             return []
-        view = np.frombuffer(buf, np.uint8)
-        spans, keep = scan(view, len(buf), _CRC_EXTRA, _LONGEST, self._counts)
-        del view                            # release the buffer export before resizing it
-        frames = [bytes(buf[a:b]) for a, b in spans.tolist()]
-        del buf[:keep]
+        frames: list[bytes] = []
+        n, i = len(data), 0
+        while True:
+            k, keep = scan(data, i, n, _CRC_EXTRA, _LONGEST, self._counts, self._spans)
+            if k == 1 and self._spans[0, 1] - self._spans[0, 0] == n:
+                frames.append(bytes(data))      # a read of one whole frame: no slicing (bytes: no copy)
+            else:
+                frames += [bytes(data[a:b]) for a, b in self._spans[:k].tolist()]
+            if k < SPANS:
+                break
+            i = keep
+        if data is held:
+            del held[:keep]
+        elif keep < n:
+            held += data[keep:]
         return frames
 
     @property
