@@ -103,7 +103,7 @@ def dialect_tables(dialect=DIALECT) -> tuple[np.ndarray, np.ndarray]:
     return extra, longest
 
 
-_CRC_EXTRA, _LONGEST = dialect_tables()
+_TABLES = np.stack(dialect_tables())     # [0] CRC_EXTRA, [1] longest payload, by message id
 
 
 @njit(cache=True)
@@ -161,19 +161,30 @@ def _frame_in(buf: np.ndarray, i: int, stop: int, n: int, crc_extra: np.ndarray,
 
 #: Frames one compiled call returns at most (a longer read takes another call).
 SPANS = 64
+N_COUNTERS = len(COUNTERS)
 
 
 @njit(cache=True)
-def scan(buf, i: int, n: int, crc_extra: np.ndarray, longest: np.ndarray, counts: np.ndarray,
-         spans: np.ndarray):
-    """Frames in ``buf[i:n]`` (bytes, bytearray or uint8 array), scanned from ``i`` (a start or the
-    end of a frame): (k, keep) with the frames' [start, stop) in ``spans[:k]`` (int64[SPANS, 2]),
-    in order; scan again from ``keep`` if ``k`` = SPANS, else bytes from ``keep`` on are kept for
-    the next read. ``counts`` (int64[len(COUNTERS)]) is incremented: each start byte outside the
-    frames returned is counted once, under one drop kind, when it is judged (the one kept for
-    the next read is not judged yet). ``spans`` and ``counts`` are the parser's state, written in
-    place as the cores' step kernels write theirs: no array is made or returned per read
-    (measured: that was a third of a read's cost)."""
+def spans_of(state: np.ndarray) -> np.ndarray:
+    """The [start, stop) pairs of the frames of the last scan: a view int64[SPANS, 2] of ``state``."""
+    return state[N_COUNTERS:].reshape((SPANS, 2))
+
+
+@njit(cache=True)
+def scan(buf, i: int, tables: np.ndarray, state: np.ndarray):
+    """Frames in ``buf`` (bytes, bytearray or uint8 array), scanned from ``i`` (a start or the end
+    of a frame); ``tables``: :func:`dialect_tables` stacked. Returns (k, keep) with the frames'
+    [start, stop) in ``state``'s spans (:func:`spans_of`) [:k], in order; scan again from
+    ``keep`` if ``k`` = SPANS, else the bytes from ``keep`` on are kept for the next read. The
+    counters (``state[:len(COUNTERS)]``) are incremented: each start byte outside the frames
+    returned is counted once, under one drop kind, when it is judged (the one kept for the next
+    read is not judged yet). ``state`` is the parser's, written in place as the cores' step
+    kernels write theirs, and one array with the tables in another: no array is made or
+    returned per read and the call takes four arguments (measured: each array made or passed
+    costs a read about 0.1-0.3 µs, a frame's whole scan and CRC about as much)."""
+    n = len(buf)
+    crc_extra, longest = tables[0], tables[1]
+    counts, spans = state[:N_COUNTERS], spans_of(state)
     k = 0
     after = -1      # start of the first complete frame after the incomplete head, once searched
     while k < spans.shape[0]:
@@ -216,8 +227,8 @@ class StreamParser:
 
     def __init__(self) -> None:
         self._buf = bytearray()         # the bytes held from earlier reads (< FRAME_MAX)
-        self._counts = np.zeros(len(COUNTERS), np.int64)
-        self._spans = np.empty((SPANS, 2), np.int64)
+        self._state = np.zeros(N_COUNTERS + 2 * SPANS, np.int64)   # counters, then the spans
+        self._spans = self._state[N_COUNTERS:].reshape(SPANS, 2)
 
     def feed(self, data: bytes) -> list[bytes]:
         """Every complete, CRC-valid frame completed by ``data``, oldest first, exactly as on the wire."""
@@ -230,7 +241,7 @@ class StreamParser:
         frames: list[bytes] = []
         n, i = len(data), 0
         while True:
-            k, keep = scan(data, i, n, _CRC_EXTRA, _LONGEST, self._counts, self._spans)
+            k, keep = scan(data, i, _TABLES, self._state)
             if k == 1 and self._spans[0, 1] - self._spans[0, 0] == n:
                 frames.append(bytes(data))      # a read of one whole frame: no slicing (bytes: no copy)
             else:
@@ -251,7 +262,7 @@ class StreamParser:
 
     def counters(self) -> dict[str, int]:
         """Counts since construction, by name (:data:`COUNTERS`; see the module docstring)."""
-        return dict(zip(COUNTERS, self._counts.tolist(), strict=True))
+        return dict(zip(COUNTERS, self._state[:N_COUNTERS].tolist(), strict=True))
 
 
 __all__ = ["StreamParser", "COUNTERS", "FRAME_MAX", "dialect_tables", "scan"]
