@@ -208,6 +208,8 @@ class AutopilotShell:
         self.progress_us = 10_000_000     # a progress line every 10 s of sim time, as the simulator
         self.next_progress_us = self.progress_us
         self.hil_sock = None     # the HIL socket (non-blocking; read from loop.add_reader)
+        self.stream = ep.mode == "serial"   # a byte stream: frames come through a parser
+        self.hil_hung_up = False         # the serial device went away
         self.hil_send_errors = 0
         self.core_s = 0.0        # wall time spent in core.receive for HIL datagrams [s]
 
@@ -240,14 +242,31 @@ class AutopilotShell:
             self._drain_hil()
             return
         t_wake = _clock()
-        try:
-            data, addr = self.hil_sock.recvfrom(RECV_SIZE)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:           # e.g. ICMP port unreachable from an earlier send
-            self.hil_send_errors += 1
-            return
-        self._answer(data, addr, time.monotonic(), t_wake)
+        while True:
+            try:
+                data, addr = self.hil_sock.recvfrom(RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionError as exc:   # a serial device gone (cable pulled, pty closed)
+                self._hang_up(exc)
+                return
+            except OSError:           # e.g. ICMP port unreachable from an earlier send
+                self.hil_send_errors += 1
+                return
+            self._answer(data, addr, time.monotonic(), t_wake)
+            # UDP: one datagram per call (the loop calls again while more wait); a serial
+            # read may have brought several frames, and the loop only calls on new bytes
+            if not (self.stream and self.hil_sock.pending):
+                return
+
+    def _hang_up(self, exc: Exception) -> None:
+        """The serial device went away (nothing can reach the plant any more): stop reading
+        it and end the process, with its report."""
+        self._loop.remove_reader(self.hil_sock.fileno())
+        self.hil_hung_up = True
+        print(f"autopilot: {exc}; stopping", file=sys.stderr, flush=True)
+        if self.stop is not None:
+            self.stop.set()
 
     def _drain_hil(self) -> None:
         """Read what waits (at most HIL_DRAIN_MAX datagrams) and answer the newest sound state.
@@ -266,6 +285,9 @@ class AutopilotShell:
             try:
                 data, addr = sock.recvfrom(RECV_SIZE)
             except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionError as exc:   # a serial device gone
+                self._hang_up(exc)
                 break
             except OSError:       # e.g. ICMP port unreachable from an earlier send
                 self.hil_send_errors += 1
@@ -489,13 +511,15 @@ class AutopilotShell:
         for tap in self.taps:       # rerun batches: a piece per event-loop turn, not all in a HIL callback
             if hasattr(tap, "defer"):
                 tap.defer = self._schedule_taps
-        self.hil_sock = endpoints.udp_socket(self.ep)
+        if self.hil_sock is None:     # a serial device is opened before the warm-up (fails fast)
+            self.hil_sock = endpoints.open_link(self.ep)
         loop.add_reader(self.hil_sock.fileno(), self.on_hil_readable)
         local = self.hil_sock.getsockname()
-        print(f"autopilot: HIL link {self.ep} on {local[0]}:{local[1]} ({endpoints.exposure(local[0])}), "
+        where, exposure = endpoints.describe(self.ep, self.hil_sock)
+        print(f"autopilot: HIL link {self.ep} on {where} ({exposure}), "
               f"controller {self.core.params.kind.name.lower()}, period {self.core.period_us} µs",
               file=sys.stderr, flush=True)
-        warnings = [endpoints.warning("autopilot", f"HIL link {self.ep}", local[0])]
+        warnings = [None if self.stream else endpoints.warning("autopilot", f"HIL link {self.ep}", local[0])]
         if self.gcs is not None:
             names = []
             if self.gcs.signing is not None:   # the core's clock is the loop's; signing needs Unix time
@@ -734,6 +758,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     ep = endpoints.parse(hil_spec)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
     endpoints.check_endpoint("autopilot: HIL link", ep, allow_remote)
+    link = endpoints.open_link(ep) if ep.mode == "serial" else None   # a wrong device: exit 2 now
     for g in gcs_eps:
         endpoints.check_endpoint("autopilot: ground-station link", g, allow_remote)
     endpoints.install_event_loop_policy()
@@ -757,6 +782,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     taps = taps_factory(core) if taps_factory else []
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
                            newest_only=not lockstep, expected_states=sc.steps)
+    shell.hil_sock = link
     if out_dir and station is not None:
         from telemetry.tlog import TlogWriter
 
@@ -791,6 +817,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
                   "compiled_after_ready": late, "gc": gc_watch.report(),
                   "failsafe": core.failsafe_report(), "link": core.link_report()}
+        if shell.stream and shell.hil_sock is not None:
+            report["serial"] = shell.hil_sock.report()
         if taps:   # rerun taps: longest uninterrupted send (a piece of a batch) in max_batch_seconds
             report["taps"] = [tap.stats() for tap in taps if hasattr(tap, "stats")]
         if station is not None:

@@ -202,6 +202,8 @@ def cmd_fly(args) -> int:
             raise UsageError("--real-time needs the two-process run (drop --in-process)")
         if args.signing_key_file:
             raise UsageError("--signing-key-file needs the two-process run (no ground-station link in-process)")
+        if args.link != "udp":
+            raise UsageError("--link pty needs the two-process run (drop --in-process)")
 
         from telemetry.progress import Progress
 
@@ -242,9 +244,11 @@ def cmd_fly(args) -> int:
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
-            autopilot_args=ap_args, progress=not args.quiet)
+            autopilot_args=ap_args, progress=not args.quiet, link=args.link, baud=args.baud,
+            usb_frame_ms=args.usb_frame_ms)
         summary["run_dir"] = str(out)
-        mode = (f"two processes over UDP ({summary['mode']}, {summary['cpu_pinning']}, "
+        over = "UDP" if args.link == "udp" else f"a pty serial line at {args.baud} baud"
+        mode = (f"two processes over {over} ({summary['mode']}, {summary['cpu_pinning']}, "
                 f"{summary['process_priority']}), run dir {out}")
     human = (f"saucer-sitl fly: {sc.name}, controller {params.kind.name.lower()}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
@@ -361,6 +365,14 @@ def build_parser() -> argparse.ArgumentParser:
     _controller_args(f)
     f.add_argument("--in-process", action="store_true", help="fly the same closed loop in one process")
     f.add_argument("--real-time", action="store_true", help="step the simulator on the wall clock")
+    f.add_argument("--link", choices=("udp", "pty"), default="udp",
+                   help="HIL link of the two processes: udp (default), or pty: a serial line over two "
+                        "pseudo-terminals with the wire time of --baud emulated (try a baud rate before "
+                        "buying the cable)")
+    f.add_argument("--baud", type=_positive(int), default=921600,
+                   help="--link pty: line rate [bit/s] (default 921600; 460800, 115200, 57600 ...)")
+    f.add_argument("--usb-frame-ms", type=float, default=0.0,
+                   help="--link pty: deliver on USB frame boundaries of this period [ms] (USB CDC: 1)")
     f.add_argument("--speed", type=_positive(float), default=1.0,
                    help="real-time speed factor (like PX4_SIM_SPEED_FACTOR)")
     f.add_argument("--timeout", type=_positive(float), default=10.0, help="lockstep stall timeout [s]")

@@ -138,7 +138,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     nice: int | str | None = "auto",
                     extra_env: dict | None = None, child_args: list[str] | None = None,
                     autopilot_args: list[str] | None = None, progress: bool = False,
-                    relay: dict | None = None) -> tuple[dict, Path, int]:
+                    relay: dict | None = None, link: str = "udp", baud: int = 921600,
+                    usb_frame_ms: float = 0.0) -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -152,7 +153,17 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     both (one rerun recording). ``progress``: a progress bar from the children's stderr.
     ``relay``: options of ``saucer-sitl relay`` (e.g. ``{"drop": 0.05, "delay_ms": 5, "seed": 1}``)
     to put a fault-injecting relay between simulator and autopilot (its report joins the summary).
+    ``link`` "pty": the HIL link is a serial line instead of UDP, two pseudo-terminals joined by
+    ``saucer-sitl relay --pty`` with the wire time of ``baud`` (and ``usb_frame_ms``) emulated;
+    each process opens its end as a serial device (:mod:`sitl.serial_link`). Real time refuses
+    a rate the line cannot carry (:func:`sitl.serial_link.check_serial_rate`, exit 2).
     """
+    if link not in ("udp", "pty"):
+        raise ValueError(f"link {link!r}: udp or pty")
+    if link == "pty" and realtime:
+        from sitl.serial_link import check_serial_rate
+
+        check_serial_rate(baud, sc.rate_hz, speed)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="saucer-run-"))
     out.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
@@ -171,7 +182,20 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         sim_cmd += child_args
     ap_cmd += autopilot_args or []
     relay_cmd = None
-    if relay is not None:
+    pty_fds: list[int] = []     # the pty pairs' fds: masters to the relay, slaves held till the end
+    if link == "pty":
+        from scripts.relay import open_pty_pair
+
+        (ma, sa, pa), (mb, sb, pb) = open_pty_pair(), open_pty_pair()
+        pty_fds = [ma, sa, mb, sb]
+        relay_cmd = py + ["relay", "--pty-fds", f"{ma},{mb}", "--baud", str(baud),
+                          "--usb-frame-ms", repr(usb_frame_ms), "--jitter-order", "fifo",
+                          "--report", str(out / "relay_report.json")]
+        for k, v in (relay or {}).items():
+            relay_cmd += [f"--{k.replace('_', '-')}", str(v)]
+        ap_cmd[ap_cmd.index(f"udpin:127.0.0.1:{port}")] = f"{pb},{baud}"
+        sim_cmd[sim_cmd.index(f"udpout:127.0.0.1:{port}")] = f"{pa},{baud}"
+    elif relay is not None:
         rport = free_udp_port()
         relay_cmd = py + ["relay", "--listen", f"127.0.0.1:{rport}", "--target", f"127.0.0.1:{port}",
                           "--report", str(out / "relay_report.json")]
@@ -202,7 +226,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         ap = subprocess.Popen(ap_cmd, env=env, preexec_fn=pre, **pipe)
         procs.append(ap)
         if relay_cmd:
-            procs.append(subprocess.Popen(relay_cmd, env=others_env, preexec_fn=pre, **pipe))
+            procs.append(subprocess.Popen(relay_cmd, env=others_env, preexec_fn=pre,
+                                          pass_fds=pty_fds[0::2], **pipe))
         sim = subprocess.Popen(sim_cmd, env=others_env, preexec_fn=pre, **pipe)
         procs.append(sim)
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
@@ -232,6 +257,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                 p.wait(timeout=5)
         for th in followers:
             th.join(timeout=5)
+        for fd in pty_fds:
+            os.close(fd)
         if bar:
             bar.close()
     wall = time.perf_counter() - t0
@@ -263,7 +290,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         summary["autopilot_reply_latency_ms"] = rep.get("reply_latency_ms")
         summary["autopilot_superseded"] = rep.get("superseded")
         summary["autopilot_link"] = rep.get("link")
-    if relay is not None and (out / "relay_report.json").exists():
+    summary["link"] = {"kind": link} | ({"baud": baud, "usb_frame_ms": usb_frame_ms} if link == "pty" else {})
+    if (relay is not None or link == "pty") and (out / "relay_report.json").exists():
         summary["relay_report"] = json.loads((out / "relay_report.json").read_text())
     if not realtime:       # lockstep: both histories row for row
         simh, aph, ap_t = simh[i_sim], aph[i_ap], None if ap_t is None else ap_t[i_ap]

@@ -49,6 +49,8 @@ import enum
 import heapq
 import json
 import math
+import os
+import select
 import signal
 import socket
 import sys
@@ -388,6 +390,146 @@ class Relay:
         return r
 
 
+class PtyRelay(Relay):
+    """The relay between two pseudo-terminal pairs: a serial cable you can try before buying it.
+
+        simulator ── /dev/pts/A (slave) ══ master A ── relay ── master B ══ /dev/pts/B (slave) ── autopilot
+
+    Each process opens its slave as a serial device (:mod:`sitl.serial_link`); the relay reads
+    the byte stream from one master and writes it to the other through :class:`RelayCore`'s
+    serial-line model (``baud``: bytes × 10 / baud on the line, FIFO; ``usb_frame_s``;
+    transmit buffer), so the wire time, the throughput limit and the queueing are what a cable
+    at that baud rate gives. A read is whatever bytes the writer has put in so far (usually
+    one frame); the model times each byte, so the cut points do not matter. The slaves are
+    put in raw mode at once (a pty echoes by default), and held open for the relay's life so
+    a process that closes its end and reopens it finds the line still there.
+    """
+
+    def __init__(self, core: RelayCore, masters: tuple[int, int], names: tuple[str, str] = ("A", "B")) -> None:
+        super().__init__(core, ("pty", 0), ("pty", 0))
+        self.masters = masters
+        self.names = names
+        self.client = names[0]
+        for fd in masters:
+            os.set_blocking(fd, False)
+        self.overflowed_bytes = dict.fromkeys(DIRECTIONS, 0)
+
+    @property
+    def port(self) -> int:
+        return 0
+
+    def start(self) -> None:
+        self._threads = [threading.Thread(target=self._run, daemon=True)]
+        self._threads[0].start()
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def _run(self) -> None:
+        """One thread: ``select`` on both masters with the next release as its timeout (no
+        hand-offs between threads: under load each one was a wake-up that could wait)."""
+        fds = {self.masters[0]: UP, self.masters[1]: DOWN}
+        heap = self._heap
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            while heap and heap[0][0] <= now:
+                _, _, direction, data, arrived = heapq.heappop(heap)
+                self._send(direction, data, arrived)
+            timeout = min(0.2, heap[0][0] - now) if heap else 0.2
+            try:
+                ready, _, _ = select.select(list(fds), [], [], max(0.0, timeout))
+            except InterruptedError:
+                continue
+            for fd in ready:
+                try:
+                    data = os.read(fd, 4096)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:    # EIO: no process has the slave open (held open: not expected)
+                    time.sleep(0.001)
+                    continue
+                if not data:
+                    continue
+                direction = fds[fd]
+                now = time.perf_counter()
+                for t in self.core.plan(direction, now, len(data)):
+                    if t > now:
+                        heapq.heappush(heap, (t, self._seq, direction, data, now))
+                        self._seq += 1
+                    else:
+                        self._send(direction, data, now)
+
+    def _send(self, direction: str, data: bytes, arrived: float) -> None:
+        fd = self.masters[1] if direction == UP else self.masters[0]
+        try:
+            n = os.write(fd, data)
+        except (BlockingIOError, OSError):   # the reader's input queue is full: bytes lost
+            n = 0
+        if n < len(data):
+            self.send_errors += 1
+            self.overflowed_bytes[direction] += len(data) - n
+            if n == 0:
+                return
+        d = time.perf_counter() - arrived
+        self.sent[direction] += 1
+        self.delay_sum[direction] += d
+        if d > self.delay_max[direction]:
+            self.delay_max[direction] = d
+
+    def report(self) -> dict:
+        r = super().report()
+        r["listen"], r["target"] = self.names
+        r["overflowed_bytes"] = self.overflowed_bytes
+        return r
+
+
+def open_pty_pair() -> tuple[int, int, str]:
+    """One pseudo-terminal: (master fd, slave fd, slave path), the slave raw (no echo, no line
+    editing: a pty starts as a terminal and would echo frames back)."""
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    return master, slave, os.ttyname(slave)
+
+
+def run_pty_relay(up: LinkFaults, down: LinkFaults | None = None, seed: int = 0,
+                  report_path: str | None = None, duration_s: float | None = None,
+                  masters: tuple[int, int] | None = None) -> dict:
+    """Relay between two ptys until SIGTERM/SIGINT (or ``duration_s``). ``masters``: inherited
+    master fds (the launcher made the pairs and holds the slaves); without, make two pairs and
+    print their slave paths."""
+    slaves = ()
+    if masters is None:
+        (ma, sa, pa), (mb, sb, pb) = open_pty_pair(), open_pty_pair()
+        masters, slaves, names = (ma, mb), (sa, sb), (pa, pb)
+        print(f"relay: serial ends {pa} (simulator) and {pb} (autopilot)", file=sys.stderr, flush=True)
+    else:
+        names = ("pty A", "pty B")
+    relay = PtyRelay(RelayCore(up, down, seed), masters, names)
+    stop = threading.Event()
+    for sig_ in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig_, lambda *_: stop.set())
+    relay.start()
+    print(f"relay: {names[0]} <-> {names[1]}, seed {seed}, up {relay.core.faults[UP]}, "
+          f"down {relay.core.faults[DOWN]}", file=sys.stderr, flush=True)
+    end = math.inf if duration_s is None else time.monotonic() + duration_s
+    while not stop.wait(0.2) and time.monotonic() < end:
+        pass
+    relay.close()
+    for fd in (*masters, *slaves):
+        os.close(fd)
+    rep = relay.report()
+    if report_path:
+        Path(report_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(report_path).write_text(json.dumps(rep, indent=2) + "\n")
+    c = rep["counts"]
+    print(f"relay: up {c[UP]}, down {c[DOWN]}", file=sys.stderr, flush=True)
+    return rep
+
+
 def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
               down: LinkFaults | None = None, seed: int = 0, report_path: str | None = None,
               duration_s: float | None = None, allow_remote: bool = False) -> dict:
@@ -425,8 +567,12 @@ def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
 # ---------------------------------------------------------------- command line
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--listen", required=True, metavar="HOST:PORT", help="where the client (simulator) sends")
-    p.add_argument("--target", required=True, metavar="HOST:PORT", help="where to forward (autopilot)")
+    p.add_argument("--listen", metavar="HOST:PORT", help="where the client (simulator) sends")
+    p.add_argument("--target", metavar="HOST:PORT", help="where to forward (autopilot)")
+    p.add_argument("--pty", action="store_true",
+                   help="relay between two pseudo-terminals instead (a serial line: give --baud); "
+                        "prints their paths for sim --hil and autopilot --hil")
+    p.add_argument("--pty-fds", metavar="A,B", help=argparse.SUPPRESS)   # the launcher's inherited masters
     p.add_argument("--drop", type=float, default=0.0, help="loss probability per datagram, each direction")
     p.add_argument("--delay-ms", type=float, default=0.0, help="added delay per direction [ms]")
     p.add_argument("--jitter-ms", type=float, default=0.0,
@@ -480,6 +626,20 @@ def faults_from_args(args) -> tuple[LinkFaults, LinkFaults]:
 def run_cli(args) -> int:
     from scripts.cli import UsageError
 
+    if args.pty or args.pty_fds:
+        if args.listen or args.target:
+            raise UsageError("--pty relays between two pseudo-terminals: drop --listen and --target")
+        try:
+            up, down = faults_from_args(args)
+            masters = tuple(int(x) for x in args.pty_fds.split(",")) if args.pty_fds else None
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        rep = run_pty_relay(up, down, args.seed, args.report, args.duration, masters)
+        if args.json:
+            print(json.dumps(rep, sort_keys=True))
+        return 0
+    if not (args.listen and args.target):
+        raise UsageError("relay needs --listen HOST:PORT and --target HOST:PORT (or --pty)")
     try:
         listen, target = parse_hostport(args.listen), parse_hostport(args.target)
         up, down = faults_from_args(args)

@@ -4,8 +4,11 @@
     udpout:HOST:PORT  send to HOST:PORT from an ephemeral local port
     udp:HOST:PORT     same as udpin (pymavlink's meaning)
 
-Only UDP is implemented; the parser rejects other schemes with a clear message so a serial
-transport can be added here later without touching the cores.
+    /dev/ttyACM0,921600 / serial:/dev/ttyUSB0:57600 / COM3,57600
+                      a serial device at a baud rate (:mod:`sitl.serial_link`: a byte
+                      stream cut into frames, offered to the shells as a socket)
+
+Other schemes are refused with a message that lists these.
 
 Loopback by default: every socket binds 127.0.0.1 unless told otherwise, and each process
 names its addresses at start with "(loopback)". Any other binding — ``udpin:0.0.0.0:PORT``
@@ -20,8 +23,11 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
+import re
 import socket
 from dataclasses import dataclass
+
+from sitl.serial_link import DEFAULT_BAUD, SerialEndpoint, SerialLink
 
 
 class EndpointError(ValueError):
@@ -65,8 +71,10 @@ def check_exposure(what: str, host: str, allow_remote: bool, how: str = "") -> N
                         f"Use 127.0.0.1, or pass --allow-remote to listen on other interfaces")
 
 
-def check_endpoint(what: str, ep: Endpoint, allow_remote: bool) -> None:
-    """:func:`check_exposure` for a connection string's socket."""
+def check_endpoint(what: str, ep: Endpoint | SerialEndpoint, allow_remote: bool) -> None:
+    """:func:`check_exposure` for a connection string's socket (a serial device has none)."""
+    if ep.mode == "serial":
+        return
     how = "" if ep.mode == "in" else f" ({ep}: a socket that reaches another host binds every interface)"
     check_exposure(f"{what} {ep}" if ep.mode == "in" else what, ep.bind_host, allow_remote, how)
 
@@ -85,8 +93,11 @@ def warning(who: str, what: str, host: str) -> str | None:
             f"MAVLink to this process")
 
 
-def parse(spec: str) -> Endpoint:
-    """Parse ``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` / ``udp:HOST:PORT``."""
+def parse(spec: str) -> Endpoint | SerialEndpoint:
+    """Parse ``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` / ``udp:HOST:PORT``, or a serial device
+    (``DEVICE,BAUD``, ``DEVICE:BAUD``, ``serial:DEVICE:BAUD``, ``DEVICE``; :mod:`sitl.serial_link`)."""
+    if spec.startswith("serial:") or spec.startswith("/") or re.match(r"(?i)^com\d+", spec):
+        return parse_serial(spec)
     try:
         scheme, host, port_s = spec.split(":")
     except ValueError:
@@ -103,6 +114,40 @@ def parse(spec: str) -> Endpoint:
     if not host:
         raise EndpointError(f"connection string {spec!r}: empty host")
     return Endpoint(modes[scheme], host, port)
+
+
+def parse_serial(spec: str) -> SerialEndpoint:
+    """``DEVICE,BAUD`` / ``DEVICE:BAUD`` / ``serial:DEVICE[:,]BAUD`` / ``DEVICE`` (115200 baud)."""
+    rest = spec.removeprefix("serial:")
+    m = re.fullmatch(r"(?P<dev>[^,:]+)(?:[,:](?P<baud>[^,:]*))?", rest)
+    if not m or not m["dev"]:
+        raise EndpointError(f"serial device {spec!r}: expected DEVICE,BAUD (e.g. /dev/ttyACM0,921600) "
+                            f"or serial:DEVICE:BAUD")
+    baud_s = m["baud"]
+    if baud_s is None:
+        return SerialEndpoint(m["dev"], DEFAULT_BAUD)
+    try:
+        baud = int(baud_s)
+    except ValueError:
+        raise EndpointError(f"serial device {spec!r}: baud rate {baud_s!r} is not a whole number") from None
+    if not 50 <= baud <= 20_000_000:
+        raise EndpointError(f"serial device {spec!r}: baud rate {baud} out of range (50 .. 20000000)")
+    return SerialEndpoint(m["dev"], baud)
+
+
+def open_link(ep: Endpoint | SerialEndpoint):
+    """The HIL "socket" of ``ep``: a UDP socket (:func:`udp_socket`) or a :class:`SerialLink`."""
+    if ep.mode == "serial":
+        return SerialLink(ep)
+    return udp_socket(ep)
+
+
+def describe(ep: Endpoint | SerialEndpoint, sock) -> tuple[str, str]:
+    """(where, exposure word) for a start line: ``127.0.0.1:5760``/``loopback``, or the device."""
+    if ep.mode == "serial":
+        return f"{ep.device} at {ep.baud} baud", "serial"
+    host, port = sock.getsockname()[:2]
+    return f"{host}:{port}", exposure(host)
 
 
 def udp_socket(ep: Endpoint, rcvbuf: int = 1 << 20) -> socket.socket:

@@ -47,6 +47,7 @@ import numpy as np
 from sitl import endpoints, hil
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
+from sitl.serial_link import check_serial_rate
 from sitl.simulator import SimulatorCore
 from telemetry import history as hc
 from telemetry import rundir
@@ -81,7 +82,9 @@ class SimulatorShell:
         self.timeout_s = timeout_s
         self.resend_s = resend_s
         self.progress_every = max(1, int(round(progress_s * 1e6 / core.period_us)))
-        self.peer = (ep.host, ep.port) if ep.mode == "out" else None
+        # where states go: udpout's target, a serial device's one other end, or (udpin) learnt
+        self.peer = (ep.host, ep.port) if ep.mode == "out" else (ep.device if ep.mode == "serial" else None)
+        self.stream = ep.mode == "serial"   # a byte stream (serial): frames come through a parser
         self.sock = None          # the HIL socket (non-blocking; read from loop.add_reader)
         self.core_s = 0.0         # wall time spent in the core (receive + state_frame) [s]
         self.first_sent = float("nan")   # when the first state was last (re-)sent [perf_counter s]
@@ -101,6 +104,7 @@ class SimulatorShell:
         # clock start (real time) [s]
         self.startup_wait_s = float("nan")
         self.slips = 0            # real time: stalls longer than max_catchup_s, clock re-based
+        self.states_skipped = 0   # real time over serial: catch-up ticks whose state was not sent
         self.catchup_ticks = 0    # real time: ticks flown more than one period late (catching up)
         self.slipped_s = 0.0
         self.clock_start = float("nan")   # real time: wall time [perf_counter s] of simulated k0·T
@@ -143,14 +147,28 @@ class SimulatorShell:
         lockstep this process only sends a state and waits for its reply, and the transport
         machinery around each datagram was a measurable share of the step (scripts/bench.py).
         """
-        try:
-            data, addr = self.sock.recvfrom(RECV_SIZE)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:           # e.g. ICMP port unreachable from an earlier send
-            self.send_errors += 1
-            return
-        self.on_datagram(data, addr)
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionError as exc:   # a serial device gone (cable pulled, pty closed)
+                self._hang_up(exc)
+                return
+            except OSError:           # e.g. ICMP port unreachable from an earlier send
+                self.send_errors += 1
+                return
+            self.on_datagram(data, addr)
+            # UDP: one datagram per call (the loop calls again while more wait); a serial
+            # read may have brought several frames, and the loop only calls on new bytes
+            if not (self.stream and self.sock.pending):
+                return
+
+    def _hang_up(self, exc: Exception) -> None:
+        """The serial device went away: stop reading it and end the flight with an error."""
+        asyncio.get_running_loop().remove_reader(self.sock.fileno())
+        print(f"sim: {exc}; stopping", file=sys.stderr, flush=True)
+        self._finish(SimulationFailed(f"HIL link lost: {exc}"))
 
     def on_datagram(self, data: bytes, addr) -> None:
         core = self.core
@@ -275,6 +293,13 @@ class SimulatorShell:
                 tap.on_step(core)
             if core.done:
                 break
+            if self.stream and clock() >= t0 + (core.k - k0 + 1) * period_wall:
+                # catching up over a serial line: the next tick is due already, so only its
+                # state goes on the wire. Each frame holds the line bytes x 10 / baud, and a
+                # backlog of superseded states would make the newest one late by all of them
+                # (on UDP a burst arrives at once and the autopilot answers the newest only)
+                self.states_skipped += 1
+                continue
             self.send_state()
         self.wall_s = clock() - t_start
         self.drift_s = self.wall_s * self.speed - core.k * core.period_us * 1e-6
@@ -283,14 +308,16 @@ class SimulatorShell:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self.finished = loop.create_future()
-        self.sock = endpoints.udp_socket(self.ep)
+        if self.sock is None:     # a serial device is opened before the warm-up (fails fast)
+            self.sock = endpoints.open_link(self.ep)
+        self.stream = self.ep.mode == "serial"
         loop.add_reader(self.sock.fileno(), self._on_readable)
         self.local = self.sock.getsockname()
-        print(f"sim: HIL link {self.ep} from {self.local[0]}:{self.local[1]} "
-              f"({endpoints.exposure(self.local[0])}), "
+        where, exposure = endpoints.describe(self.ep, self.sock)
+        print(f"sim: HIL link {self.ep} from {where} ({exposure}), "
               f"{'real time x' + str(self.speed) if self.realtime else 'lockstep'}, "
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
-        if line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0]):
+        if not self.stream and (line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0])):
             print(line, file=sys.stderr, flush=True)
         tasks = [asyncio.ensure_future(self._watchdog())]
         t0 = self.link_open = time.perf_counter()
@@ -320,17 +347,20 @@ class SimulatorShell:
              "rejected": {k.value: v for k, v in self.core.rejected.counts.items()},
              "receive_errors": self.receive_errors, "resends": self.resends,
              "late_replies": self.core.late, "duplicate_replies": self.core.duplicates,
-             "local_port": self.local[1] if self.local else None,
+             "local_port": self.local[1] if self.local and not self.stream else None,
              "send_errors": self.send_errors, "wall_seconds": self.wall_s,
              "core_seconds": self.core_s, "startup_wait_seconds": self.startup_wait_s,
              "timesync_answered": self.core.timesync_answered,
              "mode": "realtime" if self.realtime else "lockstep"}
         r.update(self.core.control_age_report())
+        if self.stream and self.sock is not None:
+            r["serial"] = self.sock.report()
         if self.tlog is not None:
             r["tlog"] = self.tlog.stats()
         if self.realtime and self.lateness_s:
             lat = np.array(self.lateness_s) * 1e3
             r.update({"speed": self.speed, "drift_ms": self.drift_s * 1e3, "slips": self.slips,
+                      "states_skipped": self.states_skipped,
                       "catchup_ticks": self.catchup_ticks, "max_catchup_s": self.max_catchup_s,
                       "slipped_ms": self.slipped_s * 1e3,
                       "lateness_ms": {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99, 99.9)}
@@ -349,12 +379,16 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.endpoints`)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
+    if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
+        check_serial_rate(ep.baud, sc.rate_hz, speed)
+    link = endpoints.open_link(ep) if ep.mode == "serial" else None   # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime)
     warm_up(sc)
     taps = taps_factory(core) if taps_factory else []
     shell = SimulatorShell(core, ep, realtime=realtime, speed=speed, timeout_s=timeout_s,
                            startup_timeout_s=startup_timeout_s, taps=taps, max_catchup_s=max_catchup_s)
+    shell.sock = link
     if out_dir:
         from telemetry.tlog import TlogWriter
 
@@ -394,6 +428,7 @@ def warm_up(sc: Scenario) -> None:
     """Compile the kernels before the link opens (one throwaway in-memory exchange)."""
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore
+    from sitl.stream import StreamParser  # a serial link's parser: split, glued, noise
 
     sim = SimulatorCore(sc)                   # lockstep: the reply is flown in the receive call
     sim.receive(AutopilotCore(ControllerParams(), sc).receive(sim.state_frame()))
@@ -403,6 +438,9 @@ def warm_up(sc: Scenario) -> None:
     sim.advance_holding()
     sim.advance_holding()                     # a lost state: the autopilot's gap path compiles
     sim.receive(ap.receive(sim.state_frame()))  # now too, not on the first loss mid-flight
+    frame, parser = sim.state_frame(), StreamParser()
+    parser.feed(b"\xfd\x05\x00" + frame[:9])
+    parser.feed(frame[9:] + frame)
 
 
 async def _run_with_signals(shell: SimulatorShell) -> None:
