@@ -220,6 +220,13 @@ class AutopilotCore:
         ``timesync_rate_hz``: TIMESYNC requests per second in real time (0: none)."""
         if not (stale_timeout_s > 0 and reinit_gap_s > 0 and recovery_s >= 0 and engage_hold_s >= 0):
             raise ValueError("stale_timeout_s and reinit_gap_s must be > 0, recovery_s and engage_hold_s >= 0")
+        #: The constructor's options besides params and scenario: with them a replay
+        #: (:mod:`autopilot.replay`) builds the same core again.
+        self.options = {"sysid": sysid, "compid": compid, "sim_sysid": sim_sysid, "sim_compid": sim_compid,
+                        "channel_map": channel_map or hil.ChannelMap(), "lockstep": lockstep,
+                        "stale_timeout_s": stale_timeout_s, "reinit_gap_s": reinit_gap_s,
+                        "recovery_s": recovery_s, "engage_hold_s": engage_hold_s,
+                        "engage_fade_s": engage_fade_s, "timesync_rate_hz": timesync_rate_hz}
         self.period_us = sc.period_us
         self.period_s = sc.period_us * 1e-6
         self.lockstep = lockstep

@@ -188,6 +188,7 @@ class AutopilotShell:
         self.burst = BurstLog("autopilot")   # at most one log line per drop kind per second
         self.hil_peer = None
         self.gcs_tlog = None     # telemetry.tlog.TlogWriter: the ground-station stream, both directions
+        self.journal = None      # telemetry.journal.JournalWriter: every call into the core (replay)
         self.ep = ep
         self.idle_exit_s = idle_exit_s
         self.errors = 0
@@ -292,9 +293,14 @@ class AutopilotShell:
         except Exception as exc:  # never let a bad datagram kill the loop
             self.errors += 1
             print(f"autopilot: receive path error (dropped): {exc!r}", file=sys.stderr)
+            if self.journal is not None:   # the replay raises at the same call
+                self.journal.receive(now, data, None)
             return
         self.core_s += _clock() - t0
+        journal = self.journal   # written after the reply's sendto: not in reply_latency
         if reply is None:
+            if journal is not None:
+                journal.receive(now, data, None)
             kind = self.core.last_drop
             if kind is not None and (line := self.burst.note(kind.value, now)):
                 self.hil_drop_line(line)
@@ -302,6 +308,8 @@ class AutopilotShell:
         if not state:
             if reply:
                 self._send_hil(reply, addr)
+            if journal is not None:
+                journal.receive(now, data, reply)
             return
         if reply:  # a reply to a new or repeated state
             self.last_state_wall = now
@@ -309,9 +317,13 @@ class AutopilotShell:
             self.hil_peer = addr
             self._send_hil(reply, addr)
             self.reply_latency.add(_clock() - t_wake)
+            if journal is not None:
+                journal.receive(now, data, reply)
             if not self.core.lockstep:             # TIMESYNC requests (after the reply)
                 for frame in self.core.datagrams_to_send():
                     self._send_hil(frame, addr)
+                    if journal is not None:
+                        journal.sent(frame)
             for tap in self.taps:
                 tap.on_step(self.core)
             if self.core.last_time_usec >= self.next_progress_us:
@@ -463,8 +475,12 @@ class AutopilotShell:
         if isinstance(ev, gs.ParamsChanged):
             core.set_params(ev.params)
             self.events.append(entry | {"event": "param", "name": ev.name, "value": ev.value})
+            if self.journal is not None:
+                self.journal.params(entry["wall_s"], rundir.jsonable(ev.params))
         elif isinstance(ev, gs.AltitudeTarget):
             core.h_cmd_override = ev.alt_m
+            if self.journal is not None:
+                self.journal.altitude(entry["wall_s"], ev.alt_m)
             self.events.append(entry | {"event": "altitude", "alt_m": ev.alt_m, "source": ev.source})
         elif isinstance(ev, gs.StoreParams):
             try:
@@ -521,6 +537,8 @@ class AutopilotShell:
                     pass
                 now = time.monotonic()
                 trim = self.core.handle_timer(now)       # stale-stream failsafe (wall clock)
+                if self.journal is not None:
+                    self.journal.timer(now, trim)
                 if trim is not None and self.hil_peer is not None:
                     self._send_hil(trim, self.hil_peer)
                 for line in self.core.pop_events():
@@ -763,6 +781,13 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         # 64 KiB buffer: each flush (in a ground-station turn) is a short write
         shell.gcs_tlog = TlogWriter(Path(out_dir) / "gcs.tlog", buffering=1 << 16)
+    if out_dir:   # every call into the core, for saucer-sitl replay (telemetry.journal)
+        from telemetry import journal
+
+        shell.journal = journal.JournalWriter(
+            Path(out_dir) / journal.FILENAME, {"scenario": rundir.jsonable(sc), "params": rundir.jsonable(params),
+                                               "core": rundir.jsonable(core.options), "clock": "time.monotonic"},
+            buffering=1 << 16)   # 64 KiB: each flush (after a reply) is a short write
     t_warm = _clock()
     warm_up(sc, params, station.config if station is not None else None, signing=station is not None
             and station.signing is not None)
@@ -778,6 +803,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     late = sorted(k for k, n in numba_overloads().items() if n > ready.get(k, 0))
     if shell.gcs_tlog is not None:
         shell.gcs_tlog.close()
+    if shell.journal is not None:
+        shell.journal.close()
     for tap in taps:
         tap.close()
     if out_dir:
@@ -791,6 +818,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
                   "compiled_after_ready": late, "gc": gc_watch.report(),
                   "failsafe": core.failsafe_report(), "link": core.link_report()}
+        if shell.journal is not None:
+            report["journal"] = {"file": shell.journal.path.name, "records": shell.journal.records}
         if taps:   # rerun taps: longest uninterrupted send (a piece of a batch) in max_batch_seconds
             report["taps"] = [tap.stats() for tap in taps if hasattr(tap, "stats")]
         if station is not None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,37 @@ def _jsonable(obj):
         return [_jsonable(o) for o in obj]
     if isinstance(obj, float) and not np.isfinite(obj):
         return str(obj)
+    return obj
+
+
+jsonable = _jsonable
+
+
+def from_jsonable(cls, obj):
+    """The inverse of :func:`jsonable` for a (nested, frozen) dataclass type ``cls``: enums
+    from their lower-case names, tuples from lists, ``"inf"``/``"nan"`` back to floats.
+    Constructing runs each block's bounds checks (ParameterError / ValueError)."""
+    if dataclasses.is_dataclass(cls):
+        if not isinstance(obj, dict):
+            raise ValueError(f"{cls.__name__}: expected an object, got {obj!r}")
+        hints = typing.get_type_hints(cls)
+        known = {f.name for f in dataclasses.fields(cls) if f.init}
+        unknown = set(obj) - known
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}")
+        return cls(**{k: from_jsonable(hints[k], v) for k, v in obj.items()})
+    origin = typing.get_origin(cls)
+    if origin is tuple:
+        args = typing.get_args(cls)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(from_jsonable(args[0], v) for v in obj)
+        return tuple(from_jsonable(a, v) for a, v in zip(args, obj, strict=True))
+    if isinstance(cls, type) and issubclass(cls, enum.Enum):
+        return cls[obj.upper()] if isinstance(obj, str) else cls(obj)
+    if cls is float:
+        return float(obj)
+    if cls is int:
+        return int(obj)
     return obj
 
 
