@@ -463,6 +463,13 @@ def build_parser() -> argparse.ArgumentParser:
     _faults.add_arguments(fl)
     fl.set_defaults(func=_faults.run_cli)
 
+    rp = sub.add_parser("replay", help="replay a recorded flight into a fresh autopilot core; check every frame "
+                                       "bit for bit (exit 1 names the first difference)")
+    from scripts import replay as _replay
+
+    _replay.add_arguments(rp)
+    rp.set_defaults(func=_replay.run_cli)
+
     rl = sub.add_parser("relay", help="fault-injecting UDP relay: drop, delay, duplicate, reorder (seeded)")
     from scripts import relay as _relay
 

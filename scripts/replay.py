@@ -1,0 +1,61 @@
+"""``saucer-sitl replay RUN_DIR``: feed a recorded flight back into a fresh autopilot core and
+check that every frame it computes equals the one the flight sent, bit for bit
+(:mod:`autopilot.replay`, the recording :mod:`telemetry.journal`).
+
+Exit status: 0 reproduced, 1 a frame differs (the first is named: step, signal, both
+values), 2 bad input (no run directory, no journal, a journal cut short, an unknown
+``--param``), with a message saying what to fix. ``--json``: one object on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", metavar="RUN_DIR", help="run directory of saucer-sitl fly --out or autopilot --out")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE[@STEP]",
+                   help="replay with this parameter (MAVLink name, e.g. BS_K3=9) changed from control step STEP "
+                        "on (default 0); repeatable. The report names the first step the law flies differently")
+    p.add_argument("--partial", action="store_true",
+                   help="replay a journal cut short (the autopilot was killed) up to the cut")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def run_cli(args) -> int:
+    from autopilot import replay as rp
+    from scripts.cli import EXIT_FAILED, EXIT_OK, UsageError
+    from sitl.parameters import ParameterError
+    from telemetry import journal
+
+    d = Path(args.run_dir)
+    if not d.is_dir():
+        raise UsageError(f"{d}: no such run directory (give the --out DIR of saucer-sitl fly)")
+    path = d / journal.FILENAME
+    if not path.exists():
+        raise UsageError(f"{path}: no autopilot journal in this run directory; fly it again with this version "
+                         "(saucer-sitl fly --out DIR, or saucer-sitl autopilot --out DIR, records one)")
+    try:
+        overrides = [rp.Override.parse(s) for s in args.param]
+        header, records = journal.read(path, partial=args.partial)
+        base = rp.build_core(header).params
+        for o in overrides:       # an unknown name or a value out of bounds: exit 2, before replaying
+            base.with_parameter(o.name, o.value)
+    except (journal.JournalError, ValueError) as exc:   # ParameterError is a ValueError
+        kind = "parameter" if isinstance(exc, ParameterError) else "input"
+        raise UsageError(f"bad {kind}: {exc}") from None
+    res = rp.replay(header, records, overrides)
+    changed = "".join(f", {o.name}={o.value:g} from step {o.from_step}" for o in overrides)
+    head = (f"saucer-sitl replay: {d} ({res.mode}, {res.records} records, {res.steps} steps, "
+            f"{res.param_changes} recorded parameter changes{changed})")
+    if res.reproduced:
+        human = f"{head}\n  reproduced: all {res.frames_compared} frames bit for bit"
+    else:
+        human = f"{head}\n  DIFFERS: {res.difference.line()}"
+    print(human, file=sys.stderr)
+    if args.json:
+        print(json.dumps(res.to_json() | {"run_dir": str(d)}, sort_keys=True, default=str))
+    return EXIT_OK if res.reproduced else EXIT_FAILED
