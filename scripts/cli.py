@@ -494,4 +494,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    # `python -m scripts.cli` (the launcher, the tests): subcommands that import UsageError
+    # from scripts.cli must get this module's class, not a second copy main() does not catch
+    sys.modules.setdefault("scripts.cli", sys.modules[__name__])
     sys.exit(main())
