@@ -71,6 +71,7 @@ from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.signals import NAMES
 from sitl import endpoints, hil
+from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
 from telemetry import rundir
@@ -169,10 +170,14 @@ class AutopilotShell:
     def __init__(self, core: AutopilotCore, ep: endpoints.Endpoint, idle_exit_s: float = 0.0,
                  taps=(), gcs: gs.GroundStation | None = None,
                  gcs_endpoints: Sequence[endpoints.Endpoint] = (), param_file: Path | None = None,
-                 newest_only: bool = False, expected_states: int = 1 << 16) -> None:
+                 newest_only: bool = False, expected_states: int = 1 << 16,
+                 guard: HilLinkGuard | None = None) -> None:
         """``newest_only``: real time, drain the HIL socket and answer the newest state only
-        (module docstring); ``expected_states``: room preallocated for reply latencies."""
+        (module docstring); ``expected_states``: room preallocated for reply latencies;
+        ``guard``: peer binding and signing of the HIL link (default: unbound until the first
+        state answered, unsigned)."""
         self.core = core
+        self.guard = guard if guard is not None else HilLinkGuard()
         self.newest_only = newest_only
         self.superseded = 0      # real time: sound states skipped for a newer one of the same wake-up
         self.reply_latency = DurationLog(expected_states + 16)   # wake-up -> reply sendto [s]
@@ -247,7 +252,16 @@ class AutopilotShell:
         except OSError:           # e.g. ICMP port unreachable from an earlier send
             self.hil_send_errors += 1
             return
-        self._answer(data, addr, time.monotonic(), t_wake)
+        now = time.monotonic()
+        data = self.guard.accept(data, addr, now)   # peer and signature, before the core
+        if data is None:
+            self._guard_drop(now)
+            return
+        self._answer(data, addr, now, t_wake)
+
+    def _guard_drop(self, now: float) -> None:
+        if line := self.burst.note(self.guard.last_drop.value, now):
+            self.hil_drop_line(line)
 
     def _drain_hil(self) -> None:
         """Read what waits (at most HIL_DRAIN_MAX datagrams) and answer the newest sound state.
@@ -260,6 +274,7 @@ class AutopilotShell:
         now = time.monotonic()
         sock = self.hil_sock
         core = self.core
+        guard = self.guard
         best = best_addr = None
         best_t = 0
         for _ in range(HIL_DRAIN_MAX):
@@ -269,6 +284,10 @@ class AutopilotShell:
                 break
             except OSError:       # e.g. ICMP port unreachable from an earlier send
                 self.hil_send_errors += 1
+                continue
+            data = guard.accept(data, addr, now)
+            if data is None:
+                self._guard_drop(now)
                 continue
             code, t_us, _ = hil.decode_state(data, core.sim_sysid, core.sim_compid)
             if code != hil.OK:
@@ -307,6 +326,9 @@ class AutopilotShell:
             self.last_state_wall = now
             self.last_state = data
             self.hil_peer = addr
+            if self.guard.handshake(addr):   # standalone: the first state answered binds its sender
+                print(f"autopilot: HIL peer {addr[0]}:{addr[1]} bound (first state answered); datagrams "
+                      f"from any other address are dropped as wrong_peer", file=sys.stderr, flush=True)
             self._send_hil(reply, addr)
             self.reply_latency.add(_clock() - t_wake)
             if not self.core.lockstep:             # TIMESYNC requests (after the reply)
@@ -319,7 +341,7 @@ class AutopilotShell:
 
     def _send_hil(self, frame: bytes, addr) -> None:
         try:
-            self.hil_sock.sendto(frame, addr)
+            self.hil_sock.sendto(self.guard.seal(frame, time.monotonic()), addr)
         except OSError:           # full send buffer: the simulator re-sends its state
             self.hil_send_errors += 1
 
@@ -489,11 +511,16 @@ class AutopilotShell:
         for tap in self.taps:       # rerun batches: a piece per event-loop turn, not all in a HIL callback
             if hasattr(tap, "defer"):
                 tap.defer = self._schedule_taps
+        if self.guard.signing is not None:      # signing timestamps are Unix time
+            self.guard.signing.unix_offset_s = time.time() - time.monotonic()
         self.hil_sock = endpoints.udp_socket(self.ep)
         loop.add_reader(self.hil_sock.fileno(), self.on_hil_readable)
         local = self.hil_sock.getsockname()
+        g = self.guard
         print(f"autopilot: HIL link {self.ep} on {local[0]}:{local[1]} ({endpoints.exposure(local[0])}), "
-              f"controller {self.core.params.kind.name.lower()}, period {self.core.period_us} µs",
+              f"controller {self.core.params.kind.name.lower()}, period {self.core.period_us} µs; peer "
+              f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first state answered'}, "
+              f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}",
               file=sys.stderr, flush=True)
         warnings = [endpoints.warning("autopilot", f"HIL link {self.ep}", local[0])]
         if self.gcs is not None:
@@ -693,6 +720,13 @@ def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) 
         return sgn.parse_key(env, f"${sgn.KEY_ENV}"), f"${sgn.KEY_ENV}"
     if path is None:
         return None
+    return read_key_file(path, "--signing-key-file"), f"file {path}"
+
+
+def read_key_file(path: str, option: str) -> bytes:
+    """The 32-byte key in the file ``path`` given as ``option`` (the formats of
+    :func:`autopilot.signing.parse_key`); warns when others may read it. Raises
+    SigningKeyError saying what to fix; never puts the key in a message."""
     try:
         st = os.stat(path)
         if not stat.S_ISREG(st.st_mode):
@@ -700,7 +734,7 @@ def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) 
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         if sgn.looks_like_key(path):   # the key itself given as the path: do not echo it
-            raise sgn.SigningKeyError("--signing-key-file takes the path of a file holding the key, not the key "
+            raise sgn.SigningKeyError(f"{option} takes the path of a file holding the key, not the key "
                                       "(never put the key on the command line)") from None
         raise sgn.SigningKeyError(f"signing key file {path}: {exc.strerror}; give a readable file holding "
                                   "64 hex digits or a passphrase") from None
@@ -709,9 +743,28 @@ def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) 
                                   "digits or a passphrase") from None
     key = sgn.parse_key(text, f"signing key file {path}")
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
-        print(f"autopilot: warning: signing key file {path} is readable by others (chmod 600 it)",
-              file=sys.stderr)
-    return key, f"file {path}"
+        print(f"warning: signing key file {path} is readable by others (chmod 600 it)", file=sys.stderr)
+    return key
+
+
+def read_key_fd(fd: int) -> bytes:
+    """The HIL link's key from an inherited pipe (the launcher's hand-off: the key is on no
+    command line, in no environment and in no file); reads to end of file and closes ``fd``."""
+    chunks = []
+    try:
+        while chunk := os.read(fd, 4096):
+            chunks.append(chunk)
+    except OSError as exc:
+        raise sgn.SigningKeyError(f"--hil-key-fd {fd}: {exc.strerror} (a pipe the launcher passes)") from None
+    finally:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    try:
+        return sgn.parse_key(b"".join(chunks).decode("ascii"), f"--hil-key-fd {fd}")
+    except UnicodeDecodeError:
+        raise sgn.SigningKeyError(f"--hil-key-fd {fd} did not carry a key in hex") from None
 
 
 def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_dir: str | None = None,
@@ -720,7 +773,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   gcs: Sequence[str] | None = DEFAULT_GCS, gcs_alt_min_m: float = 0.0,
                   gcs_alt_max_m: float = 5000.0, gcs_link_timeout_s: float = 5.0,
                   param_file: str | None = None, allow_remote: bool = False,
-                  signing_key: tuple[bytes, str] | None = None) -> int:
+                  signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
+                  hil_key: bytes | None = None) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`).
@@ -729,7 +783,9 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     MAV_CMD_PREFLIGHT_STORAGE (without it: written to ``out_dir/params.parm``, never loaded).
     ``allow_remote``: permit sockets that are not on loopback (:mod:`sitl.endpoints`).
     ``signing_key``: (key, where it came from) of :func:`load_signing_key` to sign and require
-    signatures on every ground-station link.
+    signatures on every ground-station link. ``hil_peer``: the only (host, port) states are
+    taken from (None: the first whose state is answered); ``hil_key``: sign and require
+    signatures on the HIL link (:mod:`sitl.hil_link`).
     """
     ep = endpoints.parse(hil_spec)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
@@ -755,8 +811,10 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   f"(key {signing.fingerprint} from {signing_key[1]})", file=sys.stderr, flush=True)
     core = AutopilotCore(params, sc, sysid=sysid, sim_sysid=sim_sysid, lockstep=lockstep)
     taps = taps_factory(core) if taps_factory else []
+    guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
+                         sgn.Signing(hil_key) if hil_key is not None else None, link_id=hil.AUTOPILOT_COMPID)
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
-                           newest_only=not lockstep, expected_states=sc.steps)
+                           newest_only=not lockstep, expected_states=sc.steps, guard=guard)
     if out_dir and station is not None:
         from telemetry.tlog import TlogWriter
 
@@ -785,7 +843,9 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         d.mkdir(parents=True, exist_ok=True)
         rundir.write_csv(d / "autopilot.csv", NAMES, core.history())
         rundir.write_ap_time(d / "autopilot_time.csv", core.times_us)
-        report = {"steps": len(core.rows), "rejected": {k.value: v for k, v in core.rejected.items()},
+        report = {"steps": len(core.rows),
+                  "rejected": {k.value: v for k, v in core.rejected.items()} | shell.guard.counts(),
+                  "hil_link": shell.guard.report(),
                   "errors": shell.errors,
                   "hil_send_errors": shell.hil_send_errors, "core_seconds": shell.core_s,
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),

@@ -94,6 +94,7 @@ class Signing:
         self.unix_offset_s = unix_offset_s      # Unix time = now + unix_offset_s (set by the shell)
         self.fingerprint = fingerprint(self._key)
         self.streams: dict[tuple[int, int, int], int] = {}   # (link_id, sysid, compid) -> last timestamp
+        self._sent: dict[int, int] = {}         # link_id -> last timestamp signed (sign_frame)
 
     def __repr__(self) -> str:
         return f"Signing(fingerprint={self.fingerprint})"
@@ -118,6 +119,19 @@ class Signing:
             return Verdict.STALE
         self.streams[stream] = ts
         return Verdict.OK
+
+    def sign_frame(self, frame: bytes, now: float, link_id: int = 0) -> bytes:
+        """``frame`` with its signature block appended, for frames not packed by pymavlink (the
+        HIL link's compiled codec). ``frame`` must already carry IFLAG_SIGNED in its
+        incompat_flags and the CRC computed with it (:func:`sitl.hil.with_signed_flag`). The
+        timestamp is max(last + 1, our clock) per ``link_id``, as :meth:`stamp` gives pymavlink."""
+        ts = self._sent.get(link_id, -1) + 1
+        clock = self.clock(now)
+        if clock > ts:
+            ts = clock
+        self._sent[link_id] = ts
+        head = frame + bytes((link_id & 0xFF,)) + ts.to_bytes(6, "little")
+        return head + hashlib.sha256(self._key + head).digest()[:6]
 
     def setup_encoder(self, encoder, link_id: int) -> None:
         """Make a pymavlink ``MAVLink`` encoder sign what it packs as ``link_id``."""

@@ -97,6 +97,45 @@ def _signing_args(p: argparse.ArgumentParser) -> None:
                         "or set $SAUCER_SITL_SIGNING_KEY. Unsigned or wrongly signed messages are dropped")
 
 
+def _host_port(s: str) -> tuple[str, int]:
+    host, sep, port = s.rpartition(":")
+    try:
+        n = int(port)
+    except ValueError:
+        n = -1
+    if not sep or not host or not 0 < n < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {s!r}")
+    return host, n
+
+
+def _hil_link_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--hil-peer", type=_host_port, metavar="HOST:PORT",
+                   help=f"take {what} from this address only (default: "
+                        + ("the udpout target; udpin: the first heartbeat's sender" if what == "actuators"
+                           else "the first simulator whose state is answered") + "); others: dropped, wrong_peer")
+    p.add_argument("--hil-signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing on the HIL link: FILE holds the key as --signing-key-file does; "
+                        "unsigned, forged and replayed frames are dropped and counted")
+    p.add_argument("--hil-key-fd", type=int, metavar="FD", help=argparse.SUPPRESS)   # the launcher's pipe
+
+
+def hil_key(args) -> bytes | None:
+    """The HIL link's key: ``--hil-signing-key-file`` or the launcher's pipe (``--hil-key-fd``)."""
+    from autopilot.process import read_key_fd, read_key_file
+    from autopilot.signing import SigningKeyError
+
+    if args.hil_signing_key_file and args.hil_key_fd is not None:
+        raise UsageError("--hil-signing-key-file and --hil-key-fd: give one of them")
+    try:
+        if args.hil_key_fd is not None:
+            return read_key_fd(args.hil_key_fd)
+        if args.hil_signing_key_file:
+            return read_key_file(args.hil_signing_key_file, "--hil-signing-key-file")
+    except SigningKeyError as exc:
+        raise UsageError(str(exc)) from None
+    return None
+
+
 def telemetry_factory(side: str, args):
     """taps_factory for a process, or None when telemetry is off."""
     if getattr(args, "rerun", "off") == "off":
@@ -242,13 +281,21 @@ def cmd_fly(args) -> int:
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
-            autopilot_args=ap_args, progress=not args.quiet)
+            autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing)
         summary["run_dir"] = str(out)
+        if summary.get("interrupted") and "max_abs_error_m" not in summary:   # nothing written yet
+            _emit(summary, args.json, f"saucer-sitl fly: stopped by {summary['interrupted']} before a history "
+                                      f"was written; run dir {out}")
+            return status
         mode = (f"two processes over UDP ({summary['mode']}, {summary['cpu_pinning']}, "
                 f"{summary['process_priority']}), run dir {out}")
     human = (f"saucer-sitl fly: {sc.name}, controller {params.kind.name.lower()}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
+    if not args.in_process and summary.get("interrupted"):
+        human = f"saucer-sitl fly: stopped by {summary['interrupted']}: what was flown\n" + human
     _emit(summary, args.json, human)
+    if not args.in_process and summary.get("interrupted"):
+        return status            # 128 + the signal: 130 (SIGINT), 143 (SIGTERM)
     return EXIT_FAILED if summary["diverged"] else EXIT_OK
 
 
@@ -261,18 +308,20 @@ def cmd_sim(args) -> int:
                          max_catchup_s=args.max_catchup,
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
-                         allow_remote=args.allow_remote)
+                         allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
+                         local_port=args.hil_local_port)
 
 
 def cmd_autopilot(args) -> int:
     from autopilot.process import run_autopilot
 
     key = signing_key(args)
+    hkey = hil_key(args)
     sc = load_scenario(args)
     return run_autopilot(controller_params(args), sc, args.hil, out_dir=args.out,
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
-                         signing_key=key, **gcs_options(args))
+                         signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, **gcs_options(args))
 
 
 def signing_key(args):
@@ -378,6 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--gcs", action="append", metavar="URL",
                    help="ground-station link of the autopilot (repeatable; default udpout 14550 and 14540)")
     f.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    f.add_argument("--no-hil-signing", action="store_true",
+                   help="two processes: do not sign the HIL link (default: signed with a fresh key per flight "
+                        "that the launcher hands each child through a pipe)")
     _allow_remote_arg(f)
     _signing_args(f)
     _telemetry_args(f)
@@ -406,6 +458,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sysid", type=int, default=1)
     s.add_argument("--autopilot-sysid", type=int, default=1)
     s.add_argument("--out", metavar="DIR")
+    s.add_argument("--hil-local-port", type=int, default=0, metavar="PORT",
+                   help="udpout: send from this local port (default: an ephemeral one), so that the "
+                        "autopilot can be told to accept this simulator only (--hil-peer)")
+    _hil_link_args(s, "actuators")
     _allow_remote_arg(s)
     _telemetry_args(s)
     s.set_defaults(func=cmd_sim)
@@ -433,6 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--param-file", metavar="FILE",
                    help="parameter file (NAME VALUE lines): loaded at start if it exists, written on "
                         "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
+    _hil_link_args(a, "states")
     _allow_remote_arg(a)
     _signing_args(a)
     _telemetry_args(a)

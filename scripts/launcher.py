@@ -1,19 +1,36 @@
 """Fly a scenario through two OS processes over MAVLink/UDP (the product's main job).
 
-Starts ``saucer-sitl autopilot`` and ``saucer-sitl sim`` as child processes on a free
-loopback port, waits for the simulator to finish, stops the autopilot, merges both time
+Starts ``saucer-sitl autopilot`` and ``saucer-sitl sim`` as child processes on free
+loopback ports, waits for the simulator to finish, stops the autopilot, merges both time
 histories into one run directory with metrics and the configuration used, and returns the
-exit status (1 when a process failed or the flight diverged). Ctrl-C stops both children.
+exit status (1 when a process failed or the flight diverged).
+
+The HIL link (:mod:`sitl.hil_link`): the launcher chooses both ends, so each child is told
+the one peer it may hear (the simulator sends from a port chosen here; with a relay, the
+autopilot hears the relay's upstream port, also chosen here), and signs the link with a
+fresh random 32-byte key per flight. The key reaches each child through its own inherited
+pipe (``pass_fds``; the child reads it to the end and closes it): it is on no command line,
+in no environment (``/proc/PID/environ`` lasts the whole process and is inherited by
+grandchildren such as a rerun viewer) and in no file of the run directory.
+
+Stopping: each child runs in its own process group and dies with the launcher
+(``PR_SET_PDEATHSIG``, Linux). SIGINT or SIGTERM to the launcher, or a child that exits
+before the simulator has finished (the message names it and how it ended), stops every
+child at once: SIGTERM to each group, SIGKILL to what is left after
+:data:`STOP_GRACE_S`; every child is reaped. What was flown is merged as usual when both
+histories were written; the status is 128 + the signal (130, 143), resp. 1.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -35,6 +52,72 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 class LaunchFailed(RuntimeError):
     pass
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM reached the launcher (``signum`` says which)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+#: How long children get to write what they flew after SIGTERM before SIGKILL [s] (they take
+#: ~0.1 s for a short flight; the issue's bound for the whole stop is 1 s).
+STOP_GRACE_S = 0.6
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the launcher dies (Linux; elsewhere nothing)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+def exit_reason(returncode: int) -> str:
+    """How a child ended, for a message: ``killed by SIGKILL`` or ``exit status 1``."""
+    if returncode < 0:
+        try:
+            return f"killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"killed by signal {-returncode}"
+    return f"exit status {returncode}"
+
+
+def _key_pipe(key_hex: bytes) -> int:
+    """The read end of a pipe holding ``key_hex`` (written and closed here: 64 bytes fit any pipe)."""
+    r, w = os.pipe()
+    try:
+        os.write(w, key_hex)
+    finally:
+        os.close(w)
+    return r
+
+
+def stop_children(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> None:
+    """SIGTERM every child's process group, SIGKILL what is left after ``grace_s``; reap all."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except (ProcessLookupError, PermissionError):
+                p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(deadline - time.monotonic(), 0.0))
+        except subprocess.TimeoutExpired:
+            pass
+    for p in procs:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)   # the group too: nothing it started may outlive it
+        except (ProcessLookupError, PermissionError):
+            pass
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=5)
 
 
 def _cpu_idle_ticks() -> dict[int, int]:
@@ -132,13 +215,35 @@ def _priority_note(want: int | None, procs: list[subprocess.Popen]) -> str:
     return note
 
 
+def _catch_stop_signals() -> dict | None:
+    """SIGINT and SIGTERM raise :class:`Interrupted` (main thread only; elsewhere None)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def raise_(signum, frame):
+        raise Interrupted(signum)
+    return {s: signal.signal(s, raise_) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _ignore_stop_signals(handlers: dict | None) -> None:
+    if handlers is not None:
+        for s in handlers:
+            signal.signal(s, signal.SIG_IGN)
+
+
+def _restore_signals(handlers: dict | None) -> None:
+    if handlers is not None:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+
+
 def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str | None,
                     out_dir: str | None, *, realtime: bool = False, speed: float = 1.0,
                     timeout_s: float = 10.0, pin_cpu: int | str | None = "auto",
                     nice: int | str | None = "auto",
                     extra_env: dict | None = None, child_args: list[str] | None = None,
                     autopilot_args: list[str] | None = None, progress: bool = False,
-                    relay: dict | None = None) -> tuple[dict, Path, int]:
+                    relay: dict | None = None, hil_signing: bool = True) -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -152,10 +257,13 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     both (one rerun recording). ``progress``: a progress bar from the children's stderr.
     ``relay``: options of ``saucer-sitl relay`` (e.g. ``{"drop": 0.05, "delay_ms": 5, "seed": 1}``)
     to put a fault-injecting relay between simulator and autopilot (its report joins the summary).
+    ``hil_signing``: sign the HIL link with a fresh key (module docstring). SIGINT / SIGTERM
+    (from the main thread) stop the flight: ``summary["interrupted"]`` names the signal.
     """
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="saucer-run-"))
     out.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
+    sim_port = free_udp_port()        # the simulator sends from here: the autopilot hears only it
     common = ["--rate", repr(sc.rate_hz), "--duration", repr(sc.duration_s)]
     if scenario_file:
         common += ["--scenario", scenario_file]
@@ -163,7 +271,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     ap_cmd = py + ["autopilot", "--hil", f"udpin:127.0.0.1:{port}", "--controller",
                    params.kind.name.lower(), "--out", str(out), "--idle-exit", "30"] + common
     sim_cmd = py + ["sim", "--hil", f"udpout:127.0.0.1:{port}", "--out", str(out),
-                    "--timeout", repr(timeout_s)] + common
+                    "--timeout", repr(timeout_s), "--hil-local-port", str(sim_port)] + common
     if child_args:
         if "--rerun" in child_args and "--recording-id" not in child_args:
             child_args = [*child_args, "--recording-id", str(uuid.uuid4())]
@@ -171,13 +279,15 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         sim_cmd += child_args
     ap_cmd += autopilot_args or []
     relay_cmd = None
+    ap_peer = sim_port
     if relay is not None:
-        rport = free_udp_port()
+        rport, ap_peer = free_udp_port(), free_udp_port()   # the relay's listen and upstream ports
         relay_cmd = py + ["relay", "--listen", f"127.0.0.1:{rport}", "--target", f"127.0.0.1:{port}",
-                          "--report", str(out / "relay_report.json")]
+                          "--upstream-port", str(ap_peer), "--report", str(out / "relay_report.json")]
         for k, v in relay.items():
             relay_cmd += [f"--{k.replace('_', '-')}", str(v)]
         sim_cmd[sim_cmd.index(f"udpout:127.0.0.1:{port}")] = f"udpout:127.0.0.1:{rport}"
+    ap_cmd += ["--hil-peer", f"127.0.0.1:{ap_peer}"]   # the simulator's own peer is its udpout target
     if realtime:
         sim_cmd += ["--real-time", "--speed", repr(speed)]
         ap_cmd += ["--no-lockstep-flag"]
@@ -187,58 +297,88 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     want_nice = resolve_nice(nice, realtime) if hasattr(os, "setpriority") else None
     pin = cpu is not None and hasattr(os, "sched_setaffinity")
 
+    key_hex = os.urandom(32).hex().encode() if hil_signing else None
+
     def pre():  # runs in the child before exec
+        _die_with_parent()
         if pin:
             os.sched_setaffinity(0, {cpu})
         if want_nice is not None:
             _set_nice(want_nice)
     procs: list[subprocess.Popen] = []
+    names: dict[int, str] = {}
     priority = "nice ?"
     status = 0
+    interrupted: str | None = None
     t0 = time.perf_counter()
     bar, followers = (Progress(sc.duration_s) if progress else None), []
     pipe = {"stderr": subprocess.PIPE, "text": True, "bufsize": 1} if bar else {}
+    handlers = _catch_stop_signals()
+
+    def start(name: str, cmd: list[str], env_: dict, signed: bool = True) -> subprocess.Popen:
+        fds: tuple[int, ...] = ()
+        if key_hex is not None and signed:
+            fds = (_key_pipe(key_hex),)
+            cmd = [*cmd, "--hil-key-fd", str(fds[0])]
+        try:
+            p = subprocess.Popen(cmd, env=env_, preexec_fn=pre, process_group=0, pass_fds=fds, **pipe)
+        finally:
+            for fd in fds:
+                os.close(fd)
+        procs.append(p)
+        names[p.pid] = name
+        return p
     try:
-        ap = subprocess.Popen(ap_cmd, env=env, preexec_fn=pre, **pipe)
-        procs.append(ap)
+        start("autopilot", ap_cmd, env)
         if relay_cmd:
-            procs.append(subprocess.Popen(relay_cmd, env=others_env, preexec_fn=pre, **pipe))
-        sim = subprocess.Popen(sim_cmd, env=others_env, preexec_fn=pre, **pipe)
-        procs.append(sim)
+            start("relay", relay_cmd, others_env, signed=False)
+        sim = start("simulator", sim_cmd, others_env)
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
         priority = _priority_note(want_nice, procs)
         while sim.poll() is None:
-            if ap.poll() is not None:
-                print(f"launcher: autopilot exited early with status {ap.returncode}", file=sys.stderr)
+            early = next((p for p in procs if p is not sim and p.poll() is not None), None)
+            if early is not None:
+                print(f"launcher: {names[early.pid]} ended early ({exit_reason(early.returncode)}) while the "
+                      f"simulator was still flying: stopping the flight", file=sys.stderr, flush=True)
                 status = 1
-                sim.wait(timeout=timeout_s + 130)
                 break
-            time.sleep(0.05)
+            time.sleep(0.02)
         if sim.returncode not in (0, None):
-            print(f"launcher: simulator exited with status {sim.returncode}", file=sys.stderr)
+            print(f"launcher: simulator ended ({exit_reason(sim.returncode)})", file=sys.stderr, flush=True)
             status = 1
-    except KeyboardInterrupt:
-        print("launcher: interrupted; stopping both processes", file=sys.stderr)
-        status = 130
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        interrupted = signal.Signals(signum).name
+        print(f"launcher: {interrupted}: stopping every process", file=sys.stderr, flush=True)
+        status = 128 + signum
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=5)
-        for th in followers:
-            th.join(timeout=5)
-        if bar:
-            bar.close()
+        _ignore_stop_signals(handlers)     # a second Ctrl-C must not cut the clean-up short
+        try:
+            if status != 0:
+                stop_children(procs)       # at once: nobody waits for the other side's timeout
+            else:
+                for p in reversed(procs):  # the flight is over: the autopilot writes what it flew
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                stop_children(procs, grace_s=30.0)
+            for th in followers:
+                th.join(timeout=5)
+            if bar:
+                bar.close()
+        finally:
+            _restore_signals(handlers)
+    if interrupted is not None or status != 0:
+        stopped = (f"stopped by {interrupted}" if interrupted else "stopped early")
+        print(f"launcher: {stopped} after {time.perf_counter() - t0:.1f} s; run directory kept: {out}",
+              file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
     try:
         _, simh = rundir.read_csv(out / "sim.csv")
         _, aph = rundir.read_csv(out / "autopilot.csv")
     except OSError as exc:
+        if interrupted is not None:    # stopped before a child wrote its history: say what is known
+            return ({"interrupted": interrupted, "diverged": True, "sim_seconds": 0.0, "wall_seconds": wall,
+                     "run_dir": str(out)}, out, status)
         raise LaunchFailed(f"run produced no histories in {out}: {exc}") from None
     ap_t = rundir.read_ap_time(out / "autopilot_time.csv")
     # real time: a lost state is a step the autopilot never answered, so only the simulator's
@@ -256,7 +396,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                    real_time_factor=metrics["sim_seconds"] / flight_wall if flight_wall else float("inf"),
                    controller=params.kind.name.lower(), rate_hz=sc.rate_hz, scenario=sc.name,
                    mode="realtime" if realtime else "lockstep", processes=2, sim_report=sim_report,
-                   cpu_pinning=pinning, pinned_cpu=cpu, process_priority=priority)
+                   cpu_pinning=pinning, pinned_cpu=cpu, process_priority=priority,
+                   hil_signed=key_hex is not None, interrupted=interrupted)
     ap_report = out / "autopilot_report.json"
     if ap_report.exists():
         rep = json.loads(ap_report.read_text())

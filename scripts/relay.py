@@ -273,7 +273,11 @@ class Relay:
     from the receiver thread at once.
     """
 
-    def __init__(self, core: RelayCore, listen: tuple[str, int], target: tuple[str, int]) -> None:
+    def __init__(self, core: RelayCore, listen: tuple[str, int], target: tuple[str, int],
+                 upstream_port: int = 0) -> None:
+        """``upstream_port``: the port the upstream socket binds (0: ephemeral); a launcher that
+        chose it tells the target to accept datagrams from it only (HIL peer binding)."""
+        self.upstream_port = upstream_port
         self.core = core
         self.listen = listen
         self.target = target
@@ -300,7 +304,7 @@ class Relay:
         self._lsock.bind(self.listen)
         self._usock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._usock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self._usock.bind((self.listen[0], 0))
+        self._usock.bind((self.listen[0], self.upstream_port))
         for sock in (self._lsock, self._usock):
             sock.settimeout(0.2)         # receiver threads look at the stop flag this often
         self._threads = [threading.Thread(target=self._receive, args=(self._lsock, UP), daemon=True),
@@ -390,7 +394,7 @@ class Relay:
 
 def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
               down: LinkFaults | None = None, seed: int = 0, report_path: str | None = None,
-              duration_s: float | None = None, allow_remote: bool = False) -> dict:
+              duration_s: float | None = None, allow_remote: bool = False, upstream_port: int = 0) -> dict:
     """Relay until SIGTERM/SIGINT (or ``duration_s``); returns (and writes) the report.
 
     Both sockets bind the listen host, so it and the target must be on loopback unless
@@ -400,7 +404,7 @@ def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
     endpoints.check_exposure("relay --listen", listen[0], allow_remote)
     endpoints.check_exposure("relay --target", target[0], allow_remote,
                              " (the upstream socket binds the listen host, which must reach it)")
-    relay = Relay(RelayCore(up, down, seed), listen, target)
+    relay = Relay(RelayCore(up, down, seed), listen, target, upstream_port)
     stop = threading.Event()
     for sig_ in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig_, lambda *_: stop.set())
@@ -427,6 +431,8 @@ def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", required=True, metavar="HOST:PORT", help="where the client (simulator) sends")
     p.add_argument("--target", required=True, metavar="HOST:PORT", help="where to forward (autopilot)")
+    p.add_argument("--upstream-port", type=int, default=0, metavar="PORT",
+                   help="the port datagrams to the target are sent from (default: an ephemeral one)")
     p.add_argument("--drop", type=float, default=0.0, help="loss probability per datagram, each direction")
     p.add_argument("--delay-ms", type=float, default=0.0, help="added delay per direction [ms]")
     p.add_argument("--jitter-ms", type=float, default=0.0,
@@ -485,7 +491,8 @@ def run_cli(args) -> int:
         up, down = faults_from_args(args)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    rep = run_relay(listen, target, up, down, args.seed, args.report, args.duration, args.allow_remote)
+    rep = run_relay(listen, target, up, down, args.seed, args.report, args.duration, args.allow_remote,
+                    args.upstream_port)
     if args.json:
         print(json.dumps(rep, sort_keys=True))
     return 0

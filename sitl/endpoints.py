@@ -105,13 +105,19 @@ def parse(spec: str) -> Endpoint:
     return Endpoint(modes[scheme], host, port)
 
 
-def udp_socket(ep: Endpoint, rcvbuf: int = 1 << 20) -> socket.socket:
-    """A non-blocking UDP socket bound (udpin) or connected-less with an ephemeral port (udpout)."""
+def udp_socket(ep: Endpoint, rcvbuf: int = 1 << 20, local_port: int = 0) -> socket.socket:
+    """A non-blocking UDP socket bound (udpin) or connected-less with an ephemeral port (udpout;
+    ``local_port`` instead: the launcher chose it, so the peer knows whom to accept)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-    sock.bind((ep.bind_host, ep.port if ep.mode == "in" else 0))
+    sock.bind((ep.bind_host, ep.port if ep.mode == "in" else local_port))
     sock.setblocking(False)
     return sock
+
+
+def resolve(host: str, port: int) -> tuple[str, int]:
+    """(IPv4 address, port) that ``recvfrom`` reports for datagrams from ``host``:``port``."""
+    return socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][:2]
 
 
 async def open_datagram(ep: Endpoint, protocol_factory) -> tuple[asyncio.DatagramTransport, asyncio.DatagramProtocol]:

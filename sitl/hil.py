@@ -315,6 +315,54 @@ def controls_frame_into(buf: np.ndarray, time_usec: int, controls: np.ndarray, m
     return _finish_frame(buf, _AC_LEN, _AC_ID, _AC_CRC, seq, sysid, compid)
 
 
+@njit(cache=True)
+def _reflag_into(buf: np.ndarray, data, incompat: int) -> int:
+    """Header and payload of the MAVLink 2 frame ``data`` (a HIL-link message) copied into
+    ``buf`` with ``incompat_flags`` = ``incompat`` and the CRC recomputed, without any
+    signature block; returns the length, or 0 when ``data`` is not such a frame."""
+    if len(data) < 12 or data[0] != _STX2:
+        return 0
+    n = np.int64(data[1])
+    if len(data) < 12 + n:
+        return 0
+    msgid = np.int64(data[7]) | (np.int64(data[8]) << 8) | (np.int64(data[9]) << 16)
+    if msgid == _ST_ID:
+        crc_extra = _ST_CRC
+    elif msgid == _AC_ID:
+        crc_extra = _AC_CRC
+    elif msgid == _HB_ID:
+        crc_extra = _HB_CRC
+    elif msgid == _TS_ID:
+        crc_extra = _TS_CRC
+    else:
+        return 0
+    for i in range(10 + n):
+        buf[i] = data[i]
+    buf[2] = incompat
+    crc = _x25(buf, 1, 10 + n, crc_extra)
+    buf[10 + n] = crc & 0xFF
+    buf[11 + n] = crc >> 8
+    return 12 + n
+
+
+_REFLAG_BUF = np.empty(FRAME_MAX + 64, np.uint8)   # longer than any HIL-link frame (TIMESYNC, heartbeat too)
+
+
+def with_signed_flag(frame: bytes) -> bytes:
+    """An unsigned HIL-link frame with IFLAG_SIGNED set and its CRC recomputed: ready for
+    :meth:`autopilot.signing.Signing.sign_frame` to append the signature block (the compiled
+    encoders frame unsigned; signing is the link's, not the codec's). Unchanged if not one."""
+    n = _reflag_into(_REFLAG_BUF, frame, _IFLAG_SIGNED)
+    return _REFLAG_BUF[:n].tobytes() if n else frame
+
+
+def without_signature(frame: bytes) -> bytes:
+    """A signed HIL-link frame (its signature already checked) as the unsigned frame the
+    cores parse: block dropped, IFLAG_SIGNED cleared, CRC recomputed. Unchanged if not one."""
+    n = _reflag_into(_REFLAG_BUF, frame, 0)
+    return _REFLAG_BUF[:n].tobytes() if n else frame
+
+
 # Integer codes of the compiled receive path: 0 accepted, HEARTBEAT (ignored uncounted), or
 # the 1-based index of a Drop kind in DROP_OF_CODE.
 OK = 0

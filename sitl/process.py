@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl import endpoints, hil
+from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
 from sitl.simulator import SimulatorCore
@@ -69,7 +70,12 @@ class SimulatorShell:
     def __init__(self, core: SimulatorCore, ep: endpoints.Endpoint, *, realtime: bool = False,
                  speed: float = 1.0, timeout_s: float = 10.0, resend_s: float = 0.5,
                  progress_s: float = 10.0, startup_timeout_s: float = 120.0, taps=(),
-                 max_catchup_s: float = 0.02) -> None:
+                 max_catchup_s: float = 0.02, guard: HilLinkGuard | None = None, local_port: int = 0) -> None:
+        """``guard``: peer binding and signing of the HIL link (default: unsigned; bound to the
+        udpout target, or to the first peer a udpin simulator hears); ``local_port``: udpout
+        binds it (the launcher chose it and told the autopilot) instead of an ephemeral one."""
+        self.guard = guard if guard is not None else HilLinkGuard()
+        self.local_port = local_port
         self.max_catchup_s = max_catchup_s
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
@@ -121,6 +127,7 @@ class SimulatorShell:
         """Send one frame to the peer now (if known) and log it."""
         if self.peer is None or self.sock is None:
             return
+        frame = self.guard.seal(frame, time.monotonic())   # signed as it leaves (a re-send anew)
         try:
             self.sock.sendto(frame, self.peer)
         except OSError:       # a full send buffer, a pending ICMP error: lockstep re-sends
@@ -154,9 +161,17 @@ class SimulatorShell:
 
     def on_datagram(self, data: bytes, addr) -> None:
         core = self.core
+        frame = self.guard.accept(data, addr, time.monotonic())   # peer and signature, before the core
+        if frame is None:
+            if self.tlog is not None:
+                self.tlog.write_dropped(data)
+            line = self.burst.note(self.guard.last_drop.value, time.monotonic())
+            if line:
+                print(line, file=sys.stderr, flush=True)
+            return
         try:
             t0 = _clock()
-            accepted = core.receive(data, self.sim_now_ns(t0)) if self.realtime else core.receive(data)
+            accepted = core.receive(frame, self.sim_now_ns(t0)) if self.realtime else core.receive(frame)
             self.core_s += _clock() - t0
         except Exception as exc:  # never let a bad datagram kill the loop
             self.receive_errors += 1
@@ -178,7 +193,9 @@ class SimulatorShell:
                     print(line, file=sys.stderr, flush=True)
             elif self.ep.mode == "in" and self.peer is None:   # udpin: learn the peer from a heartbeat
                 self.peer = addr
+                self._bound(addr, "its heartbeat")
             return
+        self._bound(addr, "first actuator taken")
         self.last_progress_wall = time.monotonic()
         if self._first_reply is not None and not self._first_reply.done():
             self._first_reply.set_result(None)
@@ -193,6 +210,15 @@ class SimulatorShell:
                 self._finish()
             else:
                 self.send_state()
+
+    def _bound(self, addr, how: str) -> None:
+        if self.guard.handshake(addr):
+            print(f"sim: HIL peer {addr[0]}:{addr[1]} bound ({how}); datagrams from any other address "
+                  "are dropped as wrong_peer", file=sys.stderr, flush=True)
+
+    def rejected(self) -> dict[str, int]:
+        """Refused datagrams per kind: the core's and the link guard's (wrong_peer, signatures)."""
+        return {k.value: v for k, v in self.core.rejected.counts.items()} | self.guard.counts()
 
     def _finish(self, exc: Exception | None = None) -> None:
         if self.finished is not None and not self.finished.done():
@@ -215,7 +241,7 @@ class SimulatorShell:
                 self._finish(SimulationFailed(
                     f"simulator gave up: waited {idle:.1f} s for HIL_ACTUATOR_CONTROLS "
                     f"time_usec={self.core.t_us} (step {self.core.k}) from {who}; "
-                    f"rejected datagrams: {dict((k.value, v) for k, v in self.core.rejected.counts.items())}"))
+                    f"rejected datagrams: {self.rejected()}"))
                 break
             for line in self.burst.flush(time.monotonic()):
                 print(line, file=sys.stderr, flush=True)
@@ -283,11 +309,18 @@ class SimulatorShell:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self.finished = loop.create_future()
-        self.sock = endpoints.udp_socket(self.ep)
+        if self.guard.signing is not None:      # signing timestamps are Unix time
+            self.guard.signing.unix_offset_s = time.time() - time.monotonic()
+        if self.ep.mode == "out" and self.guard.peer is None:   # replies come from where we send
+            self.guard.peer, self.guard.bound_by = endpoints.resolve(self.ep.host, self.ep.port), "udpout target"
+        self.sock = endpoints.udp_socket(self.ep, local_port=self.local_port)
         loop.add_reader(self.sock.fileno(), self._on_readable)
         self.local = self.sock.getsockname()
+        g = self.guard
         print(f"sim: HIL link {self.ep} from {self.local[0]}:{self.local[1]} "
-              f"({endpoints.exposure(self.local[0])}), "
+              f"({endpoints.exposure(self.local[0])}), peer "
+              f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first heartbeat'}, "
+              f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}, "
               f"{'real time x' + str(self.speed) if self.realtime else 'lockstep'}, "
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
         if line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0]):
@@ -317,7 +350,7 @@ class SimulatorShell:
 
     def report(self) -> dict:
         r = {"steps": self.core.k, "replies": self.core.replies, "held_periods": self.core.held,
-             "rejected": {k.value: v for k, v in self.core.rejected.counts.items()},
+             "rejected": self.rejected(), "hil_link": self.guard.report(),
              "receive_errors": self.receive_errors, "resends": self.resends,
              "late_replies": self.core.late, "duplicate_replies": self.core.duplicates,
              "local_port": self.local[1] if self.local else None,
@@ -342,19 +375,28 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   timeout_s: float = 10.0, startup_timeout_s: float = 120.0,
                   max_catchup_s: float = 0.02, out_dir: str | None = None,
                   sysid: int = hil.SIM_SYSID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
-                  taps_factory=None, allow_remote: bool = False) -> int:
+                  taps_factory=None, allow_remote: bool = False, hil_peer: tuple[str, int] | None = None,
+                  hil_key: bytes | None = None, local_port: int = 0) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
-    ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.endpoints`)."""
+    ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.endpoints`).
+    ``hil_peer``: the only (host, port) actuators are taken from (default: the udpout
+    target; udpin: the first heartbeat's sender); ``hil_key``: sign and require signatures
+    (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from."""
+    from autopilot.signing import Signing
+
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     endpoints.install_event_loop_policy()
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime)
     warm_up(sc)
     taps = taps_factory(core) if taps_factory else []
+    guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
+                         Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID)
     shell = SimulatorShell(core, ep, realtime=realtime, speed=speed, timeout_s=timeout_s,
-                           startup_timeout_s=startup_timeout_s, taps=taps, max_catchup_s=max_catchup_s)
+                           startup_timeout_s=startup_timeout_s, taps=taps, max_catchup_s=max_catchup_s,
+                           guard=guard, local_port=local_port)
     if out_dir:
         from telemetry.tlog import TlogWriter
 
@@ -403,6 +445,7 @@ def warm_up(sc: Scenario) -> None:
     sim.advance_holding()
     sim.advance_holding()                     # a lost state: the autopilot's gap path compiles
     sim.receive(ap.receive(sim.state_frame()))  # now too, not on the first loss mid-flight
+    hil.without_signature(hil.with_signed_flag(sim.state_frame()))   # the signed link's re-framing
 
 
 async def _run_with_signals(shell: SimulatorShell) -> None:

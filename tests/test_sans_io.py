@@ -30,6 +30,7 @@ CORE = [
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
     "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing",
+    "sitl.hil_link",
 ]
 FORBIDDEN = {"asyncio", "socket", "time", "rerun"}
 ABSENT_AFTER_IMPORT = ("asyncio", "rerun")

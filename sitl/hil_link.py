@@ -1,0 +1,117 @@
+"""Who may speak on the HIL link: one peer per flight, and MAVLink 2 signing (sans-IO).
+
+Both process shells put a :class:`HilLinkGuard` between their socket and their core: every
+datagram passes :meth:`HilLinkGuard.accept` before the core sees it, and every frame the
+core (or the shell) sends passes :meth:`HilLinkGuard.seal`. The guard owns no socket and
+reads no clock: the shell passes the address a datagram came from and ``now`` (its monotonic
+clock [s]); a test flies two cores through two guards in memory with literal times.
+
+* **One peer.** ``peer`` (host, port) is the address the launcher started the other process
+  on (it chose both ends, or the relay's upstream port when a relay sits between them);
+  standalone, the guard is unbound until the shell calls :meth:`HilLinkGuard.handshake`
+  with the first peer that completed the handshake (the autopilot: the first sound state it
+  answered; the simulator: the first actuator it took, or the heartbeat that told a udpin
+  simulator where to send). From then on a datagram from any other (host, port) is dropped
+  as ``wrong_peer`` before it reaches the core: it never changes the flight.
+* **Signing.** With a :class:`autopilot.signing.Signing` (the ground-station link's signer,
+  reused: one implementation of the spec), every incoming frame must be signed with the
+  flight's key, newer than the last one of its stream and not more than a minute behind our
+  clock (``unsigned``, ``bad_signature``, ``replayed``, ``stale_signature``); it reaches the
+  core as the unsigned frame it carried (:func:`sitl.hil.without_signature`), so a signed
+  flight's cores see exactly the bytes of an unsigned one. Every outgoing frame is signed
+  as it leaves (a re-sent state gets a new timestamp, so it is not a replay).
+
+The address is checked before the signature: a stranger's datagram costs a tuple compare,
+not a SHA-256.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import Counter
+
+from autopilot.signing import Signing, Verdict
+from sitl import hil
+
+
+class LinkDrop(enum.Enum):
+    """Why the guard refused a datagram (counted per kind beside the core's :class:`sitl.hil.Drop`)."""
+
+    WRONG_PEER = "wrong_peer"              # not from the flight's peer (host, port)
+    UNSIGNED = "unsigned"                  # signing on: no signature block
+    BAD_SIGNATURE = "bad_signature"        # another key, or altered
+    REPLAYED = "replayed"                  # timestamp not newer than its stream's last
+    STALE_SIGNATURE = "stale_signature"    # a new stream more than a minute behind our clock
+
+
+_DROP_OF_VERDICT = {Verdict.UNSIGNED: LinkDrop.UNSIGNED, Verdict.BAD_SIGNATURE: LinkDrop.BAD_SIGNATURE,
+                    Verdict.REPLAYED: LinkDrop.REPLAYED, Verdict.STALE: LinkDrop.STALE_SIGNATURE}
+
+
+def _address(addr) -> tuple[str, int]:
+    """(host, port) of a socket address (an IPv6 one has flow info and scope id after them)."""
+    return addr[0], addr[1]
+
+
+class HilLinkGuard:
+    """Peer binding and signing of one process's HIL link (no I/O, no clock of its own).
+
+    ``peer``: (host, port) to accept from, or None (bound by :meth:`handshake`);
+    ``signing``: sign and require signatures, or None; ``link_id``: the signature's link id
+    of what this side sends."""
+
+    def __init__(self, peer: tuple[str, int] | None = None, signing: Signing | None = None,
+                 link_id: int = 0) -> None:
+        self.peer = None if peer is None else _address(peer)
+        self.bound_by = None if peer is None else "launcher"
+        self.signing = signing
+        self.link_id = link_id
+        self.rejected: Counter = Counter()
+        self.last_drop: LinkDrop | None = None
+        self.first_wrong_peer: tuple[str, int] | None = None   # for the report
+
+    def accept(self, data: bytes, addr, now: float) -> bytes | None:
+        """The frame for the core, or None (refused: counted, ``last_drop`` says why)."""
+        if self.peer is not None and (addr[0] != self.peer[0] or addr[1] != self.peer[1]):
+            if self.first_wrong_peer is None:
+                self.first_wrong_peer = _address(addr)
+            return self._refuse(LinkDrop.WRONG_PEER)
+        if self.signing is None:
+            self.last_drop = None
+            return data
+        verdict = self.signing.check(data, now)
+        if verdict is not Verdict.OK:
+            return self._refuse(_DROP_OF_VERDICT[verdict])
+        self.last_drop = None
+        return hil.without_signature(data)
+
+    def handshake(self, addr) -> bool:
+        """The peer ``addr`` completed the handshake: bind it if none is bound; True if it was now."""
+        if self.peer is not None:
+            return False
+        self.peer = _address(addr)
+        self.bound_by = "handshake"
+        return True
+
+    def seal(self, frame: bytes, now: float) -> bytes:
+        """``frame`` as it goes on the wire: signed (a new timestamp each time) or as it is."""
+        if self.signing is None:
+            return frame
+        return self.signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
+
+    def _refuse(self, kind: LinkDrop) -> None:
+        self.rejected[kind] += 1
+        self.last_drop = kind
+        return None
+
+    def counts(self) -> dict[str, int]:
+        """Refusals per kind (for the process report's ``rejected``, beside the core's)."""
+        return {k.value: v for k, v in self.rejected.items()}
+
+    def report(self) -> dict:
+        return {"peer": None if self.peer is None else f"{self.peer[0]}:{self.peer[1]}",
+                "bound_by": self.bound_by, "signed": self.signing is not None,
+                "key_fingerprint": None if self.signing is None else self.signing.fingerprint,
+                "rejected": self.counts(),
+                "first_wrong_peer": None if self.first_wrong_peer is None else
+                f"{self.first_wrong_peer[0]}:{self.first_wrong_peer[1]}"}

@@ -1,0 +1,118 @@
+"""sitl.hil_link: one peer per flight and MAVLink 2 signing of the HIL link (sans-IO, literal times).
+
+Known answers come from pymavlink's own signing code (an independent implementation): it
+verifies what the guard signs, and the guard verifies what it signs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from autopilot.controller import ControllerParams
+from autopilot.core import AutopilotCore
+from autopilot.signing import Signing
+from sitl import hil, scenario
+from sitl.hil_link import HilLinkGuard, LinkDrop
+from sitl.simulator import SimulatorCore
+
+KEY = hashlib.sha256(b"hil-link-test").digest()
+OTHER = hashlib.sha256(b"someone-else").digest()
+OFFSET = 1_750_000_000.0 - 100.0        # Unix time = shell time + OFFSET
+SIM, AP, SPOOF = ("127.0.0.1", 40001), ("127.0.0.1", 40002), ("127.0.0.1", 40999)
+
+
+def guard(key: bytes | None = KEY, peer=None, link_id: int = 0) -> HilLinkGuard:
+    return HilLinkGuard(peer, Signing(key, unix_offset_s=OFFSET) if key else None, link_id)
+
+
+def a_state() -> bytes:
+    sc = dataclasses.replace(scenario.load(), duration_s=0.01)
+    return SimulatorCore(sc).state_frame()
+
+
+def test_signed_frames_are_what_pymavlink_signs_and_verifies():
+    frame = a_state()
+    sealed = guard(link_id=7).seal(frame, 100.0)
+    assert len(sealed) == len(frame) + 13 and sealed[2] & 1
+    parser = mav.MAVLink(None)
+    parser.signing.secret_key = KEY
+    parser.signing.timestamp = 0
+    msg = parser.parse_char(sealed)
+    assert msg is not None and msg.get_type() == "HIL_STATE" and msg.get_signed()   # signature checked
+    assert parser.signing.goodsig_count == 1 and msg.time_usec == 0
+    # and the other way: what pymavlink signs, the guard takes, as the unsigned frame it carried
+    enc = mav.MAVLink(None, srcSystem=hil.SIM_SYSID, srcComponent=hil.SIM_COMPID)
+    enc.signing.secret_key, enc.signing.link_id, enc.signing.sign_outgoing = KEY, 3, True
+    enc.signing.timestamp = int((100.0 + OFFSET - 1_420_070_400) * 100_000)
+    fields = hil.decode(frame).fields
+    signed = bytes(mav.MAVLink_hil_state_message(*fields).pack(enc))
+    assert guard().accept(signed, SIM, 100.0) == frame
+    assert hil.without_signature(sealed) == frame
+
+
+def test_forged_unsigned_replayed_and_stale_frames_are_refused_and_counted():
+    sender, g = guard(), guard()
+    frame = a_state()
+    first = sender.seal(frame, 100.0)
+    assert g.accept(first, SIM, 100.0) == frame
+    assert g.accept(first, SIM, 100.001) is None and g.last_drop is LinkDrop.REPLAYED   # the same again
+    assert g.accept(frame, SIM, 100.002) is None and g.last_drop is LinkDrop.UNSIGNED
+    forged = guard(OTHER).seal(frame, 100.003)
+    assert g.accept(forged, SIM, 100.003) is None and g.last_drop is LinkDrop.BAD_SIGNATURE
+    altered = bytearray(sender.seal(frame, 100.004))
+    altered[20] ^= 1
+    assert g.accept(bytes(altered), SIM, 100.004) is None and g.last_drop is LinkDrop.BAD_SIGNATURE
+    old = guard(link_id=9).seal(frame, 100.0 - 120.0)   # a new stream two minutes behind our clock
+    assert g.accept(old, SIM, 100.005) is None and g.last_drop is LinkDrop.STALE_SIGNATURE
+    assert g.accept(sender.seal(frame, 100.006), SIM, 100.006) == frame   # a re-send is signed anew
+    assert g.counts() == {"replayed": 1, "unsigned": 1, "bad_signature": 2, "stale_signature": 1}
+
+
+def test_one_peer_bound_by_the_launcher_or_the_first_handshake():
+    frame = a_state()
+    g = guard(None, peer=SIM)
+    assert g.accept(frame, SIM, 0.0) == frame
+    assert g.accept(frame, SPOOF, 0.0) is None and g.last_drop is LinkDrop.WRONG_PEER
+    assert g.accept(frame, (SIM[0], SIM[1] + 1), 0.0) is None     # same host, other port
+    assert g.handshake(SPOOF) is False and g.peer == SIM
+    # a correctly signed frame from another address is refused too (the address first)
+    signed = guard(peer=SIM)
+    assert signed.accept(guard().seal(frame, 100.0), SPOOF, 100.0) is None
+    assert signed.counts() == {"wrong_peer": 1}
+    # standalone: unbound until the first handshake, then only that peer
+    s = guard(None)
+    assert s.accept(frame, SPOOF, 0.0) == frame and s.accept(frame, SIM, 0.0) == frame
+    assert s.handshake(SIM) is True and s.bound_by == "handshake"
+    assert s.accept(frame, SPOOF, 0.0) is None and s.report()["first_wrong_peer"] == "127.0.0.1:40999"
+
+
+def fly_through_guards(sc, key: bytes | None, spoof: bool) -> tuple[np.ndarray, np.ndarray, dict, dict]:
+    """Lockstep in memory: simulator → its guard's seal → autopilot guard → core → seal → ...;
+    ``spoof``: before every state a stranger's well-formed frames (right ids) reach both guards."""
+    sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
+    g_sim, g_ap = guard(key, peer=AP, link_id=200), guard(key, peer=SIM, link_id=1)
+    fake_state = SimulatorCore(sc).state_frame()
+    fake_controls = hil.encode_hil_actuator_controls(0, [0.5] * 16, hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP, 0,
+                                                     hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
+    now = 100.0
+    while not sim.done:
+        now += 1e-4
+        if spoof:
+            assert g_ap.accept(fake_state, SPOOF, now) is None
+            assert g_sim.accept(fake_controls, SPOOF, now) is None
+        state = g_ap.accept(g_sim.seal(sim.state_frame(), now), SIM, now)
+        reply = ap.receive(state, now)
+        assert sim.receive(g_sim.accept(g_ap.seal(reply, now), AP, now))
+    return sim.flown(), ap.history(), g_sim.counts(), g_ap.counts()
+
+
+def test_a_signed_lockstep_flight_equals_an_unsigned_one_bit_for_bit_spoofed_or_not():
+    sc = dataclasses.replace(scenario.load(), duration_s=1.0)
+    sim0, ap0, _, _ = fly_through_guards(sc, None, spoof=False)
+    sim1, ap1, c_sim, c_ap = fly_through_guards(sc, KEY, spoof=True)
+    assert np.array_equal(sim0, sim1) and np.array_equal(ap0, ap1)
+    assert c_sim == c_ap == {"wrong_peer": sc.steps}       # every spoofed frame, and nothing else
