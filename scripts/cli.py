@@ -1,6 +1,7 @@
 """``saucer-sitl``: the one console entry point (command-line contract of DEVELOPERS.md).
 
-Exit status: 0 success, 1 a flight diverged or a check failed, 2 bad usage or bad input.
+Exit status: 0 success, 1 a flight diverged or a check failed (or one of ``fly``'s processes
+ended early), 2 bad usage or bad input, 130 / 143 ``fly`` stopped by SIGINT / SIGTERM.
 With ``--json`` one JSON object goes to stdout; human text always goes to stderr.
 """
 
@@ -283,19 +284,15 @@ def cmd_fly(args) -> int:
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
             autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing)
         summary["run_dir"] = str(out)
-        if summary.get("interrupted") and "max_abs_error_m" not in summary:   # nothing written yet
-            _emit(summary, args.json, f"saucer-sitl fly: stopped by {summary['interrupted']} before a history "
-                                      f"was written; run dir {out}")
+        if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
+            _emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "
+                                      f"of {sc.duration_s:g} s; run dir {out}")
             return status
         mode = (f"two processes over UDP ({summary['mode']}, {summary['cpu_pinning']}, "
                 f"{summary['process_priority']}), run dir {out}")
     human = (f"saucer-sitl fly: {sc.name}, controller {params.kind.name.lower()}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
-    if not args.in_process and summary.get("interrupted"):
-        human = f"saucer-sitl fly: stopped by {summary['interrupted']}: what was flown\n" + human
     _emit(summary, args.json, human)
-    if not args.in_process and summary.get("interrupted"):
-        return status            # 128 + the signal: 130 (SIGINT), 143 (SIGTERM)
     return EXIT_FAILED if summary["diverged"] else EXIT_OK
 
 
@@ -537,10 +534,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        status = args.func(args)
     except (UsageError, ScenarioError, ParameterError, EndpointError) as exc:
         print(f"saucer-sitl {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if argv is None and _quick_exit(args):
+        # Every file is written and closed; the interpreter's teardown (numba's and LLVM's)
+        # took 0.5-0.7 s more (measured), which a stopped flight cannot spend: its 1 s is for
+        # ending the processes. Not with rerun, whose recording may still flush at exit.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+def _quick_exit(args) -> bool:
+    """The process ends without the interpreter's teardown (sim, autopilot, two-process fly)."""
+    if args.command not in ("sim", "autopilot", "fly") or getattr(args, "rerun", "off") != "off":
+        return False
+    return not getattr(args, "in_process", False)
 
 
 if __name__ == "__main__":

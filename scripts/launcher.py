@@ -215,6 +215,28 @@ def _priority_note(want: int | None, procs: list[subprocess.Popen]) -> str:
     return note
 
 
+def _stopped_summary(out: Path, sc: Scenario, interrupted: str | None, early, names: dict,
+                     wall: float) -> dict:
+    """What a stopped flight flew, from the children's reports (the histories are left as the
+    children wrote them, not merged: re-reading and re-writing them could take longer than the
+    1 s a stop may take; a child still writing after STOP_GRACE_S was killed, its files cut)."""
+    import json
+
+    try:
+        rep = json.loads((out / "sim_report.json").read_text())
+    except (OSError, ValueError):
+        rep = {}
+    steps = int(rep.get("steps") or 0)
+    why = (f"stopped by {interrupted}" if interrupted else
+           f"{names[early.pid]} ended early ({exit_reason(early.returncode)})")
+    print(f"launcher: {why}: flew {steps} of {sc.steps} steps ({steps * sc.period_us * 1e-6:.3f} of "
+          f"{sc.duration_s:g} s simulated) in {wall:.1f} s; run directory kept as the processes left it: {out}",
+          file=sys.stderr, flush=True)
+    return {"interrupted": interrupted, "stopped": why, "diverged": True, "steps": steps,
+            "sim_seconds": steps * sc.period_us * 1e-6, "wall_seconds": wall, "run_dir": str(out),
+            "sim_report": rep, "mode": "two processes", "processes": 2}
+
+
 def _catch_stop_signals() -> dict | None:
     """SIGINT and SIGTERM raise :class:`Interrupted` (main thread only; elsewhere None)."""
     if threading.current_thread() is not threading.main_thread():
@@ -310,6 +332,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     priority = "nice ?"
     status = 0
     interrupted: str | None = None
+    early: subprocess.Popen | None = None
     t0 = time.perf_counter()
     bar, followers = (Progress(sc.duration_s) if progress else None), []
     pipe = {"stderr": subprocess.PIPE, "text": True, "bufsize": 1} if bar else {}
@@ -367,18 +390,13 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                 bar.close()
         finally:
             _restore_signals(handlers)
-    if interrupted is not None or status != 0:
-        stopped = (f"stopped by {interrupted}" if interrupted else "stopped early")
-        print(f"launcher: {stopped} after {time.perf_counter() - t0:.1f} s; run directory kept: {out}",
-              file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
+    if interrupted is not None or early is not None:
+        return _stopped_summary(out, sc, interrupted, early, names, wall), out, status
     try:
         _, simh = rundir.read_csv(out / "sim.csv")
         _, aph = rundir.read_csv(out / "autopilot.csv")
     except OSError as exc:
-        if interrupted is not None:    # stopped before a child wrote its history: say what is known
-            return ({"interrupted": interrupted, "diverged": True, "sim_seconds": 0.0, "wall_seconds": wall,
-                     "run_dir": str(out)}, out, status)
         raise LaunchFailed(f"run produced no histories in {out}: {exc}") from None
     ap_t = rundir.read_ap_time(out / "autopilot_time.csv")
     # real time: a lost state is a step the autopilot never answered, so only the simulator's
