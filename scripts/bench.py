@@ -6,6 +6,9 @@
                                           scheduler) with each core's share, and the
                                           transport alone (ping-pong through both shells)
     saucer-sitl bench --what udp --pin    also with both processes pinned to CPU 0
+    saucer-sitl bench --what signing      two-process lockstep with the HIL link signed (fly's
+                                          default) and unsigned, interleaved, and the cost of
+                                          signing and verifying one frame
 
 Each figure is the median of ``--repeat`` runs; ratios are taken within the same run.
 """
@@ -24,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-WHAT = ("inprocess", "breakdown", "udp", "transport", "telemetry")
+WHAT = ("inprocess", "breakdown", "udp", "signing", "transport", "telemetry")
 #: CPU placements of the two processes compared side by side (name, launcher ``pin_cpu``).
 PLACEMENTS = (("default (auto)", "auto"), ("scheduler", None))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--what", default="inprocess,breakdown,udp,transport",
+    p.add_argument("--what", default="inprocess,breakdown,udp,signing,transport",
                    help=f"comma-separated sections: {', '.join(WHAT)}")
     p.add_argument("--duration", type=float, default=100.0, help="simulated seconds per flight")
     p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
@@ -144,6 +147,51 @@ def bench_udp(sc, repeat: int, placements) -> dict:
         out[name] = {"wall_s": w, "rtf": sc.duration_s / w, "steps_per_s": sc.steps / w,
                      "us_per_step": w * us, "sim_core_us": sc_us, "autopilot_core_us": ac_us,
                      "shell_transport_us": w * us - sc_us - ac_us, "placement": pinning}
+    return out
+
+
+def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
+    """Signed vs unsigned HIL link: lockstep flights through the two real processes
+    (default placement), interleaved; and per frame [µs], what a side adds for one frame it
+    sends (:meth:`sitl.hil_link.HilLinkGuard.seal`) and one it receives (``accept``: peer,
+    signature, stream, re-framing for the core), against ``accept`` unsigned (peer only)."""
+    import json
+    import os
+
+    from autopilot.controller import ControllerParams
+    from autopilot.signing import Signing
+    from scripts.launcher import fly_two_process
+    from sitl.hil_link import HilLinkGuard
+
+    state, _ = _wire_frames()
+    peer = ("127.0.0.1", 9)
+    key = os.urandom(32)
+    tx, rx, plain = HilLinkGuard(peer, Signing(key)), HilLinkGuard(peer, Signing(key)), HilLinkGuard(peer)
+
+    def t(fn) -> float:
+        return statistics.median(timeit.repeat(fn, number=n, repeat=5)) / n * 1e6
+
+    seal_us = t(lambda: tx.seal(state, 0.0))
+    sealed = [tx.seal(state, 0.0) for _ in range(5 * n + 10)]   # fresh timestamps: none is a replay
+    it = iter(sealed)
+    accept_us = t(lambda: rx.accept(next(it), peer, 0.0))
+    plain_us = t(lambda: plain.accept(state, peer, 0.0))
+    runs: dict[str, list] = {"signed": [], "unsigned": []}
+    for _ in range(repeat):                             # interleaved: same machine state
+        for name in runs:
+            with tempfile.TemporaryDirectory() as d:
+                summary, _, status = fly_two_process(sc, ControllerParams(), None, d, hil_signing=name == "signed")
+                ap_rep = json.loads((Path(d) / "autopilot_report.json").read_text())
+            if status != 0 or ap_rep["hil_link"]["signed"] != (name == "signed"):
+                raise RuntimeError(f"two-process run failed ({name})")
+            runs[name].append(summary["wall_seconds"])
+    out = {"seal_us_per_frame": seal_us, "accept_signed_us_per_frame": accept_us,
+           "accept_unsigned_us_per_frame": plain_us,
+           "added_us_per_step": 2 * (seal_us + accept_us - plain_us)}   # two frames a step, each sealed and accepted
+    for name, walls in runs.items():
+        w = statistics.median(walls)
+        out[name] = {"wall_s": w, "rtf": sc.duration_s / w, "us_per_step": w / sc.steps * 1e6}
+    out["signed_over_unsigned_wall"] = out["signed"]["wall_s"] / out["unsigned"]["wall_s"]
     return out
 
 
@@ -312,6 +360,15 @@ def run_cli(args) -> int:
         if "inprocess" in res:
             ratio = res["inprocess"]["mavlink_frames_rtf"] / r["default (auto)"]["rtf"]
             lines.append(f"  UDP (default placement)/in-process wall ratio: {ratio:.2f}")
+    if "signing" in what:
+        r = res["signing"] = bench_signing(sc, args.repeat)
+        lines.append(f"  HIL link signing, two processes, lockstep, default placement: signed RTF "
+                     f"{r['signed']['rtf']:.1f} ({r['signed']['us_per_step']:.1f} µs/step) vs unsigned RTF "
+                     f"{r['unsigned']['rtf']:.1f} ({r['unsigned']['us_per_step']:.1f} µs/step), signed/unsigned "
+                     f"wall {r['signed_over_unsigned_wall']:.3f}")
+        lines.append(f"  per frame [µs]: seal {r['seal_us_per_frame']:.2f}, accept signed "
+                     f"{r['accept_signed_us_per_frame']:.2f} (unsigned {r['accept_unsigned_us_per_frame']:.2f}); "
+                     f"added per step (2 frames) {r['added_us_per_step']:.2f}")
     if "transport" in what:
         r = res["transport"] = bench_transport(min(sc.steps, 20000), args.repeat, placements)
         for name, v in r.items():
