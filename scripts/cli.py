@@ -282,7 +282,8 @@ def cmd_fly(args) -> int:
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
-            autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing)
+            autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
+            reraise=False)
         summary["run_dir"] = str(out)
         if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
             _emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "

@@ -265,7 +265,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     nice: int | str | None = "auto",
                     extra_env: dict | None = None, child_args: list[str] | None = None,
                     autopilot_args: list[str] | None = None, progress: bool = False,
-                    relay: dict | None = None, hil_signing: bool = True) -> tuple[dict, Path, int]:
+                    relay: dict | None = None, hil_signing: bool = True,
+                    reraise: bool = True) -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -280,7 +281,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     ``relay``: options of ``saucer-sitl relay`` (e.g. ``{"drop": 0.05, "delay_ms": 5, "seed": 1}``)
     to put a fault-injecting relay between simulator and autopilot (its report joins the summary).
     ``hil_signing``: sign the HIL link with a fresh key (module docstring). SIGINT / SIGTERM
-    (from the main thread) stop the flight: ``summary["interrupted"]`` names the signal.
+    (from the main thread) stop the flight; then :class:`Interrupted` is raised again once
+    every child is reaped (a campaign stops submitting), or with ``reraise`` False the summary
+    says what was flown (``summary["interrupted"]`` names the signal) and the status is 128 + it.
     """
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="saucer-run-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -392,7 +395,10 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
             _restore_signals(handlers)
     wall = time.perf_counter() - t0
     if interrupted is not None or early is not None:
-        return _stopped_summary(out, sc, interrupted, early, names, wall), out, status
+        summary = _stopped_summary(out, sc, interrupted, early, names, wall)
+        if interrupted is not None and reraise:
+            raise Interrupted(status - 128)
+        return summary, out, status
     try:
         _, simh = rundir.read_csv(out / "sim.csv")
         _, aph = rundir.read_csv(out / "autopilot.csv")

@@ -116,3 +116,21 @@ def test_a_signed_lockstep_flight_equals_an_unsigned_one_bit_for_bit_spoofed_or_
     sim1, ap1, c_sim, c_ap = fly_through_guards(sc, KEY, spoof=True)
     assert np.array_equal(sim0, sim1) and np.array_equal(ap0, ap1)
     assert c_sim == c_ap == {"wrong_peer": sc.steps}       # every spoofed frame, and nothing else
+
+
+def test_the_launchers_key_pipe_carries_the_key_and_is_closed_after_reading():
+    import os
+
+    import pytest
+
+    from autopilot.process import read_key_fd
+    from autopilot.signing import SigningKeyError
+    from scripts.launcher import _key_pipe, exit_reason
+
+    fd = _key_pipe(KEY.hex().encode())
+    assert read_key_fd(fd) == KEY
+    with pytest.raises(OSError):
+        os.fstat(fd)                       # closed: nothing later in the process can read it
+    with pytest.raises(SigningKeyError, match="--hil-key-fd"):
+        read_key_fd(_key_pipe(b""))
+    assert exit_reason(-9) == "killed by SIGKILL" and exit_reason(1) == "exit status 1"
