@@ -1,6 +1,7 @@
 """``saucer-sitl``: the one console entry point (command-line contract of DEVELOPERS.md).
 
-Exit status: 0 success, 1 a flight diverged or a check failed, 2 bad usage or bad input.
+Exit status: 0 success, 1 a flight diverged or a check failed (or one of ``fly``'s processes
+ended early), 2 bad usage or bad input, 130 / 143 ``fly`` stopped by SIGINT / SIGTERM.
 With ``--json`` one JSON object goes to stdout; human text always goes to stderr.
 """
 
@@ -95,6 +96,45 @@ def _signing_args(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing on every ground-station link: FILE holds one line, the 32-byte key "
                         "as 64 hex digits or a passphrase (key = SHA-256 of it, as MAVProxy's 'signing key'); "
                         "or set $SAUCER_SITL_SIGNING_KEY. Unsigned or wrongly signed messages are dropped")
+
+
+def _host_port(s: str) -> tuple[str, int]:
+    host, sep, port = s.rpartition(":")
+    try:
+        n = int(port)
+    except ValueError:
+        n = -1
+    if not sep or not host or not 0 < n < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {s!r}")
+    return host, n
+
+
+def _hil_link_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--hil-peer", type=_host_port, metavar="HOST:PORT",
+                   help=f"take {what} from this address only (default: "
+                        + ("the udpout target; udpin: the first heartbeat's sender" if what == "actuators"
+                           else "the first simulator whose state is answered") + "); others: dropped, wrong_peer")
+    p.add_argument("--hil-signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing on the HIL link: FILE holds the key as --signing-key-file does; "
+                        "unsigned, forged and replayed frames are dropped and counted")
+    p.add_argument("--hil-key-fd", type=int, metavar="FD", help=argparse.SUPPRESS)   # the launcher's pipe
+
+
+def hil_key(args) -> bytes | None:
+    """The HIL link's key: ``--hil-signing-key-file`` or the launcher's pipe (``--hil-key-fd``)."""
+    from autopilot.process import read_key_fd, read_key_file
+    from autopilot.signing import SigningKeyError
+
+    if args.hil_signing_key_file and args.hil_key_fd is not None:
+        raise UsageError("--hil-signing-key-file and --hil-key-fd: give one of them")
+    try:
+        if args.hil_key_fd is not None:
+            return read_key_fd(args.hil_key_fd)
+        if args.hil_signing_key_file:
+            return read_key_file(args.hil_signing_key_file, "--hil-signing-key-file")
+    except SigningKeyError as exc:
+        raise UsageError(str(exc)) from None
+    return None
 
 
 def telemetry_factory(side: str, args):
@@ -244,9 +284,13 @@ def cmd_fly(args) -> int:
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
-            autopilot_args=ap_args, progress=not args.quiet, link=args.link, baud=args.baud,
-            usb_frame_ms=args.usb_frame_ms)
+            autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
+            reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms)
         summary["run_dir"] = str(out)
+        if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
+            _emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "
+                                      f"of {sc.duration_s:g} s; run dir {out}")
+            return status
         over = "UDP" if args.link == "udp" else f"a pty serial line at {args.baud} baud"
         mode = (f"two processes over {over} ({summary['mode']}, {summary['cpu_pinning']}, "
                 f"{summary['process_priority']}), run dir {out}")
@@ -265,18 +309,20 @@ def cmd_sim(args) -> int:
                          max_catchup_s=args.max_catchup,
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
-                         allow_remote=args.allow_remote)
+                         allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
+                         local_port=args.hil_local_port)
 
 
 def cmd_autopilot(args) -> int:
     from autopilot.process import run_autopilot
 
     key = signing_key(args)
+    hkey = hil_key(args)
     sc = load_scenario(args)
     return run_autopilot(controller_params(args), sc, args.hil, out_dir=args.out,
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
-                         signing_key=key, **gcs_options(args))
+                         signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, **gcs_options(args))
 
 
 def signing_key(args):
@@ -390,6 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--gcs", action="append", metavar="URL",
                    help="ground-station link of the autopilot (repeatable; default udpout 14550 and 14540)")
     f.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    f.add_argument("--no-hil-signing", action="store_true",
+                   help="two processes: do not sign the HIL link (default: signed with a fresh key per flight "
+                        "that the launcher hands each child through a pipe)")
     _allow_remote_arg(f)
     _signing_args(f)
     _telemetry_args(f)
@@ -418,6 +467,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sysid", type=int, default=1)
     s.add_argument("--autopilot-sysid", type=int, default=1)
     s.add_argument("--out", metavar="DIR")
+    s.add_argument("--hil-local-port", type=int, default=0, metavar="PORT",
+                   help="udpout: send from this local port (default: an ephemeral one), so that the "
+                        "autopilot can be told to accept this simulator only (--hil-peer)")
+    _hil_link_args(s, "actuators")
     _allow_remote_arg(s)
     _telemetry_args(s)
     s.set_defaults(func=cmd_sim)
@@ -445,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--param-file", metavar="FILE",
                    help="parameter file (NAME VALUE lines): loaded at start if it exists, written on "
                         "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
+    _hil_link_args(a, "states")
     _allow_remote_arg(a)
     _signing_args(a)
     _telemetry_args(a)
@@ -499,10 +553,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        status = args.func(args)
     except (UsageError, ScenarioError, ParameterError, EndpointError) as exc:
         print(f"saucer-sitl {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if argv is None and _quick_exit(args):
+        # Every file is written and closed; the interpreter's teardown (numba's and LLVM's)
+        # took 0.5-0.7 s more (measured), which a stopped flight cannot spend: its 1 s is for
+        # ending the processes. Not with rerun, whose recording may still flush at exit.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+def _quick_exit(args) -> bool:
+    """The process ends without the interpreter's teardown (sim, autopilot, two-process fly)."""
+    if args.command not in ("sim", "autopilot", "fly") or getattr(args, "rerun", "off") != "off":
+        return False
+    return not getattr(args, "in_process", False)
 
 
 if __name__ == "__main__":

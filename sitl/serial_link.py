@@ -133,7 +133,8 @@ def check_serial_rate(baud: float, rate_hz: float, speed: float = 1.0, signed: b
 class SerialLink:
     """A serial device as a HIL "socket": ``recvfrom`` gives one whole frame, ``sendto`` writes one.
 
-    ``addr`` is the device name in both directions (one peer: the other end of the cable).
+    ``addr`` is (device, baud) in both directions, shaped as a socket's (host, port): one peer,
+    the other end of the cable.
     Reads are non-blocking; a read that brings several frames keeps the rest in a queue
     (:attr:`pending`). A write the device cannot take whole (its transmit buffer full) keeps
     the rest and sends it before the next frame, so the stream never carries half a frame
@@ -160,6 +161,7 @@ class SerialLink:
         self.tx_dropped = 0
         self.tx_partial = 0
         self.hung_up = False
+        self.addr = (ep.device, ep.baud)
 
     # -- the socket calls the shells make --------------------------------------------------
     def fileno(self) -> int:
@@ -173,8 +175,8 @@ class SerialLink:
         """Frames already read and not yet taken by ``recvfrom``."""
         return bool(self._frames)
 
-    def recvfrom(self, _bufsize: int = 0) -> tuple[bytes, str]:
-        """The next whole frame and the device name; BlockingIOError when none is ready."""
+    def recvfrom(self, _bufsize: int = 0) -> tuple[bytes, tuple[str, int]]:
+        """The next whole frame and (device, baud); BlockingIOError when none is ready."""
         frames = self._frames
         if not frames:
             if self.hung_up:
@@ -194,7 +196,7 @@ class SerialLink:
             frames.extend(self.parser.feed(data))
             if not frames:
                 raise BlockingIOError
-        return frames.popleft(), self.ep.device
+        return frames.popleft(), self.addr
 
     def sendto(self, frame: bytes, _addr=None) -> int:
         """Write one frame (the address is ignored: a cable has one other end)."""

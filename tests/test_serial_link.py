@@ -123,7 +123,7 @@ def test_serial_link_gives_whole_frames_from_split_and_glued_reads(pty_pair):
             except BlockingIOError:
                 time.sleep(0.01)
         assert [f for f, _ in got] == frames
-        assert {a for _, a in got} == {path}
+        assert {a for _, a in got} == {(path, 921600)}
         assert not link.pending
         assert link.parser.counters()["garbage_bytes"] == 3
         # and the other way: a frame written whole
