@@ -159,7 +159,8 @@ def test_processes_refuse_a_missing_device_and_an_impossible_rate_with_status_2(
     assert p.returncode == 2 and "does not exist" in p.stderr
     p = subprocess.run(cli("fly", "--link", "pty", "--baud", "921600", "--real-time", "--duration", "1",
                            "--out", str(tmp_path / "run")), env=env, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2 and "--rate 800" in p.stderr, p.stderr
+    # the HIL link is signed by default: 106-byte controls, so 625 Hz (1 kHz unsigned: 800 Hz)
+    assert p.returncode == 2 and "--rate 625" in p.stderr, p.stderr
 
 
 def paper(duration_s: float | None = None, rate_hz: float = 1000.0):
@@ -188,9 +189,11 @@ def test_lockstep_over_a_pty_line_at_921600_baud_is_bit_identical_to_the_in_proc
 
 @pytest.mark.e2e
 def test_real_time_paper_scenario_over_a_pty_line_at_the_highest_rate_it_carries(tmp_path):
-    """921600 baud carries 800 Hz (not 1 kHz): the paper's Section 5 in real time over the
-    line, within the paper's band (max |h - h_d| < 0.5 m, < 0.2 m after 20 s)."""
-    sc = paper(rate_hz=800.0)
+    """921600 baud carries 625 Hz signed (800 Hz unsigned; not 1 kHz): the paper's Section 5 in
+    real time over the line, within the paper's band (max |h - h_d| < 0.5 m, < 0.2 m after 20 s)."""
+    rate = highest_round_rate_hz(rate_limit_hz(921600, signed=True))
+    assert rate == 625
+    sc = paper(rate_hz=rate)
     summary, out, status = launcher.fly_two_process(sc, ControllerParams(), None, str(tmp_path / "rt"),
                                                     realtime=True, timeout_s=20.0, link="pty", baud=921600)
     assert status == 0, {k: summary.get(k) for k in ("diverged", "max_abs_error_m", "sim_report")}
