@@ -191,6 +191,7 @@ class AutopilotShell:
         self.gcs_unit_max: dict[str, float] = {}      # costliest unit per kind (message, event, send) [s CPU]
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each reply; tap.close()
         self.burst = BurstLog("autopilot")   # at most one log line per drop kind per second
+        self.tx_burst = BurstLog("autopilot", what="frame not sent")
         self.hil_peer = None
         self.gcs_tlog = None     # telemetry.tlog.TlogWriter: the ground-station stream, both directions
         self.journal = None      # telemetry.journal.JournalWriter: every call into the core (replay)
@@ -378,6 +379,8 @@ class AutopilotShell:
             self.hil_sock.sendto(self.guard.seal(frame, time.monotonic()), addr)
         except OSError:           # full send buffer: the simulator re-sends its state
             self.hil_send_errors += 1
+            if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
+                self.hil_drop_line(line)
 
     # -- ground-station glue ---------------------------------------------------------------
     def snapshot(self) -> gs.VehicleSnapshot:
@@ -596,7 +599,7 @@ class AutopilotShell:
                     self._send_hil(trim, self.hil_peer)
                 for line in self.core.pop_events():
                     print(f"autopilot: {line}", file=sys.stderr, flush=True)
-                for line in self.burst.flush(now):
+                for line in self.burst.flush(now) + self.tx_burst.flush(now):
                     self.hil_drop_line(line)
                 if (self.idle_exit_s > 0 and self.last_state_wall > 0
                         and time.monotonic() - self.last_state_wall > self.idle_exit_s):

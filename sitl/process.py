@@ -103,6 +103,7 @@ class SimulatorShell:
         self.drift_s = float("nan")
         self.wall_s = float("nan")
         self.burst = BurstLog("sim")
+        self.tx_burst = BurstLog("sim", what="frame not sent")
         self.receive_errors = 0
         self.resends = 0
         self.local = None
@@ -136,6 +137,8 @@ class SimulatorShell:
             self.sock.sendto(frame, self.peer)
         except OSError:       # a full send buffer, a pending ICMP error: lockstep re-sends
             self.send_errors += 1
+            if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
+                print(line, file=sys.stderr, flush=True)
         if self.tlog is not None:
             self.tlog.write(frame)
 
@@ -261,7 +264,7 @@ class SimulatorShell:
                     f"time_usec={self.core.t_us} (step {self.core.k}) from {who}; "
                     f"rejected datagrams: {self.rejected()}"))
                 break
-            for line in self.burst.flush(time.monotonic()):
+            for line in self.burst.flush(time.monotonic()) + self.tx_burst.flush(time.monotonic()):
                 print(line, file=sys.stderr, flush=True)
             if idle >= self.resend_s and not self.realtime:
                 if not self.waiting_logged or self.core.k == 0:
@@ -365,7 +368,8 @@ class SimulatorShell:
         finally:
             for t in tasks:
                 t.cancel()
-            for line in self.burst.flush(time.monotonic(), force=True):
+            now = time.monotonic()
+            for line in self.burst.flush(now, force=True) + self.tx_burst.flush(now, force=True):
                 print(line, file=sys.stderr, flush=True)
             loop.remove_reader(self.sock.fileno())
             self.sock.close()

@@ -139,7 +139,8 @@ class SerialLink:
     (:attr:`pending`). A write the device cannot take whole (its transmit buffer full) keeps
     the rest and sends it before the next frame, so the stream never carries half a frame
     followed by another; a frame that finds the rest still unsent is dropped and counted
-    (``tx_dropped``): the line is saturated, and a queued control would only arrive late.
+    (``tx_dropped``, and ``sendto`` raises BlockingIOError as a full socket buffer does): the
+    line is saturated, and a queued control would only arrive late.
 
     A device that goes away (a USB cable pulled, the other end of a pty closed) reads as a
     hang-up: :attr:`hung_up` becomes True and ``recvfrom`` raises ``ConnectionError``
@@ -204,12 +205,12 @@ class SerialLink:
             self._flush()
             if self._tx:
                 self.tx_dropped += 1
-                return 0
+                raise BlockingIOError(errno.EAGAIN, f"serial line {self.ep} saturated: frame not written")
         try:
             n = os.write(self.fd, frame)
         except (BlockingIOError, InterruptedError):
             self.tx_dropped += 1
-            return 0
+            raise BlockingIOError(errno.EAGAIN, f"serial line {self.ep} saturated: frame not written") from None
         self.tx_frames += 1
         self.tx_bytes += n
         if n < len(frame):

@@ -20,6 +20,7 @@ from sitl.serial_link import (
     SerialEndpoint,
     SerialLink,
     check_serial_rate,
+    highest_round_rate_hz,
     hil_step_bytes,
     open_serial,
     rate_limit_hz,
@@ -185,6 +186,10 @@ def test_lockstep_over_a_pty_line_at_921600_baud_is_bit_identical_to_the_in_proc
     up = summary["relay_report"]["measured_delay_ms"]["up"]["mean"]
     assert up >= 0.9 * wire_time_s(93, 921600) * 1e3      # the line's time was really spent
     assert summary["sim_report"]["serial"]["parser"]["frames"] >= sc.steps
+    from autopilot import replay
+    from telemetry import journal
+
+    assert replay.replay(*journal.read(out / journal.FILENAME)).reproduced
 
 
 @pytest.mark.e2e
@@ -205,3 +210,45 @@ def test_real_time_paper_scenario_over_a_pty_line_at_the_highest_rate_it_carries
     # the autopilot measured the line: its TIMESYNC round trip holds both frames' wire time
     rtt = summary["autopilot_link"]["rtt_ms"]["p50"]
     assert rtt >= (wire_time_s(68, 921600) + wire_time_s(28, 921600)) * 1e3 * 0.9
+    # and the serial session replays bit for bit from the autopilot's journal (issue 12, item 4)
+    from autopilot import replay
+    from telemetry import journal
+
+    result = replay.replay(*journal.read(out / journal.FILENAME))
+    assert result.reproduced and result.mode == "realtime" and result.steps > 0.9 * sc.steps
+
+
+def test_a_saturated_line_drops_whole_frames_and_never_cuts_one(pty_pair):
+    """Nobody reads the other end: the device's buffer fills, a frame is refused whole
+    (BlockingIOError, counted), and what went on the line is whole frames only."""
+    from sitl.stream import StreamParser
+
+    master, path = pty_pair
+    link = SerialLink(SerialEndpoint(path, 921600))
+    try:
+        frames = [hil.encode_hil_actuator_controls(1000 * k + 1, np.full(16, 0.01 * (k % 50)), 1, 1, k % 256, 1, 1)
+                  for k in range(1, 2000)]
+        sent, refused = [], 0
+        for f in frames:
+            try:
+                link.sendto(f)
+                sent.append(f)
+            except BlockingIOError:
+                refused += 1
+        assert refused > 0 and link.report()["tx_dropped"] == refused
+        parser, got = StreamParser(), []
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except BlockingIOError:
+                break
+            if not chunk:
+                break
+            got += parser.feed(chunk)
+            os.set_blocking(master, False)
+            if link._tx:
+                link._flush()          # the tail of a frame the device took in part goes out first
+        assert parser.counters()["garbage_bytes"] == 0
+        assert got == sent[:len(got)] and len(got) >= len(sent) - 1
+    finally:
+        link.close()
