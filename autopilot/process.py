@@ -676,7 +676,9 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
 
     warm_up_cores(sc)
     # real time over a delayed link: TIMESYNC both ways, the predictor and the reference lead
-    delayed = dataclasses.replace(params, link=params.link.replace(delay_ms=3.0))
+    # (three periods, whatever the rate: a delay under one period predicts nothing, and at
+    # 80 Hz a 3 ms one left the lead to compile in flight, a 0.4 s stall measured at start)
+    delayed = dataclasses.replace(params, link=params.link.replace(delay_ms=min(3.0 * sc.period_us * 1e-3, 400.0)))
     core, sim = AutopilotCore(delayed, sc, lockstep=False), SimulatorCore(sc, lockstep=False)
     for i in range(3):
         sim.receive(core.receive(sim.state_frame(), 0.2 * i))

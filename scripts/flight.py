@@ -147,6 +147,9 @@ def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H
     is_diverged = False
     while not sim.done:
         reply = ap.receive(sim.state_frame())
+        if reply is None and ap.last_drop in (hil.Drop.OUT_OF_RANGE, hil.Drop.NOT_FINITE):
+            is_diverged = True       # the aircraft left what a HIL_STATE can carry: a divergence
+            break
         if reply is None or not sim.receive(reply):
             raise RuntimeError(f"in-process HIL exchange failed at step {sim.k}")
         for tap in taps_a:

@@ -425,7 +425,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
-        check_serial_rate(ep.baud, sc.rate_hz, speed)
+        check_serial_rate(ep.baud, sc.rate_hz, speed, signed=hil_key is not None)
     link = endpoints.open_link(ep) if ep.mode == "serial" else None   # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime)

@@ -236,3 +236,34 @@ print(json.dumps({"late": sorted(k for k, n in process.numba_overloads().items()
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["reinits"] >= 1 and out["rx"] > 30 and out["gap_steps"] >= 5 and out["timesync"] > 5  # the paths ...
     assert out["late"] == []                                # ... and none compiled after the warm-up
+
+
+def test_the_warm_up_covers_the_predictor_at_a_low_rate():
+    """At 80 Hz (a 115200-baud serial line's rate) a 3 ms warm-up delay predicted nothing, and
+    the reference lead compiled in flight: a 0.4 s stall at start, measured."""
+    code = r'''
+import dataclasses, json
+from autopilot import process
+from autopilot.controller import ControllerParams
+from autopilot.core import AutopilotCore
+from sitl import scenario
+from sitl.simulator import SimulatorCore
+sc = dataclasses.replace(scenario.load(), duration_s=1.0).with_rate(80.0)
+params = ControllerParams()
+process.warm_up(sc, params)
+ready = process.numba_overloads()
+core = AutopilotCore(dataclasses.replace(params, link=params.link.replace(delay_ms=25.0)), sc, lockstep=False)
+sim = SimulatorCore(sc, lockstep=False)
+now = 0.0
+for k in range(sc.steps):
+    sim.receive(core.receive(sim.state_frame(), now))
+    sim.advance_holding()
+    now += sc.period_us * 1e-6
+print(json.dumps({"late": sorted(k for k, n in process.numba_overloads().items() if n > ready.get(k, 0)),
+                  "periods": core.link_report()["predicted_periods"]}))
+'''
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["periods"] == 2                 # the lead and the predictor ran ...
+    assert out["late"] == []                   # ... and nothing compiled after the warm-up
