@@ -40,7 +40,7 @@ shell gives it the offset from the loop's clock to Unix time once, and prints it
 lines (rejected frames, once per burst). The key is never printed, only its fingerprint.
 
 It stops on SIGTERM/SIGINT or after ``idle_exit_s`` without a state once flying, and writes
-its time history to ``out_dir/autopilot.csv``, the ground-station changes with the sim time
+its time history to ``out_dir/autopilot.parquet``, the ground-station changes with the sim time
 after which each applied to ``out_dir/gcs_events.json``, and counters to
 ``out_dir/autopilot_report.json``.
 """
@@ -69,7 +69,6 @@ from autopilot import signals as sig
 from autopilot import signing as sgn
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from autopilot.signals import NAMES
 from sitl import endpoints, hil
 from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
@@ -896,8 +895,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     if out_dir:
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
-        rundir.write_csv(d / "autopilot.csv", NAMES, core.history())
-        rundir.write_ap_time(d / "autopilot_time.csv", core.times_us)
+        rundir.write_autopilot(d, core.history(), core.times_us)
         report = {"steps": len(core.rows),
                   "rejected": {k.value: v for k, v in core.rejected.items()} | shell.guard.counts(),
                   "hil_link": shell.guard.report(),

@@ -5,8 +5,14 @@ nothing feeds it back). Unused entries of a controller are 0."""
  Z_H, Z_MU, Z_THETA, Z_Q, D_MU_HAT, D_Q_HAT, H_EST, MU_EST, FAULT) = range(21)
 N_OUT = 21
 
-NAMES = ("delta1_rad", "delta2_rad", "delta3_rad", "throttle", "h_d_m", "h_d_dot_m_s", "mu_r_rad",
-         "theta_r_rad", "q_r_rad_s", "x_mu_r_rad_s", "x_theta_r_rad_s", "x_q_r_rad_s2", "z_h_m",
-         "z_mu_rad", "z_theta_rad", "z_q_rad_s", "d_mu_hat_rad_s", "d_q_hat_rad_s2", "h_est_m",
-         "mu_est_rad", "fault")
+#: (name, unit) of each output in the order above: the history columns and the units a run
+#: directory's Parquet schema carries (UDUNITS strings; "1": dimensionless, a fraction or a code).
+COLUMNS = (("delta1_rad", "rad"), ("delta2_rad", "rad"), ("delta3_rad", "rad"), ("throttle", "1"),
+           ("h_d_m", "m"), ("h_d_dot_m_s", "m/s"), ("mu_r_rad", "rad"), ("theta_r_rad", "rad"),
+           ("q_r_rad_s", "rad/s"), ("x_mu_r_rad_s", "rad/s"), ("x_theta_r_rad_s", "rad/s"),
+           ("x_q_r_rad_s2", "rad/s^2"), ("z_h_m", "m"), ("z_mu_rad", "rad"), ("z_theta_rad", "rad"),
+           ("z_q_rad_s", "rad/s"), ("d_mu_hat_rad_s", "rad/s"), ("d_q_hat_rad_s2", "rad/s^2"),
+           ("h_est_m", "m"), ("mu_est_rad", "rad"), ("fault", "1"))
+NAMES = tuple(n for n, _ in COLUMNS)
+UNITS = dict(COLUMNS)
 assert len(NAMES) == N_OUT

@@ -577,8 +577,8 @@ def _fly_two_process(spec: CaseSpec, sc, params):
         # not pinned: cases run in parallel, and each would pick the same "idlest" CPU
         summary, out, _ = launcher.fly_two_process(sc, params, str(path), str(Path(tmp) / "run"),
                                                    pin_cpu=None)
-        _, sim = rundir.read_csv(out / "sim.csv")
-        _, ap = rundir.read_csv(out / "autopilot.csv")
+        _, sim = rundir.read_sim(out)
+        _, ap, _ = rundir.read_autopilot(out)
     return sim, ap, bool(summary["diverged"])
 
 

@@ -536,6 +536,12 @@ def build_parser() -> argparse.ArgumentParser:
     _replay.add_arguments(rp)
     rp.set_defaults(func=_replay.run_cli)
 
+    ex = sub.add_parser("export", help="a run directory's histories as CSV files (--csv)")
+    from scripts import export as _export
+
+    _export.add_arguments(ex)
+    ex.set_defaults(func=_export.run_cli)
+
     rl = sub.add_parser("relay", help="fault-injecting UDP relay: drop, delay, duplicate, reorder (seeded)")
     from scripts import relay as _relay
 

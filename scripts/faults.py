@@ -296,7 +296,7 @@ def _real_time_case(sc, params, scenario_file, parent: Path, faults, loss: float
         summary, _, status = launcher.fly_two_process(
             sc, params, scenario_file, str(run), realtime=True, speed=speed, timeout_s=timeout_s,
             relay=_relay_options(faults, speed, seed))
-        summary.update(tracking(sc, params, rundir.read_csv(run / "sim.csv")[1]))
+        summary.update(tracking(sc, params, rundir.read_sim(run)[1]))
         row = case_row(loss, d, speed, summary, status, jitter_ms=j, baud=b)
         if status == 130:                    # Ctrl-C in the launcher: stop the table
             raise KeyboardInterrupt

@@ -431,11 +431,10 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
             raise Interrupted(status - 128)
         return summary, out, status
     try:
-        _, simh = rundir.read_csv(out / "sim.csv")
-        _, aph = rundir.read_csv(out / "autopilot.csv")
+        _, simh = rundir.read_sim(out)
+        _, aph, ap_t = rundir.read_autopilot(out)
     except OSError as exc:
         raise LaunchFailed(f"run produced no histories in {out}: {exc}") from None
-    ap_t = rundir.read_ap_time(out / "autopilot_time.csv")
     # real time: a lost state is a step the autopilot never answered, so only the simulator's
     # history must be complete; rows are paired on the time of the state each row answers
     i_sim, i_ap = hc.pair_rows(len(simh), len(aph), ap_t, sc.period_us)

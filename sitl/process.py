@@ -455,7 +455,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     if out_dir:
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
-        rundir.write_csv(d / "sim.csv", hc.SIM_COLUMNS, core.flown())
+        rundir.write_sim(d, core.flown())
         (d / "sim_report.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"

@@ -54,7 +54,7 @@ _COLORS = ("tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:
            "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 _REQUIRED_SIM = ("t_s", "h_m")
 _REQUIRED_AP = ("h_d_m",)
-_FILES = ("sim.csv", "autopilot.csv", "metrics.json", "config.json")
+_FILES = ("metrics.json", "config.json")     # and the two histories (rundir.missing_histories)
 _DPI = 120
 
 
@@ -121,10 +121,10 @@ def _load(path: str | Path) -> dict:
         raise ValueError(f"run directory does not exist: {d}")
     if not d.is_dir():
         raise ValueError(f"run directory is not a directory: {d}")
-    missing = [f for f in _FILES if not (d / f).is_file()]
+    missing = rundir.missing_histories(d) + [f for f in _FILES if not (d / f).is_file()]
     if missing:
         raise ValueError(f"invalid run directory {d}: missing {', '.join(missing)} "
-                         f"(expected {', '.join(_FILES)})")
+                         f"(expected {rundir.SIM_FILE}, {rundir.AP_FILE}, {', '.join(_FILES)})")
     try:
         raw = rundir.read(d)
     except (OSError, ValueError) as e:          # json.JSONDecodeError is a ValueError

@@ -1,16 +1,24 @@
 """Run directories: what one flight leaves on disk.
 
     RUN_DIR/
-      sim.csv        simulator time history (columns telemetry.history.SIM_COLUMNS, SI)
-      autopilot.csv  autopilot time history (columns autopilot.signals.NAMES, SI), one row
-                     per state answered
-      autopilot_time.csv  time_usec of the state each autopilot row answers (sim clock);
-                     rows of the two histories are paired on it (telemetry.history.pair_rows)
-      metrics.json   the metrics of telemetry.metrics plus run facts (wall time, RTF, ...)
-      config.json    scenario and controller parameters used (for reproduction)
+      sim.parquet        simulator time history: float64 columns telemetry.history.SIM_COLUMNS
+                         (SI), one row per control step
+      autopilot.parquet  autopilot time history: float64 columns autopilot.signals.NAMES (SI),
+                         one row per state answered, and int64 ``time_usec``: the time of the
+                         state each row answers (sim clock); rows of the two histories are paired
+                         on it (telemetry.history.pair_rows). An in-process flight has no
+                         ``time_usec`` (its rows are the steps).
+      metrics.json       the metrics of telemetry.metrics plus run facts (wall time, RTF, ...)
+      config.json        scenario and controller parameters used (for reproduction)
 
-CSV keeps the files readable by anything; values are written with repr precision so a run
-read back is bit-identical to the arrays that were written.
+Each Parquet field carries its unit in its metadata (``{"unit": "rad/s"}``, UDUNITS strings,
+"1" dimensionless; the tables are telemetry.history.SIM_TABLE and autopilot.signals.COLUMNS)
+and the schema says which history it holds (``{"history": "sim"}``). float64 is stored as
+float64, so a run read back is bit-identical to the arrays written (NaN and -0.0 included).
+Files are written under a temporary name and renamed: a writer killed half-way leaves no
+truncated history. ``saucer-sitl export RUN_DIR --csv`` writes the CSV files this module
+wrote before (sim.csv, autopilot.csv, autopilot_time.csv; :func:`write_csv`, repr precision,
+also bit-exact), and the readers still read a run directory of CSV files.
 """
 
 from __future__ import annotations
@@ -18,13 +26,31 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import os
 import typing
 from pathlib import Path
 
 import numpy as np
 
+# imported with this module, so a process that writes a history pays for the import when it
+# starts, not in the 0.6 s a stopped child has between SIGTERM and SIGKILL
+import pyarrow as pa
+import pyarrow.parquet as pq
+
 from autopilot.signals import NAMES as AP_COLUMNS
-from telemetry.history import SIM_COLUMNS
+from autopilot.signals import UNITS as AP_UNITS
+from telemetry.history import SIM_COLUMNS, SIM_UNITS
+
+SIM_FILE = "sim.parquet"
+AP_FILE = "autopilot.parquet"
+#: the autopilot history's time column (int64, the sim clock of the state each row answers)
+AP_TIME = "time_usec"
+AP_TIME_UNIT = "us"
+#: the CSV files of ``export --csv`` (and of run directories written before Parquet)
+SIM_CSV, AP_CSV, AP_TIME_CSV = "sim.csv", "autopilot.csv", "autopilot_time.csv"
+
+#: Parquet writer options. Measured on the 100 s 1 kHz paper flight (README, run directories).
+_PARQUET = {"compression": "zstd", "compression_level": 1, "use_dictionary": False}
 
 
 def _jsonable(obj):
@@ -73,6 +99,7 @@ def from_jsonable(cls, obj):
 
 
 def write_csv(path: Path, columns, data: np.ndarray) -> None:
+    """One history as CSV: a header line, then ``repr`` of each value (exact when read back)."""
     with open(path, "w") as f:
         f.write(",".join(columns) + "\n")
         for row in data:
@@ -92,32 +119,124 @@ def write_ap_time(path: Path, time_us) -> None:
         f.writelines(f"{int(v)}\n" for v in time_us)
 
 
-def read_ap_time(path: Path) -> np.ndarray | None:
+def _write_parquet(path: Path, history: str, columns, units: dict, data, time_us=None) -> None:
+    data = np.asarray(data, dtype=np.float64)
+    if data.ndim != 2 or data.shape[1] != len(columns):
+        raise ValueError(f"{history} history: {data.shape} values for {len(columns)} columns")
+    fields = [pa.field(c, pa.float64(), nullable=False, metadata={"unit": units[c]}) for c in columns]
+    arrays = [pa.array(col) for col in np.ascontiguousarray(data.T)]
+    if time_us is not None:
+        fields.append(pa.field(AP_TIME, pa.int64(), nullable=False, metadata={"unit": AP_TIME_UNIT}))
+        arrays.append(pa.array(np.asarray(time_us, dtype=np.int64)))
+    table = pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata={"history": history}))
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pq.write_table(table, tmp, use_byte_stream_split=list(columns), **_PARQUET)
+    os.replace(tmp, path)
+
+
+def _read_parquet(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None]:
+    table = pq.read_table(path)
+    names = [n for n in table.column_names if n != AP_TIME]
+    for n in names:
+        if table.schema.field(n).type != pa.float64():
+            raise ValueError(f"{path}: column {n} is {table.schema.field(n).type}, not float64")
+    data = (np.column_stack([table.column(n).to_numpy() for n in names]) if names
+            else np.zeros((table.num_rows, 0)))
+    t = table.column(AP_TIME).to_numpy().astype(np.int64) if AP_TIME in table.column_names else None
+    return names, data, t
+
+
+def write_sim(run_dir: str | Path, sim: np.ndarray) -> Path:
+    """RUN_DIR/sim.parquet (the directory is created); returns the file."""
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    _write_parquet(d / SIM_FILE, "sim", SIM_COLUMNS, SIM_UNITS, sim)
+    return d / SIM_FILE
+
+
+def write_autopilot(run_dir: str | Path, ap: np.ndarray, time_us=None) -> Path:
+    """RUN_DIR/autopilot.parquet, with the ``time_usec`` column when ``time_us`` is given."""
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    if time_us is not None and len(time_us) != len(ap):
+        # the core appends a row and its time together; a child stopped between the two appends
+        # keeps the rows both have (a writer raising here would lose the whole flight)
+        n = min(len(time_us), len(ap))
+        ap, time_us = ap[:n], time_us[:n]
+    _write_parquet(d / AP_FILE, "autopilot", AP_COLUMNS, AP_UNITS, ap, time_us)
+    return d / AP_FILE
+
+
+def read_sim(run_dir: str | Path) -> tuple[list[str], np.ndarray]:
+    """(columns, rows) of RUN_DIR's simulator history (sim.parquet, else an older sim.csv)."""
+    d = Path(run_dir)
+    if (d / SIM_FILE).exists() or not (d / SIM_CSV).exists():
+        return _read_parquet(d / SIM_FILE)[:2]
+    return read_csv(d / SIM_CSV)
+
+
+def read_autopilot(run_dir: str | Path) -> tuple[list[str], np.ndarray, np.ndarray | None]:
+    """(columns, rows, time_usec or None) of RUN_DIR's autopilot history (autopilot.parquet,
+    else an older autopilot.csv and autopilot_time.csv)."""
+    d = Path(run_dir)
+    if (d / AP_FILE).exists() or not (d / AP_CSV).exists():
+        return _read_parquet(d / AP_FILE)
+    cols, ap = read_csv(d / AP_CSV)
+    t = d / AP_TIME_CSV
+    return cols, ap, np.loadtxt(t, skiprows=1, ndmin=1, dtype=np.int64) if t.exists() else None
+
+
+def read_ap_time(run_dir: str | Path) -> np.ndarray | None:
     """The autopilot rows' time_usec, or None when the run has none."""
-    if not path.exists():
-        return None
-    return np.loadtxt(path, skiprows=1, ndmin=1, dtype=np.int64)
+    d = Path(run_dir)
+    if (d / AP_FILE).exists():
+        if AP_TIME not in pq.read_schema(d / AP_FILE).names:
+            return None
+        return pq.read_table(d / AP_FILE, columns=[AP_TIME]).column(AP_TIME).to_numpy().astype(np.int64)
+    return read_autopilot(d)[2] if (d / AP_CSV).exists() else None
+
+
+def missing_histories(run_dir: str | Path) -> list[str]:
+    """The histories RUN_DIR lacks (Parquet, or the CSV of an older run): [] when it has both."""
+    d = Path(run_dir)
+    return [f"{new} (or {old})" for new, old in ((SIM_FILE, SIM_CSV), (AP_FILE, AP_CSV))
+            if not ((d / new).is_file() or (d / old).is_file())]
+
+
+def export_csv(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """RUN_DIR's histories as the CSV files of :func:`write_csv` (in ``out_dir``, default
+    RUN_DIR); autopilot_time.csv only when the run has times. Returns the files written."""
+    d = Path(run_dir)
+    out = Path(out_dir) if out_dir is not None else d
+    sim_cols, sim = read_sim(d)
+    ap_cols, ap, t = read_autopilot(d)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / SIM_CSV, sim_cols, sim)
+    write_csv(out / AP_CSV, ap_cols, ap)
+    files = [out / SIM_CSV, out / AP_CSV]
+    if t is not None:
+        write_ap_time(out / AP_TIME_CSV, t)
+        files.append(out / AP_TIME_CSV)
+    return files
 
 
 def write(run_dir: str | Path, sim: np.ndarray, ap: np.ndarray, metrics: dict, config: dict,
           ap_time_us=None) -> Path:
     """Write one run; returns the directory."""
     d = Path(run_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    write_csv(d / "sim.csv", SIM_COLUMNS, sim)
-    write_csv(d / "autopilot.csv", AP_COLUMNS, ap)
-    if ap_time_us is not None:
-        write_ap_time(d / "autopilot_time.csv", ap_time_us)
+    write_sim(d, sim)
+    write_autopilot(d, ap, ap_time_us)
     (d / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
     (d / "config.json").write_text(json.dumps(_jsonable(config), indent=2, sort_keys=True) + "\n")
     return d
 
 
 def read(run_dir: str | Path) -> dict:
-    """{'sim': array, 'ap': array, 'sim_columns', 'ap_columns', 'metrics', 'config'}."""
+    """{'sim': array, 'ap': array, 'ap_time_us': array or None, 'sim_columns', 'ap_columns',
+    'metrics', 'config'}."""
     d = Path(run_dir)
-    sim_cols, sim = read_csv(d / "sim.csv")
-    ap_cols, ap = read_csv(d / "autopilot.csv")
-    return {"sim": sim, "ap": ap, "sim_columns": sim_cols, "ap_columns": ap_cols,
+    sim_cols, sim = read_sim(d)
+    ap_cols, ap, t = read_autopilot(d)
+    return {"sim": sim, "ap": ap, "ap_time_us": t, "sim_columns": sim_cols, "ap_columns": ap_cols,
             "metrics": json.loads((d / "metrics.json").read_text()),
             "config": json.loads((d / "config.json").read_text())}

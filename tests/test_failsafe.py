@@ -337,11 +337,11 @@ def test_restarting_the_autopilot_mid_flight_in_lockstep_resumes_the_flight(tmp_
     rep = json.loads((tmp_path / "sim" / "sim_report.json").read_text())
     assert rep["steps"] == int(duration * 1000) and rep["resends"] >= 1
     assert any("waiting for HIL_ACTUATOR_CONTROLS" in ln for ln in lines)
-    _, simh = rundir.read_csv(tmp_path / "sim" / "sim.csv")
-    _, ap1h = rundir.read_csv(tmp_path / "ap1" / "autopilot.csv") if (tmp_path / "ap1" / "autopilot.csv").exists() \
-        else (None, None)
+    _, simh = rundir.read_sim(tmp_path / "sim")
+    _, ap1h, _ = rundir.read_autopilot(tmp_path / "ap1") if (tmp_path / "ap1" / rundir.AP_FILE).exists() \
+        else (None, None, None)
     assert ap1h is None                              # killed: it wrote nothing
-    _, ap2h = rundir.read_csv(tmp_path / "ap2" / "autopilot.csv")
+    _, ap2h, _ = rundir.read_autopilot(tmp_path / "ap2")
     n2 = len(ap2h)                                   # lockstep: one row per step, to the end
     assert 10_000 <= simh.shape[0] - n2 < 25_000
     e = simh[-n2:, 1] - ap2h[:, sig.H_D]             # it flew on, tracking its reference

@@ -492,8 +492,8 @@ def test_hostile_flood_at_the_running_autopilot_gcs_socket_changes_nothing(tmp_p
     recs = records(tmp_path / "gcs.tlog")                 # every frame accepted and sent, DROP_BUDGET drops
     assert len(recs) == tl["frames"] == (1 + n - drops) + g["links"][0]["tx"] + DROP_BUDGET   # 1: hello
     # the flight flown meanwhile is the clean flight, bit for bit
-    _, simh = rundir.read_csv(tmp_path / "sim.csv")
-    _, aph = rundir.read_csv(tmp_path / "autopilot.csv")
+    _, simh = rundir.read_sim(tmp_path)
+    _, aph, _ = rundir.read_autopilot(tmp_path)
     assert np.array_equal(simh, clean.sim) and np.array_equal(aph, clean.ap)
     got = tm.compute(simh, aph, False, sc.duration_s, sc.disturbances.pulse_start_s)
     assert got == clean.metrics

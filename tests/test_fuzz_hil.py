@@ -424,8 +424,8 @@ def test_hostile_flood_at_both_running_processes_changes_nothing(tmp_path, procs
     states = sim_rep["replies"] + sim_rep["resends"]       # the first, one per reply but the last, re-sends
     assert len(recs) == tl["frames"] == states + sim_rep["replies"] + sim_rep["duplicate_replies"] + DROP_BUDGET
     # the flight flown meanwhile is the clean flight, bit for bit
-    _, simh = rundir.read_csv(tmp_path / "sim.csv")
-    _, aph = rundir.read_csv(tmp_path / "autopilot.csv")
+    _, simh = rundir.read_sim(tmp_path)
+    _, aph, _ = rundir.read_autopilot(tmp_path)
     assert np.array_equal(simh, clean.sim) and np.array_equal(aph, clean.ap)
     got = tm.compute(simh, aph, False, sc.duration_s, sc.disturbances.pulse_start_s)
     assert got == clean.metrics

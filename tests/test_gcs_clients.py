@@ -257,8 +257,8 @@ class Flight:
         self.ap.send_signal(signal.SIGTERM)
         assert self.ap.wait(timeout=30) == 0, (self.tmp / "autopilot.err").read_text()[-2000:]
         self.ap_err.close()
-        _, simh = rundir.read_csv(self.out / "sim.csv")
-        _, aph = rundir.read_csv(self.out / "autopilot.csv")
+        _, simh = rundir.read_sim(self.out)
+        _, aph, _ = rundir.read_autopilot(self.out)
         return {"sim": simh, "ap": aph, "events": json.loads((self.out / "gcs_events.json").read_text()),
                 "report": json.loads((self.out / "autopilot_report.json").read_text())}
 
@@ -573,9 +573,8 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     t_join = min(e["after_time_us"] for e in events) * 1e-6
     assert 3.0 < t_join < duration - 4.0, t_join
     # the flight stayed in the paper's band through it (truth h against the reference h_d)
-    _, simh = rundir.read_csv(out / "sim.csv")
-    _, aph = rundir.read_csv(out / "autopilot.csv")
-    ap_t = rundir.read_ap_time(out / "autopilot_time.csv")
+    _, simh = rundir.read_sim(out)
+    _, aph, ap_t = rundir.read_autopilot(out)
     i_sim, i_ap = hc.pair_rows(len(simh), len(aph), ap_t, 1000)
     t = simh[i_sim, hc.C_T]
     err_h = np.abs(simh[i_sim, hc.C_H] - aph[i_ap, sig.H_D])

@@ -133,7 +133,7 @@ def test_a_signed_two_process_flight_equals_an_unsigned_one_bit_for_bit(tmp_path
     # the key is in no file of the run directory and on no command line
     assert rep["hil_link"]["key_fingerprint"] and all(
         "hil-key-fd" not in p.read_text(errors="ignore") or p.name.endswith(".json")
-        for p in out1.iterdir() if p.is_file() and p.suffix in (".json", ".csv"))
+        for p in out1.iterdir() if p.is_file() and p.suffix in (".json", ".csv", ".parquet"))
 
 
 # ---------------------------------------------------------------- stopping cleanly
@@ -206,7 +206,7 @@ def test_a_signal_to_fly_stops_every_process_within_a_second(tmp_path, sig, stat
         assert gone(family) == []                # no orphan, no zombie
         err = "".join(fly.lines)
         assert f"stopped by {signal.Signals(sig).name}" in err and str(fly.out) in err
-        assert "flew" in err and (fly.out / "sim.csv").exists()     # what was flown, kept
+        assert "flew" in err and (fly.out / rundir.SIM_FILE).exists()     # what was flown, kept
         assert 10_000 <= json.loads((fly.out / "sim_report.json").read_text())["steps"] < 600_000
     finally:
         fly.kill()

@@ -17,6 +17,7 @@ from autopilot.controller import ControllerParams
 from scripts import faults, flight, launcher
 from scripts.relay import DIRECTIONS, DOWN, UP, LinkFaults, Relay, RelayCore, parse_hostport
 from sitl import scenario
+from telemetry import rundir
 
 
 def _binomial_ok(k: int, n: int, p: float, sigmas: float = 5.0) -> bool:
@@ -179,16 +180,15 @@ def test_real_time_loop_stays_bounded_through_a_lossy_relay(tmp_path):
     assert _binomial_ok(c[DOWN]["dropped"], c[DOWN]["received"], 0.2)
     # at least every period whose state or reply was lost flew a held actuator
     assert rep["held_periods"] >= c[UP]["dropped"] + c[DOWN]["dropped"] - rep["late_replies"]
-    m = faults.tracking(sc, ControllerParams(), np.loadtxt(out / "sim.csv", delimiter=",", skiprows=1))
+    m = faults.tracking(sc, ControllerParams(), rundir.read_sim(out)[1])
     assert m["max_abs_error_m"] < 0.5
     # the autopilot answered only the states that got through; its rows pair with the
     # simulator's on time, so each row's altitude estimate sits on the true altitude of its
     # step (index pairing would be off by the states lost before it: metres by the end)
     from telemetry import history as hc
-    from telemetry import rundir
 
     run = rundir.read(out)
-    t_us = rundir.read_ap_time(out / "autopilot_time.csv")
+    t_us = rundir.read_ap_time(out)
     assert len(t_us) == len(run["ap"]) < len(run["sim"])
     i_sim, i_ap = hc.pair_rows(len(run["sim"]), len(run["ap"]), t_us, sc.period_us)
     # states that got through were answered, or skipped for a newer one of the same wake-up

@@ -113,7 +113,7 @@ def test_real_time_run_with_parameter_changes_in_flight_replays_bit_for_bit(real
     assert code == 0, err
     assert res["reproduced"] and res["mode"] == "realtime"
     assert res["param_changes"] == sum(e["event"] == "param" for e in events) >= 1
-    assert res["steps"] == len(rundir.read_ap_time(out / "autopilot_time.csv"))
+    assert res["steps"] == len(rundir.read_ap_time(out))
 
 
 def test_replay_of_the_real_time_run_without_the_recorded_clock_does_not_reproduce(realtime_run):
@@ -132,7 +132,7 @@ def test_changed_elevator_limit_is_reported_at_the_first_step_it_clips(lockstep_
     first k at which clipping the reference flight's δ1LR to the new limit changes its
     (float32) control on the wire, read from the autopilot's own history."""
     sc, out = lockstep_run
-    _, ap = rundir.read_csv(out / "autopilot.csv")
+    _, ap, _ = rundir.read_autopilot(out)
     delta = ap[:, sig.DELTA1]
     mag = np.abs(delta)
     half = mag[:len(mag) // 2].max()          # the engagement transient is early; the climb peaks later
@@ -154,7 +154,7 @@ def test_changed_elevator_limit_is_reported_at_the_first_step_it_clips(lockstep_
 
 def test_a_gain_changed_from_a_step_is_reported_at_that_step(lockstep_run, realtime_run, env):
     for (_, out) in (lockstep_run, realtime_run):
-        times = rundir.read_ap_time(out / "autopilot_time.csv")
+        times = rundir.read_ap_time(out)
         k = len(times) // 2                     # past the real-time engagement (0.12 s)
         code, res, err = replay_cli(env, out, "--param", f"BS_K4=11@{k}")
         assert code == 1, err

@@ -97,6 +97,23 @@ def test_short_diverged_run_is_reported(run_dirs, tmp_path):
     assert "diverged" in res["summary_md"].read_text(encoding="utf-8")
 
 
+def test_histories_are_parquet_and_an_older_csv_run_reports_the_same(run_dirs, tmp_path):
+    """The run directories are Parquet; a run directory of the CSV files written before Parquet
+    (as ``saucer-sitl export --csv`` writes them) still reports, with the same summary."""
+    assert (run_dirs[0] / rundir.SIM_FILE).is_file() and (run_dirs[0] / rundir.AP_FILE).is_file()
+    assert not list(run_dirs[0].glob("*.csv"))
+    old = tmp_path / "run_eso"
+    old.mkdir()
+    rundir.export_csv(run_dirs[0], old)
+    for name in ("metrics.json", "config.json"):
+        shutil.copy(run_dirs[0] / name, old / name)
+    new_runs, old_runs = report._runs([run_dirs[0]], None), report._runs([old], None)
+    assert all(np.array_equal(new_runs[0].col(c), old_runs[0].col(c)) for c in ("t_s", "h_m", "h_d_m", "delta1_rad"))
+    a = json.loads(report.make_report([run_dirs[0]], tmp_path / "a")["summary_json"].read_text())
+    b = json.loads(report.make_report([old], tmp_path / "b")["summary_json"].read_text())
+    assert [dict(r, run_dir=None) for r in a] == [dict(r, run_dir=None) for r in b]
+
+
 def test_envelope_keeps_extremes():
     t = np.linspace(0.0, 100.0, 100_001)
     y = np.sin(t)

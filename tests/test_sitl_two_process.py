@@ -35,7 +35,7 @@ def test_lockstep_udp_reproduces_in_process_bit_for_bit(tmp_path, rate_hz):
     assert np.array_equal(run["sim"], ref.sim)   # every bit of every truth column
     assert np.array_equal(run["ap"], ref.ap)     # and of every autopilot output
     assert summary["max_abs_error_m"] == ref.metrics["max_abs_error_m"]
-    assert rundir.read_ap_time(out / "autopilot_time.csv").tolist() == [k * sc.period_us for k in range(sc.steps)]
+    assert rundir.read_ap_time(out).tolist() == [k * sc.period_us for k in range(sc.steps)]
     assert summary["sim_report"]["startup_wait_seconds"] >= 0.0      # not counted in the flight's wall time
     # the HIL link is logged as a tlog that pymavlink reads back: a state and a reply for
     # every step; the simulator may re-send
@@ -92,7 +92,7 @@ def test_killing_the_autopilot_mid_flight_stops_the_simulator_with_an_error(tmp_
     assert "gave up" in err and "HIL_ACTUATOR_CONTROLS" in err
     report = json.loads((tmp_path / "sim_report.json").read_text())
     assert 0 < report["steps"] < 60_000   # it stopped mid-flight, and kept what it had flown
-    hist = np.loadtxt(tmp_path / "sim.csv", delimiter=",", skiprows=1)
+    hist = rundir.read_sim(tmp_path)[1]
     assert len(hist) == report["steps"]
 
 
@@ -261,7 +261,7 @@ def test_lockstep_simulator_answers_timesync_with_t_k_and_flies_the_same_flight(
     # asked before the reply to state k: the simulator is still at t_k (1 ns for t = 0)
     assert sorted(answers, key=lambda a: a[1]) == [(fake.requests[ts1] * 1000 or 1, ts1)
                                                    for ts1 in sorted(fake.requests)]
-    assert np.array_equal(rundir.read_csv(tmp_path / "sim.csv")[1], flight.fly(sc).sim)   # requests change nothing
+    assert np.array_equal(rundir.read_sim(tmp_path)[1], flight.fly(sc).sim)   # requests change nothing
     assert rep["control_age_ms"]["max"] == 0.0 and rep["rejected"] == {}
 
 
