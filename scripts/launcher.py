@@ -219,7 +219,8 @@ def _stopped_summary(out: Path, sc: Scenario, interrupted: str | None, early, na
                      wall: float) -> dict:
     """What a stopped flight flew, from the children's reports (the histories are left as the
     children wrote them, not merged: re-reading and re-writing them could take longer than the
-    1 s a stop may take; a child still writing after STOP_GRACE_S was killed, its files cut)."""
+    1 s a stop may take; a child still writing after STOP_GRACE_S was killed, and a history it
+    had not finished is absent, never cut: rundir writes it under a temporary name)."""
     import json
 
     try:
