@@ -469,7 +469,7 @@ def test_hostile_flood_at_the_running_autopilot_gcs_socket_changes_nothing(tmp_p
     rep = json.loads((tmp_path / "autopilot_report.json").read_text())
     g = rep["gcs"]
     assert rep["errors"] == 0 and g["errors"] == 0 and g["links"][0].get("handler_errors", 0) == 0
-    assert rep["rejected"] == {"too_short": HIL_JUNK}
+    assert rep["rejected"] == {"wrong_peer": HIL_JUNK}      # not the flight's simulator (issue 11)
     # counters match what was sent, kind by kind
     assert observed(g) == sent, (observed(g), sent)
     assert g["dropped"] == {k[5:]: v for k, v in sent.items() if k.startswith("drop:")}
@@ -480,7 +480,7 @@ def test_hostile_flood_at_the_running_autopilot_gcs_socket_changes_nothing(tmp_p
     assert 0 < len(drop_lines) <= len(GcsDrop) * (fuzz_s / gs.DROP_LOG_S + 2)
     assert 0 < len(drain.texts) <= 2 * (gs.TEXT_BURST + gs.TEXT_RATE_HZ * (fuzz_s + 5))
     told = b"".join(drain.texts)
-    assert b"GCS link: dropped datagram (" in told and b"HIL link: dropped datagram (too_short)" in told
+    assert b"GCS link: dropped datagram (" in told and b"HIL link: dropped datagram (wrong_peer)" in told
     assert sum(drain.count.values()) < 2 * n
     lists = g["links"][0].get("param_list_throttled", 0)
     assert total["list_flood"] - (fuzz_s / gs.PARAM_LIST_MIN_S + 2) <= lists < total["list_flood"]

@@ -413,11 +413,16 @@ def test_hostile_flood_at_both_running_processes_changes_nothing(tmp_path, procs
     assert ap_rep["errors"] == 0 and sim_rep["receive_errors"] == 0
     # counters match what was sent, kind by kind (answers to a lockstep re-send, if any, are
     # counted apart as duplicate replies)
-    assert sim_rep["rejected"] == {k.value: v for k, v in sent[SIM].items()}
-    assert ap_rep["rejected"] == {k.value: v for k, v in sent[AP].items()}
+    # the flood comes from a socket that is not the flight's peer (issue 11), so each process's
+    # link guard refuses every datagram before its core sees it, all counted; what the cores
+    # make of each hostile kind is fuzzed above (test_cores_refuse_and_count_every_hostile_datagram)
+    flooder = f"127.0.0.1:{tx.getsockname()[1]}"
+    assert sim_rep["rejected"] == {"wrong_peer": total[SIM]}
+    assert ap_rep["rejected"] == {"wrong_peer": total[AP]}
+    assert sim_rep["hil_link"]["first_wrong_peer"] == flooder == ap_rep["hil_link"]["first_wrong_peer"]
     # logged once per burst: a handful of lines per kind, not one per datagram
     drop_lines = [ln for ln in sim_lines if "dropped datagram" in ln]
-    assert 0 < len(drop_lines) <= len(sent[SIM]) * (fuzz_s / 1.0 + 2)
+    assert 0 < len(drop_lines) <= len(sim_rep["rejected"]) * (fuzz_s / 1.0 + 2)
     # hil.tlog: every state sent and reply taken, but only DROP_BUDGET of the 100,000 refused
     tl, recs = sim_rep["tlog"], records(tmp_path / "hil.tlog")
     assert tl["dropped_logged"] == DROP_BUDGET and tl["dropped_unlogged"] == total[SIM] - DROP_BUDGET
