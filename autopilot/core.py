@@ -31,14 +31,24 @@ from __future__ import annotations
 import enum
 import math
 from collections import Counter
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from autopilot import acfb, eso_backstepping, pid
 from autopilot import signals as sig
-from autopilot.controller import N_CTRL_STATE, O_LINK, O_NOM, O_REFZ, ControllerParams, controller_step, estimate
-from autopilot.eso import DHAT
+from autopilot.controller import (
+    N_CTRL_STATE,
+    O_LINK,
+    O_NOM,
+    O_REFZ,
+    ControllerKind,
+    ControllerParams,
+    controller_step,
+    estimate,
+)
+from autopilot.eso import DHAT, XHAT
 from autopilot.estimator import M_H, M_VD, M_VE, M_VN, S_H, S_MU, path_angle
 from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
@@ -197,6 +207,29 @@ def trim_elevator_rad(sc: Scenario) -> float:
     """δ1LR of the nominal model in level flight at the scenario's initial α, q = 0 (q̇ = 0 in Eq. (2))."""
     _, _, f_q, phi4 = control_model(sc.nominal.to_array(), 0.0, sc.alpha0_rad, 0.0)
     return -f_q / phi4
+
+
+class Snapshot(NamedTuple):
+    """What a ground station may see of an :class:`AutopilotCore` between two control steps
+    (read-only, built by :meth:`AutopilotCore.snapshot` from the core's own state)."""
+
+    time_usec: int                 # sim time of the last control step [µs]; -1 before the first
+    steps: int                     # control steps taken
+    state: tuple | None            # the last HIL_STATE answered: its 16 fields in wire units and
+                                   # declaration order (time_usec, roll..yawspeed [rad, rad/s],
+                                   # lat, lon [degE7], alt [mm], vx..vz [cm/s], xacc..zacc [mG])
+    out: tuple | None              # last controller output row (autopilot.signals order)
+    controls: tuple                # the 16 normalised controls of the last reply (float32 values)
+    channels: tuple                # controls[] index of (δ1LR, δ2LR, δ3, throttle)
+    h_cmd_m: float                 # altitude command in force (schedule or ground station) [m]
+    eso_err: tuple | None          # (μ − μ̂ [rad], q − q̂ [rad/s]) of the ESO law, else None
+    hil_silent_s: float            # shell clock since the last HIL_STATE [s] (inf before, or no now)
+    stale: bool                    # the stale-stream failsafe is in force (:meth:`AutopilotCore.handle_timer`)
+    kind: int                      # ControllerKind flying
+    hil_rejected: int              # HIL datagrams refused
+
+
+_NO_CONTROLS = (0.0,) * 16
 
 
 class AutopilotCore:
@@ -513,6 +546,34 @@ class AutopilotCore:
         out[sig.DELTA1] = held
         self._reinit(held, f"fault {fault.name}")
         return out, self._cmd_controls(held)
+
+    def snapshot(self, now: float | None = None) -> Snapshot:
+        """The :class:`Snapshot` at ``now`` [s, the shell's clock; None: silence unknown].
+
+        Cheap (a few µs, no frame decoded): it is taken per ground-station event and per
+        stream tick, never per control step. The controls are those of the last reply
+        (:meth:`_cmd_controls` of the elevator it carried), not a stale-stream trim frame."""
+        t_us = int(self.last_time_usec)
+        h_cmd = self.h_cmd_override if self.h_cmd_override is not None else \
+            float(command_at(self.cmds, max(t_us, 0) * 1e-6, self.h0))
+        silent = math.inf if now is None or self.last_rx_s is None else now - self.last_rx_s
+        rejected = sum(self.rejected.values())
+        cmap = self.cmap
+        channels = (int(cmap[0]), int(cmap[1]), int(cmap[2]), int(cmap[3]))
+        if not self.rows or self._v_last is None:
+            return Snapshot(-1, 0, None, None, _NO_CONTROLS, channels, h_cmd, None, silent, self.stale,
+                            self.kind, rejected)
+        f = self._v_last.tolist()
+        state = (t_us, *f[1:7], *[int(x) for x in f[7:16]])
+        row = self.rows[-1]
+        err = None
+        if self.kind == ControllerKind.ESO:
+            s = self.s_ctrl
+            err = (float(s[eso_backstepping.S_MU_PREV] - s[eso_backstepping.S_ESO_MU + XHAT]),
+                   float(s[eso_backstepping.S_Q_PREV] - s[eso_backstepping.S_ESO_Q + XHAT]))
+        return Snapshot(t_us, len(self.rows), state, tuple(row.tolist()),
+                        tuple(self._cmd_controls(row[sig.DELTA1]).tolist()), channels, h_cmd, err, silent,
+                        self.stale, self.kind, rejected)
 
     # -- timer (stale-stream failsafe) -------------------------------------------------------
     def get_timer(self) -> float | None:

@@ -381,8 +381,8 @@ class AutopilotShell:
 
     # -- ground-station glue ---------------------------------------------------------------
     def snapshot(self) -> gs.VehicleSnapshot:
-        silent = time.monotonic() - self.last_state_wall if self.last_state_wall > 0 else math.inf
-        return gs.snapshot_of(self.core, self.last_state, silent)
+        """What the ground stations see now: the core's snapshot on the core's clock (``time.monotonic``)."""
+        return self.core.snapshot(time.monotonic())
 
     def _on_gcs_readable(self, link_id: int) -> None:
         try:
@@ -708,7 +708,7 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
         sg.stamp(client, 0.0)
     peer = ("127.0.0.1", 9)
     station.add_link("warm-up", peer)
-    snap = gs.snapshot_of(core, frame, 0.0)
+    snap = core.snapshot(10.0)
     now = 0.0
     datagrams = [bytes(m.pack(client)) for m in _client_messages(mav)]
     if sg is not None:
@@ -724,7 +724,7 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
         station.datagrams_to_send()
     for _ in range(3):
         now += 1.0
-        station.handle_timer(now, gs.snapshot_of(core, frame, 0.0))
+        station.handle_timer(now, core.snapshot(10.0))
         station.datagrams_to_send()
     station.load_param_text(gs.format_param_file(params.with_parameter("BS_K3", 8.5), params))
     station.report()

@@ -218,7 +218,7 @@ for k in range(sc.steps):
     sim.advance_holding()
     now += 1e-3
     if k % 50 == 0:
-        snap = gs.snapshot_of(core, frame, 0.0)
+        snap = core.snapshot(now)
         m = msgs[int(rng.integers(len(msgs)))]
         client.signing.timestamp = max(client.signing.timestamp, int((now + 1.7e9 - 1420070400) * 1e5))
         station.receive_datagram(0, bytes(m.pack(client)), ("127.0.0.1", 9), now, snap)

@@ -297,7 +297,7 @@ def _flying_station():
     assert ap.receive(state, 0.0) is not None
     station = gs.GroundStation(params, gs.GcsConfig(storage=True))
     station.add_link("fuzz", None)
-    snap = gs.snapshot_of(ap, state, 0.0)
+    snap = ap.snapshot(0.0)
     station.handle_timer(100.0, snap)
     assert station.flying
     return station, snap

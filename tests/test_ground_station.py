@@ -55,13 +55,11 @@ class Rig:
         self.sc = sc
         self.core = AutopilotCore(self.params, sc) if sc else AutopilotCore(self.params, short(1.0))
         self.sim = SimulatorCore(sc) if sc else None
-        self.state: bytes | None = None
-        self.hil_silent = math.inf
         self.applied: list[dict] = []
 
     # the shell's work
     def snap(self):
-        return gs.snapshot_of(self.core, self.state, self.hil_silent)
+        return self.core.snapshot(self.now)
 
     def pump(self):
         while (ev := self.gcs.next_event()) is not None:
@@ -86,25 +84,26 @@ class Rig:
         self.pump()
 
     def advance(self, dt: float):
-        """Run the wall clock ``dt`` seconds forward, firing every timer on time."""
+        """Run the wall clock ``dt`` seconds forward, firing every timer (the core's too) on time."""
         end = self.now + dt
         while True:
-            t = max(self.gcs.get_timer(), self.now)
+            t_core = self.core.get_timer()
+            t = max(min(self.gcs.get_timer(), math.inf if t_core is None else t_core), self.now)
             if t > end:
                 break
             self.now = t
+            self.core.handle_timer(self.now)
             self.gcs.handle_timer(self.now, self.snap())
             self.pump()
         self.now = end
 
-    def step(self, n: int = 1):
-        """Fly n control steps (HIL bytes in memory)."""
+    def step(self, n: int = 1, clock: bool = False):
+        """Fly n control steps (HIL bytes in memory); ``clock``: at ``now``, which arms the
+        core's stale-stream failsafe (else the core has no clock and never goes stale)."""
         for _ in range(n):
             frame = self.sim.state_frame()
-            reply = self.core.receive(frame)
+            reply = self.core.receive(frame, self.now if clock else None)
             assert self.sim.receive(reply)
-            self.state = frame
-            self.hil_silent = 0.0
 
     def take(self, link=0, type_=None):
         """Messages received on ``link`` (of one type, the others stay), oldest first."""
@@ -141,13 +140,16 @@ def acks(rig, link=0):
 # ------------------------------------------------------------------------------ sans-IO
 
 def test_core_module_imports_no_event_loop_socket_or_clock():
-    tree = ast.parse((ROOT / "autopilot" / "ground_station.py").read_text())
+    modules = sorted((ROOT / "autopilot" / "ground_station").glob("*.py"))
+    assert {p.stem for p in modules} >= {"__init__", "link", "params", "commands", "missions", "streams",
+                                          "statustext", "ftp"}
     names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(a.name.split(".")[0] for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module.split(".")[0])
+    for path in modules:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names.update(a.name.split(".")[0] for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module.split(".")[0])
     assert names & {"asyncio", "socket", "time", "rerun", "select", "threading"} == set()
     probe = ("import sys, autopilot.ground_station; "
              "print(sorted(m for m in ('asyncio', 'rerun') if m in sys.modules))")
@@ -540,18 +542,27 @@ def test_long_statustext_is_sent_in_chunks():
 
 
 def test_failsafe_and_eso_convergence_are_announced():
-    rig = Rig(sc=short(10.0))
+    rig = Rig(sc=short(11.0))                   # 10 s flown, then states at t = 10.000 and 10.001 s
     for _ in range(10):
         rig.step(1000)
         rig.advance(0.1)
     texts = rig.texts()
     assert any(t.startswith("ESO converged at t=") for t in texts)
-    rig.hil_silent = 1.5
-    rig.advance(1.0)
-    assert any(t.startswith("failsafe: no HIL_STATE for") for t in rig.texts())
+    # the one stale-stream failsafe is the core's: reported once its stale_timeout_s has passed
+    rig.step(1, clock=True)
+    rig.advance(rig.core.stale_timeout_s - 0.05)
+    assert not any(t.startswith("failsafe") for t in rig.texts()) and not rig.core.stale
+    rig.advance(0.1)
+    assert rig.core.stale and any(t.startswith("failsafe: no HIL_STATE for 0.5 s") for t in rig.texts())
     rig.advance(1.0)
     hb = rig.take(0, "HEARTBEAT")[-1]
     assert hb.system_status == mav.MAV_STATE_CRITICAL
+    rig.step(1, clock=True)                     # states again: the core's failsafe ends, so does the link's
+    rig.advance(0.2)
+    assert "HIL link regained" in rig.texts() and not rig.core.stale
+    rig.take(0, "HEARTBEAT")
+    rig.send(cmd_long(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HEARTBEAT))
+    assert rig.take(0, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_ACTIVE
 
 
 # ------------------------------------------------------------------------------ telemetry, flights

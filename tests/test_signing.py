@@ -67,7 +67,9 @@ class SignedRig:
         self.events: list = []
 
     def snap(self):
-        return gs.VehicleSnapshot(-1, 0, None, None, (0,) * 16, 0.0, 350.0, None, float("inf"), 0, 0)
+        return gs.VehicleSnapshot(time_usec=-1, steps=0, state=None, out=None, controls=(0.0,) * 16,
+                                  channels=(0, 1, 2, 3), h_cmd_m=350.0, eso_err=None, hil_silent_s=float("inf"),
+                                  stale=False, kind=0, hil_rejected=0)
 
     def feed(self, buf: bytes):
         self.gcs.receive_datagram(0, bytes(buf), ("127.0.0.1", 40000), self.now, self.snap())

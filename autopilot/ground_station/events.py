@@ -1,0 +1,66 @@
+"""Requests of the ground-station link for the autopilot core, and the link's configuration.
+
+The shell applies the events between two control steps, never inside one
+(:meth:`autopilot.ground_station.GroundStation.next_event`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from autopilot.controller import ControllerParams
+from sitl import hil
+from sitl.parameters import ParameterError
+
+
+@dataclass(frozen=True)
+class ParamsChanged:
+    """Apply ``params`` from the next control step (``name`` = ``value`` changed)."""
+
+    params: ControllerParams
+    name: str
+    value: float
+
+
+@dataclass(frozen=True)
+class AltitudeTarget:
+    """New altitude command [m AMSL] for the reference filter."""
+
+    alt_m: float
+    source: str
+
+
+@dataclass(frozen=True)
+class StoreParams:
+    """Write ``text`` (see :func:`autopilot.ground_station.format_param_file`) to the parameter file."""
+
+    text: str
+
+
+@dataclass(frozen=True)
+class LoadParams:
+    """Read the parameter file and hand its text to :meth:`GroundStation.load_param_text`."""
+
+
+@dataclass(frozen=True)
+class GcsConfig:
+    """Ground-station link configuration.
+
+    The stale-stream failsafe the link reports is the core's (``AutopilotCore(stale_timeout_s=…)``,
+    read from :attr:`autopilot.core.Snapshot.stale`): there is no second timeout here."""
+
+    sysid: int = hil.AUTOPILOT_SYSID
+    compid: int = hil.AUTOPILOT_COMPID
+    alt_min_m: float = 0.0            # altitude targets accepted from ground stations [m AMSL]
+    alt_max_m: float = 5000.0
+    link_timeout_s: float = 5.0       # a client silent this long is considered gone [s wall]
+    home_alt_m: float = 0.0           # home altitude AMSL (relative altitudes are above it)
+    lat0_deg: float = 47.397742
+    lon0_deg: float = 8.545594
+    accept_radius_m: float = 2.0      # default mission acceptance radius
+    storage: bool = False             # a parameter file is configured (PREFLIGHT_STORAGE)
+    version: tuple[int, int, int] = (0, 1, 0)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.alt_min_m) and math.isfinite(self.alt_max_m) and self.alt_min_m < self.alt_max_m):
+            raise ParameterError(f"ground-station altitude limits [{self.alt_min_m}, {self.alt_max_m}] are not a range")
