@@ -130,7 +130,8 @@ class Signing:
         if clock > ts:
             ts = clock
         self._sent[link_id] = ts
-        head = frame + bytes((link_id & 0xFF,)) + ts.to_bytes(6, "little")
+        # link id and timestamp as one little-endian 7-byte number: per frame, one int op
+        head = frame + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
         return head + hashlib.sha256(self._key + head).digest()[:6]
 
     def setup_encoder(self, encoder, link_id: int) -> None:

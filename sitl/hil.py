@@ -316,51 +316,52 @@ def controls_frame_into(buf: np.ndarray, time_usec: int, controls: np.ndarray, m
 
 
 @njit(cache=True)
-def _reflag_into(buf: np.ndarray, data, incompat: int) -> int:
-    """Header and payload of the MAVLink 2 frame ``data`` (a HIL-link message) copied into
-    ``buf`` with ``incompat_flags`` = ``incompat`` and the CRC recomputed, without any
-    signature block; returns the length, or 0 when ``data`` is not such a frame."""
-    if len(data) < 12 or data[0] != _STX2:
-        return 0
-    n = np.int64(data[1])
-    if len(data) < 12 + n:
-        return 0
-    msgid = np.int64(data[7]) | (np.int64(data[8]) << 8) | (np.int64(data[9]) << 16)
-    if msgid == _ST_ID:
-        crc_extra = _ST_CRC
-    elif msgid == _AC_ID:
-        crc_extra = _AC_CRC
-    elif msgid == _HB_ID:
-        crc_extra = _HB_CRC
-    elif msgid == _TS_ID:
-        crc_extra = _TS_CRC
-    else:
-        return 0
-    for i in range(10 + n):
-        buf[i] = data[i]
-    buf[2] = incompat
-    crc = _x25(buf, 1, 10 + n, crc_extra)
-    buf[10 + n] = crc & 0xFF
-    buf[11 + n] = crc >> 8
-    return 12 + n
+def _signed_flag_crc_deltas() -> np.ndarray:
+    """What setting ``incompat_flags`` bit 0 (IFLAG_SIGNED) does to a MAVLink 2 frame's CRC,
+    per payload length n (0..255). The X.25 CRC is linear over GF(2): flipping one input bit
+    changes the CRC by a value that depends only on how many bytes follow it (here n + 8:
+    the rest of the header, the payload and CRC_EXTRA), not on the message or CRC_EXTRA."""
+    out = np.zeros(256, np.int64)
+    buf = np.zeros(12 + 255, np.uint8)
+    for n in range(256):
+        buf[2] = 0
+        plain = _x25(buf, 1, 10 + n, 0)
+        buf[2] = _IFLAG_SIGNED
+        out[n] = plain ^ _x25(buf, 1, 10 + n, 0)
+    return out
 
 
-_REFLAG_BUF = np.empty(FRAME_MAX + 64, np.uint8)   # longer than any HIL-link frame (TIMESYNC, heartbeat too)
+#: The CRC change of the signed flag per payload length (:func:`_signed_flag_crc_deltas`).
+SIGNED_FLAG_CRC_DELTA: tuple[int, ...] = tuple(int(d) for d in _signed_flag_crc_deltas())
+_SIGNED_BYTE, _UNSIGNED_BYTE = bytes((_IFLAG_SIGNED,)), bytes((0,))
+SIGNATURE_BLOCK_LEN = 13       # link id, 6-byte timestamp, 6-byte signature
 
 
 def with_signed_flag(frame: bytes) -> bytes:
-    """An unsigned HIL-link frame with IFLAG_SIGNED set and its CRC recomputed: ready for
-    :meth:`autopilot.signing.Signing.sign_frame` to append the signature block (the compiled
-    encoders frame unsigned; signing is the link's, not the codec's). Unchanged if not one."""
-    n = _reflag_into(_REFLAG_BUF, frame, _IFLAG_SIGNED)
-    return _REFLAG_BUF[:n].tobytes() if n else frame
+    """An unsigned MAVLink 2 frame with IFLAG_SIGNED set and its CRC changed to match: ready
+    for :meth:`autopilot.signing.Signing.sign_frame` to append the signature block (the
+    compiled encoders frame unsigned; signing is the link's, not the codec's). Unchanged if
+    not such a frame.
+
+    Per frame on the hot path of a signed link, so no compiled call (a numba call taking
+    bytes costs more than this whole function) and no CRC pass: the CRC is corrected by the
+    flag's known delta. A wrong CRC stays wrong (the receiver still refuses it)."""
+    if len(frame) < 12 or frame[0] != _STX2 or frame[2] != 0 or len(frame) != 12 + frame[1]:
+        return frame
+    crc = (frame[-2] | frame[-1] << 8) ^ SIGNED_FLAG_CRC_DELTA[frame[1]]
+    return b"".join((frame[:2], _SIGNED_BYTE, frame[3:-2], crc.to_bytes(2, "little")))
 
 
 def without_signature(frame: bytes) -> bytes:
-    """A signed HIL-link frame (its signature already checked) as the unsigned frame the
-    cores parse: block dropped, IFLAG_SIGNED cleared, CRC recomputed. Unchanged if not one."""
-    n = _reflag_into(_REFLAG_BUF, frame, 0)
-    return _REFLAG_BUF[:n].tobytes() if n else frame
+    """A signed MAVLink 2 frame (its signature already checked) as the unsigned frame the
+    cores parse: block dropped, IFLAG_SIGNED cleared, CRC changed to match (as
+    :func:`with_signed_flag`; a wrong CRC stays wrong, and the core refuses it). Unchanged if
+    not such a frame."""
+    if (len(frame) < 12 + SIGNATURE_BLOCK_LEN or frame[0] != _STX2 or frame[2] != _IFLAG_SIGNED
+            or len(frame) != 12 + SIGNATURE_BLOCK_LEN + frame[1]):
+        return frame
+    crc = (frame[-15] | frame[-14] << 8) ^ SIGNED_FLAG_CRC_DELTA[frame[1]]
+    return b"".join((frame[:2], _UNSIGNED_BYTE, frame[3:-15], crc.to_bytes(2, "little")))
 
 
 # Integer codes of the compiled receive path: 0 accepted, HEARTBEAT (ignored uncounted), or

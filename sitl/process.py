@@ -482,7 +482,6 @@ def warm_up(sc: Scenario) -> None:
     sim.advance_holding()
     sim.advance_holding()                     # a lost state: the autopilot's gap path compiles
     sim.receive(ap.receive(sim.state_frame()))  # now too, not on the first loss mid-flight
-    hil.without_signature(hil.with_signed_flag(sim.state_frame()))   # the signed link's re-framing
     frame, parser = sim.state_frame(), StreamParser()
     parser.feed(b"\xfd\x05\x00" + frame[:9])
     parser.feed(frame[9:] + frame)

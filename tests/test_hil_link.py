@@ -134,3 +134,41 @@ def test_the_launchers_key_pipe_carries_the_key_and_is_closed_after_reading():
     with pytest.raises(SigningKeyError, match="--hil-key-fd"):
         read_key_fd(_key_pipe(b""))
     assert exit_reason(-9) == "killed by SIGKILL" and exit_reason(1) == "exit status 1"
+
+
+def test_the_signed_flag_moves_the_crc_as_a_full_recompute_for_every_length():
+    # with_signed_flag / without_signature correct the CRC by the flag's delta instead of a
+    # CRC pass: the delta must equal a recompute for every payload length (CRC_EXTRA and
+    # content do not matter: the CRC is linear), and a frame's wrong CRC must stay wrong
+    rng = np.random.default_rng(11)
+    for n in range(1, 256):
+        head = bytes([0xFD, n, 0, 0, 7, 1, 200, 0x5A, 0, 0]) + rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        extra = int(rng.integers(0, 256))
+        crc = hil.x25_crc(head[1:] + bytes([extra]))
+        frame = head + crc.to_bytes(2, "little")
+        flagged = head[:2] + b"\x01" + head[3:]
+        want = flagged + hil.x25_crc(flagged[1:] + bytes([extra])).to_bytes(2, "little")
+        assert hil.with_signed_flag(frame) == want, n
+        assert hil.without_signature(want + bytes(13)) == frame, n
+    bad = bytearray(a_state())
+    bad[-1] ^= 0x40
+    core = AutopilotCore(ControllerParams(), dataclasses.replace(scenario.load(), duration_s=0.01))
+    assert core.receive(hil.without_signature(hil.with_signed_flag(bytes(bad)) + bytes(13))) is None
+    assert core.last_drop is hil.Drop.BAD_CRC
+    # not an unsigned (resp. signed) MAVLink 2 frame: unchanged
+    assert hil.with_signed_flag(b"\xfe\x01") == b"\xfe\x01"
+    assert hil.without_signature(a_state()) == a_state()
+
+
+def test_sealed_actuator_frames_are_what_pymavlink_verifies():
+    reply = hil.encode_hil_actuator_controls(12_000, [0.25, -0.5] + [0.0] * 14, hil.MODE_ARMED_HIL,
+                                             hil.FLAG_LOCKSTEP, 9, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
+    g = guard(link_id=1)
+    parser = mav.MAVLink(None)
+    parser.signing.secret_key = KEY
+    parser.signing.timestamp = 0
+    for i in range(3):                       # a new timestamp each, every one good
+        msg = parser.parse_char(g.seal(reply, 100.0 + i * 1e-3))
+        assert msg is not None and msg.get_type() == "HIL_ACTUATOR_CONTROLS" and msg.get_signed()
+        assert list(msg.controls[:2]) == [0.25, -0.5]
+    assert parser.signing.goodsig_count == 3 and parser.signing.badsig_count == 0

@@ -20,6 +20,7 @@ from sitl.serial_link import (
     SerialEndpoint,
     SerialLink,
     check_serial_rate,
+    highest_round_rate_hz,
     hil_step_bytes,
     open_serial,
     rate_limit_hz,
