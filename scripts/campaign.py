@@ -85,6 +85,7 @@ import traceback
 import zlib
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures import as_completed as _futures_as_completed
+from concurrent.futures import wait as _futures_wait
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -574,9 +575,12 @@ def _fly_two_process(spec: CaseSpec, sc, params):
     with tempfile.TemporaryDirectory(prefix=f"saucer-case-{spec.case.case_id}-") as tmp:
         path = Path(tmp) / "scenario.toml"
         path.write_text(text)
-        # not pinned: cases run in parallel, and each would pick the same "idlest" CPU
+        # not pinned: cases run in parallel, and each would pick the same "idlest" CPU. A
+        # stopped case is flown again on resume and its run directory is this temporary one:
+        # its children have nothing to write, so a stop kills them at once (measured: two
+        # flights writing 10 s of histories each at once took the launchers 0.7 s of the 1 s)
         summary, out, _ = launcher.fly_two_process(sc, params, str(path), str(Path(tmp) / "run"),
-                                                   pin_cpu=None)
+                                                   pin_cpu=None, stop_grace_s=0.0)
         _, sim = rundir.read_csv(out / "sim.csv")
         _, ap = rundir.read_csv(out / "autopilot.csv")
     return sim, ap, bool(summary["diverged"])
@@ -800,11 +804,45 @@ def _warm_up() -> None:
     fly_compiled(dataclasses.replace(scenario.load(), duration_s=0.01))
 
 
-def _worker_init(warm: bool) -> None:
+#: A stopping campaign waits this long for the flights its workers were flying to end [s]:
+#: a two-process flight's launcher stops both children within launcher.STOP_GRACE_S (0.6 s)
+#: of the signal; an in-process flight is one compiled call and ends when it ends.
+STOP_WAIT_S = 5.0
+
+# In a worker process: the campaign's stop event (set by the parent before it signals the
+# workers) and whether a case is being flown now (the SIGTERM handler interrupts only that).
+_worker_stop_event = None
+_worker_flying = False
+
+
+def _worker_init(warm: bool, stop_event=None) -> None:
+    global _worker_stop_event
+    _worker_stop_event = stop_event
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, _worker_sigterm)
     if warm:
         _warm_up()
+
+
+def _worker_sigterm(signum, frame) -> None:
+    """The parent stops the campaign: a flight under way ends now (KeyboardInterrupt through
+    the case; a two-process flight's launcher catches the signal itself and stops both
+    children's process groups); an idle worker only waits to be shut down."""
+    if _worker_flying:
+        raise KeyboardInterrupt
+
+
+def _fly_in_worker(fn, arg):
+    """Run one case in a worker, unless the campaign is stopping: a case the pool had queued
+    before the stop (futures in its call queue cannot be cancelled) is refused at once."""
+    global _worker_flying
+    _worker_flying = True       # before the check: a SIGTERM from here on interrupts the case
+    try:
+        if _worker_stop_event is not None and _worker_stop_event.is_set():
+            raise KeyboardInterrupt
+        return fn(arg)
+    finally:
+        _worker_flying = False
 
 
 class SerialExecutor:
@@ -823,7 +861,11 @@ class SerialExecutor:
     def as_completed(self, futures):
         for f, fn, arg in self._tasks:
             if f.set_running_or_notify_cancel():
-                f.set_result(fn(arg))
+                try:
+                    f.set_result(fn(arg))
+                except KeyboardInterrupt as exc:   # the stop, mid-flight: the case says so
+                    f.set_exception(exc)
+                    raise
                 yield f
 
     def cancel(self, futures) -> None:
@@ -832,6 +874,10 @@ class SerialExecutor:
 
     def finished_ok(self, f) -> bool:
         return f.done() and not f.cancelled() and f.exception() is None
+
+    def stopped_mid_flight(self, f) -> bool:
+        """``f``'s case was being flown when the stop interrupted it."""
+        return f.done() and not f.cancelled() and isinstance(f.exception(), KeyboardInterrupt)
 
     def close(self) -> None:
         pass
@@ -847,21 +893,40 @@ class PoolExecutor(SerialExecutor):
         if fork:
             _warm_up()
         ctx = mp.get_context("fork" if fork else "spawn")
+        self.stop_event = ctx.Event()
+        self._workers: list = []
         self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                                      initargs=(not fork,))
+                                      initargs=(not fork, self.stop_event))
         self.description = f"{workers} local processes"
 
     def submit(self, fn, arg):
-        return self.ex.submit(fn, arg)
+        return self.ex.submit(_fly_in_worker, fn, arg)
 
     def as_completed(self, futures):
         return _futures_as_completed(futures)
 
     def cancel(self, futures) -> None:
-        self.ex.shutdown(wait=True, cancel_futures=True)    # running flights finish: kept
+        """Stop now: cases not started are cancelled (or refused by the worker, if the pool had
+        queued them), and SIGTERM to every worker interrupts the flights under way (a
+        two-process flight's launcher stops both children's process groups within 1 s; its
+        future ends with KeyboardInterrupt). Returns once those futures are done (at most
+        STOP_WAIT_S); a flight that finished meanwhile keeps its result."""
+        # the pool's own map of its processes (ProcessPoolExecutor has no public one; the
+        # executor drops it at shutdown, so it is read first)
+        workers = self._workers = list((getattr(self.ex, "_processes", None) or {}).values())
+        self.stop_event.set()
+        self.ex.shutdown(wait=False, cancel_futures=True)
+        for w in workers:
+            try:
+                os.kill(w.pid, signal.SIGTERM)
+            except (ProcessLookupError, TypeError):   # gone, or never started (pid None)
+                pass
+        _futures_wait(futures, timeout=STOP_WAIT_S)
 
     def close(self) -> None:
         self.ex.shutdown(wait=True, cancel_futures=True)
+        for w in self._workers:     # after a stop: the shutdown above no longer waits for them
+            w.join(timeout=STOP_WAIT_S)
 
 
 class DaskExecutor:
@@ -892,6 +957,9 @@ class DaskExecutor:
 
     def finished_ok(self, f) -> bool:
         return f.status == "finished"
+
+    def stopped_mid_flight(self, f) -> bool:
+        return False        # the cluster's workers are not ours to signal: cancelled only
 
     def close(self) -> None:
         self.client.close()
@@ -950,13 +1018,27 @@ class InterruptGuard:
     def __init__(self) -> None:
         self.depth = 0
         self.pending = False
+        self.signum: int | None = None   # the first stop signal caught
+        self.stopping = False            # :meth:`stop`: later signals are only noted
         self._previous: dict = {}
 
     def _handler(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        if self.stopping:
+            return
         if self.depth:
             self.pending = True
         else:
             raise KeyboardInterrupt
+
+    def stop(self, signum: int | None = None) -> None:
+        """The campaign is stopping (``signum``: the signal, if another handler caught it, as
+        the launcher's does in a flight of this process): a second Ctrl-C must not cut the
+        stop short (the finished flights are still to be recorded)."""
+        self.stopping = True
+        if self.signum is None:
+            self.signum = signum if signum is not None else signal.SIGINT
 
     def __enter__(self) -> InterruptGuard:
         import threading
@@ -1016,8 +1098,12 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
     """Fly every unfinished case of ``c`` and write the table (and the report).
 
     Resumable: finished cases (in ``out_dir/results.jsonl``) are never flown again. An
-    interrupt (SIGINT or SIGTERM, see :class:`InterruptGuard`) stops submitting, keeps every flight that finishes and
-    returns with ``interrupted`` set. ``cases`` restricts the run to some of the cases.
+    interrupt (SIGINT or SIGTERM, see :class:`InterruptGuard`) stops at once: nothing more is
+    submitted, the flights under way are stopped (local workers get SIGTERM; a two-process
+    flight's launcher ends both children's process groups within 1 s) and flown again on
+    resume, every case finished before is kept, and the table is written; the result has
+    ``interrupted``, ``stopped_by`` (the signal), ``stopped_mid_flight`` and ``exit_status``
+    (128 + the signal). ``cases`` restricts the run to some of the cases.
     """
     all_cases = plan(c)
     cases = all_cases if cases is None else cases
@@ -1036,6 +1122,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
             todo = todo[:max_cases]
         by_id = {k.case_id: k for k in cases}
         flown: list[str] = []
+        stopped: list[str] = []       # cases whose flight the stop cut short (flown again on resume)
         interrupted = False
         bar = ProgressBar(c.name, len(done) + len(todo), resumed) if progress else None
         t0 = time.perf_counter()
@@ -1086,15 +1173,21 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                         except Exception as exc:  # noqa: BLE001 - a lost worker: an error row, re-flown later
                             res = failed_future(futs[f], exc)
                         commit(res)
-                except KeyboardInterrupt:
+                except KeyboardInterrupt as exc:
                     interrupted = True
+                    guard.stop(getattr(exc, "signum", None))
                     executor.cancel(list(futs))
                     recorded = set(flown)     # filled inside commit's deferred-signal block
                     for f, case in futs.items():        # flights that ended meanwhile are kept
-                        if case.case_id not in recorded and executor.finished_ok(f):
+                        if case.case_id in recorded:
+                            continue
+                        if executor.finished_ok(f):
                             commit(f.result())
-        except KeyboardInterrupt:
+                        elif executor.stopped_mid_flight(f):
+                            stopped.append(case.case_id)
+        except KeyboardInterrupt as exc:
             interrupted = True
+            guard.stop(getattr(exc, "signum", None))
         finally:
             if executor is not None:
                 executor.close()
@@ -1112,6 +1205,9 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                   "resumed": resumed, "flown": len(flown), "flown_ids": flown,
                   "pending": len(cases) - sum(1 for k in cases if k.case_id in done),
                   "status_counts": counts, "interrupted": interrupted,
+                  "stopped_by": signal.Signals(guard.signum).name if interrupted else None,
+                  "exit_status": 128 + guard.signum if interrupted else None,
+                  "stopped_mid_flight": stopped,
                   "failed": [{"index": r["index"], "case_id": r["case_id"], "status": r["status"],
                               "factors": r["factors"]} for r in rows if r["status"] != Status.OK.value]
                   + [{"index": by_id[cid].index, "case_id": cid, "status": Status.ERROR.value,
@@ -1285,7 +1381,11 @@ def run_cli(args) -> int:
         human.append(f"  note: {r['resumed_from_other_code']} resumed case(s) were flown with other flight code "
                      f"than now ({r['code_digest']}); --fresh re-flies everything")
     if r["interrupted"]:
-        human.append("  interrupted: run the same command again to continue")
+        human.append(f"  interrupted ({r['stopped_by']}): {r['flown']} case(s) flown and recorded now"
+                     + (f" ({', '.join(r['flown_ids'])})" if 0 < len(r["flown_ids"]) <= 10 else "")
+                     + (f"; stopped mid-flight, not recorded: {', '.join(r['stopped_mid_flight'])}"
+                        if r["stopped_mid_flight"] else "")
+                     + "; run the same command again to continue")
     for f in r["failed"]:
         human.append(f"  {f['status']}: case {f['index']} {f['case_id']} "
                      f"{Case(f['index'], f['case_id'], f['factors']).label()}")
@@ -1294,5 +1394,5 @@ def run_cli(args) -> int:
     human.append(f"table: {', '.join(r['tables'].values())}")
     _emit(r, args.json, "\n".join(human))
     if r["interrupted"]:
-        return 130
+        return r["exit_status"]     # 130 / 143: stopped by SIGINT / SIGTERM, as fly
     return EXIT_FAILED if r["failed"] else EXIT_OK

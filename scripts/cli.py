@@ -1,7 +1,7 @@
 """``saucer-sitl``: the one console entry point (command-line contract of DEVELOPERS.md).
 
 Exit status: 0 success, 1 a flight diverged or a check failed (or one of ``fly``'s processes
-ended early), 2 bad usage or bad input, 130 / 143 ``fly`` stopped by SIGINT / SIGTERM.
+ended early), 2 bad usage or bad input, 130 / 143 ``fly`` or ``campaign`` stopped by SIGINT / SIGTERM.
 With ``--json`` one JSON object goes to stdout; human text always goes to stderr.
 """
 
@@ -568,7 +568,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _quick_exit(args) -> bool:
-    """The process ends without the interpreter's teardown (sim, autopilot, two-process fly)."""
+    """The process ends without the interpreter's teardown (sim, autopilot, two-process fly,
+    campaign: its store is fsync'ed and closed, its workers joined, when it returns)."""
+    if args.command == "campaign":
+        return True
     if args.command not in ("sim", "autopilot", "fly") or getattr(args, "rerun", "off") != "off":
         return False
     return not getattr(args, "in_process", False)

@@ -61,6 +61,11 @@ class Interrupted(KeyboardInterrupt):
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
 
+    def __reduce__(self):
+        # pickled by signum (a campaign worker sends it back to the runner): the default
+        # would rebuild it from the signal's name
+        return type(self), (self.signum,)
+
 
 #: How long children get to write what they flew after SIGTERM before SIGKILL [s] (they take
 #: ~0.1 s for a short flight; the issue's bound for the whole stop is 1 s).
@@ -243,14 +248,24 @@ def _catch_stop_signals() -> dict | None:
         return None
 
     def raise_(signum, frame):
+        # one stop per flight: a second signal (Ctrl-C to a campaign reaches its workers, and
+        # the campaign runner then sends them SIGTERM) raising again inside the except block
+        # skipped the stop's set-up and turned it into the slow end-of-flight path (measured)
+        _ignore_stop_signals({signal.SIGINT: None, signal.SIGTERM: None})
         raise Interrupted(signum)
     return {s: signal.signal(s, raise_) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _swallow(signum, frame) -> None:
+    """A stop signal while stopping: nothing more to do. A Python handler rather than SIG_IGN:
+    a signal caught just before the switch to SIG_IGN is reported by Python as "Signal 15
+    ignored due to race condition" with a traceback (seen when a campaign stops)."""
 
 
 def _ignore_stop_signals(handlers: dict | None) -> None:
     if handlers is not None:
         for s in handlers:
-            signal.signal(s, signal.SIG_IGN)
+            signal.signal(s, _swallow)
 
 
 def _restore_signals(handlers: dict | None) -> None:
@@ -267,7 +282,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     autopilot_args: list[str] | None = None, progress: bool = False,
                     relay: dict | None = None, hil_signing: bool = True,
                     reraise: bool = True, link: str = "udp", baud: int = 921600,
-                    usb_frame_ms: float = 0.0) -> tuple[dict, Path, int]:
+                    usb_frame_ms: float = 0.0, stop_grace_s: float = STOP_GRACE_S) -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -289,7 +304,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     ``saucer-sitl relay --pty`` with the wire time of ``baud`` (and ``usb_frame_ms``) emulated;
     each process opens its end as a serial device (:mod:`sitl.serial_link`; one peer, the
     other end of the line). Real time refuses a rate the line cannot carry
-    (:func:`sitl.serial_link.check_serial_rate`, exit 2).
+    (:func:`sitl.serial_link.check_serial_rate`, exit 2). ``stop_grace_s``: how long a stopped
+    flight's children get to write what they flew before SIGKILL (0: killed at once, for a
+    caller that discards a stopped flight's run directory, as a campaign does).
     """
     if link not in ("udp", "pty"):
         raise ValueError(f"link {link!r}: udp or pty")
@@ -410,7 +427,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         _ignore_stop_signals(handlers)     # a second Ctrl-C must not cut the clean-up short
         try:
             if status != 0:
-                stop_children(procs)       # at once: nobody waits for the other side's timeout
+                stop_children(procs, stop_grace_s)   # at once: nobody waits for the other side's timeout
             else:
                 for p in reversed(procs):  # the flight is over: the autopilot writes what it flew
                     if p.poll() is None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import time
@@ -262,7 +263,7 @@ def test_interrupted_campaign_resumes_where_it_stopped(tmp_path, env, procs):
         time.sleep(0.02)
     assert p.poll() is None, p.stderr.read().decode()[-2000:]
     p.send_signal(signal.SIGTERM)   # SIGINT is ignored in background jobs of a non-interactive shell
-    assert p.wait(timeout=60) == 130, p.stderr.read().decode()[-2000:]
+    assert p.wait(timeout=60) == 143, p.stderr.read().decode()[-2000:]   # 128 + SIGTERM, as fly
     assert "interrupted" in p.stderr.read().decode()
     before = log.read_bytes()
     done = [json.loads(x)["case_id"] for x in before.splitlines()]
@@ -339,3 +340,87 @@ def test_two_process_mode_matches_in_process(tmp_path):
     assert json.dumps(ra["metrics"], sort_keys=True) == json.dumps(rb["metrics"], sort_keys=True)
     ea, eb = _envelopes(tmp_path / "a"), _envelopes(tmp_path / "b")
     assert list(ea.values()) == list(eb.values())
+
+
+# ----------------------------------------------------------------------------- stopping
+
+# Two-process cases: two of 1 s (finished before the stop: kept), then two of 600 s (both
+# workers mid-flight when the signal comes: each flight's autopilot and simulator must end).
+STOPPABLE = """
+[campaign]
+name = "stoppable"
+mode = "two-process"
+envelope_bucket_s = 0.1
+
+[grid]
+duration_s = [1.0, 600.0]
+controller = ["eso", "pid"]
+"""
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("sig,to_group,status", [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130)])
+def test_a_signal_stops_a_two_process_campaign_within_a_second(tmp_path, env, procs, sig, to_group, status):
+    # SIGTERM to the runner alone (kill PID); SIGINT to its whole process group, as Ctrl-C in
+    # a terminal sends it to the runner and its workers (the flights' children have groups
+    # of their own)
+    import threading
+
+    import psutil
+
+    spec = tmp_path / "stoppable.toml"
+    spec.write_text(STOPPABLE)
+    out = tmp_path / "run"
+    p = subprocess.Popen(cli("campaign", str(spec), "--out", str(out), "--workers", "2", "--quiet"),
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    procs.append(p)
+    lines: list[str] = []
+    drain = threading.Thread(target=lambda: lines.extend(p.stderr), daemon=True)
+    drain.start()
+    try:
+        deadline = time.monotonic() + 400   # first use compiles the kernels (slow on a busy machine)
+        while time.monotonic() < deadline and p.poll() is None:
+            if sum("sim t=   10.0 s" in ln for ln in list(lines)) >= 2:   # both long flights under way
+                break
+            time.sleep(0.05)
+        assert p.poll() is None, "".join(lines)[-3000:]
+        family = psutil.Process(p.pid).children(recursive=True)
+        flights = [q for q in family if {"sim", "autopilot"} & set(q.cmdline())]
+        assert len(flights) == 4, [q.cmdline() for q in family]     # two flights, two processes each
+        t0 = time.monotonic()
+        if to_group:
+            os.killpg(p.pid, sig)
+        else:
+            p.send_signal(sig)
+        for q in flights:       # every flight's children end within the issue's 1 s
+            try:
+                q.wait(timeout=5)
+            except psutil.NoSuchProcess:
+                pass
+        children_s = time.monotonic() - t0
+        rc = p.wait(timeout=30)
+        elapsed = time.monotonic() - t0
+        drain.join(timeout=5)
+        err = "".join(lines)
+        assert rc == status, err[-3000:]
+        assert children_s < 1.0, (children_s, err[-2000:])
+        assert elapsed < 1.5, (elapsed, err[-2000:])           # the runner too, its table written
+        left = []
+        for q in family:                                         # no orphan, no zombie
+            try:
+                if q.is_running():
+                    left.append(f"{q.pid} {q.status()} {' '.join(q.cmdline()[:6])}")
+            except psutil.NoSuchProcess:
+                pass
+        assert left == []
+        rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+        assert sorted(r["factors"]["duration_s"] for r in rows) == [1.0, 1.0]   # finished ones kept
+        assert {r["status"] for r in rows} == {"ok"}
+        assert len((out / "results.csv").read_text().splitlines()) == 3
+        assert f"interrupted ({signal.Signals(sig).name})" in err and "stopped mid-flight" in err
+    finally:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
