@@ -580,7 +580,8 @@ def _fly_two_process(spec: CaseSpec, sc, params):
         # its children have nothing to write, so a stop kills them at once (measured: two
         # flights writing 10 s of histories each at once took the launchers 0.7 s of the 1 s)
         summary, out, _ = launcher.fly_two_process(sc, params, str(path), str(Path(tmp) / "run"),
-                                                   pin_cpu=None, stop_grace_s=0.0)
+                                                   pin_cpu=None, stop_grace_s=0.0,
+                                                   stop_event=_worker_stop_event)
         _, sim = rundir.read_csv(out / "sim.csv")
         _, ap = rundir.read_csv(out / "autopilot.csv")
     return sim, ap, bool(summary["diverged"])
@@ -805,44 +806,34 @@ def _warm_up() -> None:
 
 
 #: A stopping campaign waits this long for the flights its workers were flying to end [s]:
-#: a two-process flight's launcher stops both children within launcher.STOP_GRACE_S (0.6 s)
-#: of the signal; an in-process flight is one compiled call and ends when it ends.
+#: a two-process flight's launcher kills both children within a poll (20 ms) of the stop
+#: event; an in-process flight is one compiled call and ends when it ends.
 STOP_WAIT_S = 5.0
 
-# In a worker process: the campaign's stop event (set by the parent before it signals the
-# workers) and whether a case is being flown now (the SIGTERM handler interrupts only that).
+# In a worker process: the campaign's stop event (set by the runner when it stops).
 _worker_stop_event = None
-_worker_flying = False
 
 
 def _worker_init(warm: bool, stop_event=None) -> None:
     global _worker_stop_event
     _worker_stop_event = stop_event
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's to handle
-    signal.signal(signal.SIGTERM, _worker_sigterm)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if warm:
         _warm_up()
 
 
-def _worker_sigterm(signum, frame) -> None:
-    """The parent stops the campaign: a flight under way ends now (KeyboardInterrupt through
-    the case; a two-process flight's launcher catches the signal itself and stops both
-    children's process groups); an idle worker only waits to be shut down."""
-    if _worker_flying:
-        raise KeyboardInterrupt
-
-
 def _fly_in_worker(fn, arg):
     """Run one case in a worker, unless the campaign is stopping: a case the pool had queued
-    before the stop (futures in its call queue cannot be cancelled) is refused at once."""
-    global _worker_flying
-    _worker_flying = True       # before the check: a SIGTERM from here on interrupts the case
-    try:
-        if _worker_stop_event is not None and _worker_stop_event.is_set():
-            raise KeyboardInterrupt
-        return fn(arg)
-    finally:
-        _worker_flying = False
+    before the stop (futures in its call queue cannot be cancelled) is refused at once. A
+    two-process flight under way watches the same event (its launcher's ``stop_event``).
+
+    Not a signal to the workers: raised from a handler in the middle of an in-process flight's
+    compiled call, the interrupt came back as a SystemError row (seen); an in-process flight is
+    one compiled call, and is left to finish (and is kept)."""
+    if _worker_stop_event is not None and _worker_stop_event.is_set():
+        raise KeyboardInterrupt
+    return fn(arg)
 
 
 class SerialExecutor:
@@ -907,20 +898,15 @@ class PoolExecutor(SerialExecutor):
 
     def cancel(self, futures) -> None:
         """Stop now: cases not started are cancelled (or refused by the worker, if the pool had
-        queued them), and SIGTERM to every worker interrupts the flights under way (a
-        two-process flight's launcher stops both children's process groups within 1 s; its
-        future ends with KeyboardInterrupt). Returns once those futures are done (at most
-        STOP_WAIT_S); a flight that finished meanwhile keeps its result."""
+        queued them), and the stop event ends the two-process flights under way (their
+        launchers poll it: both children's process groups end within 1 s, the future with
+        KeyboardInterrupt). Returns once those futures are done (at most STOP_WAIT_S); a
+        flight that finished meanwhile keeps its result."""
         # the pool's own map of its processes (ProcessPoolExecutor has no public one; the
-        # executor drops it at shutdown, so it is read first)
-        workers = self._workers = list((getattr(self.ex, "_processes", None) or {}).values())
+        # executor drops it at shutdown, so it is read first): joined in close()
+        self._workers = list((getattr(self.ex, "_processes", None) or {}).values())
         self.stop_event.set()
         self.ex.shutdown(wait=False, cancel_futures=True)
-        for w in workers:
-            try:
-                os.kill(w.pid, signal.SIGTERM)
-            except (ProcessLookupError, TypeError):   # gone, or never started (pid None)
-                pass
         _futures_wait(futures, timeout=STOP_WAIT_S)
 
     def close(self) -> None:

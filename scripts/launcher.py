@@ -282,7 +282,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     autopilot_args: list[str] | None = None, progress: bool = False,
                     relay: dict | None = None, hil_signing: bool = True,
                     reraise: bool = True, link: str = "udp", baud: int = 921600,
-                    usb_frame_ms: float = 0.0, stop_grace_s: float = STOP_GRACE_S) -> tuple[dict, Path, int]:
+                    usb_frame_ms: float = 0.0, stop_grace_s: float = STOP_GRACE_S,
+                    stop_event=None) -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -307,6 +308,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     (:func:`sitl.serial_link.check_serial_rate`, exit 2). ``stop_grace_s``: how long a stopped
     flight's children get to write what they flew before SIGKILL (0: killed at once, for a
     caller that discards a stopped flight's run directory, as a campaign does).
+    ``stop_event`` (``is_set()``: a threading or multiprocessing Event): once set, the flight
+    stops as on SIGTERM (a campaign's worker, which the runner does not signal).
     """
     if link not in ("udp", "pty"):
         raise ValueError(f"link {link!r}: udp or pty")
@@ -408,6 +411,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
         priority = _priority_note(want_nice, procs)
         while sim.poll() is None:
+            if stop_event is not None and stop_event.is_set():
+                raise Interrupted(signal.SIGTERM)
             early = next((p for p in procs if p is not sim and p.poll() is not None), None)
             if early is not None:
                 print(f"launcher: {names[early.pid]} ended early ({exit_reason(early.returncode)}) while the "
