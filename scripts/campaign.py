@@ -43,7 +43,8 @@ scenario file's:
     pulse.<start_s|duration_s|moment_Nm>
     disturbance.<mu|q>.<i>.<amplitude|decay_per_s|omega_rad_s|phase_rad>   term i
     disturbance.<mu|q>.scale        every amplitude of that loop multiplied [-]
-    param.<NAME>                    controller parameter by MAVLink name (in-process only)
+    param.<NAME>                    controller parameter by MAVLink name (two-process too: the
+                                    launcher hands the resolved parameters to the autopilot child)
 
 A case is a pure function of its definition; its id is a hash of the base scenario
 document, its factors, the mode and the envelope bucket. Campaign directory (``--out``,
@@ -498,11 +499,10 @@ def plan(c: Campaign) -> list[Case]:
     cases = expand(c)
     for case in cases:
         if c.mode is Mode.TWO_PROCESS:
-            bad = [n for n in case.factors if n.startswith(("coef.", "param."))]
+            bad = [n for n in case.factors if n.startswith("coef.")]
             if bad:
                 raise CampaignError(f"case {case.index}: factor(s) {bad} cannot be flown two-process yet "
-                                    "(the scenario file has only sign corners and the launcher passes only "
-                                    "the controller kind); use mode = \"in-process\"")
+                                    "(the scenario file has only sign corners); use mode = \"in-process\"")
         try:
             build_case(c.scenario_doc, case.factors)
         except (ScenarioError, ParameterError, CampaignError) as exc:

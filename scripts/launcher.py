@@ -275,6 +275,24 @@ def _restore_signals(handlers: dict | None) -> None:
             signal.signal(s, h)
 
 
+def _param_file_args(params: ControllerParams, out: Path) -> list[str]:
+    """The autopilot child flies exactly the parameters resolved here, not only their kind:
+    the changed ones go into ``out/params.parm`` (``NAME VALUE``, float64 repr: exact), which
+    the child loads at start (``--param-file``; also where MAV_CMD_PREFLIGHT_STORAGE writes).
+    So ``config.json`` records what flew."""
+    from autopilot.ground_station import apply_param_file, format_param_file
+
+    defaults = ControllerParams(kind=params.kind)
+    if params == defaults:
+        return []
+    text = format_param_file(params, defaults)
+    if apply_param_file(defaults, text) != params:
+        raise LaunchFailed("the controller parameters do not round-trip through a parameter file")
+    path = out / "params.parm"
+    path.write_text(text)
+    return ["--param-file", str(path)]
+
+
 def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str | None,
                     out_dir: str | None, *, realtime: bool = False, speed: float = 1.0,
                     timeout_s: float = 10.0, pin_cpu: int | str | None = "auto",
@@ -330,6 +348,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                    params.kind.name.lower(), "--out", str(out), "--idle-exit", "30"] + common
     sim_cmd = py + ["sim", "--hil", f"udpout:127.0.0.1:{port}", "--out", str(out),
                     "--timeout", repr(timeout_s), "--hil-local-port", str(sim_port)] + common
+    ap_cmd += _param_file_args(params, out)
     if child_args:
         if "--rerun" in child_args and "--recording-id" not in child_args:
             child_args = [*child_args, "--recording-id", str(uuid.uuid4())]

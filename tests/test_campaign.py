@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from conftest import cli
 
+from autopilot.controller import ControllerParams
 from scripts import campaign as cp
 from scripts.cli import main as cli_main
 from sitl.aircraft import COEFFICIENTS
@@ -340,6 +341,41 @@ def test_two_process_mode_matches_in_process(tmp_path):
     assert json.dumps(ra["metrics"], sort_keys=True) == json.dumps(rb["metrics"], sort_keys=True)
     ea, eb = _envelopes(tmp_path / "a"), _envelopes(tmp_path / "b")
     assert list(ea.values()) == list(eb.values())
+
+
+@pytest.mark.e2e
+def test_a_changed_gain_flies_the_same_in_process_and_over_udp(tmp_path):
+    """param.* in two-process mode: the launcher hands the autopilot child exactly the parameters
+    resolved in the parent (issue 14), so each gain gives the in-process flight, and the gains
+    are not the defaults (the two cases differ)."""
+    doc = {"campaign": {"name": "gains", "envelope_bucket_s": 0.1},
+           "grid": {"controller": "eso", "signs": [[1, -1, 1, -1, 1, -1]], "duration_s": 1.0,
+                    "param": {"BS_K3": [6.0, 11.0]}}}
+    inproc = cp.from_dict(doc, "<test>")
+    faithful = cp.from_dict({**doc, "campaign": {**doc["campaign"], "mode": "two-process"}}, "<test>")
+    a = cp.run_campaign(inproc, tmp_path / "a", workers=1, report=False)
+    b = cp.run_campaign(faithful, tmp_path / "b", workers=1, report=False)
+    assert a["status_counts"]["ok"] == b["status_counts"]["ok"] == 2, b
+    ra = [json.loads(ln) for ln in (tmp_path / "a" / "results.jsonl").read_text().splitlines()]
+    rb = [json.loads(ln) for ln in (tmp_path / "b" / "results.jsonl").read_text().splitlines()]
+    key = lambda r: r["factors"]["param.BS_K3"]          # noqa: E731
+    ra, rb = sorted(ra, key=key), sorted(rb, key=key)
+    assert [key(r) for r in ra] == [key(r) for r in rb] == [6.0, 11.0]
+    for x, y in zip(ra, rb, strict=True):
+        assert json.dumps(x["metrics"], sort_keys=True) == json.dumps(y["metrics"], sort_keys=True)
+    assert ra[0]["metrics"] != ra[1]["metrics"]           # the gain flew
+
+
+def test_the_launcher_hands_the_autopilot_the_resolved_parameters(tmp_path):
+    from autopilot.controller import ControllerKind
+    from autopilot.ground_station import apply_param_file
+    from scripts import launcher
+
+    assert launcher._param_file_args(ControllerParams(kind=ControllerKind.ACFB), tmp_path) == []   # defaults
+    changed = ControllerParams().with_parameter("BS_K3", 9.123456789).with_parameter("EMU_W1", 6.5)
+    args = launcher._param_file_args(changed, tmp_path)
+    assert args == ["--param-file", str(tmp_path / "params.parm")]
+    assert apply_param_file(ControllerParams(), (tmp_path / "params.parm").read_text()) == changed
 
 
 # ----------------------------------------------------------------------------- stopping
