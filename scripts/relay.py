@@ -377,6 +377,10 @@ class Relay:
         except OSError:
             self.send_errors += 1
             return
+        self._delivered(direction, arrived)
+
+    def _delivered(self, direction: str, arrived: float) -> None:
+        """Count one datagram (or chunk) sent and the delay it was held [s]."""
         d = time.perf_counter() - arrived
         self.sent[direction] += 1
         self.delay_sum[direction] += d
@@ -476,11 +480,7 @@ class PtyRelay(Relay):
             self.overflowed_bytes[direction] += len(data) - n
             if n == 0:
                 return
-        d = time.perf_counter() - arrived
-        self.sent[direction] += 1
-        self.delay_sum[direction] += d
-        if d > self.delay_max[direction]:
-            self.delay_max[direction] = d
+        self._delivered(direction, arrived)
 
     def report(self) -> dict:
         r = super().report()
@@ -513,18 +513,30 @@ def run_pty_relay(up: LinkFaults, down: LinkFaults | None = None, seed: int = 0,
     else:
         names = ("pty A", "pty B")
     relay = PtyRelay(RelayCore(up, down, seed), masters, names)
-    stop = threading.Event()
-    for sig_ in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig_, lambda *_: stop.set())
+    stop = _stop_on_signals()
     relay.start()
     print(f"relay: {names[0]} <-> {names[1]}, seed {seed}, up {relay.core.faults[UP]}, "
           f"down {relay.core.faults[DOWN]}", file=sys.stderr, flush=True)
+    rep = _serve(relay, stop, duration_s, report_path)
+    for fd in (*masters, *slaves):
+        os.close(fd)
+    return rep
+
+
+def _stop_on_signals() -> threading.Event:
+    """An event SIGTERM and SIGINT set (the relay's main thread waits on it)."""
+    stop = threading.Event()
+    for sig_ in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig_, lambda *_: stop.set())
+    return stop
+
+
+def _serve(relay: Relay, stop: threading.Event, duration_s: float | None, report_path: str | None) -> dict:
+    """Relay until ``stop`` (or ``duration_s``), close, then write and return the report."""
     end = math.inf if duration_s is None else time.monotonic() + duration_s
     while not stop.wait(0.2) and time.monotonic() < end:
         pass
     relay.close()
-    for fd in (*masters, *slaves):
-        os.close(fd)
     rep = relay.report()
     if report_path:
         Path(report_path).parent.mkdir(parents=True, exist_ok=True)
@@ -547,25 +559,13 @@ def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
     endpoints.check_exposure("relay --target", target[0], allow_remote,
                              " (the upstream socket binds the listen host, which must reach it)")
     relay = Relay(RelayCore(up, down, seed), listen, target, upstream_port)
-    stop = threading.Event()
-    for sig_ in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig_, lambda *_: stop.set())
+    stop = _stop_on_signals()
     relay.start()
     print(f"relay: {listen[0]}:{relay.port} ({endpoints.exposure(listen[0])}) <-> {target[0]}:{target[1]}, "
           f"seed {seed}, up {relay.core.faults[UP]}, down {relay.core.faults[DOWN]}", file=sys.stderr, flush=True)
     if line := endpoints.warning("relay", f"--listen {listen[0]}:{relay.port}", listen[0]):
         print(line, file=sys.stderr, flush=True)
-    end = math.inf if duration_s is None else time.monotonic() + duration_s
-    while not stop.wait(0.2) and time.monotonic() < end:
-        pass
-    relay.close()
-    rep = relay.report()
-    if report_path:
-        Path(report_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(report_path).write_text(json.dumps(rep, indent=2) + "\n")
-    c = rep["counts"]
-    print(f"relay: up {c[UP]}, down {c[DOWN]}", file=sys.stderr, flush=True)
-    return rep
+    return _serve(relay, stop, duration_s, report_path)
 
 
 # ---------------------------------------------------------------- command line
