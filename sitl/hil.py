@@ -1,9 +1,10 @@
 """The HIL wire contract: message layout, units, channel map and flags, for both processes.
 
 The simulator defines the HIL interface (as PX4's simulator does); the autopilot imports
-this module. There is one codec: MAVLink 2 frames of ``HIL_STATE`` (#90) and
-``HIL_ACTUATOR_CONTROLS`` (#93) packed from pymavlink's own generated message layout
-(struct format, field order, CRC_EXTRA), with the X.25 (CRC-16/MCRF4XX) checksum. Packing,
+this module. There is one codec: MAVLink 2 frames of ``HIL_STATE`` (#90), ``HIL_SENSOR``
+(#107), ``HIL_GPS`` (#113) and ``HIL_ACTUATOR_CONTROLS`` (#93) packed from pymavlink's own
+generated message layout (struct format, field order, CRC_EXTRA), with the X.25
+(CRC-16/MCRF4XX) checksum. Packing,
 parsing, CRC and validation are compiled (numba) so that each core's hot path is one call to
 decode and one step kernel that also frames the reply; the Python API is built on the same
 functions. Frames are byte-identical to pymavlink's (tested).
@@ -13,6 +14,17 @@ Units. SI and radians inside; MAVLink units only here:
     [rad/s, float32], lat/lon [degE7], alt [mm AMSL], vx/vy/vz [cm/s NED], x/y/zacc [mG,
     body-frame specific force, 1 g = 9.80665 m/s²]. Integers are rounded half away from zero
     and clamped to their field's range.
+    HIL_SENSOR (#107, sensor-level HIL, :mod:`sitl.sensors`): time_usec [µs], x/y/zacc
+    [m/s², body FRD specific force], x/y/zgyro [rad/s, body FRD], x/y/zmag [gauss, body
+    FRD], abs_pressure and diff_pressure [hPa on the wire, Pa decoded], pressure_alt [m],
+    temperature [°C], all float32; fields_updated (uint32 bitmask, :class:`SensorUpdated`),
+    id (extension, uint8). Decoded as float64[N_IMU] indexed by IMU_*.
+    HIL_GPS (#113): lat/lon [degE7], alt [mm AMSL], vn/ve/vd [cm/s NED], vel [cm/s ground
+    speed of (vn, ve)], cog [cdeg, 0..35999, course of (vn, ve)], eph/epv [cm: MAVLink calls them
+    HDOP/VDOP × 100, but PX4's simulator receiver reads them as cm (eph · 1e-2 → metres) and
+    jMAVSim and Gazebo send standard deviations in cm, so we map eph = σ_h [m] · 100],
+    fix_type, satellites_visible, id and yaw [cdeg, 0 = unknown] (extensions). Decoded as
+    float64[N_GPS] indexed by GPS_* (vel, cog and yaw are not decoded: vn, ve carry them).
     HIL_ACTUATOR_CONTROLS channel map (default, configurable): controls[0] elevator δ1LR,
     [1] outboard tailerons δ2LR, [2] split drag rudders δ3, each normalised to [−1, 1]
     against its limit; [3] throttle 0..1; the rest 0. mode = SAFETY_ARMED | HIL_ENABLED;
@@ -45,6 +57,8 @@ MSG_HIL_STATE = mavlink2.MAVLink_hil_state_message
 MSG_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLink_hil_actuator_controls_message
 MSG_HEARTBEAT = mavlink2.MAVLink_heartbeat_message
 MSG_TIMESYNC = mavlink2.MAVLink_timesync_message
+MSG_HIL_SENSOR = mavlink2.MAVLink_hil_sensor_message
+MSG_HIL_GPS = mavlink2.MAVLink_hil_gps_message
 
 MODE_ARMED_HIL = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 FLAG_LOCKSTEP = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
@@ -86,6 +100,66 @@ class Geodesy(ParamBlock):
     lat0_deg: float = param(47.397742, -89.0, 89.0, "deg", "start latitude", "SIM_LAT0")
     lon0_deg: float = param(8.545594, -180.0, 180.0, "deg", "start longitude", "SIM_LON0")
     heading_rad: float = param(0.0, -math.pi, math.pi, "rad", "track heading (0 = north)", "SIM_HDG")
+
+
+# ---------------------------------------------------------------- sensor-level HIL vectors
+#
+# The decoded HIL_SENSOR and HIL_GPS messages, SI (what :mod:`sitl.sensors` produces and the
+# autopilot's estimator reads). Body axes are FRD (x forward, y right, z down) as MAVLink's.
+
+#: HIL_SENSOR, decoded: specific force [m/s²], body rates [rad/s], magnetic field [gauss],
+#: absolute and differential pressure [Pa], pressure altitude [m], temperature [°C], and
+#: fields_updated (the uint32 bitmask as a float64; exact).
+(IMU_AX, IMU_AY, IMU_AZ, IMU_GX, IMU_GY, IMU_GZ, IMU_MX, IMU_MY, IMU_MZ, IMU_P_ABS_PA,
+ IMU_P_DIFF_PA, IMU_ALT_M, IMU_TEMP_DEGC, IMU_FIELDS) = range(14)
+N_IMU = 14
+
+#: HIL_GPS, decoded: latitude, longitude [deg], altitude [m AMSL], velocity [m/s NED],
+#: horizontal and vertical position accuracy [m] (eph, epv; see the module docstring),
+#: fix type (GPS_FIX_TYPE) and satellites visible.
+GPS_LAT_DEG, GPS_LON_DEG, GPS_ALT_M, GPS_VN, GPS_VE, GPS_VD, GPS_EPH_M, GPS_EPV_M, GPS_FIX, GPS_SATS = range(10)
+N_GPS = 10
+
+
+def _updated(name: str, bit: int) -> int:
+    """A HIL_SENSOR_UPDATED_FLAGS value from the installed dialect (older ones lack the enum)."""
+    return int(getattr(mavlink2, "HIL_SENSOR_UPDATED_" + name, 1 << bit))
+
+
+class SensorUpdated(enum.IntFlag):
+    """HIL_SENSOR ``fields_updated`` bits (MAVLink's HIL_SENSOR_UPDATED_FLAGS): which fields
+    hold a new sample; RESET (bit 31) says the sensors were (re-)initialised (the first
+    sample of a simulation), so the receiver restarts its estimator."""
+
+    XACC = _updated("XACC", 0)
+    YACC = _updated("YACC", 1)
+    ZACC = _updated("ZACC", 2)
+    XGYRO = _updated("XGYRO", 3)
+    YGYRO = _updated("YGYRO", 4)
+    ZGYRO = _updated("ZGYRO", 5)
+    XMAG = _updated("XMAG", 6)
+    YMAG = _updated("YMAG", 7)
+    ZMAG = _updated("ZMAG", 8)
+    ABS_PRESSURE = _updated("ABS_PRESSURE", 9)
+    DIFF_PRESSURE = _updated("DIFF_PRESSURE", 10)
+    PRESSURE_ALT = _updated("PRESSURE_ALT", 11)
+    TEMPERATURE = _updated("TEMPERATURE", 12)
+    RESET = _updated("RESET", 31)
+
+
+# Plain ints of the groups, for compiled code and for tests.
+UPDATED_ACCEL = int(SensorUpdated.XACC | SensorUpdated.YACC | SensorUpdated.ZACC)
+UPDATED_GYRO = int(SensorUpdated.XGYRO | SensorUpdated.YGYRO | SensorUpdated.ZGYRO)
+UPDATED_MAG = int(SensorUpdated.XMAG | SensorUpdated.YMAG | SensorUpdated.ZMAG)
+UPDATED_BARO = int(SensorUpdated.ABS_PRESSURE | SensorUpdated.PRESSURE_ALT | SensorUpdated.TEMPERATURE)
+UPDATED_DIFF_PRESSURE = int(SensorUpdated.DIFF_PRESSURE)
+UPDATED_ALL = UPDATED_ACCEL | UPDATED_GYRO | UPDATED_MAG | UPDATED_BARO | UPDATED_DIFF_PRESSURE
+UPDATED_RESET = int(SensorUpdated.RESET)
+assert UPDATED_ALL == 0x1FFF and UPDATED_RESET == 1 << 31
+
+#: GPS_FIX_TYPE of a 3D fix, and the largest fix type MAVLink defines.
+GPS_FIX_3D = mavlink2.GPS_FIX_TYPE_3D_FIX
+GPS_FIX_MAX = mavlink2.GPS_FIX_TYPE_ENUM_END - 1
 
 
 # ---------------------------------------------------------------- compiled conversions
@@ -206,11 +280,19 @@ HIL_STATE = layout_of(MSG_HIL_STATE)
 HIL_ACTUATOR_CONTROLS = layout_of(MSG_HIL_ACTUATOR_CONTROLS)
 HEARTBEAT = layout_of(MSG_HEARTBEAT)
 TIMESYNC = layout_of(MSG_TIMESYNC)
+HIL_SENSOR = layout_of(MSG_HIL_SENSOR)
+HIL_GPS = layout_of(MSG_HIL_GPS)
 _HIL_STATE_PACK = struct.Struct("<Q6f3i6h")  # = pymavlink's '<Qffffffiiihhhhhh' (wire order = declaration order)
 # The compiled codec below reads and writes these layouts at fixed offsets; pymavlink's
 # generated format is the contract, checked here at import:
 assert HIL_STATE.packer.format == "<Qffffffiiihhhhhh" and HIL_STATE.wire_order == tuple(range(16))
 assert HIL_ACTUATOR_CONTROLS.packer.format == "<QQ16fB"  # time_usec, flags, controls[16], mode
+# time_usec, 13 floats (acc, gyro, mag, abs/diff pressure, pressure_alt, temperature),
+# fields_updated, id (extension)
+assert HIL_SENSOR.packer.format == "<QfffffffffffffIB" and HIL_SENSOR.wire_order == tuple(range(16))
+# time_usec, lat lon alt, eph epv vel, vn ve vd, cog, fix_type satellites_visible, id (ext.),
+# yaw (ext., at an odd offset: written byte by byte)
+assert HIL_GPS.packer.format == "<QiiiHHHhhhHBBBH"
 assert TIMESYNC.packer.format.startswith("<qq")  # tc1, ts1 [ns] (newer definitions append target ids)
 
 # Compile-time constants of the compiled codec (msgid, CRC_EXTRA, payload length).
@@ -218,8 +300,10 @@ _ST_ID, _ST_CRC, _ST_LEN = HIL_STATE.msgid, HIL_STATE.crc_extra, HIL_STATE.lengt
 _AC_ID, _AC_CRC, _AC_LEN = HIL_ACTUATOR_CONTROLS.msgid, HIL_ACTUATOR_CONTROLS.crc_extra, HIL_ACTUATOR_CONTROLS.length
 _HB_ID, _HB_CRC, _HB_LEN = HEARTBEAT.msgid, HEARTBEAT.crc_extra, HEARTBEAT.length
 _TS_ID, _TS_CRC, _TS_LEN = TIMESYNC.msgid, TIMESYNC.crc_extra, TIMESYNC.length
+_SE_ID, _SE_CRC, _SE_LEN = HIL_SENSOR.msgid, HIL_SENSOR.crc_extra, HIL_SENSOR.length
+_GP_ID, _GP_CRC, _GP_LEN = HIL_GPS.msgid, HIL_GPS.crc_extra, HIL_GPS.length
 #: Longest frame the compiled encoders write [bytes] (header 10 + payload + CRC 2).
-FRAME_MAX = 10 + max(_ST_LEN, _AC_LEN) + 2
+FRAME_MAX = 10 + max(_ST_LEN, _AC_LEN, _SE_LEN, _GP_LEN) + 2
 
 
 # ---------------------------------------------------------------- compiled codec
@@ -315,6 +399,84 @@ def controls_frame_into(buf: np.ndarray, time_usec: int, controls: np.ndarray, m
     return _finish_frame(buf, _AC_LEN, _AC_ID, _AC_CRC, seq, sysid, compid)
 
 
+U16 = 65535.0
+U32 = 4294967295.0
+
+
+@njit(cache=True)
+def sensor_frame_into(buf: np.ndarray, time_usec: int, v: np.ndarray, sensor_id: int, seq: int,
+                      sysid: int, compid: int) -> int:
+    """HIL_SENSOR frame of the decoded vector ``v`` (float64[N_IMU], SI: pressures in Pa go
+    out in hPa; fields_updated rounded and clamped to uint32) written into ``buf``
+    (≥ FRAME_MAX bytes); returns its length."""
+    pl = np.zeros(_SE_LEN + (-_SE_LEN) % 8, np.uint8)   # rounded up to 8 for the views
+    pl[0:8].view(np.uint64)[0] = np.uint64(time_usec)
+    f = pl[8:60].view(np.float32)
+    for i in range(9):
+        f[i] = v[IMU_AX + i]
+    f[9] = v[IMU_P_ABS_PA] / 100.0      # exact inverse of the decoder's × 100 on float32 values
+    f[10] = v[IMU_P_DIFF_PA] / 100.0
+    f[11] = v[IMU_ALT_M]
+    f[12] = v[IMU_TEMP_DEGC]
+    pl[60:64].view(np.uint32)[0] = np.uint32(_round_int(v[IMU_FIELDS], 0.0, U32))
+    pl[64] = sensor_id & 0xFF
+    _put(buf, 10, pl[:_SE_LEN])
+    return _finish_frame(buf, _SE_LEN, _SE_ID, _SE_CRC, seq, sysid, compid)
+
+
+@njit(cache=True)
+def gps_to_wire(v: np.ndarray):
+    """Decoded HIL_GPS vector (float64[N_GPS], SI) → the integer wire fields (lat, lon [degE7],
+    alt [mm], eph, epv [cm], vel [cm/s], vn, ve, vd [cm/s], cog [cdeg], fix_type, satellites),
+    rounded half away from zero and clamped to each field's range. vel and cog are those of
+    the rounded (vn, ve) [cm/s], cog in [0, 36000), so decoding and encoding again gives the
+    same frame."""
+    vn = _round_int(v[GPS_VN] * 100.0, -I16, I16)
+    ve = _round_int(v[GPS_VE] * 100.0, -I16, I16)
+    cog_deg = math.atan2(ve, vn) * 180.0 / math.pi
+    if cog_deg < 0.0:
+        cog_deg += 360.0
+    cog = _round_int(cog_deg * 100.0, 0.0, 36000.0)
+    if cog == 36000:
+        cog = 0
+    return (_round_int(v[GPS_LAT_DEG] * 1e7, -I32, I32), _round_int(v[GPS_LON_DEG] * 1e7, -I32, I32),
+            _round_int(v[GPS_ALT_M] * 1000.0, -I32, I32),
+            _round_int(v[GPS_EPH_M] * 100.0, 0.0, U16), _round_int(v[GPS_EPV_M] * 100.0, 0.0, U16),
+            _round_int(math.hypot(vn, ve), 0.0, U16), vn, ve,
+            _round_int(v[GPS_VD] * 100.0, -I16, I16), cog,
+            _round_int(v[GPS_FIX], 0.0, 255.0), _round_int(v[GPS_SATS], 0.0, 255.0))
+
+
+@njit(cache=True)
+def gps_frame_into(buf: np.ndarray, time_usec: int, v: np.ndarray, gps_id: int, yaw_cdeg: int,
+                   seq: int, sysid: int, compid: int) -> int:
+    """HIL_GPS frame of the decoded vector ``v`` (float64[N_GPS], SI; :func:`gps_to_wire`)
+    with extensions id and yaw [cdeg, 0 = unknown] written into ``buf``; returns its length."""
+    lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix, sats = gps_to_wire(v)
+    pl = np.zeros(_GP_LEN + (-_GP_LEN) % 8, np.uint8)
+    pl[0:8].view(np.uint64)[0] = np.uint64(time_usec)
+    i4 = pl[8:20].view(np.int32)
+    i4[0] = lat
+    i4[1] = lon
+    i4[2] = alt
+    u2 = pl[20:26].view(np.uint16)
+    u2[0] = eph
+    u2[1] = epv
+    u2[2] = vel
+    i2 = pl[26:32].view(np.int16)
+    i2[0] = vn
+    i2[1] = ve
+    i2[2] = vd
+    pl[32:34].view(np.uint16)[0] = cog
+    pl[34] = fix
+    pl[35] = sats
+    pl[36] = gps_id & 0xFF
+    pl[37] = yaw_cdeg & 0xFF
+    pl[38] = (yaw_cdeg >> 8) & 0xFF
+    _put(buf, 10, pl[:_GP_LEN])
+    return _finish_frame(buf, _GP_LEN, _GP_ID, _GP_CRC, seq, sysid, compid)
+
+
 @njit(cache=True)
 def _signed_flag_crc_deltas() -> np.ndarray:
     """What setting ``incompat_flags`` bit 0 (IFLAG_SIGNED) does to a MAVLink 2 frame's CRC,
@@ -400,6 +562,10 @@ def parse_frame(data) -> tuple:
         crc_extra, length = _HB_CRC, _HB_LEN
     elif msgid == _TS_ID:
         crc_extra, length = _TS_CRC, _TS_LEN
+    elif msgid == _SE_ID:
+        crc_extra, length = _SE_CRC, _SE_LEN
+    elif msgid == _GP_ID:
+        crc_extra, length = _GP_CRC, _GP_LEN
     else:
         return C_UNKNOWN_MSG, msgid, 0, 0, 0, empty
     crc = np.int64(data[10 + n]) | (np.int64(data[11 + n]) << 8)
@@ -439,6 +605,41 @@ def unpack_controls(pl: np.ndarray):
     q = pl[0:16].view(np.uint64)
     c = pl[16:80].view(np.float32).astype(np.float64)
     return q[0], q[1], c, np.int64(pl[80])
+
+
+@njit(cache=True)
+def unpack_sensor(pl: np.ndarray):
+    """HIL_SENSOR payload → (time_usec, float64[N_IMU] decoded: SI, pressures in Pa)."""
+    v = np.empty(N_IMU)
+    t = pl[0:8].view(np.uint64)[0]
+    f = pl[8:60].view(np.float32)
+    for i in range(13):
+        v[IMU_AX + i] = f[i]
+    v[IMU_P_ABS_PA] *= 100.0            # hPa → Pa (exact for a float32 value)
+    v[IMU_P_DIFF_PA] *= 100.0
+    v[IMU_FIELDS] = pl[60:64].view(np.uint32)[0]
+    return t, v
+
+
+@njit(cache=True)
+def unpack_gps(pl: np.ndarray):
+    """HIL_GPS payload → (time_usec, float64[N_GPS] decoded: deg, m, m/s NED, m)."""
+    v = np.empty(N_GPS)
+    t = pl[0:8].view(np.uint64)[0]
+    i4 = pl[8:20].view(np.int32)
+    v[GPS_LAT_DEG] = i4[0] * 1e-7
+    v[GPS_LON_DEG] = i4[1] * 1e-7
+    v[GPS_ALT_M] = i4[2] * 1e-3
+    u2 = pl[20:26].view(np.uint16)
+    v[GPS_EPH_M] = u2[0] * 1e-2
+    v[GPS_EPV_M] = u2[1] * 1e-2
+    i2 = pl[26:32].view(np.int16)
+    v[GPS_VN] = i2[0] * 1e-2
+    v[GPS_VE] = i2[1] * 1e-2
+    v[GPS_VD] = i2[2] * 1e-2
+    v[GPS_FIX] = pl[34]
+    v[GPS_SATS] = pl[35]
+    return t, v
 
 
 @njit(cache=True)
@@ -487,6 +688,27 @@ def encode_hil_state(fields: tuple, seq: int, sysid: int, compid: int) -> bytes:
     return buf[:n].tobytes()
 
 
+def encode_hil_sensor(time_usec: int, v, seq: int, sysid: int, compid: int, sensor_id: int = 0) -> bytes:
+    """HIL_SENSOR frame of the decoded vector ``v`` (N_IMU values, SI; see IMU_*)."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (N_IMU,):
+        raise ValueError(f"HIL_SENSOR needs {N_IMU} values, got {a.shape}")
+    buf = np.empty(FRAME_MAX, np.uint8)
+    n = sensor_frame_into(buf, np.uint64(time_usec), a, sensor_id, seq, sysid, compid)
+    return buf[:n].tobytes()
+
+
+def encode_hil_gps(time_usec: int, v, seq: int, sysid: int, compid: int, gps_id: int = 0,
+                   yaw_cdeg: int = 0) -> bytes:
+    """HIL_GPS frame of the decoded vector ``v`` (N_GPS values, SI; see GPS_*)."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (N_GPS,):
+        raise ValueError(f"HIL_GPS needs {N_GPS} values, got {a.shape}")
+    buf = np.empty(FRAME_MAX, np.uint8)
+    n = gps_frame_into(buf, np.uint64(time_usec), a, gps_id, yaw_cdeg, seq, sysid, compid)
+    return buf[:n].tobytes()
+
+
 def encode_hil_actuator_controls(time_usec: int, controls, mode: int, flags: int, seq: int,
                                  sysid: int, compid: int) -> bytes:
     """HIL_ACTUATOR_CONTROLS frame; ``controls`` has 16 floats."""
@@ -528,7 +750,8 @@ class Frame(NamedTuple):
 
 
 _LAYOUTS = {HIL_STATE.msgid: HIL_STATE, HIL_ACTUATOR_CONTROLS.msgid: HIL_ACTUATOR_CONTROLS,
-            MSG_HEARTBEAT.id: HEARTBEAT, MSG_TIMESYNC.id: TIMESYNC}
+            MSG_HEARTBEAT.id: HEARTBEAT, MSG_TIMESYNC.id: TIMESYNC, HIL_SENSOR.msgid: HIL_SENSOR,
+            HIL_GPS.msgid: HIL_GPS}
 
 
 def decode(data: bytes) -> Frame | Drop:
@@ -561,6 +784,16 @@ def decode(data: bytes) -> Frame | Drop:
 #                         |alt| ≤ 1e6 m                                               [mm]
 #                         |(vx, vy, vz)| ≤ 300 m/s                                    [cm/s]
 #                         |(xacc, yacc, zacc)| ≤ 30 g                                 [mG]
+#   HIL_SENSOR            all 13 floats finite
+#                         |x/y/zacc| ≤ 30 g                                           [m/s²]
+#                         |x/y/zgyro| ≤ 20                                            [rad/s]
+#                         |x/y/zmag| ≤ 16 (magnetometers saturate at ±8..16 G)        [gauss]
+#                         0 ≤ abs_pressure ≤ 2e5, |diff_pressure| ≤ 2e5               [Pa]
+#                         |pressure_alt| ≤ 1e6                                        [m]
+#                         −100 ≤ temperature ≤ 200                                    [°C]
+#                         (fields_updated: any bits)
+#   HIL_GPS               |lat| ≤ 90°, |lon| ≤ 180°, |alt| ≤ 1e6 m, |(vn, ve, vd)| ≤ 300 m/s,
+#                         fix_type ≤ GPS_FIX_MAX (integers: always finite)
 #   HIL_ACTUATOR_CONTROLS |controls[i]| ≤ 1 (+ float32 rounding), all 16 finite       [-]
 
 ANGLE_MAX_RAD = math.pi * (1.0 + 1e-6)
@@ -571,6 +804,12 @@ ALT_MAX_MM = 1_000_000_000
 SPEED_MAX_CM_S = 30_000
 ACC_MAX_MG = 30_000
 CONTROL_MAX = 1.0 + 1e-6
+ACC_MAX_M_S2 = ACC_MAX_MG * G0_M_S2 * 1e-3
+MAG_MAX_GAUSS = 16.0
+PRESSURE_MAX_PA = 2e5
+TEMP_MIN_DEGC, TEMP_MAX_DEGC = -100.0, 200.0
+ALT_MAX_M = ALT_MAX_MM * 1e-3
+SPEED_MAX_M_S = SPEED_MAX_CM_S * 1e-2
 
 
 @njit(cache=True)
@@ -605,6 +844,51 @@ def controls_code(c: np.ndarray) -> int:
     if c.max() > CONTROL_MAX or c.min() < -CONTROL_MAX:
         return C_OUT_OF_RANGE
     return OK
+
+
+@njit(cache=True)
+def sensor_code(v: np.ndarray) -> int:
+    """0, C_NOT_FINITE or C_OUT_OF_RANGE for a decoded HIL_SENSOR ``v`` (float64[N_IMU])."""
+    total = 0.0
+    for i in range(IMU_FIELDS):
+        total += v[i]
+    if not math.isfinite(total):   # 13 float32 values (two × 100) cannot overflow a double
+        return C_NOT_FINITE
+    for i in range(3):
+        if (abs(v[IMU_AX + i]) > ACC_MAX_M_S2 or abs(v[IMU_GX + i]) > RATE_MAX_RAD_S
+                or abs(v[IMU_MX + i]) > MAG_MAX_GAUSS):
+            return C_OUT_OF_RANGE
+    if not 0.0 <= v[IMU_P_ABS_PA] <= PRESSURE_MAX_PA or abs(v[IMU_P_DIFF_PA]) > PRESSURE_MAX_PA:
+        return C_OUT_OF_RANGE
+    if abs(v[IMU_ALT_M]) > ALT_MAX_M or not TEMP_MIN_DEGC <= v[IMU_TEMP_DEGC] <= TEMP_MAX_DEGC:
+        return C_OUT_OF_RANGE
+    return OK
+
+
+@njit(cache=True)
+def gps_code(v: np.ndarray) -> int:
+    """0, C_NOT_FINITE or C_OUT_OF_RANGE for a decoded HIL_GPS ``v`` (float64[N_GPS])."""
+    total = 0.0
+    for i in range(N_GPS):
+        total += v[i]
+    if not math.isfinite(total):   # never from the wire (integers); from a caller's vector
+        return C_NOT_FINITE
+    if abs(v[GPS_LAT_DEG]) > 90.0 or abs(v[GPS_LON_DEG]) > 180.0 or abs(v[GPS_ALT_M]) > ALT_MAX_M:
+        return C_OUT_OF_RANGE
+    speed2 = v[GPS_VN] * v[GPS_VN] + v[GPS_VE] * v[GPS_VE] + v[GPS_VD] * v[GPS_VD]
+    if speed2 > SPEED_MAX_M_S * SPEED_MAX_M_S or v[GPS_FIX] > GPS_FIX_MAX:
+        return C_OUT_OF_RANGE
+    return OK
+
+
+def check_sensor(v) -> Drop | None:
+    """Drop.NOT_FINITE / Drop.OUT_OF_RANGE for an impossible decoded HIL_SENSOR vector, else None."""
+    return DROP_OF_CODE[sensor_code(np.asarray(v, dtype=np.float64))]
+
+
+def check_gps(v) -> Drop | None:
+    """Drop.NOT_FINITE / Drop.OUT_OF_RANGE for an impossible decoded HIL_GPS vector, else None."""
+    return DROP_OF_CODE[gps_code(np.asarray(v, dtype=np.float64))]
 
 
 def check_state(v: tuple) -> Drop | None:
@@ -651,3 +935,49 @@ def decode_controls(data, sysid: int, compid: int):
         return C_WRONG_SOURCE, np.uint64(0), none
     t, _, c, _ = unpack_controls(pl)
     return controls_code(c), t, c
+
+
+@njit(cache=True)
+def _decode_sensors(data, sysid: int, compid: int, sensor: bool, gps: bool):
+    """The receive path of the sensor-level link: HIL_SENSOR if ``sensor``, HIL_GPS if
+    ``gps``, checked in the order of :func:`decode_state` (framing, message, source,
+    content) → (code, msgid, time_usec, decoded vector)."""
+    code, msgid, _, sy, co, pl = parse_frame(data)
+    none = np.zeros(N_IMU)
+    if code != OK:
+        return code, msgid, np.uint64(0), none
+    if not ((sensor and msgid == _SE_ID) or (gps and msgid == _GP_ID)):
+        return _other_message(msgid, pl, sy, co, sysid, compid, none), msgid, np.uint64(0), none
+    if sy != sysid or co != compid:
+        return C_WRONG_SOURCE, msgid, np.uint64(0), none
+    if msgid == _SE_ID:
+        t, v = unpack_sensor(pl)
+        return sensor_code(v), msgid, t, v
+    t, v = unpack_gps(pl)
+    return gps_code(v), msgid, t, v
+
+
+@njit(cache=True)
+def decode_sensor_frame(data, sysid: int, compid: int):
+    """A datagram on the autopilot's sensor-level HIL link → (code, msgid, time_usec, v):
+    one call for either message. ``code`` as :func:`decode_state` (0 a sound HIL_SENSOR or
+    HIL_GPS from (sysid, compid); HEARTBEAT_CODE; TIMESYNC_CODE with v[0:2] = tc1, ts1; else
+    the Drop code). ``msgid`` tells which vector ``v`` is: float64[N_IMU] for HIL_SENSOR
+    (IMU_*), float64[N_GPS] for HIL_GPS (GPS_*)."""
+    return _decode_sensors(data, sysid, compid, True, True)
+
+
+@njit(cache=True)
+def decode_hil_sensor(data, sysid: int, compid: int):
+    """(code, time_usec, float64[N_IMU]) as :func:`decode_state`, for HIL_SENSOR alone (a
+    HIL_GPS is UNKNOWN_MSG here)."""
+    code, _, t, v = _decode_sensors(data, sysid, compid, True, False)
+    return code, t, v
+
+
+@njit(cache=True)
+def decode_hil_gps(data, sysid: int, compid: int):
+    """(code, time_usec, float64[N_GPS]) as :func:`decode_state`, for HIL_GPS alone (a
+    HIL_SENSOR is UNKNOWN_MSG here)."""
+    code, _, t, v = _decode_sensors(data, sysid, compid, False, True)
+    return code, t, v[:N_GPS].copy()
