@@ -45,12 +45,12 @@ from pathlib import Path
 import numpy as np
 
 from sitl import endpoints, hil
+from sitl import history as hc
 from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
 from sitl.serial_link import check_serial_rate
 from sitl.simulator import SimulatorCore
-from telemetry import history as hc
 from telemetry import rundir
 
 log = logging.getLogger("saucer-sitl.sim")

@@ -17,7 +17,8 @@ import numpy as np
 from numba import njit
 
 from sitl import hil
-from sitl.aircraft import DELTA1, MU, P_V, THETA, TRACK, Q
+from sitl import history as hc
+from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
 from sitl.plant import (
     H_MAX_S,
     TRUTH_D_MU,
@@ -31,7 +32,6 @@ from sitl.plant import (
     truth,
 )
 from sitl.scenario import Scenario
-from telemetry import history as hc
 
 #: A flight is declared diverged (and stopped) beyond these bounds.
 DIVERGE_ERROR_M = 100.0
@@ -41,10 +41,10 @@ DIVERGE_ALPHA_RAD = math.pi / 2
 @njit(cache=True)
 def applied_elevator(x_next: np.ndarray, u: np.ndarray, p: np.ndarray) -> float:
     """Deflection flown over the period: the saturated command (no lag) or the servo state."""
-    if p[16] > 0.0:
+    if p[P_TAU] > 0.0:
         return x_next[DELTA1]
-    lim = p[13]
-    return min(max(u[0], -lim), lim)
+    lim = p[P_DE_LIM]
+    return min(max(u[U_DELTA1], -lim), lim)
 
 
 @njit(cache=True)
@@ -63,19 +63,19 @@ def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nd
     tr = truth(t, x, u, p, w, pn)
     x_next = plant_step(t, x, u, p, w, period_us * 1e-6, h_max)
     row = np.empty(hc.N_SIM)
-    row[0] = t
-    row[1] = x[0]
-    row[2] = x[MU]
-    row[3] = x[THETA]
-    row[4] = x[Q]
-    row[5] = x[THETA] - x[MU]
-    row[6] = applied_elevator(x_next, u, p)
-    row[7] = u[1]
-    row[8] = u[2]
-    row[9] = tr[TRUTH_D_MU]
-    row[10] = tr[TRUTH_D_Q]
-    row[11] = tr[TRUTH_DMU_EXT]
-    row[12] = tr[TRUTH_DQ_EXT]
+    row[hc.C_T] = t
+    row[hc.C_H] = x[H]
+    row[hc.C_MU] = x[MU]
+    row[hc.C_THETA] = x[THETA]
+    row[hc.C_Q] = x[Q]
+    row[hc.C_ALPHA] = x[THETA] - x[MU]
+    row[hc.C_D1] = applied_elevator(x_next, u, p)
+    row[hc.C_D2] = u[U_DELTA2]
+    row[hc.C_D3] = u[U_DELTA3]
+    row[hc.C_DMU] = tr[TRUTH_D_MU]
+    row[hc.C_DQ] = tr[TRUTH_D_Q]
+    row[hc.C_DMU_EXT] = tr[TRUTH_DMU_EXT]
+    row[hc.C_DQ_EXT] = tr[TRUTH_DQ_EXT]
     return row, x_next
 
 
@@ -118,7 +118,7 @@ def diverged(x: np.ndarray, h_d: float) -> bool:
     for i in range(x.size):
         if not math.isfinite(x[i]):
             return True
-    return abs(x[0] - h_d) > DIVERGE_ERROR_M or abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
+    return abs(x[H] - h_d) > DIVERGE_ERROR_M or abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
 
 
 

@@ -1,21 +1,32 @@
-"""Column names of the time histories both sides record (one row per control step)."""
+"""Column names of the time histories both sides record (one row per control step).
+
+The tables live beside the cores that fill them (:mod:`sitl.history`, :mod:`autopilot.signals`);
+this module names both for telemetry and pairs their rows.
+"""
 
 import numpy as np
 
 from autopilot.signals import NAMES as AUTOPILOT_COLUMNS
 from autopilot.signals import UNITS as AUTOPILOT_UNITS
-
-#: (name, unit) of each simulator column (UDUNITS strings): names here, units in the Parquet
-#: schema of a run directory (telemetry.rundir).
-SIM_TABLE = (("t_s", "s"), ("h_m", "m"), ("mu_rad", "rad"), ("theta_rad", "rad"), ("q_rad_s", "rad/s"),
-             ("alpha_rad", "rad"), ("delta1_rad", "rad"), ("delta2_rad", "rad"), ("delta3_rad", "rad"),
-             ("d_mu_rad_s", "rad/s"), ("d_q_rad_s2", "rad/s^2"), ("d_mu_ext_rad_s", "rad/s"),
-             ("d_q_ext_rad_s2", "rad/s^2"))
-SIM_COLUMNS = tuple(n for n, _ in SIM_TABLE)
-SIM_UNITS = dict(SIM_TABLE)
-N_SIM = len(SIM_COLUMNS)
-(C_T, C_H, C_MU, C_THETA, C_Q, C_ALPHA, C_D1, C_D2, C_D3, C_DMU, C_DQ, C_DMU_EXT,
- C_DQ_EXT) = range(N_SIM)
+from sitl.history import (  # noqa: F401  (the simulator core's table, named here for telemetry)
+    C_ALPHA,
+    C_D1,
+    C_D2,
+    C_D3,
+    C_DMU,
+    C_DMU_EXT,
+    C_DQ,
+    C_DQ_EXT,
+    C_H,
+    C_MU,
+    C_Q,
+    C_T,
+    C_THETA,
+    N_SIM,
+    SIM_COLUMNS,
+    SIM_TABLE,
+    SIM_UNITS,
+)
 
 __all__ = ["SIM_COLUMNS", "SIM_UNITS", "AUTOPILOT_COLUMNS", "AUTOPILOT_UNITS", "N_SIM", "pair_rows"]
 
