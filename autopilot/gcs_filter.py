@@ -25,11 +25,10 @@ import enum
 
 from pymavlink.dialects.v20 import common as mav
 
+from sitl.framing import HEADER_V1, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V1, STX_V2
+from sitl.framing import MIN_FRAME_V1 as MIN_FRAME  # the smallest frame: MAVLink 1, empty payload
 from sitl.hil import x25_crc
 
-STX_V1, STX_V2 = 0xFE, 0xFD
-MIN_FRAME = 8                 # MAVLink 1 header (6) + CRC (2), empty payload
-_IFLAG_SIGNED = 0x01
 #: msgid -> (CRC_EXTRA, longest payload: every field, extensions included) [bytes]
 _MSGS: dict[int, tuple[int, int]] = {i: (c.crc_extra, c.unpacker.size) for i, c in mav.mavlink_map.items()}
 
@@ -59,25 +58,25 @@ def classify(data: bytes, own: tuple[int, int]) -> tuple[GcsDrop | None, int]:
     while i < n:
         stx = data[i]
         if stx == STX_V2:
-            if n - i < 12:
+            if n - i < MIN_FRAME_V2:
                 return GcsDrop.BAD_LENGTH, v1
             plen, incompat = data[i + 1], data[i + 2]
-            if incompat & ~_IFLAG_SIGNED:
+            if incompat & ~IFLAG_SIGNED:
                 return GcsDrop.BAD_LENGTH, v1
-            end = i + 12 + plen + (13 if incompat & _IFLAG_SIGNED else 0)
+            end = i + MIN_FRAME_V2 + plen + (SIGNATURE_LEN if incompat & IFLAG_SIGNED else 0)
             if end > n:
                 return GcsDrop.BAD_LENGTH, v1
             msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-            src, head = (data[i + 5], data[i + 6]), 10
+            src, head = (data[i + 5], data[i + 6]), HEADER_V2
         elif stx == STX_V1:
             if n - i < MIN_FRAME:
                 return GcsDrop.BAD_LENGTH, v1
             plen = data[i + 1]
-            end = i + 8 + plen
+            end = i + MIN_FRAME + plen
             if end > n:
                 return GcsDrop.BAD_LENGTH, v1
             msgid = data[i + 5]
-            src, head = (data[i + 3], data[i + 4]), 6
+            src, head = (data[i + 3], data[i + 4]), HEADER_V1
         else:
             return (GcsDrop.NOT_MAVLINK if i == 0 else GcsDrop.BAD_LENGTH), v1   # junk, or bytes after a frame
         info = _MSGS.get(msgid)

@@ -69,7 +69,7 @@ from autopilot import signals as sig
 from autopilot import signing as sgn
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import endpoints, hil
+from sitl import endpoints, framing, hil
 from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
@@ -104,13 +104,7 @@ GCS_RECV_SIZE = 65535
 
 def _msg_name(data: bytes) -> str:
     """The message name of a datagram's first MAVLink frame (for the report), or "?"."""
-    if len(data) >= 10 and data[0] == 0xFD:
-        msgid = data[7] | data[8] << 8 | data[9] << 16
-    elif len(data) >= 6 and data[0] == 0xFE:
-        msgid = data[5]
-    else:
-        return "?"
-    cls = gs.mav.mavlink_map.get(msgid)
+    cls = gs.mav.mavlink_map.get(framing.msgid_of(data))
     return cls.msgname if cls is not None else "?"
 
 

@@ -29,6 +29,8 @@ import hashlib
 import hmac
 import re
 
+from sitl.framing import IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
+
 try:
     # CPython's own SHA-256 (C) for the per-frame signatures: in the two lockstep processes,
     # whose caches the other side's step has just run through, OpenSSL's per-call set-up cost
@@ -48,8 +50,6 @@ KEY_ENV = "SAUCER_SITL_SIGNING_KEY"
 EPOCH_2015_UNIX_S = 1_420_070_400          # 2015-01-01 00:00:00 UTC [s since 1970]
 TICKS_PER_S = 100_000                      # timestamp unit: 10 µs
 NEW_STREAM_WINDOW = 60 * TICKS_PER_S       # a new stream may be this far behind our clock [ticks]
-BLOCK_LEN = 13                             # link_id + timestamp + signature [bytes]
-IFLAG_SIGNED = 0x01
 KEY_LEN = 32
 _HEX_KEY = re.compile(r"[0-9a-fA-F]{64}")
 
@@ -117,12 +117,12 @@ class Signing:
 
     def check(self, frame: bytes, now: float) -> Verdict:
         """Verdict on one whole frame (CRC already checked); an accepted one advances its stream."""
-        if len(frame) < 12 + BLOCK_LEN or frame[0] != 0xFD or not frame[2] & IFLAG_SIGNED:
+        if len(frame) < MIN_FRAME_V2 + SIGNATURE_LEN or frame[0] != STX_V2 or not frame[2] & IFLAG_SIGNED:
             return Verdict.UNSIGNED
         expected = _frame_sha256(self._key + frame[:-6]).digest()[:6]
         if not hmac.compare_digest(expected, frame[-6:]):
             return Verdict.BAD_SIGNATURE
-        stream = (frame[-BLOCK_LEN], frame[5], frame[6])
+        stream = (frame[-SIGNATURE_LEN], frame[5], frame[6])
         ts = int.from_bytes(frame[-12:-6], "little")
         last = self.streams.get(stream)
         if last is not None and ts <= last:

@@ -39,6 +39,7 @@ from numba import njit
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.aircraft import DEG, MU, THETA, Q
+from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
 from sitl.parameters import ParamBlock, param
 
 MSG_HIL_STATE = mavlink2.MAVLink_hil_state_message
@@ -180,9 +181,6 @@ def controls_to_actuators(c: np.ndarray, cmap: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- MAVLink 2 framing
 
-_STX2 = 0xFD
-_IFLAG_SIGNED = 0x01
-_HEADER = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sys comp msgid(lo16) msgid(hi8)
 assert sys.byteorder == "little"  # the compiled codec reads and writes fields as native numbers
 
 
@@ -219,7 +217,7 @@ _AC_ID, _AC_CRC, _AC_LEN = HIL_ACTUATOR_CONTROLS.msgid, HIL_ACTUATOR_CONTROLS.cr
 _HB_ID, _HB_CRC, _HB_LEN = HEARTBEAT.msgid, HEARTBEAT.crc_extra, HEARTBEAT.length
 _TS_ID, _TS_CRC, _TS_LEN = TIMESYNC.msgid, TIMESYNC.crc_extra, TIMESYNC.length
 #: Longest frame the compiled encoders write [bytes] (header 10 + payload + CRC 2).
-FRAME_MAX = 10 + max(_ST_LEN, _AC_LEN) + 2
+FRAME_MAX = HEADER_V2 + max(_ST_LEN, _AC_LEN) + CRC_LEN
 
 
 # ---------------------------------------------------------------- compiled codec
@@ -249,7 +247,7 @@ def _finish_frame(buf: np.ndarray, length: int, msgid: int, crc_extra: int, seq:
     n = length
     while n > 1 and buf[9 + n] == 0:
         n -= 1
-    buf[0] = _STX2
+    buf[0] = STX_V2
     buf[1] = n
     buf[2] = 0
     buf[3] = 0
@@ -326,15 +324,14 @@ def _signed_flag_crc_deltas() -> np.ndarray:
     for n in range(256):
         buf[2] = 0
         plain = _x25(buf, 1, 10 + n, 0)
-        buf[2] = _IFLAG_SIGNED
+        buf[2] = IFLAG_SIGNED
         out[n] = plain ^ _x25(buf, 1, 10 + n, 0)
     return out
 
 
 #: The CRC change of the signed flag per payload length (:func:`_signed_flag_crc_deltas`).
 SIGNED_FLAG_CRC_DELTA: tuple[int, ...] = tuple(int(d) for d in _signed_flag_crc_deltas())
-_SIGNED_BYTE, _UNSIGNED_BYTE = bytes((_IFLAG_SIGNED,)), bytes((0,))
-SIGNATURE_BLOCK_LEN = 13       # link id, 6-byte timestamp, 6-byte signature
+_SIGNED_BYTE, _UNSIGNED_BYTE = bytes((IFLAG_SIGNED,)), bytes((0,))
 
 
 def with_signed_flag(frame: bytes) -> bytes:
@@ -346,7 +343,7 @@ def with_signed_flag(frame: bytes) -> bytes:
     Per frame on the hot path of a signed link, so no compiled call (a numba call taking
     bytes costs more than this whole function) and no CRC pass: the CRC is corrected by the
     flag's known delta. A wrong CRC stays wrong (the receiver still refuses it)."""
-    if len(frame) < 12 or frame[0] != _STX2 or frame[2] != 0 or len(frame) != 12 + frame[1]:
+    if len(frame) < MIN_FRAME_V2 or frame[0] != STX_V2 or frame[2] != 0 or len(frame) != MIN_FRAME_V2 + frame[1]:
         return frame
     crc = (frame[-2] | frame[-1] << 8) ^ SIGNED_FLAG_CRC_DELTA[frame[1]]
     return b"".join((frame[:2], _SIGNED_BYTE, frame[3:-2], crc.to_bytes(2, "little")))
@@ -357,8 +354,8 @@ def without_signature(frame: bytes) -> bytes:
     cores parse: block dropped, IFLAG_SIGNED cleared, CRC changed to match (as
     :func:`with_signed_flag`; a wrong CRC stays wrong, and the core refuses it). Unchanged if
     not such a frame."""
-    if (len(frame) < 12 + SIGNATURE_BLOCK_LEN or frame[0] != _STX2 or frame[2] != _IFLAG_SIGNED
-            or len(frame) != 12 + SIGNATURE_BLOCK_LEN + frame[1]):
+    if (len(frame) < MIN_FRAME_V2 + SIGNATURE_LEN or frame[0] != STX_V2 or frame[2] != IFLAG_SIGNED
+            or len(frame) != MIN_FRAME_V2 + SIGNATURE_LEN + frame[1]):
         return frame
     crc = (frame[-15] | frame[-14] << 8) ^ SIGNED_FLAG_CRC_DELTA[frame[1]]
     return b"".join((frame[:2], _UNSIGNED_BYTE, frame[3:-15], crc.to_bytes(2, "little")))
@@ -380,15 +377,15 @@ def parse_frame(data) -> tuple:
     MAVLink 2 frame of a HIL-link message; ``code`` 0 or a framing Drop code. Never raises."""
     empty = np.zeros(0, np.uint8)
     size = len(data)
-    if size < 12:
+    if size < MIN_FRAME_V2:
         return C_TOO_SHORT, 0, 0, 0, 0, empty
-    if data[0] != _STX2:
+    if data[0] != STX_V2:
         return C_NOT_MAVLINK2, 0, 0, 0, 0, empty
     n = np.int64(data[1])
     incompat = data[2]
-    if incompat & ~_IFLAG_SIGNED:
+    if incompat & ~IFLAG_SIGNED:
         return C_BAD_LENGTH, 0, 0, 0, 0, empty
-    total = 10 + n + 2 + (13 if incompat & _IFLAG_SIGNED else 0)
+    total = HEADER_V2 + n + CRC_LEN + (SIGNATURE_LEN if incompat & IFLAG_SIGNED else 0)
     if size != total or n == 0:
         return C_BAD_LENGTH, 0, 0, 0, 0, empty
     msgid = np.int64(data[7]) | (np.int64(data[8]) << 8) | (np.int64(data[9]) << 16)
@@ -405,7 +402,7 @@ def parse_frame(data) -> tuple:
     crc = np.int64(data[10 + n]) | (np.int64(data[11 + n]) << 8)
     if _x25(data, 1, 10 + n, crc_extra) != crc:
         return C_BAD_CRC, msgid, 0, 0, 0, empty
-    if incompat & _IFLAG_SIGNED:
+    if incompat & IFLAG_SIGNED:
         return C_SIGNED, msgid, 0, 0, 0, empty
     if n > length:
         return C_BAD_LENGTH, msgid, 0, 0, 0, empty

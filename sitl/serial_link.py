@@ -39,6 +39,8 @@ import os
 from collections import deque
 from dataclasses import dataclass
 
+from sitl.framing import MIN_FRAME_V2, SIGNATURE_LEN
+
 #: pymavlink's default baud rate for a device named without one (mavutil.mavlink_connection)
 DEFAULT_BAUD = 115200
 #: bits per byte on the wire: 8N1 (start, 8 data, stop)
@@ -93,7 +95,7 @@ def highest_round_rate_hz(limit_hz: float) -> int | None:
 def frame_bytes(payload_len: int, signed: bool = False) -> int:
     """A MAVLink 2 frame's length on the wire [bytes]: 10 header + payload + 2 CRC (+ 13 signed).
     The longest case: trailing zero bytes of a payload are cut on the wire (MAVLink 2)."""
-    return 12 + payload_len + (13 if signed else 0)
+    return MIN_FRAME_V2 + payload_len + (SIGNATURE_LEN if signed else 0)
 
 
 def hil_step_bytes(signed: bool = False) -> dict[str, int]:

@@ -72,19 +72,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from sitl.framing import (  # pymavlink's framing constants, one place (and the codec's dialect)
+    CRC_LEN,
+    DIALECT,
+    FRAME_MAX,
+    HEADER_V1,
+    HEADER_V2,
+    IFLAG_SIGNED,
+    SIGNATURE_LEN,
+    STX_V1,
+    STX_V2,
+)
 from sitl.hil import Drop, _x25
-from sitl.hil import mavlink2 as DIALECT  # the codec's dialect (pymavlink's v20 ``common``): one place
-
-STX_V1 = DIALECT.PROTOCOL_MARKER_V1
-STX_V2 = DIALECT.PROTOCOL_MARKER_V2
-IFLAG_SIGNED = DIALECT.MAVLINK_IFLAG_SIGNED
-HEADER_V1 = DIALECT.HEADER_LEN_V1          # bytes before the payload, start byte included
-HEADER_V2 = DIALECT.HEADER_LEN_V2
-SIGNATURE_LEN = DIALECT.MAVLINK_SIGNATURE_BLOCK_LEN
-CRC_LEN = 2
-#: Longest frame on the wire [bytes]: MAVLink 2, 255-byte payload, signed.
-FRAME_MAX = HEADER_V2 + 255 + CRC_LEN + SIGNATURE_LEN
-assert FRAME_MAX == 280
 
 #: Counter names, in the order of the compiled counter array.
 COUNTERS = ("frames", "mavlink1", "signed", "garbage_bytes", Drop.BAD_CRC.value, Drop.BAD_LENGTH.value,

@@ -29,32 +29,13 @@ import struct
 import time
 from pathlib import Path
 
+from sitl.framing import CRC_LEN, FRAME_MAX, HEADER_V2, IFLAG_SIGNED, SIGNATURE_LEN, STX_V1, STX_V2, frame_length
+
 _pack = struct.Struct(">Q").pack
 _time_ns = time.time_ns
 
-MAVLINK2_STX, MAVLINK1_STX = 0xFD, 0xFE
-_V2_HEADER, _V1_HEADER, _CRC, _SIGNATURE = 10, 6, 2, 13
-_V2_SIGNED = 0x01
 DROP_BUDGET = 1000           # refused datagrams written per log (write_dropped)
-MAX_RECORD = 8 + 280         # timestamp + the longest MAVLink frame (signed MAVLink 2) [bytes]
-
-
-def frame_length(buf: bytes | memoryview, i: int = 0) -> int:
-    """Length of the MAVLink frame starting at ``buf[i]`` [bytes], or 0 when there is none
-    (not a start byte, or the frame is cut short)."""
-    n = len(buf) - i
-    if n < 2:
-        return 0
-    stx = buf[i]
-    if stx == MAVLINK2_STX:
-        if n < 3:
-            return 0
-        length = _V2_HEADER + buf[i + 1] + _CRC + (_SIGNATURE if buf[i + 2] & _V2_SIGNED else 0)
-    elif stx == MAVLINK1_STX:
-        length = _V1_HEADER + buf[i + 1] + _CRC
-    else:
-        return 0
-    return length if length <= n else 0
+MAX_RECORD = 8 + FRAME_MAX   # timestamp + the longest MAVLink frame (signed MAVLink 2) [bytes]
 
 
 class TlogWriter:
@@ -98,8 +79,8 @@ class TlogWriter:
     def write_datagram(self, data: bytes, t_usec: int | None = None, link: int = 0) -> None:
         """Record every frame of one datagram (all with the same timestamp)."""
         n = len(data)
-        if n > 2 and data[0] == MAVLINK2_STX and n == _V2_HEADER + _CRC + data[1] + (
-                _SIGNATURE if data[2] & _V2_SIGNED else 0):
+        if n > 2 and data[0] == STX_V2 and n == HEADER_V2 + CRC_LEN + data[1] + (
+                SIGNATURE_LEN if data[2] & IFLAG_SIGNED else 0):
             self.write(data, t_usec, link)      # the usual case: one MAVLink 2 frame
             return
         t = _time_ns() // 1000 if t_usec is None else t_usec
@@ -108,7 +89,7 @@ class TlogWriter:
             m = frame_length(data, i)
             if m == 0:
                 j = i + 1                       # resynchronise on the next start byte
-                while j < n and data[j] not in (MAVLINK2_STX, MAVLINK1_STX):
+                while j < n and data[j] not in (STX_V2, STX_V1):
                     j += 1
                 self.skipped_bytes += j - i
                 i = j
