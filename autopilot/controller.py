@@ -9,6 +9,7 @@ order for the ground-station parameter protocol.
 
     h_cmd ─► reference filter ─► h_d, ḣ_d ─┐
     HIL_STATE ─► estimator ─► h, μ, θ, q ──┼─► controller (kind) ─► δ1LR ─► HIL_ACTUATOR_CONTROLS
+    (or HIL_SENSOR + HIL_GPS ─► INS ─► estimator: :mod:`autopilot.ins`)
 """
 
 from __future__ import annotations
@@ -21,12 +22,14 @@ import numpy as np
 from numba import njit
 
 from autopilot import acfb, eso_backstepping, pid
+from autopilot import signals as sig
 from autopilot.acfb import ACFBParams
 from autopilot.backstepping import LawParams
 from autopilot.command_filter import discretise as cf_discretise
 from autopilot.differentiator import FTCDParams
 from autopilot.eso import ESO_MU_SECTION5, ESO_Q_SECTION5, ESOParams
-from autopilot.estimator import EstimatorParams, estimator_step
+from autopilot.estimator import E_Q, E_THETA, EstimatorParams, estimator_step
+from autopilot.ins import INSParams
 from autopilot.pid import PIDParams
 from autopilot.predictor import LinkParams
 from autopilot.reference import ReferenceParams
@@ -51,13 +54,13 @@ class ControllerKind(enum.IntEnum):
 
 
 # Flat layout (hard-coded so compiled caches never see a stale layout; checked below).
-O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, O_LINK, N_FLAT = (
-    0, 6, 11, 16, 21, 27, 34, 45, 51, 65, 89, 92)
+O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, O_LINK, O_INS, N_FLAT = (
+    0, 6, 11, 16, 21, 27, 34, 45, 51, 65, 89, 92, 109)
 N_CTRL_STATE = max(eso_backstepping.N_STATE, acfb.N_STATE, pid.N_STATE)
 
 #: (attribute, MAVLink prefix) of the tunable blocks, in parameter-index order.
 BLOCKS = (("law", ""), ("eso_mu", "EMU_"), ("eso_q", "EQ_"), ("ftcd", ""), ("reference", ""),
-          ("estimator", ""), ("acfb", ""), ("pid", ""), ("link", ""))
+          ("estimator", ""), ("acfb", ""), ("pid", ""), ("link", ""), ("ins", ""))
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,7 @@ class ControllerParams:
     pid: PIDParams = field(default_factory=PIDParams)
     nominal: AircraftParams = field(default_factory=AircraftParams)
     link: LinkParams = field(default_factory=LinkParams)
+    ins: INSParams = field(default_factory=INSParams)    # flown only from raw sensors
 
     def flatten(self, period_s: float) -> np.ndarray:
         """The kernel array for control period ``period_s`` (filters discretised for it)."""
@@ -82,7 +86,8 @@ class ControllerParams:
                  self.ftcd.to_array(), ref_discretise(self.reference, period_s),
                  self.estimator.to_array(), self.acfb.to_array(),
                  cf_discretise(self.acfb.omega_rad_s, self.acfb.zeta, period_s),
-                 self.pid.to_array(), self.nominal.to_array(), self.link.to_array()]
+                 self.pid.to_array(), self.nominal.to_array(), self.link.to_array(),
+                 self.ins.to_array()]
         flat = np.concatenate(parts)
         assert flat.size == N_FLAT
         return flat
@@ -117,9 +122,9 @@ def _check_layout() -> None:
              len(dataclasses.fields(ESOParams)), len(dataclasses.fields(FTCDParams)), 6,
              len(dataclasses.fields(EstimatorParams)), len(dataclasses.fields(ACFBParams)), 6,
              len(dataclasses.fields(PIDParams)), len(dataclasses.fields(AircraftParams)),
-             len(dataclasses.fields(LinkParams))]
+             len(dataclasses.fields(LinkParams)), len(dataclasses.fields(INSParams))]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    expected = (O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, O_LINK, N_FLAT)
+    expected = (O_LAW, O_EMU, O_EQ, O_FTCD, O_REFZ, O_EST, O_ACFB, O_CFZ, O_PID, O_NOM, O_LINK, O_INS, N_FLAT)
     if tuple(int(o) for o in offsets) != expected:
         raise RuntimeError(f"controller flat layout out of date: {offsets} != {expected}")
 
@@ -145,6 +150,8 @@ def controller_step(kind: int, pc: np.ndarray, s: np.ndarray, est: np.ndarray, h
                            period_s)
     full = s.copy()
     full[:ns.size] = ns
+    out[sig.THETA_EST] = est[E_THETA]
+    out[sig.Q_EST] = est[E_Q]
     return full, out
 
 

@@ -1,5 +1,13 @@
 """The autopilot core (sans-IO): HIL_STATE in, HIL_ACTUATOR_CONTROLS out.
 
+Sensors mode (``protocol="sensors"``, issue 13): HIL_SENSOR in instead, each one a sample
+answered with one HIL_ACTUATOR_CONTROLS (the law runs at the IMU rate); HIL_GPS goes into
+the INS (:mod:`autopilot.ins`) unanswered, and the INS gives the estimator the measurement
+HIL_STATE gives it in state mode. Everything below holds for the samples of either mode
+(a HIL_SENSOR with the reset bit, after the first, re-initialises as a time jump does, the
+INS with it); the other protocol's messages are ignored and counted in ``ignored``, as a
+PX4 board in HITL ignores HIL_STATE.
+
 It runs on the simulator's clock: the step time is the state's ``time_usec``; the command
 schedule is evaluated at that time. A repeated state (same time_usec, e.g. a simulator
 re-sending while it waits) gets the same reply again without stepping the law twice.
@@ -36,10 +44,13 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from autopilot import acfb, eso_backstepping, pid
+from autopilot import acfb, eso_backstepping, ins, pid
 from autopilot import signals as sig
 from autopilot.controller import (
     N_CTRL_STATE,
+    N_FLAT,
+    O_EST,
+    O_INS,
     O_LINK,
     O_NOM,
     O_REFZ,
@@ -49,13 +60,13 @@ from autopilot.controller import (
     estimate,
 )
 from autopilot.eso import DHAT, XHAT
-from autopilot.estimator import M_H, M_VD, M_VE, M_VN, S_H, S_MU, path_angle
+from autopilot.estimator import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN, P_G, S_H, S_MU, path_angle
 from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import P_USE_DHAT, RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import reference_step
-from sitl import hil
-from sitl.aircraft import control_model
+from sitl import framing, hil
+from sitl.aircraft import P_V, control_model
 from sitl.scenario import Scenario
 
 
@@ -180,6 +191,31 @@ def autopilot_step(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndar
     return out, n, fault
 
 
+@njit(cache=True)
+def autopilot_sensor_step(kind: int, pc: np.ndarray, s_ins: np.ndarray, s_est: np.ndarray,
+                          s_ctrl: np.ndarray, imu: np.ndarray, t: float, cmds: np.ndarray, h0: float,
+                          h_cmd_override: float, u_fixed: np.ndarray, cmap: np.ndarray, period_s: float,
+                          buf: np.ndarray, time_usec: int, seq: int, wire: np.ndarray, ring: np.ndarray,
+                          pos: int, n_pred: int):
+    """:func:`autopilot_step` from a HIL_SENSOR sample ``imu`` (decoded, sitl.hil IMU_*):
+    the INS (:func:`autopilot.ins.ins_imu`) makes the measurement the estimator takes from
+    HIL_STATE in state mode, then the same guarded step and reply. ``s_ins`` is written in
+    place too; a non-finite INS state is a NON_FINITE fault."""
+    s_i, m = ins.ins_imu(pc[O_INS:N_FLAT], s_ins, imu, pc[O_EST + P_G], pc[O_NOM + P_V], period_s)
+    h_cmd = command_at(cmds, t, h0) if math.isnan(h_cmd_override) else h_cmd_override
+    s_e, s_c, out, controls, fault = guarded_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
+                                                     cmap, period_s, ring, pos, n_pred)
+    if fault == 0:
+        for i in range(ins.N_X):
+            if not math.isfinite(s_i[i]):
+                fault = 1
+    s_ins[:] = s_i
+    s_est[:] = s_e
+    s_ctrl[:] = s_c
+    n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3])
+    return out, n, fault
+
+
 #: Where each controller (by ControllerKind value) keeps its reference filter [h_d, ḣ_d] and
 #: the command of its previous step.
 REF_SLOTS = {0: (eso_backstepping.S_REF, eso_backstepping.S_CMD_PREV), 1: (acfb.S_REF, acfb.S_CMD_PREV),
@@ -215,7 +251,8 @@ class Snapshot(NamedTuple):
 
     time_usec: int                 # sim time of the last control step [µs]; -1 before the first
     steps: int                     # control steps taken
-    state: tuple | None            # the last HIL_STATE answered: its 16 fields in wire units and
+    state: tuple | None            # the last HIL_STATE answered (sensors mode: the INS estimate as
+                                   # one): its 16 fields in wire units and
                                    # declaration order (time_usec, roll..yawspeed [rad, rad/s],
                                    # lat, lon [degE7], alt [mm], vx..vz [cm/s], xacc..zacc [mG])
     out: tuple | None              # last controller output row (autopilot.signals order)
@@ -240,8 +277,11 @@ class AutopilotCore:
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
                  sim_compid: int = hil.SIM_COMPID, stale_timeout_s: float = 0.5,
                  reinit_gap_s: float = 0.25, recovery_s: float = 2.0, engage_hold_s: float = 0.02,
-                 engage_fade_s: float = 0.1, timesync_rate_hz: float = TIMESYNC_RATE_HZ) -> None:
-        """``stale_timeout_s`` [s of the shell's clock]: no new state for this long → stale;
+                 engage_fade_s: float = 0.1, timesync_rate_hz: float = TIMESYNC_RATE_HZ,
+                 protocol: hil.Protocol | str = hil.Protocol.STATE) -> None:
+        """``protocol``: what the link carries (:class:`sitl.hil.Protocol`; sensors: each
+        HIL_SENSOR is answered through the INS, each HIL_GPS goes into it unanswered);
+        ``stale_timeout_s`` [s of the shell's clock]: no new state for this long → stale;
         ``reinit_gap_s`` [s of simulation time]: a longer jump in time_usec re-initialises;
         ``recovery_s`` [s of simulation time]: fade from the held output to the law's (2 s: the
         ESO law recovers from a 3 s outage in the paper scenario, 0.5 s only from 1 s);
@@ -259,7 +299,19 @@ class AutopilotCore:
                         "channel_map": channel_map or hil.ChannelMap(), "lockstep": lockstep,
                         "stale_timeout_s": stale_timeout_s, "reinit_gap_s": reinit_gap_s,
                         "recovery_s": recovery_s, "engage_hold_s": engage_hold_s,
-                        "engage_fade_s": engage_fade_s, "timesync_rate_hz": timesync_rate_hz}
+                        "engage_fade_s": engage_fade_s, "timesync_rate_hz": timesync_rate_hz,
+                        "protocol": hil.Protocol.parse(protocol).value}
+        self.protocol = hil.Protocol.parse(protocol)
+        self.sensors = self.protocol is hil.Protocol.SENSORS
+        #: The sample message of the link, and the other protocol's (ignored and counted).
+        self.stream_name = "HIL_SENSOR" if self.sensors else "HIL_STATE"
+        self._foreign = ({hil.HIL_STATE.msgid: "HIL_STATE"} if self.sensors else
+                         {hil.HIL_SENSOR.msgid: "HIL_SENSOR", hil.HIL_GPS.msgid: "HIL_GPS"})
+        self.ignored: Counter = Counter()      # messages of the other protocol, by name
+        self.s_ins = np.zeros(ins.N_STATE)
+        self.gps_fixes = 0                     # HIL_GPS fused
+        self._gps_time_usec = -1
+        self._gps_last: np.ndarray | None = None
         self.period_us = sc.period_us
         self.period_s = sc.period_us * 1e-6
         self.lockstep = lockstep
@@ -376,20 +428,63 @@ class AutopilotCore:
         heartbeat is ignored uncounted), source (system and component id), content
         (:func:`sitl.hil.check_state`), time (backwards: STALE_TIME). Never raises.
         """
+        if self.sensors:
+            return self._receive_sensors(data, now)
         code, time_usec, v = hil.decode_state(data, self.sim_sysid, self.sim_compid)
         if code:
-            if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
+            return self._not_a_sample(code, data, v, now)
+        return self._on_sample(time_usec, v, now)
+
+    def _receive_sensors(self, data: bytes, now: float | None) -> bytes | None:
+        """Sensors mode: a HIL_SENSOR is a sample (answered, as a state is); a HIL_GPS goes
+        into the INS unanswered; a reset bit after the first sample re-initialises."""
+        code, msgid, time_usec, v = hil.decode_sensor_frame(data, self.sim_sysid, self.sim_compid)
+        if code:
+            return self._not_a_sample(code, data, v, now)
+        if msgid == hil.HIL_GPS.msgid:
+            self.last_drop = None
+            self._on_gps(int(time_usec), v)
+            return None
+        reset = bool(int(v[hil.IMU_FIELDS]) & hil.UPDATED_RESET) and self.last_time_usec >= 0
+        return self._on_sample(time_usec, v, now, reset and time_usec != self.last_time_usec)
+
+    def _not_a_sample(self, code: int, data: bytes, v: np.ndarray, now: float | None) -> None:
+        """A heartbeat, a TIMESYNC, the other protocol's message (ignored and counted, as PX4
+        ignores HIL_STATE in HITL) or a refusal."""
+        if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
+            self.last_drop = None
+            if code == hil.TIMESYNC_CODE:
+                self._on_timesync(v, now)
+            return None
+        if code == hil.C_UNKNOWN_MSG:
+            name = self._foreign.get(framing.msgid_of(data))
+            if name is not None:
+                self.ignored[name] += 1
                 self.last_drop = None
-                if code == hil.TIMESYNC_CODE:
-                    self._on_timesync(v, now)
                 return None
-            return self._refuse(hil.DROP_OF_CODE[code])
+        return self._refuse(hil.DROP_OF_CODE[code])
+
+    def _on_gps(self, time_usec: int, v: np.ndarray) -> None:
+        """A HIL_GPS fix: fused into the INS once it has a sample (a fix repeated or older than
+        the last one fused is ignored)."""
+        if time_usec <= self._gps_time_usec or self.s_ins[ins.S_INIT] == 0.0:
+            self.ignored["HIL_GPS"] += 1
+            return
+        self._gps_time_usec = time_usec
+        self._gps_last = v
+        self.s_ins = ins.ins_gps(self.pc[O_INS:N_FLAT], self.s_ins, v, self.period_s)
+        self.gps_fixes += 1
+
+    def _on_sample(self, time_usec: int, v: np.ndarray, now: float | None, reset: bool = False) -> bytes | None:
+        """A sound HIL_STATE (state mode) or HIL_SENSOR (sensors mode) at ``time_usec``: the
+        time checks, failsafes and one control step (:meth:`receive`). ``reset``: the
+        simulator re-initialised its sensors (taken even if time went back)."""
         self.last_drop = None
         if time_usec == self.last_time_usec:
             self.repeats += 1
             self._alive(now, time_usec)
             return self.last_reply
-        if time_usec < self.last_time_usec:
+        if time_usec < self.last_time_usec and not reset:
             return self._refuse(hil.Drop.STALE_TIME)
         was_stale = self._alive(now, time_usec)
         if now is not None and not self.lockstep:
@@ -403,6 +498,9 @@ class AutopilotCore:
                 self._reinit(self.trim_delta_rad, f"joined the flight at time_usec={time_usec}")
             elif not self.lockstep:                # engage: hold trim while the observers converge
                 self._reinit(self.trim_delta_rad, "engaging", count=False, fade_steps=self.engage_fade_steps)
+        elif reset:
+            held = self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
+            self._reinit(held, f"sensors reset at time_usec={time_usec}")
         elif (was_stale and not self.lockstep) or gap_us > self.reinit_gap_us:
             held = self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
             self._reinit(held, f"states resumed at time_usec={time_usec} (gap {gap_us * 1e-6:.3f} s)")
@@ -444,19 +542,23 @@ class AutopilotCore:
         if was:
             self.stale = False
             self._trim_sent_s = None
-            self._event(f"HIL_STATE stream back at time_usec={time_usec}")
+            self._event(f"{self.stream_name} stream back at time_usec={time_usec}")
         return was
 
     def _event(self, line: str) -> None:
         if len(self._events) < MAX_PENDING_EVENTS:
             self._events.append(line)
 
-    def _reinit(self, held_rad: float, why: str, count: bool = True, fade_steps: int | None = None) -> None:
-        """Estimator, observers and differentiators restart from the next measurement;
+    def _reinit(self, held_rad: float, why: str, count: bool = True, fade_steps: int | None = None,
+                reset_ins: bool = True) -> None:
+        """Estimator, observers and differentiators (sensors mode: and the INS, unless
+        ``reset_ins`` is False) restart from the next measurement;
         the elevator is held at ``held_rad`` for ``engage_hold_steps`` (real time), then fades
         to the law's output. The predictor's record says ``held_rad`` has been held."""
         self.s_est = np.zeros(N_EST_STATE)
         self.s_ctrl = np.zeros(N_CTRL_STATE)
+        if reset_ins:
+            self.s_ins = np.zeros(ins.N_STATE)
         self._applied(held_rad)
         self._ring[:] = held_rad
         if count:
@@ -474,11 +576,17 @@ class AutopilotCore:
         """One compiled control step at the state with wire fields ``v``. With a predicted
         horizon the reference leads by it as the state does: the command is read at its end,
         and the filter is stepped ahead (:func:`reference_lead`) once it has started."""
-        res = autopilot_step(
-            self.kind, self.pc, self.s_est, self.s_ctrl, v, time_usec * 1e-6 + self.delay_s, self.cmds,
-            self.h0, math.nan if self.h_cmd_override is None else self.h_cmd_override, self.u_fixed,
-            self.cmap, self.period_s, self._buf, time_usec, self.seq, self._wire, self._ring, self._pos,
-            self.n_pred)
+        h_override = math.nan if self.h_cmd_override is None else self.h_cmd_override
+        if self.sensors:
+            res = autopilot_sensor_step(
+                self.kind, self.pc, self.s_ins, self.s_est, self.s_ctrl, v, time_usec * 1e-6 + self.delay_s,
+                self.cmds, self.h0, h_override, self.u_fixed, self.cmap, self.period_s, self._buf, time_usec,
+                self.seq, self._wire, self._ring, self._pos, self.n_pred)
+        else:
+            res = autopilot_step(
+                self.kind, self.pc, self.s_est, self.s_ctrl, v, time_usec * 1e-6 + self.delay_s, self.cmds,
+                self.h0, h_override, self.u_fixed, self.cmap, self.period_s, self._buf, time_usec, self.seq,
+                self._wire, self._ring, self._pos, self.n_pred)
         if self._lead_pending and not res[2]:
             i_ref, i_cmd = REF_SLOTS[self.kind]
             reference_lead(self.pc[O_REFZ:O_REFZ + 6], self.s_ctrl, i_ref, i_cmd, self._lead_pending)
@@ -500,6 +608,8 @@ class AutopilotCore:
         held = self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
         for j in range(1, m):
             vj = v0 + (v - v0) * (j / m)
+            if self.sensors:     # an interpolated sample is no barometer reading
+                vj[hil.IMU_FIELDS] = hil.UPDATED_ACCEL | hil.UPDATED_GYRO
             _, _, fault = self._step(vj, self.last_time_usec + j * self.period_us)
             if fault:
                 self._reinit(held, f"fault {Fault(fault).name} while stepping over a gap of {m} periods")
@@ -544,7 +654,7 @@ class AutopilotCore:
         prev = self.rows[-1] if self.rows else np.zeros(sig.N_OUT)
         out = np.where(np.isfinite(out), out, prev)   # telemetry: no NaN rows
         out[sig.DELTA1] = held
-        self._reinit(held, f"fault {fault.name}")
+        self._reinit(held, f"fault {fault.name}", reset_ins=not np.all(np.isfinite(self.s_ins[:ins.N_X])))
         return out, self._cmd_controls(held)
 
     def snapshot(self, now: float | None = None) -> Snapshot:
@@ -563,8 +673,8 @@ class AutopilotCore:
         if not self.rows or self._v_last is None:
             return Snapshot(-1, 0, None, None, _NO_CONTROLS, channels, h_cmd, None, silent, self.stale,
                             self.kind, rejected)
-        f = self._v_last.tolist()
-        state = (t_us, *f[1:7], *[int(x) for x in f[7:16]])
+        state = self._ins_state_fields(t_us) if self.sensors else \
+            (t_us, *self._v_last.tolist()[1:7], *[int(x) for x in self._v_last.tolist()[7:16]])
         row = self.rows[-1]
         err = None
         if self.kind == ControllerKind.ESO:
@@ -574,6 +684,17 @@ class AutopilotCore:
         return Snapshot(t_us, len(self.rows), state, tuple(row.tolist()),
                         tuple(self._cmd_controls(row[sig.DELTA1]).tolist()), channels, h_cmd, err, silent,
                         self.stale, self.kind, rejected)
+
+    def _ins_state_fields(self, t_us: int) -> tuple:
+        """Sensors mode: the INS estimate as the 16 HIL_STATE fields of :class:`Snapshot`
+        (wings level; lat/lon of the last fix, 0 before one)."""
+        m = ins.measurement(self.s_ins)
+        g = self._gps_last
+        lat, lon = (0.0, 0.0) if g is None else (g[hil.GPS_LAT_DEG], g[hil.GPS_LON_DEG])
+        mg = 1000.0 / hil.G0_M_S2
+        return (t_us, 0.0, float(m[M_PITCH]), float(self.s_ins[ins.S_PSI]), 0.0, float(m[M_Q]), 0.0,
+                round(lat * 1e7), round(lon * 1e7), round(m[M_H] * 1000.0), round(m[M_VN] * 100.0),
+                round(m[M_VE] * 100.0), round(m[M_VD] * 100.0), round(m[M_FX] * mg), 0, round(m[M_FZ] * mg))
 
     # -- timer (stale-stream failsafe) -------------------------------------------------------
     def get_timer(self) -> float | None:
@@ -597,7 +718,7 @@ class AutopilotCore:
                 return None
             self.stale = True
             self.stale_events += 1
-            self._event(f"no new HIL_STATE for {now - self.last_rx_s:.2f} s after "
+            self._event(f"no new {self.stream_name} for {now - self.last_rx_s:.2f} s after "
                         f"time_usec={self.last_time_usec}: stale, holding trim elevator "
                         f"{math.degrees(self.trim_delta_rad):.2f} deg")
         elif self._trim_sent_s is None or now - self._trim_sent_s < self.stale_timeout_s:
@@ -622,7 +743,8 @@ class AutopilotCore:
         return {"repeats": self.repeats, "stale": self.stale, "stale_events": self.stale_events,
                 "reinits": self.reinits, "fault": self.fault.name.lower(),
                 "faults": {k.name.lower(): v for k, v in self.faults.items()},
-                "trim_elevator_rad": self.trim_delta_rad, "gap_steps": self.gap_steps}
+                "trim_elevator_rad": self.trim_delta_rad, "gap_steps": self.gap_steps,
+                "protocol": self.protocol.value, "ignored": dict(self.ignored), "gps_fixes": self.gps_fixes}
 
     def link_report(self) -> dict:
         """The loop delay flown with and what the link measured (:mod:`autopilot.link_monitor`)."""

@@ -17,9 +17,9 @@ f = (f_x, f_z) [m/s², body FRD] rotated by θ (gravity g = EST_G):
 (forward Euler on θ and v, trapezoid on h; Φ = I + F T, P ← Φ P Φᵀ + Q T, Q from the
 noise densities below), and corrected by scalar updates:
 
-* barometer, every sample: z = alt_baro − τ_b v_d ≈ h + b_baro (first-order lag τ_b
-  compensated with the estimated climb rate, exact for a lag at constant ḣ; 10 cm at
-  5 m/s and τ_b = 20 ms), R = σ_baro²;
+* barometer, every sample that has a new one (``fields_updated``):
+  z = alt_baro − τ_b v_d ≈ h + b_baro (first-order lag τ_b compensated with the estimated
+  climb rate, exact for a lag at constant ḣ; 10 cm at 5 m/s and τ_b = 20 ms), R = σ_baro²;
 * GPS (5-10 Hz), each fix against the state ``INS_GPS_DELAY`` earlier, kept in a ring of
   [h, v_h, v_d] per sample (with every later correction added: :func:`delayed`): alt
   (R = max(epv, σ_gps,alt)²), horizontal speed √(v_n² + v_e²) and v_d (R = σ_gps,vel²).
@@ -66,14 +66,22 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from sitl.hil import (
+    GPS_ALT_M,
+    GPS_EPV_M,
+    GPS_FIX,
+    GPS_FIX_3D,
+    GPS_VD,
+    GPS_VE,
+    GPS_VN,
+    IMU_ALT_M,
+    IMU_AX,
+    IMU_AZ,
+    IMU_FIELDS,
+    IMU_GY,
+    UPDATED_BARO,
+)
 from sitl.parameters import ParamBlock, param
-
-# Input layouts (sitl.hil HIL_SENSOR / HIL_GPS decoders; SI, body FRD).
-(IMU_AX, IMU_AY, IMU_AZ, IMU_GX, IMU_GY, IMU_GZ, IMU_MX, IMU_MY, IMU_MZ, IMU_P_ABS_PA,
- IMU_P_DIFF_PA, IMU_ALT_M, IMU_TEMP_DEGC, IMU_FIELDS) = range(14)
-(GPS_LAT_DEG, GPS_LON_DEG, GPS_ALT_M, GPS_VN, GPS_VE, GPS_VD, GPS_EPH_M, GPS_EPV_M, GPS_FIX,
- GPS_SATS, GPS_FIELDS) = range(11)
-GPS_FIX_3D = 3
 
 # Filter state.
 X_H, X_VH, X_VD, X_TH, X_BQ, X_BAX, X_BAZ, X_BB = range(8)
@@ -115,12 +123,13 @@ class INSParams(ParamBlock):
     gps_vel_noise: float = param(0.1, 1e-3, 10.0, "m/s", "GPS velocity noise", "INS_GPS_VEL_NSE")
     gps_delay_s: float = param(0.1, 0.0, 0.25, "s", "GPS fix age at arrival", "INS_GPS_DELAY")
     q_lpf_rad_s: float = param(0.0, 0.0, 1e4, "rad/s", "pitch-rate output low-pass (0: none)", "INS_Q_LPF")
+    f_lpf_rad_s: float = param(0.0, 0.0, 1e4, "rad/s", "specific-force output low-pass (0: none)", "INS_F_LPF")
 
 
 (P_GYR_NSD, P_ACC_NSD, P_GYR_BRW, P_ACC_BRW, P_GYR_B_SD0, P_ACC_B_SD0, P_TH_SD0, P_VEL_SD0,
  P_BARO_NSE, P_BARO_TAU, P_BARO_B_SD0, P_BARO_BRW, P_GPS_ALT_NSE, P_GPS_VEL_NSE, P_GPS_DELAY,
- P_Q_LPF) = range(16)
-N_PARAMS = 16
+ P_Q_LPF, P_F_LPF) = range(17)
+N_PARAMS = 17
 
 
 @njit(cache=True)
@@ -184,8 +193,13 @@ def ins_imu(p: np.ndarray, s: np.ndarray, imu: np.ndarray, g: float, v_m_s: floa
         out[X_VH] = s[X_VH] + T * a_h
         out[X_VD] = vd0 + T * a_d
         out[X_H] = s[X_H] - 0.5 * T * (vd0 + out[X_VD])
-        out[S_FX] = fx
-        out[S_FZ] = fz
+        if p[P_F_LPF] > 0.0:
+            af = 1.0 - math.exp(-p[P_F_LPF] * T)
+            out[S_FX] = s[S_FX] + af * (fx - s[S_FX])
+            out[S_FZ] = s[S_FZ] + af * (fz - s[S_FZ])
+        else:
+            out[S_FX] = fx
+            out[S_FZ] = fz
         # covariance: Φ = I + F T
         f = np.zeros((N_X, N_X))
         f[X_H, X_VD] = -1.0
@@ -212,9 +226,10 @@ def ins_imu(p: np.ndarray, s: np.ndarray, imu: np.ndarray, g: float, v_m_s: floa
         hrow = np.zeros(N_X)
         hrow[X_H] = 1.0
         hrow[X_BB] = 1.0
-        z = imu[IMU_ALT_M] - p[P_BARO_TAU] * out[X_VD]
-        dx = _scalar_update(out, hrow, z - out[X_H] - out[X_BB], p[P_BARO_NSE] ** 2)
-        _book_correction(out, dx)
+        if int(imu[IMU_FIELDS]) & UPDATED_BARO:
+            z = imu[IMU_ALT_M] - p[P_BARO_TAU] * out[X_VD]
+            dx = _scalar_update(out, hrow, z - out[X_H] - out[X_BB], p[P_BARO_NSE] ** 2)
+            _book_correction(out, dx)
         out[S_K] = s[S_K] + 1.0
     q = imu[IMU_GY] - out[X_BQ]
     if p[P_Q_LPF] > 0.0 and s[S_INIT] != 0.0:

@@ -10,6 +10,7 @@ import pytest
 
 from autopilot import ins
 from autopilot.estimator import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
+from sitl import hil
 from sitl.aircraft import V_TRIM_M_S
 
 G = 9.8
@@ -47,24 +48,25 @@ def sensors(traj, seed: int = 0, gyro_sd: float = 0.0, accel_sd: float = 0.0, ba
     t, h, mu, th, q, fx, fz = traj
     n = t.size
     rng = np.random.default_rng(seed)
-    imu = np.zeros((n, ins.IMU_FIELDS))
-    imu[:, ins.IMU_AX] = fx + accel_bias[0] + accel_sd * rng.standard_normal(n)
-    imu[:, ins.IMU_AZ] = fz + accel_bias[1] + accel_sd * rng.standard_normal(n)
-    imu[:, ins.IMU_GY] = q + gyro_bias + gyro_sd * rng.standard_normal(n)
-    imu[:, ins.IMU_ALT_M] = h + baro_bias + baro_sd * rng.standard_normal(n)
+    imu = np.zeros((n, hil.N_IMU))
+    imu[:, hil.IMU_FIELDS] = hil.UPDATED_ALL
+    imu[:, hil.IMU_AX] = fx + accel_bias[0] + accel_sd * rng.standard_normal(n)
+    imu[:, hil.IMU_AZ] = fz + accel_bias[1] + accel_sd * rng.standard_normal(n)
+    imu[:, hil.IMU_GY] = q + gyro_bias + gyro_sd * rng.standard_normal(n)
+    imu[:, hil.IMU_ALT_M] = h + baro_bias + baro_sd * rng.standard_normal(n)
     every = int(round(gps_period_s / T))
     delay = int(round(gps_delay_s / T))
     gps = {}
     for k in range(0, n, every):
-        g = np.zeros(ins.GPS_FIELDS)
+        g = np.zeros(hil.N_GPS)
         vh = V * math.cos(mu[k])
-        g[ins.GPS_ALT_M] = h[k] + gps_alt_sd * rng.standard_normal()
-        g[ins.GPS_VN] = vh * math.cos(heading_rad) + gps_vel_sd * rng.standard_normal()
-        g[ins.GPS_VE] = vh * math.sin(heading_rad) + gps_vel_sd * rng.standard_normal()
-        g[ins.GPS_VD] = -V * math.sin(mu[k]) + gps_vel_sd * rng.standard_normal()
-        g[ins.GPS_EPV_M] = 0.0
-        g[ins.GPS_FIX] = 3
-        g[ins.GPS_SATS] = 12
+        g[hil.GPS_ALT_M] = h[k] + gps_alt_sd * rng.standard_normal()
+        g[hil.GPS_VN] = vh * math.cos(heading_rad) + gps_vel_sd * rng.standard_normal()
+        g[hil.GPS_VE] = vh * math.sin(heading_rad) + gps_vel_sd * rng.standard_normal()
+        g[hil.GPS_VD] = -V * math.sin(mu[k]) + gps_vel_sd * rng.standard_normal()
+        g[hil.GPS_EPV_M] = 0.0
+        g[hil.GPS_FIX] = 3
+        g[hil.GPS_SATS] = 12
         if k + delay < n:
             gps[k + delay] = g
     return imu, gps
@@ -182,10 +184,10 @@ def test_baro_lag_compensated():
     imu, gps = sensors(traj)
     tau = 0.05
     a = 1.0 - math.exp(-T / tau)
-    lagged = imu[:, ins.IMU_ALT_M].copy()
+    lagged = imu[:, hil.IMU_ALT_M].copy()
     for k in range(1, lagged.size):
-        lagged[k] = lagged[k - 1] + a * (imu[k, ins.IMU_ALT_M] - lagged[k - 1])
-    imu[:, ins.IMU_ALT_M] = lagged
+        lagged[k] = lagged[k - 1] + a * (imu[k, hil.IMU_ALT_M] - lagged[k - 1])
+    imu[:, hil.IMU_ALT_M] = lagged
     h = traj[1]
     ms, _ = run(imu, gps, ins.INSParams(baro_tau_s=tau))
     ms_raw, _ = run(imu, gps)
