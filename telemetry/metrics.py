@@ -54,4 +54,29 @@ def compute(sim: np.ndarray, ap: np.ndarray, diverged: bool, duration_s: float,
         "diverged": bool(diverged),
         "sim_seconds": float(t[-1] + (t[1] - t[0])) if t.size > 1 else 0.0,
     }
+    m.update(estimation_error(sim, ap))
     return m
+
+
+#: (metric name part, autopilot column, simulator column, unit suffix) of the estimates the
+#: law flies on (:mod:`autopilot.signals`), against the simulator's truth.
+ESTIMATES = (("h", sig.H_EST, hc.C_H, "m"), ("mu", sig.MU_EST, hc.C_MU, "rad"),
+             ("theta", sig.THETA_EST, hc.C_THETA, "rad"), ("q", sig.Q_EST, hc.C_Q, "rad_s"))
+
+
+def estimation_error(sim: np.ndarray, ap: np.ndarray) -> dict:
+    """Estimate − truth after 2 s for h, μ, θ, q: ``est_<x>_max_abs_error_after_2s_<unit>`` and
+    ``est_<x>_rms_error_after_2s_<unit>``. Rows are paired as in :func:`compute` (the same
+    step; a two-process run pairs them on time_usec first, :func:`telemetry.history.pair_rows`).
+    An autopilot history from before θ̂, q̂ were recorded gives NaN for those."""
+    after2 = sim[:, hc.C_T] > 2.0
+    out = {}
+    for name, i_ap, i_sim, unit in ESTIMATES:
+        if ap.shape[1] > i_ap and np.any(after2):
+            e = ap[after2, i_ap] - sim[after2, i_sim]
+            mx, rms = _max_abs(e), float(np.sqrt(np.mean(e ** 2)))
+        else:
+            mx = rms = float("nan")
+        out[f"est_{name}_max_abs_error_after_2s_{unit}"] = mx
+        out[f"est_{name}_rms_error_after_2s_{unit}"] = rms
+    return out

@@ -10,6 +10,8 @@ them and writes to ``out_dir``::
     fig7_elevator.png                  elevator delta1 [deg]
     fig8_differentiator_outputs.png    FTCD outputs x_mu_r, x_theta_r, x_q_r
     fig9_disturbance_estimates.png     true compound disturbances vs ESO estimates
+    fig10_estimation_error.png         estimate − truth of h, μ, θ, q the law flew on (the INS
+                                       and estimator in sensors mode; the estimator in state mode)
     summary.md                         key metrics per run, checked against the paper's claims
     summary.json                       the same, machine-readable (NaN -> null)
 
@@ -48,7 +50,7 @@ MAX_POINTS = 4000
 
 FIGURES = ("fig3_altitude.png", "fig4_flight_path_angle.png", "fig5_angle_of_attack.png",
            "fig6_pitch_rate.png", "fig7_elevator.png", "fig8_differentiator_outputs.png",
-           "fig9_disturbance_estimates.png")
+           "fig9_disturbance_estimates.png", "fig10_estimation_error.png")
 
 _COLORS = ("tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown",
            "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
@@ -559,6 +561,45 @@ def _fig9(runs, out: Path, t_max: float, pulse) -> Path:
     return _save(fig, out)
 
 
+#: (estimate column, truth column, symbol, scale to the plotted unit, unit) of Figure 10.
+_ESTIMATES = (("h_est_m", "h_m", "h", 1.0, "m"), ("mu_est_rad", "mu_rad", "μ", R2D, "deg"),
+              ("theta_est_rad", "theta_rad", "θ", R2D, "deg"), ("q_est_rad_s", "q_rad_s", "q", R2D, "deg/s"))
+
+
+def _fig10(runs, out: Path, t_max: float, pulse) -> Path:
+    """Estimate − truth of each state the law flew on, per run (rows paired by step, as the
+    metrics: ``est_*`` in metrics.json); axes fitted to t > 2 s, RMS there in the legend."""
+    wins = _windows(t_max, pulse)
+    fig = _new_figure(15.0, 12.0)
+    fig.suptitle("Estimation error: estimate the law flew on − simulator truth", fontsize=13)
+    axes = _grid_figure(fig, len(_ESTIMATES), wins)
+    for k, (est_c, true_c, sym, scale, unit) in enumerate(_ESTIMATES):
+        row = axes[k]
+        series = [(r, (r.col(est_c) - r.col(true_c)) * scale) for r in runs
+                  if r.col(est_c) is not None and r.col(true_c) is not None]
+        for r, e in series:
+            late = r.t > ESO_STARTUP_S
+            rms = float(np.sqrt(np.nanmean(e[late] ** 2))) if np.any(late) else float("nan")
+            _plot_run(row[0], r, e, r.legend(f"RMS for t > {ESO_STARTUP_S:g} s = {_fmt_num(rms, ' ' + unit)}"))
+        if not series:
+            _no_data(row[0], f"no run records {est_c}")
+        _fit_ylim(row[0], series, t_from=ESO_STARTUP_S, unit=f" {unit}")
+        _style(row[0], f"{sym}_est − {sym} ({unit})", (0.0, t_max), xlabel=k == len(_ESTIMATES) - 1,
+               title=f"{sym}: estimate − truth (axis fitted to t > {ESO_STARTUP_S:g} s)")
+        _legend(row[0], loc="upper right")
+        for j, (t0, t1, wname) in enumerate(wins):
+            z = row[j + 1]
+            for r, e in series:
+                _plot_run(z, r, e, window=(t0, t1))
+            _fit_ylim(z, series, t0, t1, shown=(t0, t1))
+            _style(z, None, (t0, t1), xlabel=k == len(_ESTIMATES) - 1, title=f"zoom: {wname}" if k == 0 else None)
+        for ax in row:
+            ax.axhline(0.0, color="k", lw=0.6)
+            ax.axvline(ESO_STARTUP_S, color="0.3", ls=":", lw=1.0)
+            _mark_pulse(ax, pulse, t_max, label=ax is row[0] and k == 0 and bool(series))
+    return _save(fig, out)
+
+
 # ----------------------------------------------------------------------------- summary
 
 _ROWS = (  # (metric key, row title, paper value for the proposed controller)
@@ -579,6 +620,14 @@ _ROWS = (  # (metric key, row title, paper value for the proposed controller)
     ("eso_mu_max_abs_error_after_2s", "Max \\|d_μ − d̂_μ\\|, t > 2 s (rad/s)", "—"),
     ("eso_q_rms_error_after_2s", "RMS d_q − d̂_q, t > 2 s (rad/s²)", "small"),
     ("eso_q_max_abs_error_after_2s", "Max \\|d_q − d̂_q\\|, t > 2 s (rad/s²)", "—"),
+    ("est_h_max_abs_error_after_2s_m", "Max \\|ĥ − h\\|, t > 2 s (m)", "—"),
+    ("est_h_rms_error_after_2s_m", "RMS ĥ − h, t > 2 s (m)", "—"),
+    ("est_mu_max_abs_error_after_2s_rad", "Max \\|μ̂ − μ\\|, t > 2 s (rad)", "—"),
+    ("est_mu_rms_error_after_2s_rad", "RMS μ̂ − μ, t > 2 s (rad)", "—"),
+    ("est_theta_max_abs_error_after_2s_rad", "Max \\|θ̂ − θ\\|, t > 2 s (rad)", "—"),
+    ("est_theta_rms_error_after_2s_rad", "RMS θ̂ − θ, t > 2 s (rad)", "—"),
+    ("est_q_max_abs_error_after_2s_rad_s", "Max \\|q̂ − q\\|, t > 2 s (rad/s)", "—"),
+    ("est_q_rms_error_after_2s_rad_s", "RMS q̂ − q, t > 2 s (rad/s)", "—"),
     ("real_time_factor", "Real-time factor", "—"),
 )
 
@@ -720,6 +769,7 @@ def make_report(run_dirs: list[str | Path], out_dir: str | Path,
                  stat=lambda r, y: f"max |δ1| = {_fmt_num(_max_abs(y), '°')}"),
         _fig8(runs, out / FIGURES[5], t_max, pulse),
         _fig9(runs, out / FIGURES[6], t_max, pulse),
+        _fig10(runs, out / FIGURES[7], t_max, pulse),
     ]
     md = _summary_md(runs, figs, out / "summary.md")
     js = _summary_json(runs, out / "summary.json")
