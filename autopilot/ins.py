@@ -104,19 +104,21 @@ N_STATE = S_RING + 3 * RING
 
 @dataclass(frozen=True)
 class INSParams(ParamBlock):
-    """Sensor figures the filter believes (defaults: MPU-6000-class IMU, MS5611-class
-    barometer, u-blox M8-class GPS) and its initial uncertainties."""
+    """Sensor figures the filter believes and its initial uncertainties. Defaults: the
+    classes :mod:`sitl.sensors` simulates (InvenSense MPU-6000: 0.005 °/s/√Hz, 400 µg/√Hz;
+    MS5611 at OSR 4096: 10 cm, 10 ms conversion; u-blox NEO-M8N: 10 Hz, 0.1 s latency,
+    0.05-0.1 m/s), with turn-on biases taken 3-6 times their residual after calibration."""
 
     gyro_noise: float = param(1.5e-4, 1e-7, 1.0, "rad/s/sqrt(Hz)", "gyro noise density", "INS_GYR_NSD")
     accel_noise: float = param(4e-3, 1e-6, 10.0, "m/s^2/sqrt(Hz)", "accelerometer noise density", "INS_ACC_NSD")
     gyro_bias_walk: float = param(1e-5, 1e-9, 1.0, "rad/s^2/sqrt(Hz)", "gyro bias random walk", "INS_GYR_BRW")
     accel_bias_walk: float = param(1e-4, 1e-9, 1.0, "m/s^3/sqrt(Hz)", "accel bias random walk", "INS_ACC_BRW")
-    gyro_bias_sd0: float = param(0.02, 1e-6, 1.0, "rad/s", "initial gyro bias uncertainty", "INS_GYR_B_SD0")
-    accel_bias_sd0: float = param(0.3, 1e-6, 10.0, "m/s^2", "initial accel bias uncertainty", "INS_ACC_B_SD0")
+    gyro_bias_sd0: float = param(0.005, 1e-6, 1.0, "rad/s", "initial gyro bias uncertainty", "INS_GYR_B_SD0")
+    accel_bias_sd0: float = param(0.05, 1e-6, 10.0, "m/s^2", "initial accel bias uncertainty", "INS_ACC_B_SD0")
     theta_sd0: float = param(0.1, 1e-4, 1.0, "rad", "initial pitch uncertainty", "INS_TH_SD0")
     vel_sd0: float = param(2.0, 1e-3, 50.0, "m/s", "initial velocity uncertainty", "INS_VEL_SD0")
     baro_noise: float = param(0.1, 1e-4, 10.0, "m", "barometric altitude noise (per sample)", "INS_BARO_NSE")
-    baro_tau_s: float = param(0.0, 0.0, 1.0, "s", "barometer lag compensated", "INS_BARO_TAU")
+    baro_tau_s: float = param(0.01, 0.0, 1.0, "s", "barometer lag compensated", "INS_BARO_TAU")
     baro_bias_sd0: float = param(0.5, 1e-4, 100.0, "m", "initial baro bias uncertainty", "INS_BARO_B_SD0")
     baro_bias_walk: float = param(1e-3, 1e-9, 1.0, "m/sqrt(s)", "baro bias random walk", "INS_BARO_BRW")
     gps_alt_noise: float = param(1.5, 0.01, 100.0, "m", "GPS altitude noise (floor of epv)", "INS_GPS_ALT_NSE")

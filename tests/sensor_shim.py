@@ -28,10 +28,11 @@ class Noise:
     gyro_nsd: float = 8.7e-5          # rad/s/√Hz (0.005 °/s/√Hz)
     accel_nsd: float = 3.9e-3         # m/s²/√Hz (400 µg/√Hz)
     baro_m: float = 0.1
-    gps_alt_m: float = 1.5
+    baro_tau_s: float = 0.01
+    gps_alt_m: float = 3.18
     gps_vel_m_s: float = 0.1
-    gyro_bias: float = 0.005          # rad/s
-    accel_bias: tuple = (0.05, -0.1)  # m/s² (x, z)
+    gyro_bias: float = 8.7e-4         # rad/s (0.05 °/s)
+    accel_bias: tuple = (0.02, -0.02)  # m/s² (x, z; 2 mg)
     baro_bias_m: float = 0.0
     gps_period_s: float = 0.1
     gps_delay_s: float = 0.1
@@ -39,7 +40,7 @@ class Noise:
 
     @classmethod
     def zero(cls) -> Noise:
-        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0), 0.0)
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0), 0.0)
 
 
 class SensorSim:
@@ -54,6 +55,7 @@ class SensorSim:
         self.gps_delay = int(round(noise.gps_delay_s * 1e6 / sc.period_us))
         self.pending: list[tuple[int, bytes]] = []
         self.seq = 0
+        self.baro = None        # lagged altitude [m]
 
     def frames(self) -> list[bytes]:
         """The frames of the current step: GPS fixes due (first), then the HIL_SENSOR."""
@@ -87,7 +89,11 @@ class SensorSim:
         imu[hil.IMU_AZ] = tr[TRUTH_FZ] + n.accel_bias[1] + n.accel_nsd * sq * r.standard_normal()
         imu[hil.IMU_GY] = x[Q] + n.gyro_bias + n.gyro_nsd * sq * r.standard_normal()
         imu[hil.IMU_P_ABS_PA] = 101325.0 * (1 - 2.25577e-5 * x[0]) ** 5.25588
-        imu[hil.IMU_ALT_M] = x[0] + n.baro_bias_m + n.baro_m * r.standard_normal()
+        if self.baro is None or n.baro_tau_s == 0.0:
+            self.baro = x[0]
+        else:
+            self.baro += (1.0 - math.exp(-1.0 / (self.fs * n.baro_tau_s))) * (x[0] - self.baro)
+        imu[hil.IMU_ALT_M] = self.baro + n.baro_bias_m + n.baro_m * r.standard_normal()
         imu[hil.IMU_TEMP_DEGC] = 15.0
         imu[hil.IMU_FIELDS] = hil.UPDATED_ALL | (hil.UPDATED_RESET if k == 0 else 0)
         _ = THETA

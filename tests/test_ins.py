@@ -72,9 +72,13 @@ def sensors(traj, seed: int = 0, gyro_sd: float = 0.0, accel_sd: float = 0.0, ba
     return imu, gps
 
 
-def run(imu, gps, p: ins.INSParams | None = None):
+#: The fixture's barometer has no lag unless a test adds one.
+NO_LAG = ins.INSParams(baro_tau_s=0.0)
+
+
+def run(imu, gps, p: ins.INSParams = NO_LAG):
     """Fly the INS over the samples: measurement rows [n, 8] and the states."""
-    pa = (p or ins.INSParams()).to_array()
+    pa = p.to_array()
     s = np.zeros(ins.N_STATE)
     ms = np.zeros((imu.shape[0], 8))
     states = np.zeros((imu.shape[0], ins.N_X))
@@ -140,19 +144,20 @@ def test_pitch_step_tracked_by_the_gyro():
 
 
 def test_gyro_bias_converges():
-    """A 0.01 rad/s (0.57 °/s) gyro bias with MPU-class noise: b̂_q within 1 mrad/s of it
-    after 20 s, pitch within 3 mrad; a climb manoeuvre makes it observable."""
-    bias = 0.01
+    """A 0.005 rad/s (0.29 °/s, 6 times the MPU-6000's residual after calibration) gyro
+    bias with MPU-class noise: b̂_q within 0.5 mrad/s of it after 20 s, pitch within 3 mrad;
+    a climb manoeuvre makes it observable."""
+    bias = 0.005
     traj = trajectory(30.0, lambda t: 0.15 * smoothstep(t, 5.0, 8.0) - 0.15 * smoothstep(t, 15.0, 18.0),
                       lambda t: 0.06 + 0.15 * smoothstep(t, 5.0, 8.0) - 0.15 * smoothstep(t, 15.0, 18.0))
-    p = ins.INSParams()
+    p = NO_LAG
     fs = 1.0 / T
     imu, gps = sensors(traj, seed=1, gyro_bias=bias, gyro_sd=p.gyro_noise * math.sqrt(fs),
                        accel_sd=p.accel_noise * math.sqrt(fs), baro_sd=0.1, gps_alt_sd=1.5, gps_vel_sd=0.1)
     ms, states = run(imu, gps, p)
     t = traj[0]
     after = t > 20.0
-    assert np.max(np.abs(states[after, ins.X_BQ] - bias)) < 1e-3
+    assert np.max(np.abs(states[after, ins.X_BQ] - bias)) < 5e-4
     assert np.max(np.abs(ms[after, M_PITCH] - traj[3][after])) < 3e-3
     # before it converged, it had not (the test can fail): at 1 s the bias is still unknown
     assert abs(states[int(1.0 / T), ins.X_BQ] - bias) > 2e-3
@@ -172,9 +177,9 @@ def test_gps_latency_compensated_after_climb_rate_step():
         return (np.max(np.abs(ms[win, M_H] - traj[1][win])),
                 np.max(np.abs(np.hypot(ms[win, M_VN], ms[win, M_VE]) - vh[win])))
 
-    e_h, e_vh = errors(ins.INSParams())
+    e_h, e_vh = errors(NO_LAG)
     assert e_h < 0.05 and e_vh < 0.04
-    _, e_vh_lag = errors(ins.INSParams(gps_delay_s=0.0))
+    _, e_vh_lag = errors(NO_LAG.replace(gps_delay_s=0.0))
     assert e_vh_lag > 0.06
 
 
@@ -194,3 +199,38 @@ def test_baro_lag_compensated():
     win = traj[0] > 4.0
     assert np.max(np.abs(ms[win, M_H] - h[win])) < 0.05
     assert np.max(np.abs(ms_raw[win, M_H] - h[win])) > 0.1
+
+
+# ----------------------------------------------------------------------------- the paper flight
+
+def paper_flight(noise, params=None):
+    from sensor_shim import fly_sensors
+
+    from sitl import scenario
+
+    return fly_sensors(scenario.load(), params, noise=noise)[2]
+
+
+def test_paper_flight_from_sensors_with_default_noise_is_in_the_band():
+    """Section 5 flown from MPU-6000 / MS5611 / NEO-M8N-class sensors: the paper's band."""
+    from sensor_shim import Noise
+
+    m = paper_flight(Noise())
+    assert not m["diverged"]
+    assert m["max_abs_error_m"] < 0.5 and m["max_abs_error_after_20s_m"] < 0.2
+    assert m["est_h_rms_error_after_2s_m"] < 0.1 and m["est_theta_rms_error_after_2s_rad"] < 0.01
+
+
+def test_paper_flight_from_noiseless_sensors_estimates_the_truth():
+    """All noise, biases and the baro lag zero (the INS told so): the estimates the law flew
+    on equal the truth within 5 mm, 0.5 mrad, 1 mrad and 1 mrad/s after 2 s."""
+    from sensor_shim import Noise
+
+    from autopilot.controller import ControllerParams
+
+    m = paper_flight(Noise.zero(), ControllerParams(ins=NO_LAG))
+    assert m["est_h_max_abs_error_after_2s_m"] < 5e-3
+    assert m["est_mu_max_abs_error_after_2s_rad"] < 5e-4
+    assert m["est_theta_max_abs_error_after_2s_rad"] < 1e-3
+    assert m["est_q_max_abs_error_after_2s_rad_s"] < 1e-3
+    assert m["max_abs_error_m"] < 0.05 and m["max_abs_error_after_20s_m"] < 0.01
