@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
-    from scripts.cli import EXIT_OK, UsageError
+    from scripts.common import EXIT_OK, UsageError
     from telemetry import rundir
 
     d = Path(args.run_dir)

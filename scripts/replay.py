@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_cli(args) -> int:
     from autopilot import replay as rp
-    from scripts.cli import EXIT_FAILED, EXIT_OK, UsageError
+    from scripts.common import EXIT_FAILED, EXIT_OK, UsageError
     from sitl.parameters import ParameterError
     from telemetry import journal
 

@@ -1,6 +1,6 @@
 """Campaign report: per controller, the worst case, percentiles and envelopes (issue 7).
 
-:func:`make_report` takes the finished rows of a campaign (``scripts.campaign``: one dict
+:func:`make_report` takes the finished rows of a campaign (``sitl.campaign``: one dict
 per case with ``factors``, ``status``, ``metrics``) and a function giving each case's
 stored envelope (per time bucket, min/max of h − h_d [m] and δ1 [deg]), and writes::
 

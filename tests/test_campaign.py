@@ -20,8 +20,8 @@ import pytest
 from conftest import cli
 
 from autopilot.controller import ControllerParams
-from scripts import campaign as cp
 from scripts.cli import main as cli_main
+from sitl import campaign as cp
 from sitl.aircraft import COEFFICIENTS
 
 TINY = """
@@ -208,20 +208,20 @@ def test_resume_after_a_stop_never_reflies_finished_cases(tmp_path):
 def test_torn_last_line_is_dropped_and_error_rows_are_flown_again(tmp_path, monkeypatch):
     c = cp.load_campaign(str(_tiny(tmp_path, duration=1.0, draws=1)))
     out = tmp_path / "run"
-    import scripts.flight as flight
+    from sitl.flight import in_process
 
-    real = flight.fly_compiled
+    real = in_process.fly_compiled
 
     def flaky(sc, params=None, **kw):
         if params.kind.name == "ACFB":
             raise RuntimeError("injected failure")
         return real(sc, params, **kw)
 
-    monkeypatch.setattr(flight, "fly_compiled", flaky)
+    monkeypatch.setattr(in_process, "fly_compiled", flaky)
     r = cp.run_campaign(c, out, workers=1, report=False)          # in this process: the patch holds
     assert r["status_counts"] == {"ok": 4, "diverged": 0, "error": 2}
     assert {f["factors"]["controller"] for f in r["failed"]} == {"acfb"}
-    monkeypatch.setattr(flight, "fly_compiled", real)
+    monkeypatch.setattr(in_process, "fly_compiled", real)
     with open(out / "results.jsonl", "ab") as f:                    # a crash in mid-write
         f.write(b'{"case_id": "' + r["flown_ids"][0].encode() + b'", "sta')
     r2 = cp.run_campaign(c, out, workers=1, report=False)
@@ -369,7 +369,7 @@ def test_a_changed_gain_flies_the_same_in_process_and_over_udp(tmp_path):
 def test_the_launcher_hands_the_autopilot_the_resolved_parameters(tmp_path):
     from autopilot.controller import ControllerKind
     from autopilot.ground_station import apply_param_file
-    from scripts import launcher
+    from sitl.flight import launcher
 
     assert launcher._param_file_args(ControllerParams(kind=ControllerKind.ACFB), tmp_path) == []   # defaults
     changed = ControllerParams().with_parameter("BS_K3", 9.123456789).with_parameter("EMU_W1", 6.5)

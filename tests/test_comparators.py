@@ -20,9 +20,9 @@ from autopilot import signals as sig
 from autopilot.acfb import ACFBParams
 from autopilot.controller import ControllerKind, ControllerParams
 from autopilot.pid import PIDParams
-from scripts.flight import fly_compiled
 from sitl import scenario
 from sitl.aircraft import DEG
+from sitl.flight.in_process import fly_compiled
 from telemetry import history as hc
 
 ELEVATOR_LIMIT_DEG = 25.0

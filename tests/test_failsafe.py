@@ -24,9 +24,9 @@ from autopilot import signals as sig
 from autopilot.controller import ControllerKind, ControllerParams
 from autopilot.core import AutopilotCore, Fault, trim_elevator_rad
 from autopilot.estimator import path_angle
-from scripts import flight, launcher
-from scripts.faults import ideal_reference
 from sitl import hil, scenario
+from sitl.flight import in_process, launcher
+from sitl.flight.tracking import ideal_reference
 from sitl.hil import Drop
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
@@ -121,7 +121,7 @@ def test_stale_timeout_fires_at_the_configured_time_and_holds_trim():
 
 def test_lockstep_stale_is_reported_but_sends_nothing_and_changes_nothing():
     sc = _sc(3.0)
-    ref = flight.fly(sc)
+    ref = in_process.fly(sc)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc, stale_timeout_s=0.25)
     t = 0.0
     while not sim.done:

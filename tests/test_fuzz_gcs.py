@@ -47,8 +47,8 @@ from autopilot import ground_station as gs
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.gcs_filter import GcsDrop, classify
-from scripts import flight, launcher
 from sitl import hil, scenario
+from sitl.flight import in_process, launcher
 from sitl.simulator import SimulatorCore
 from telemetry import metrics as tm
 from telemetry import rundir
@@ -404,7 +404,7 @@ class Drain(threading.Thread):
 def test_hostile_flood_at_the_running_autopilot_gcs_socket_changes_nothing(tmp_path, procs, env):
     sc = dataclasses.replace(scenario.load(), duration_s=FLIGHT_S)
     params = ControllerParams()
-    clean = flight.fly_compiled(sc, params)               # = the in-process MAVLink loop, bit for bit
+    clean = in_process.fly_compiled(sc, params)               # = the in-process MAVLink loop, bit for bit
     port, gport = launcher.free_udp_port(), launcher.free_udp_port()
     dur = ["--duration", repr(FLIGHT_S)]
     ap = subprocess.Popen(cli("autopilot", "--hil", f"udpin:127.0.0.1:{port}", "--out", str(tmp_path),

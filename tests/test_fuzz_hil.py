@@ -33,8 +33,8 @@ from pymavlink.dialects.v10 import common as m1
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from scripts import flight, launcher
 from sitl import hil, scenario
+from sitl.flight import in_process, launcher
 from sitl.hil import Drop
 from sitl.ratelimit import BurstLog
 from sitl.simulator import SimulatorCore
@@ -350,7 +350,7 @@ def test_hostile_flood_at_both_running_processes_changes_nothing(tmp_path, procs
     # in the air when the flood ends, on a busy machine too)
     sc = dataclasses.replace(scenario.load(), duration_s=FLIGHT_S)
     params = ControllerParams()
-    clean = flight.fly_compiled(sc, params)               # = the in-process MAVLink loop, bit for bit
+    clean = in_process.fly_compiled(sc, params)               # = the in-process MAVLink loop, bit for bit
     port = launcher.free_udp_port()
     dur = ["--duration", repr(FLIGHT_S)]
     ap = subprocess.Popen(cli("autopilot", "--hil", f"udpin:127.0.0.1:{port}", "--out", str(tmp_path),

@@ -8,23 +8,23 @@ import dataclasses
 import pytest
 
 from autopilot.controller import ControllerParams
-from scripts import relay
-from scripts.faults import fly_link
-from scripts.relay import LinkFaults
 from sitl import scenario
+from sitl.flight import link_model
+from sitl.flight.link_model import LinkFaults
+from sitl.flight.memory_link import fly_link
 
 GAPS = ((5.0, 0.020), (30.0, 0.050), (60.0, 0.100))   # (start [s], length [s])
 
 
 def _outages(monkeypatch, gaps):
-    plan = relay.RelayCore.plan
+    plan = link_model.RelayCore.plan
 
     def gapped(self, direction, now, *args, **kwargs):
-        if direction == relay.UP and any(t <= now < t + d for t, d in gaps):
+        if direction == link_model.UP and any(t <= now < t + d for t, d in gaps):
             return []
         return plan(self, direction, now, *args, **kwargs)
 
-    monkeypatch.setattr(relay.RelayCore, "plan", gapped)
+    monkeypatch.setattr(link_model.RelayCore, "plan", gapped)
 
 
 @pytest.mark.parametrize("delay_ms", [0.0, 10.0])

@@ -29,9 +29,9 @@ from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.reference import discretise, reference_step
-from scripts import flight as inproc
-from scripts import launcher
 from sitl import scenario
+from sitl.flight import in_process as inproc
+from sitl.flight import launcher
 from sitl.simulator import SimulatorCore
 from telemetry import history as hc
 from telemetry import rundir

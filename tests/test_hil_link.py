@@ -125,7 +125,7 @@ def test_the_launchers_key_pipe_carries_the_key_and_is_closed_after_reading():
 
     from autopilot.process import read_key_fd
     from autopilot.signing import SigningKeyError
-    from scripts.launcher import _key_pipe, exit_reason
+    from sitl.flight.launcher import _key_pipe, exit_reason
 
     fd = _key_pipe(KEY.hex().encode())
     assert read_key_fd(fd) == KEY

@@ -23,8 +23,8 @@ import pytest
 from conftest import REPO, cli
 
 from autopilot.controller import ControllerParams
-from scripts import launcher
 from sitl import hil, scenario
+from sitl.flight import launcher
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from scripts import compare
-from scripts.flight import fly, fly_compiled, reference_run
 from sitl import scenario
+from sitl.flight import compare
+from sitl.flight.in_process import fly, fly_compiled, reference_run
 from telemetry import history as hc
 
 

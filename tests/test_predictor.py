@@ -12,11 +12,11 @@ from autopilot.core import reference_lead
 from autopilot.link_monitor import FAST_REQUESTS, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import ReferenceParams, discretise
-from scripts.faults import fly_link
-from scripts.relay import LinkFaults
 from sitl import plant, scenario
 from sitl.aircraft import MU, THETA, AircraftParams, Q
 from sitl.disturbances import Disturbances
+from sitl.flight.link_model import LinkFaults
+from sitl.flight.memory_link import fly_link
 
 
 def _ring(u_seq: np.ndarray, pos: int) -> np.ndarray:

@@ -14,9 +14,10 @@ import pytest
 
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
-from scripts import faults, flight, launcher
-from scripts.relay import DIRECTIONS, DOWN, UP, LinkFaults, Relay, RelayCore, parse_hostport
 from sitl import scenario
+from sitl.flight import faults, in_process, launcher, memory_link, tracking
+from sitl.flight.link_model import DIRECTIONS, DOWN, UP, LinkFaults, RelayCore
+from sitl.flight.relay import Relay, parse_hostport
 from telemetry import rundir
 
 
@@ -138,8 +139,8 @@ def test_udp_shell_forwards_both_ways_with_the_core_decisions():
 
 def test_in_memory_link_without_faults_is_the_lockstep_flight():
     sc = dataclasses.replace(scenario.load(), duration_s=3.0)
-    clean = flight.fly(sc)
-    got = faults.fly_link(sc, ControllerParams(), LinkFaults(), engage_hold_s=0.0, engage_fade_s=0.0)
+    clean = in_process.fly(sc)
+    got = memory_link.fly_link(sc, ControllerParams(), LinkFaults(), engage_hold_s=0.0, engage_fade_s=0.0)
     assert got["max_abs_error_m"] == clean.metrics["max_abs_error_m"]
     assert got["rms_error_m"] == clean.metrics["rms_error_m"]
     assert got["sim_report"]["held_periods"] == 0 and not got["diverged"]
@@ -147,19 +148,20 @@ def test_in_memory_link_without_faults_is_the_lockstep_flight():
 
 def test_in_memory_link_loss_and_delay_are_what_the_sim_sees():
     sc = dataclasses.replace(scenario.load(), duration_s=3.0)
-    lossy = faults.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5, timesync_rate_hz=0)
+    lossy = memory_link.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5, timesync_rate_hz=0)
     r = lossy["sim_report"]
     counts = lossy["relay_report"]["counts"]
     # without delay a period is held exactly when its state or its reply was lost
     assert r["held_periods"] == counts[UP]["dropped"] + counts[DOWN]["dropped"] > 0
     assert not lossy["diverged"] and lossy["max_abs_error_m"] < 0.05
-    late = faults.fly_link(sc, ControllerParams(), LinkFaults(delay_s=0.002))
+    late = memory_link.fly_link(sc, ControllerParams(), LinkFaults(delay_s=0.002))
     # 2 ms each way at 1 kHz: every reply arrives a round trip of 4 periods after its state,
     # one per period: all late, held only while the first one is under way
     rtt = 4
     assert late["sim_report"]["late_replies"] == sc.steps - rtt
     assert late["sim_report"]["held_periods"] == rtt - 1
-    assert faults.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5, timesync_rate_hz=0) == lossy  # seeded
+    again = memory_link.fly_link(sc, ControllerParams(), LinkFaults(drop=0.1), seed=5, timesync_rate_hz=0)
+    assert again == lossy  # seeded
 
 
 @pytest.mark.e2e
@@ -180,7 +182,7 @@ def test_real_time_loop_stays_bounded_through_a_lossy_relay(tmp_path):
     assert _binomial_ok(c[DOWN]["dropped"], c[DOWN]["received"], 0.2)
     # at least every period whose state or reply was lost flew a held actuator
     assert rep["held_periods"] >= c[UP]["dropped"] + c[DOWN]["dropped"] - rep["late_replies"]
-    m = faults.tracking(sc, ControllerParams(), rundir.read_sim(out)[1])
+    m = tracking.tracking(sc, ControllerParams(), rundir.read_sim(out)[1])
     assert m["max_abs_error_m"] < 0.5
     # the autopilot answered only the states that got through; its rows pair with the
     # simulator's on time, so each row's altitude estimate sits on the true altitude of its
@@ -297,7 +299,7 @@ def test_in_memory_serial_line_ages_the_control_as_the_line_says():
     each period. The age of every period follows from that arithmetic alone."""
     sc = dataclasses.replace(scenario.load(), duration_s=1.0)
     line = LinkFaults(baud=921600)
-    got = faults.fly_link(sc, ControllerParams(), line, line, timesync_rate_hz=0)   # only HIL frames
+    got = memory_link.fly_link(sc, ControllerParams(), line, line, timesync_rate_hz=0)   # only HIL frames
     up, down, T = FRAME_ST * 10 / 921600, FRAME_AC * 10 / 921600, sc.period_us * 1e-6
     rep = got["sim_report"]
     assert rep["startup_wait_seconds"] == pytest.approx(up + down, abs=1e-12)   # first round trip
@@ -314,7 +316,7 @@ def test_in_memory_serial_line_ages_the_control_as_the_line_says():
     assert got["relay_report"]["line"][DOWN]["max_wait_ms"] > 5.0      # the queue grew
     assert got["relay_report"]["counts"][DOWN].get("overflowed", 0) == 0
     # at 500 Hz the same line has room: the round trip (1.75 ms) fits in a period, age 0 throughout
-    slow = faults.fly_link(sc.with_rate(500.0), ControllerParams(), line, line)["sim_report"]
+    slow = memory_link.fly_link(sc.with_rate(500.0), ControllerParams(), line, line)["sim_report"]
     assert slow["control_age_ms"]["max"] == 0.0 and slow["held_periods"] == 0
 
 

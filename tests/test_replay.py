@@ -20,8 +20,8 @@ from conftest import cli
 from autopilot import replay as rp
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
-from scripts import launcher
 from sitl import hil, scenario
+from sitl.flight import launcher
 from telemetry import journal, rundir
 
 pytestmark = pytest.mark.e2e

@@ -11,8 +11,8 @@ import pytest
 from matplotlib import image as mpimg
 
 from autopilot.controller import ControllerKind, ControllerParams
-from scripts.flight import fly_compiled
 from sitl import scenario
+from sitl.flight.in_process import fly_compiled
 from telemetry import report, rundir
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

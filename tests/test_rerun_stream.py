@@ -16,8 +16,8 @@ import pytest
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from scripts import flight, launcher
 from sitl import scenario
+from sitl.flight import in_process, launcher
 from sitl.simulator import SimulatorCore
 from telemetry import history as hc
 from telemetry import rerun_stream as rs
@@ -104,9 +104,9 @@ def test_rrd_read_back_equals_the_histories_and_telemetry_changes_nothing(tmp_pa
         return lambda core: taps.extend(f(core)) or taps[-1:]
 
     t_start = time.time_ns()
-    on = flight.fly(sc, params, sim_taps=keep("sim"), ap_taps=keep("autopilot"))
+    on = in_process.fly(sc, params, sim_taps=keep("sim"), ap_taps=keep("autopilot"))
     t_end = time.time_ns()
-    off = flight.fly(sc, params)
+    off = in_process.fly(sc, params)
     # Drake rule: telemetry is read out, never fed back
     assert np.array_equal(on.sim, off.sim) and np.array_equal(on.ap, off.ap)
     assert same_metrics(on.metrics, off.metrics)
@@ -138,7 +138,7 @@ def test_default_paths_and_one_recording_id_per_process(tmp_path):
         rs.taps_factory("plant", o)
 
     sc = short(0.5)
-    res = flight.fly(sc, sim_taps=rs.taps_factory("sim", o), ap_taps=rs.taps_factory("autopilot", o))
+    res = in_process.fly(sc, sim_taps=rs.taps_factory("sim", o), ap_taps=rs.taps_factory("autopilot", o))
     sim_info, sim_data = rs.read_rrd(tmp_path / "sim.rrd")
     ap_info, ap_data = rs.read_rrd(tmp_path / "autopilot.rrd")
     assert sim_info["recording_id"] == ap_info["recording_id"] == rs.recording_id(o)

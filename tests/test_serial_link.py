@@ -13,9 +13,9 @@ import pytest
 from conftest import cli
 
 from autopilot.controller import ControllerParams
-from scripts import flight, launcher
 from sitl import endpoints, hil, scenario
 from sitl.endpoints import EndpointError
+from sitl.flight import in_process, launcher
 from sitl.serial_link import (
     SerialEndpoint,
     SerialLink,
@@ -175,7 +175,7 @@ def test_lockstep_over_a_pty_line_at_921600_baud_is_bit_identical_to_the_in_proc
     68 bytes on the line) but the same flight, bit for bit (and so the UDP flight's)."""
     sc = paper(6.0)
     params = ControllerParams()
-    ref = flight.fly(sc, params)
+    ref = in_process.fly(sc, params)
     summary, out, status = launcher.fly_two_process(sc, params, None, str(tmp_path / "run"), timeout_s=20.0,
                                                     link="pty", baud=921600)
     assert status == 0, summary

@@ -23,7 +23,7 @@ from autopilot import ground_station as gs
 from autopilot import signing as sgn
 from autopilot.controller import ControllerParams
 from autopilot.gcs_filter import GcsDrop
-from scripts import launcher
+from sitl.flight import launcher
 
 #: Parameters a ground station downloads (the autopilot's whole table).
 N_PARAMS = len(ControllerParams().parameter_table())

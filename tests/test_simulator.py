@@ -11,8 +11,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from scripts import flight
 from sitl import hil, scenario
+from sitl.flight import in_process
 from sitl.hil import Drop
 from sitl.simulator import SimulatorCore
 
@@ -77,7 +77,7 @@ def test_timesync_answers_and_strangers_are_not_answered():
 
 def test_lockstep_flight_is_bit_identical_with_timesync_requests():
     sc = _sc(2.0)
-    ref = flight.fly(sc)
+    ref = in_process.fly(sc)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
     answers = 0
     while not sim.done:

@@ -12,8 +12,8 @@ import pytest
 from conftest import cli
 
 from autopilot.controller import ControllerParams
-from scripts import flight, launcher
 from sitl import scenario
+from sitl.flight import in_process, launcher
 from telemetry import rundir
 
 pytestmark = pytest.mark.e2e
@@ -27,7 +27,7 @@ def short(duration_s: float = 5.0, rate_hz: float = 1000.0):
 def test_lockstep_udp_reproduces_in_process_bit_for_bit(tmp_path, rate_hz):
     sc = short(4.0, rate_hz)
     params = ControllerParams()
-    ref = flight.fly(sc, params)
+    ref = in_process.fly(sc, params)
     summary, out, status = launcher.fly_two_process(sc, params, None, str(tmp_path / "run"), timeout_s=20.0)
     assert status == 0
     run = rundir.read(out)
@@ -261,7 +261,7 @@ def test_lockstep_simulator_answers_timesync_with_t_k_and_flies_the_same_flight(
     # asked before the reply to state k: the simulator is still at t_k (1 ns for t = 0)
     assert sorted(answers, key=lambda a: a[1]) == [(fake.requests[ts1] * 1000 or 1, ts1)
                                                    for ts1 in sorted(fake.requests)]
-    assert np.array_equal(rundir.read_sim(tmp_path)[1], flight.fly(sc).sim)   # requests change nothing
+    assert np.array_equal(rundir.read_sim(tmp_path)[1], in_process.fly(sc).sim)   # requests change nothing
     assert rep["control_age_ms"]["max"] == 0.0 and rep["rejected"] == {}
 
 

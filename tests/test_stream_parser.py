@@ -27,8 +27,8 @@ from pymavlink.dialects.v20 import common as m2
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.signing import Signing
-from scripts import flight
 from sitl import hil, scenario
+from sitl.flight import in_process
 from sitl.simulator import SimulatorCore
 from sitl.stream import COUNTERS, FRAME_MAX, StreamParser
 
@@ -393,7 +393,7 @@ def test_lockstep_loop_through_parsers_flies_the_clean_flight():
     """Both directions through a parser, every frame cut into random reads: the flight is the
     in-process MAVLink flight bit for bit."""
     sc = dataclasses.replace(scenario.load(), duration_s=2.0)
-    clean = flight.fly(sc)
+    clean = in_process.fly(sc)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
     to_ap, to_sim = StreamParser(), StreamParser()
     rnd = random.Random(5)

@@ -163,7 +163,7 @@ def resolve_pin(pin_cpu: int | str | None, realtime: bool) -> tuple[int | None, 
     ``auto`` (the default): lockstep runs pin both processes to one CPU — the two never run
     at the same time (one waits for the other's datagram), and on one CPU each hand-over is
     a direct wake-up instead of a cross-CPU one whose latency dominated the step (measured,
-    scripts/bench.py). Real time is not pinned: there both may have work at the same tick,
+    sitl/flight/bench.py). Real time is not pinned: there both may have work at the same tick,
     and sharing one CPU (with whatever else runs on it) only adds tick lateness.
     """
     if pin_cpu is None or pin_cpu == "none":
@@ -359,7 +359,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     pty_fds: list[int] = []     # the pty pairs' fds: masters to the relay, slaves held till the end
     ap_peer = sim_port
     if link == "pty":
-        from scripts.relay import open_pty_pair
+        from sitl.flight.relay import open_pty_pair
 
         (ma, sa, pa), (mb, sb, pb) = open_pty_pair(), open_pty_pair()
         pty_fds = [ma, sa, mb, sb]

@@ -1,0 +1,71 @@
+"""``saucer-sitl autopilot``: the autopilot process on its own (:func:`autopilot.process.run_autopilot`)."""
+
+from __future__ import annotations
+
+import argparse
+
+from scripts.common import (
+    allow_remote_arg,
+    controller_args,
+    controller_params,
+    hil_key,
+    hil_link_args,
+    load_scenario,
+    positive,
+    scenario_args,
+    signing_args,
+    signing_key,
+    telemetry_args,
+    telemetry_factory,
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    scenario_args(p)
+    controller_args(p)
+    p.add_argument("--hil", default="udpin:127.0.0.1:14560", help="HIL link (pymavlink connection string)")
+    p.add_argument("--idle-exit", type=float, default=0.0, help="exit after this long without HIL_STATE (0: never)")
+    p.add_argument("--sysid", type=int, default=1)
+    p.add_argument("--sim-sysid", type=int, default=1)
+    p.add_argument("--no-lockstep-flag", action="store_true", help="clear flags bit 0 (real-time simulators)")
+    p.add_argument("--out", metavar="DIR")
+    p.add_argument("--gcs", action="append", metavar="URL",
+                   help="ground-station link, repeatable, one UDP port per client: udpout:HOST:PORT sends to a "
+                        "client (QGC, MAVProxy --master=udpin, MAVSDK udpin://), udpin:HOST:PORT waits for one "
+                        "(default: udpout:127.0.0.1:14550 and udpout:127.0.0.1:14540, as PX4)")
+    p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--gcs-alt-min", type=float, default=0.0, metavar="M",
+                   help="lowest altitude target a ground station may command [m AMSL]")
+    p.add_argument("--gcs-alt-max", type=float, default=5000.0, metavar="M",
+                   help="highest altitude target a ground station may command [m AMSL]")
+    p.add_argument("--gcs-link-timeout", type=positive(float), default=5.0, metavar="S",
+                   help="forget a udpin client silent this long [s, wall clock]")
+    p.add_argument("--param-file", metavar="FILE",
+                   help="parameter file (NAME VALUE lines): loaded at start if it exists, written on "
+                        "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
+    hil_link_args(p, "states")
+    allow_remote_arg(p)
+    signing_args(p)
+    telemetry_args(p)
+
+
+def run_cli(args) -> int:
+    from autopilot.process import run_autopilot
+
+    key = signing_key(args)
+    hkey = hil_key(args)
+    sc = load_scenario(args)
+    return run_autopilot(controller_params(args), sc, args.hil, out_dir=args.out,
+                         idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
+                         lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
+                         signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, **gcs_options(args))
+
+
+def gcs_options(args) -> dict:
+    """run_autopilot keyword arguments of the ground-station flags."""
+    from autopilot.process import DEFAULT_GCS
+
+    links = [] if args.no_gcs else (args.gcs or list(DEFAULT_GCS))
+    return {"gcs": links, "gcs_alt_min_m": args.gcs_alt_min, "gcs_alt_max_m": args.gcs_alt_max,
+            "gcs_link_timeout_s": args.gcs_link_timeout, "param_file": args.param_file,
+            "allow_remote": args.allow_remote}

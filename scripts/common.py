@@ -1,0 +1,183 @@
+"""What every subcommand shares: exit codes, usage errors, argument types, JSON output.
+
+Exit status: 0 success, 1 a flight diverged or a check failed, 2 bad usage or bad input
+(:class:`UsageError`), 130 / 143 stopped by SIGINT / SIGTERM. With ``--json`` one JSON
+object goes to stdout; human text always goes to stderr (:func:`emit`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+
+from sitl.flight.link_model import TX_BUFFER_BYTES, Jitter
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+CONTRACT_KEYS = ("max_abs_error_m", "max_abs_error_after_20s_m", "rms_error_m",
+                 "max_abs_elevator_deg", "elevator_total_variation_deg",
+                 "peak_abs_q_after_2s_deg_s", "diverged", "sim_seconds", "wall_seconds",
+                 "real_time_factor")
+
+
+class UsageError(Exception):
+    pass
+
+
+def positive(kind):
+    def conv(s: str):
+        try:
+            v = kind(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{s!r} must be > 0")
+        return v
+    return conv
+
+
+def scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: the paper's Section 5)")
+    p.add_argument("--rate", type=positive(float), metavar="HZ", help="control rate (default: scenario's, 1000)")
+    p.add_argument("--duration", type=positive(float), metavar="S", help="override the scenario duration")
+
+
+def controller_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", default="eso", choices=("eso", "acfb", "pid"),
+                   help="eso: proposed ESO backstepping; acfb: adaptive command-filtered backstepping; "
+                        "pid: cascaded PID")
+
+
+def telemetry_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun", default="off", choices=("off", "save", "spawn", "serve"),
+                   help="live telemetry to rerun: save an .rrd (headless), spawn a viewer, or serve gRPC "
+                        "(on every interface: needs --allow-remote)")
+    p.add_argument("--rrd", metavar="FILE", help="where --rerun save writes (default: RUN_DIR/<side>.rrd)")
+    p.add_argument("--recording-id", metavar="ID", help="rerun recording id shared by both processes")
+    p.add_argument("--viewer", dest="rerun", action="store_const", const="spawn",
+                   help="same as --rerun spawn: stream to a local rerun viewer")
+
+
+def allow_remote_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow sockets off loopback: udpin:0.0.0.0:PORT (every interface), a LAN address, "
+                        "udpout to another host, --rerun serve (default: refuse, exit 2)")
+
+
+def signing_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing on every ground-station link: FILE holds one line, the 32-byte key "
+                        "as 64 hex digits or a passphrase (key = SHA-256 of it, as MAVProxy's 'signing key'); "
+                        "or set $SAUCER_SITL_SIGNING_KEY. Unsigned or wrongly signed messages are dropped")
+
+
+def host_port(s: str) -> tuple[str, int]:
+    host, sep, port = s.rpartition(":")
+    try:
+        n = int(port)
+    except ValueError:
+        n = -1
+    if not sep or not host or not 0 < n < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {s!r}")
+    return host, n
+
+
+def hil_link_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--hil-peer", type=host_port, metavar="HOST:PORT",
+                   help=f"take {what} from this address only (default: "
+                        + ("the udpout target; udpin: the first heartbeat's sender" if what == "actuators"
+                           else "the first simulator whose state is answered") + "); others: dropped, wrong_peer")
+    p.add_argument("--hil-signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing on the HIL link: FILE holds the key as --signing-key-file does; "
+                        "unsigned, forged and replayed frames are dropped and counted")
+    p.add_argument("--hil-key-fd", type=int, metavar="FD", help=argparse.SUPPRESS)   # the launcher's pipe
+
+
+def hil_key(args) -> bytes | None:
+    """The HIL link's key: ``--hil-signing-key-file`` or the launcher's pipe (``--hil-key-fd``)."""
+    from autopilot.process import read_key_fd, read_key_file
+    from autopilot.signing import SigningKeyError
+
+    if args.hil_signing_key_file and args.hil_key_fd is not None:
+        raise UsageError("--hil-signing-key-file and --hil-key-fd: give one of them")
+    try:
+        if args.hil_key_fd is not None:
+            return read_key_fd(args.hil_key_fd)
+        if args.hil_signing_key_file:
+            return read_key_file(args.hil_signing_key_file, "--hil-signing-key-file")
+    except SigningKeyError as exc:
+        raise UsageError(str(exc)) from None
+    return None
+
+
+def telemetry_factory(side: str, args):
+    """taps_factory for a process, or None when telemetry is off."""
+    if getattr(args, "rerun", "off") == "off":
+        return None
+    from telemetry import rerun_stream
+
+    try:
+        return rerun_stream.taps_factory(side, args)
+    except ValueError as exc:        # e.g. --rerun spawn without a viewer executable
+        raise UsageError(str(exc)) from None
+
+
+def load_scenario(args):
+    from sitl import scenario as scn
+
+    sc = scn.load(args.scenario)
+    if args.rate is not None:
+        sc = sc.with_rate(args.rate)
+    if getattr(args, "duration", None) is not None:
+        sc = dataclasses.replace(sc, duration_s=float(args.duration))
+    return sc
+
+
+def controller_params(args):
+    from autopilot.controller import ControllerKind, ControllerParams
+
+    return ControllerParams(kind=ControllerKind.parse(args.controller))
+
+
+def emit(result: dict, as_json: bool, human: str) -> None:
+    print(human, file=sys.stderr)
+    if as_json:
+        print(json.dumps(result, sort_keys=True, default=str))
+
+
+def signing_key(args):
+    """(key, source) of ``--signing-key-file`` or the environment, None without; bad ones: UsageError."""
+    from autopilot.process import load_signing_key
+    from autopilot.signing import SigningKeyError
+
+    try:
+        return load_signing_key(args.signing_key_file, os.environ)
+    except SigningKeyError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def add_link_model_arguments(p: argparse.ArgumentParser) -> None:
+    """The jitter distribution and serial-line options but ``--baud`` (shared with
+    ``saucer-sitl faults``, where the delay, jitter and baud rate are lists)."""
+    p.add_argument("--jitter-dist", choices=[j.value for j in Jitter], default=Jitter.UNIFORM.value,
+                   help="uniform on [0, J) (mean J/2) or exp: truncated exponential of scale J/4 "
+                        "(mean 0.231 J)")
+    p.add_argument("--jitter-order", choices=("any", "fifo"), default="any",
+                   help="any: jitter may reorder datagrams (a UDP network); fifo: never (a serial line "
+                        "always is)")
+    p.add_argument("--usb-frame-ms", type=float, default=0.0,
+                   help="deliver on USB frame boundaries of this period [ms] (USB CDC: 1); 0: none")
+    p.add_argument("--tx-buffer", type=int, default=TX_BUFFER_BYTES,
+                   help=f"serial transmit buffer [bytes] (default {TX_BUFFER_BYTES}); a frame that does "
+                        "not fit is lost")
+
+
+def link_model_kwargs(args) -> dict:
+    """LinkFaults keywords of :func:`add_link_model_arguments` (baud apart: it may be a list)."""
+    return {"jitter_dist": Jitter(args.jitter_dist), "in_order": args.jitter_order == "fifo",
+            "usb_frame_s": args.usb_frame_ms * 1e-3, "tx_buffer_bytes": args.tx_buffer}

@@ -1,0 +1,214 @@
+"""``saucer-sitl fly``: fly a scenario, two processes over UDP (lockstep) by default, or in one process."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from scripts.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    UsageError,
+    allow_remote_arg,
+    controller_args,
+    controller_params,
+    emit,
+    load_scenario,
+    positive,
+    scenario_args,
+    signing_args,
+    signing_key,
+    telemetry_args,
+    telemetry_factory,
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    scenario_args(p)
+    controller_args(p)
+    p.add_argument("--in-process", action="store_true", help="fly the same closed loop in one process")
+    p.add_argument("--real-time", action="store_true", help="step the simulator on the wall clock")
+    p.add_argument("--link", choices=("udp", "pty"), default="udp",
+                   help="HIL link of the two processes: udp (default), or pty: a serial line over two "
+                        "pseudo-terminals with the wire time of --baud emulated (try a baud rate before "
+                        "buying the cable)")
+    p.add_argument("--baud", type=positive(int), default=921600,
+                   help="--link pty: line rate [bit/s] (default 921600; 460800, 115200, 57600 ...)")
+    p.add_argument("--usb-frame-ms", type=float, default=0.0,
+                   help="--link pty: deliver on USB frame boundaries of this period [ms] (USB CDC: 1)")
+    p.add_argument("--speed", type=positive(float), default=1.0,
+                   help="real-time speed factor (like PX4_SIM_SPEED_FACTOR)")
+    p.add_argument("--timeout", type=positive(float), default=10.0, help="lockstep stall timeout [s]")
+    p.add_argument("--pin-cpu", type=_pin_cpu, default="auto", metavar="CPU|auto|none",
+                   help="both processes on one CPU: auto (default) pins a lockstep run to the idlest "
+                        "CPU (faster: measured by saucer-sitl bench) and leaves real time to the "
+                        "scheduler; none never pins")
+    p.add_argument("--nice", type=_nice, default="auto", metavar="N|auto|none",
+                   help="niceness of both processes: auto (default) runs a real-time flight at -10, ahead "
+                        "of other work on the machine (needs root or CAP_SYS_NICE; without, the headline "
+                        "says so), and leaves lockstep alone; none never changes it")
+    p.add_argument("--out", metavar="DIR", help="run directory to write (default: a temporary one)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--gcs", action="append", metavar="URL",
+                   help="ground-station link of the autopilot (repeatable; default udpout 14550 and 14540)")
+    p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--no-hil-signing", action="store_true",
+                   help="two processes: do not sign the HIL link (default: signed with a fresh key per flight "
+                        "that the launcher hands each child through a pipe)")
+    allow_remote_arg(p)
+    signing_args(p)
+    telemetry_args(p)
+
+
+def _nice(s: str):
+    """``--nice``: an integer in [-20, 19], ``auto`` or ``none``."""
+    if s in ("auto", "none"):
+        return None if s == "none" else s
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected an integer niceness, auto or none") from None
+    if not -20 <= n <= 19:
+        raise argparse.ArgumentTypeError(f"{n}: niceness is between -20 and 19")
+    return n
+
+
+def _pin_cpu(s: str):
+    if s in ("auto", "none"):
+        return s
+    try:
+        cpu = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a CPU number, auto or none, got {s!r}") from None
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"CPU number must be >= 0, got {cpu}")
+    return cpu
+
+
+def telemetry_passthrough(args) -> list[str]:
+    """The telemetry flags to hand to both child processes."""
+    if getattr(args, "rerun", "off") == "off":
+        return []
+    if not args.recording_id:      # one recording for both processes (telemetry.rerun_stream)
+        import uuid
+
+        args.recording_id = str(uuid.uuid4())
+    return ["--rerun", args.rerun, "--recording-id", args.recording_id]
+
+
+def latency_line(lat: dict, superseded: int | None = None) -> str:
+    """``p50 … / p99 … / p99.9 … / max … ms`` of a latency summary (ms), and states superseded."""
+    if not lat.get("n"):
+        return "no state answered"
+    tail = f" ({superseded} states superseded)" if superseded else ""
+    return (f"p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / p99.9 {lat['p99.9']:.3f} / max {lat['max']:.2f} ms"
+            + tail)
+
+
+def link_line(link: dict, sim_report: dict) -> str:
+    """Loop delay predicted over, TIMESYNC round trip and the simulator's control age (ms)."""
+    rtt = link.get("rtt_ms") or {}
+    age = sim_report.get("control_age_ms") or {}
+    parts = [f"delay {link['delay_ms']:.0f} ms predicted ({link['predicted_periods']} periods)"]
+    if rtt:
+        parts.append(f"RTT p50 {rtt['p50']:.3f} / p99 {rtt['p99']:.3f} ms, jitter {rtt['jitter']:.3f} ms")
+    if age:
+        parts.append(f"control age p50 {age['p50']:.0f} / p99 {age['p99']:.0f} ms")
+    if link.get("beyond_delay_margin"):
+        parts.append(f"BEYOND the {link['delay_margin_ms']:.0f} ms margin")
+    return "; ".join(parts)
+
+
+def metrics_table(m: dict) -> str:
+    nan = float("nan")
+    rows = [("max |h - h_d|", f"{m['max_abs_error_m']:.4f} m"),
+            ("max |h - h_d|, t > 20 s", f"{m['max_abs_error_after_20s_m']:.4f} m"),
+            ("RMS error", f"{m['rms_error_m']:.4f} m"),
+            ("max |δ1LR|", f"{m['max_abs_elevator_deg']:.2f} deg"),
+            ("δ1LR total variation 2-100 s", f"{m['elevator_total_variation_deg']:.1f} deg"),
+            ("peak |q| after 2 s", f"{m['peak_abs_q_after_2s_deg_s']:.2f} deg/s"),
+            ("α range", f"{m.get('alpha_min_deg', nan):.2f} .. {m.get('alpha_max_deg', nan):.2f} deg"),
+            ("ESO d_μ error after 2 s (max / rms)",
+             f"{m.get('eso_mu_max_abs_error_after_2s', nan):.3f} / "
+             f"{m.get('eso_mu_rms_error_after_2s', nan):.3f} rad/s"),
+            ("ESO d_q error after 2 s (max / rms)",
+             f"{m.get('eso_q_max_abs_error_after_2s', nan):.3f} / {m.get('eso_q_rms_error_after_2s', nan):.3f} rad/s²"),
+            ("survived t = 60 s pulse", str(m.get("survived_pulse"))),
+            ("diverged", str(m["diverged"])),
+            *([("autopilot reply latency", latency_line(lat, m.get("autopilot_superseded")))]
+              if (lat := m.get("autopilot_reply_latency_ms")) else []),
+            *([("link", link_line(m["autopilot_link"], m.get("sim_report", {})))]
+              if m.get("mode") == "realtime" and m.get("autopilot_link") else []),
+            ("simulated / wall", f"{m['sim_seconds']:.1f} s / {m['wall_seconds']:.2f} s "
+                                  f"(real-time factor {m['real_time_factor']:.1f})")]
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
+
+
+def run_cli(args) -> int:
+    from sitl.flight import in_process
+
+    sc = load_scenario(args)
+    params = controller_params(args)
+    if args.in_process:
+        if args.real_time:
+            raise UsageError("--real-time needs the two-process run (drop --in-process)")
+        if args.signing_key_file:
+            raise UsageError("--signing-key-file needs the two-process run (no ground-station link in-process)")
+        if args.link != "udp":
+            raise UsageError("--link pty needs the two-process run (drop --in-process)")
+
+        from telemetry.progress import Progress
+
+        bar = None if args.quiet else Progress(sc.duration_s)
+
+        def progress(k, n, err):
+            bar.update(k * sc.period_us * 1e-6, err)
+
+        res = in_process.fly(sc, params, progress=progress if bar else None,
+                         sim_taps=telemetry_factory("sim", args), ap_taps=telemetry_factory("autopilot", args))
+        if bar:
+            bar.close()
+        summary = res.summary()
+        if args.out:
+            from telemetry import rundir
+
+            rundir.write(args.out, res.sim, res.ap, summary, {"scenario": sc, "controller": params,
+                                                               "scenario_file": args.scenario})
+        mode = "in-process (MAVLink frames in memory)"
+    else:
+        from sitl import endpoints
+        from sitl.flight import launcher
+
+        if (isinstance(args.pin_cpu, int) and hasattr(os, "sched_getaffinity")
+                and args.pin_cpu not in os.sched_getaffinity(0)):
+            raise UsageError(f"--pin-cpu {args.pin_cpu}: not one of the CPUs this process may use "
+                             f"{sorted(os.sched_getaffinity(0))}")
+        for url in args.gcs or []:           # refuse before two processes start (exit 2, not 1)
+            endpoints.check_endpoint("ground-station link", endpoints.parse(url), args.allow_remote)
+        if args.rerun == "serve" and not args.allow_remote:
+            telemetry_factory("autopilot", args)
+        signing = signing_key(args)   # checked here (exit 2 before any child starts); the child reads it again
+        ap_args = ["--no-gcs"] if args.no_gcs else [a for url in (args.gcs or []) for a in ("--gcs", url)]
+        if signing is not None and args.signing_key_file is not None:
+            ap_args += ["--signing-key-file", os.path.abspath(args.signing_key_file)]   # a path, never the key
+        if args.allow_remote:
+            ap_args += ["--allow-remote"]
+        summary, out, status = launcher.fly_two_process(
+            sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
+            timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
+            autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
+            reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms)
+        summary["run_dir"] = str(out)
+        if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
+            emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "
+                                      f"of {sc.duration_s:g} s; run dir {out}")
+            return status
+        over = "UDP" if args.link == "udp" else f"a pty serial line at {args.baud} baud"
+        mode = (f"two processes over {over} ({summary['mode']}, {summary['cpu_pinning']}, "
+                f"{summary['process_priority']}), run dir {out}")
+    human = (f"saucer-sitl fly: {sc.name}, controller {params.kind.name.lower()}, "
+             f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
+    emit(summary, args.json, human)
+    return EXIT_FAILED if summary["diverged"] else EXIT_OK

@@ -1,0 +1,156 @@
+"""One case flown in a worker: its flight (in process or two processes), metrics, envelope."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitl.campaign.expansion import build_case, case_document
+from sitl.campaign.spec import Case, Histories, Mode, Status
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+R2D = 180.0 / math.pi
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """Everything a worker needs to fly one case (picklable, small)."""
+
+    case: Case
+    scenario_doc: dict
+    mode: str
+    bucket_s: float
+    histories: str
+    history_dir: str | None     # the worker writes kept histories here; None: it returns them
+
+
+_FLIGHT_CODE = ("sitl", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py", "telemetry/metrics.py",
+                "telemetry/history.py")
+
+
+@functools.cache
+def code_digest() -> str:
+    """SHA-1 (12 hex) of the flight code this process runs: recorded with every result."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha1()
+    for part in _FLIGHT_CODE:
+        p = root / part
+        for f in sorted(p.glob("*.py")) if p.is_dir() else [p]:
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def envelope(sim: np.ndarray, ap: np.ndarray, bucket_s: float) -> dict[str, np.ndarray]:
+    """Per time bucket [k·bucket_s, (k+1)·bucket_s): min/max of h − h_d [m] and δ1 [deg]."""
+    from autopilot import signals as sig
+    from telemetry import history as hc
+
+    n = min(len(sim), len(ap))
+    t = sim[:n, hc.C_T]
+    e = sim[:n, hc.C_H] - ap[:n, sig.H_D]
+    d1 = sim[:n, hc.C_D1] * R2D
+    b = np.floor(t / bucket_s + 1e-9).astype(np.int64) if n else np.zeros(0, np.int64)
+    size = int(b[-1]) + 1 if n else 0
+    out = {k: np.full(size, np.nan) for k in ("e_min_m", "e_max_m", "d1_min_deg", "d1_max_deg")}
+    if n:
+        starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+        idx = b[starts]
+        out["e_min_m"][idx] = np.minimum.reduceat(e, starts)
+        out["e_max_m"][idx] = np.maximum.reduceat(e, starts)
+        out["d1_min_deg"][idx] = np.minimum.reduceat(d1, starts)
+        out["d1_max_deg"][idx] = np.maximum.reduceat(d1, starts)
+    out["bucket_s"] = np.array(bucket_s)
+    return out
+
+
+def _fly_two_process(spec: CaseSpec, sc, params):
+    import tomli_w
+
+    from sitl.campaign import executors
+    from sitl.flight import launcher
+    from telemetry import rundir
+
+    doc = case_document(spec.scenario_doc, spec.case.factors)
+    text = tomli_w.dumps(doc)
+    if tomllib.loads(text) != doc:      # the child processes must load exactly this scenario
+        raise RuntimeError("case scenario does not round-trip through TOML")
+    with tempfile.TemporaryDirectory(prefix=f"saucer-case-{spec.case.case_id}-") as tmp:
+        path = Path(tmp) / "scenario.toml"
+        path.write_text(text)
+        # not pinned: cases run in parallel, and each would pick the same "idlest" CPU. A
+        # stopped case is flown again on resume and its run directory is this temporary one:
+        # its children have nothing to write, so a stop kills them at once (measured: two
+        # flights writing 10 s of histories each at once took the launchers 0.7 s of the 1 s)
+        summary, out, _ = launcher.fly_two_process(sc, params, str(path), str(Path(tmp) / "run"),
+                                                   pin_cpu=None, stop_grace_s=0.0,
+                                                   stop_event=executors.worker_stop_event())
+        _, sim = rundir.read_sim(out)
+        _, ap, _ = rundir.read_autopilot(out)
+    return sim, ap, bool(summary["diverged"])
+
+
+def fly_case(spec: CaseSpec) -> dict:
+    """Fly one case (in a worker). Never raises for the case's own failures: they are rows."""
+    from telemetry import metrics as tm
+
+    t0 = time.perf_counter()
+    res: dict = {"case_id": spec.case.case_id, "index": spec.case.index, "metrics": {}, "envelope": None,
+                 "error": None, "histories": None, "code_digest": code_digest()}
+    sim = ap = None
+    try:
+        sc, params = build_case(spec.scenario_doc, spec.case.factors, f"<case {spec.case.case_id}>")
+        if spec.mode == Mode.TWO_PROCESS.value:
+            sim, ap, div = _fly_two_process(spec, sc, params)
+        else:
+            from sitl.flight.in_process import fly_compiled
+
+            r = fly_compiled(sc, params)
+            sim, ap, div = r.sim, r.ap, bool(r.metrics["diverged"])
+        n = min(len(sim), len(ap))
+        sim, ap = sim[:n], ap[:n]
+        res["metrics"] = tm.compute(sim, ap, div, sc.duration_s, sc.disturbances.pulse_start_s)
+        res["envelope"] = envelope(sim, ap, spec.bucket_s)
+        res["status"] = Status.DIVERGED.value if div else Status.OK.value
+    except Exception as exc:  # noqa: BLE001 - a failing case is a result of the campaign, not its end
+        tb = traceback.format_exception(type(exc), exc, exc.__traceback__)
+        res["status"] = Status.ERROR.value
+        res["error"] = f"{type(exc).__name__}: {exc} | {''.join(tb[-3:]).strip()[-600:]}"
+    keep = spec.histories == Histories.ALL.value or (spec.histories == Histories.FAILED.value
+                                                     and res["status"] != Status.OK.value)
+    if keep and sim is not None:
+        if spec.history_dir:
+            write_history(Path(spec.history_dir), spec.case, sim, ap, res["metrics"])
+            res["history_written"] = True
+        else:
+            res["histories"] = (sim, ap)
+    res["wall_seconds"] = time.perf_counter() - t0
+    return res
+
+
+def write_history(hist_dir: Path, case: Case, sim, ap, metrics: dict) -> Path:
+    """histories/<id>/ as a run directory (telemetry.rundir), renamed into place when complete."""
+    from telemetry import rundir
+
+    final = hist_dir / case.case_id
+    part = hist_dir / f"{case.case_id}.partial-{os.getpid()}"
+    rundir.write(part, sim, ap, metrics, {"case": {"index": case.index, "case_id": case.case_id,
+                                                   "factors": case.factors}})
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(part, final)
+    return final

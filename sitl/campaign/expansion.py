@@ -1,0 +1,120 @@
+"""A campaign's cases: the grid × the seeded draws, each case's id, scenario and gains."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import itertools
+import json
+import zlib
+
+import numpy as np
+
+from sitl.campaign.spec import COEFFICIENTS, Campaign, CampaignError, Case, Mode
+
+
+def case_id(scenario_doc: dict, factors: dict, mode: Mode, bucket_s: float) -> str:
+    """Stable id: SHA-256 of the canonical JSON of everything that determines the result."""
+    blob = json.dumps({"scenario": scenario_doc, "factors": factors, "mode": Mode(mode).value,
+                       "envelope_bucket_s": bucket_s}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def expand(c: Campaign) -> list[Case]:
+    """Every case: the grid's product (first axis outermost) × draws 0..draws-1 (innermost).
+
+    Draw d of factor f comes from ``numpy.random.default_rng([seed, d, crc32(f)])``: the same
+    for every grid point and independent of the other factors listed.
+    """
+    names = [n for n, _ in c.grid]
+    cases: list[Case] = []
+    seen: dict[str, int] = {}
+    for combo in itertools.product(*(vals for _, vals in c.grid)):
+        for d in (range(c.draws) if c.draws else (None,)):
+            f = copy.deepcopy(dict(zip(names, combo, strict=True)))
+            if d is not None:
+                f["draw"] = d
+                for name, draw in c.random:
+                    f[name] = draw.sample(np.random.default_rng([c.seed, d, zlib.crc32(name.encode())]))
+            cid = case_id(c.scenario_doc, f, c.mode, c.bucket_s)
+            if cid in seen:
+                raise CampaignError(f"{c.source}: cases {seen[cid]} and {len(cases)} are the same flight "
+                                    f"({Case(0, cid, f).label()})")
+            seen[cid] = len(cases)
+            cases.append(Case(len(cases), cid, f))
+    return cases
+
+
+# ----------------------------------------------------------------------------- one case
+
+def case_document(base: dict, factors: dict) -> dict:
+    """The scenario document of a case: the base document with the factors written in."""
+    doc = copy.deepcopy(base)
+    scales = []
+    for name, v in factors.items():
+        head, _, rest = name.partition(".")
+        if name in ("controller", "draw") or head in ("coef", "param"):
+            continue
+        if name in ("rate_hz", "duration_s"):
+            doc.setdefault("scenario", {})[name] = v
+        elif name == "uncertainty":
+            doc.setdefault("uncertainty", {})["magnitude"] = v
+        elif name == "signs":
+            doc.setdefault("uncertainty", {})["signs"] = dict(zip(COEFFICIENTS, v, strict=True))
+        elif head == "initial":
+            doc.setdefault("initial", {})[rest] = v
+        elif head == "pulse":
+            doc.setdefault("disturbance", {}).setdefault("pulse", {})[rest] = v
+        elif head == "disturbance":
+            loop, _, what = rest.partition(".")
+            if what == "scale":
+                scales.append((loop, v))
+                continue
+            i, _, key = what.partition(".")
+            terms = doc.setdefault("disturbance", {}).get(loop, [])
+            if int(i) >= len(terms):
+                raise CampaignError(f"factor {name}: the scenario has {len(terms)} disturbance.{loop} term(s)")
+            terms[int(i)][key] = v
+    for loop, s in scales:          # after the per-term edits
+        for term in doc.get("disturbance", {}).get(loop, []):
+            term["amplitude"] = term.get("amplitude", 0.0) * s
+    return doc
+
+
+def build_case(base: dict, factors: dict, source: str = "<campaign case>"):
+    """(Scenario, ControllerParams) of a case; ScenarioError/ParameterError when invalid."""
+    from autopilot.controller import ControllerKind, ControllerParams
+    from sitl import aircraft
+    from sitl import scenario as scn
+
+    assert aircraft.COEFFICIENTS == COEFFICIENTS
+    sc = scn.from_dict(case_document(base, factors), source)
+    coef = {k[5:]: v for k, v in factors.items() if k.startswith("coef.")}
+    if coef:
+        true = sc.aircraft.replace(**{c: getattr(sc.nominal, c) * (1.0 + d) for c, d in coef.items()})
+        sc = dataclasses.replace(sc, aircraft=true)
+    params = ControllerParams(kind=ControllerKind.parse(factors.get("controller", "eso")))
+    for k, v in factors.items():
+        if k.startswith("param."):
+            params = params.with_parameter(k[6:], v)
+    return sc, params
+
+
+def plan(c: Campaign) -> list[Case]:
+    """Expanded cases, each built once here so a bad value stops the campaign before it flies."""
+    from sitl.parameters import ParameterError
+    from sitl.scenario import ScenarioError
+
+    cases = expand(c)
+    for case in cases:
+        if c.mode is Mode.TWO_PROCESS:
+            bad = [n for n in case.factors if n.startswith("coef.")]
+            if bad:
+                raise CampaignError(f"case {case.index}: factor(s) {bad} cannot be flown two-process yet "
+                                    "(the scenario file has only sign corners); use mode = \"in-process\"")
+        try:
+            build_case(c.scenario_doc, case.factors)
+        except (ScenarioError, ParameterError, CampaignError) as exc:
+            raise CampaignError(f"case {case.index} ({case.label()}): {exc}") from None
+    return cases

@@ -1,0 +1,1 @@
+"""Shipped campaign files (``saucer-sitl campaign NAME``); format in :mod:`sitl.campaign`."""

@@ -1,0 +1,216 @@
+"""Run a campaign: fly its unfinished cases on an executor, record each, write table and report."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from sitl.campaign.case import CaseSpec, code_digest, fly_case, write_history
+from sitl.campaign.executors import DaskExecutor, PoolExecutor, SerialExecutor
+from sitl.campaign.expansion import plan
+from sitl.campaign.interrupt import InterruptGuard
+from sitl.campaign.spec import Campaign, Case, Histories, Status
+from sitl.campaign.store import Store
+
+
+class ProgressBar:
+    """One line on stderr: done/total, rate, ETA, failures (redrawn on a terminal)."""
+
+    def __init__(self, name: str, total: int, resumed: int, stream=None) -> None:
+        self.stream = stream or sys.stderr
+        self.name, self.total, self.done, self.resumed = name, total, resumed, resumed
+        self.failed = 0
+        self.t0 = time.monotonic()
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._every = max(1, (total - resumed) // 20)
+        self.draw(force=True)
+
+    def update(self, status: str) -> None:
+        self.done += 1
+        self.failed += status != Status.OK.value
+        self.draw()
+
+    def draw(self, force: bool = False) -> None:
+        flown = self.done - self.resumed
+        if not (self.tty or force or flown % self._every == 0 or self.done == self.total):
+            return
+        dt = time.monotonic() - self.t0
+        rate = flown / dt * 60 if dt > 0 and flown else 0.0
+        eta = (self.total - self.done) / (rate / 60) if rate else float("nan")
+        width = 30
+        fill = int(width * self.done / self.total) if self.total else width
+        line = (f"campaign {self.name}: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total}"
+                + (f" ({self.resumed} resumed)" if self.resumed else "")
+                + f"  {rate:.1f} flights/min  ETA {eta:.0f} s" * bool(rate) + f"  failed {self.failed}")
+        print(("\r" if self.tty else "") + line, end="" if self.tty else "\n", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.tty:
+            print(file=self.stream, flush=True)
+
+
+def default_out(c: Campaign) -> Path:
+    return Path(f"campaign-{c.name}")
+
+
+def _manifest(c: Campaign, cases: list[Case]) -> dict:
+    return {"name": c.name, "description": c.description, "source": c.source,
+            "scenario_source": c.scenario_source, "seed": c.seed, "mode": c.mode.value,
+            "histories": c.histories.value, "envelope_bucket_s": c.bucket_s, "draws": c.draws,
+            "grid": [[n, list(v)] for n, v in c.grid],
+            "random": [[n, d.kind, list(d.args)] for n, d in c.random],
+            "scenario": c.scenario_doc,
+            "cases": [{"index": k.index, "case_id": k.case_id, "factors": k.factors} for k in cases]}
+
+
+def _pulse(doc: dict, cases: list[Case]):
+    """(start, duration) [s] of the pitch-moment pulse when every case has the same one."""
+    p = doc.get("disturbance", {}).get("pulse", {})
+    seen = {(k.factors.get("pulse.start_s", p.get("start_s", 0.0)),
+             k.factors.get("pulse.duration_s", p.get("duration_s", 0.0))) for k in cases
+            if k.factors.get("pulse.moment_Nm", p.get("moment_Nm", 0.0))}
+    if len(seen) == 1:
+        start, duration = seen.pop()
+        return (float(start), float(duration)) if duration else None
+    return None
+
+
+def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int | None = None,
+                 scheduler: str | None = None, histories: Histories | None = None,
+                 max_cases: int | None = None, fresh: bool = False, progress: bool = False,
+                 report: bool = True, cases: list[Case] | None = None) -> dict:
+    """Fly every unfinished case of ``c`` and write the table (and the report).
+
+    Resumable: finished cases (in ``out_dir/results.jsonl``) are never flown again. An
+    interrupt (SIGINT or SIGTERM, see :class:`InterruptGuard`) stops at once: nothing more is
+    submitted, the flights under way are stopped (local workers get SIGTERM; a two-process
+    flight's launcher ends both children's process groups within 1 s) and flown again on
+    resume, every case finished before is kept, and the table is written; the result has
+    ``interrupted``, ``stopped_by`` (the signal), ``stopped_mid_flight`` and ``exit_status``
+    (128 + the signal). ``cases`` restricts the run to some of the cases.
+    """
+    all_cases = plan(c)
+    cases = all_cases if cases is None else cases
+    out = Path(out_dir) if out_dir is not None else default_out(c)
+    hist = histories or c.histories
+    with Store(out) as store, InterruptGuard() as guard:
+        if fresh:
+            store.clear()
+        store.write_json("campaign.json", _manifest(c, all_cases))
+        ids = {k.case_id for k in cases}
+        done = store.finished(ids)
+        resumed = len(done)
+        stale = sum(1 for r in done.values() if r.get("code_digest") != code_digest())
+        todo = [k for k in cases if k.case_id not in done]
+        if max_cases is not None:
+            todo = todo[:max_cases]
+        by_id = {k.case_id: k for k in cases}
+        flown: list[str] = []
+        stopped: list[str] = []       # cases whose flight the stop cut short (flown again on resume)
+        interrupted = False
+        bar = ProgressBar(c.name, len(done) + len(todo), resumed) if progress else None
+        t0 = time.perf_counter()
+
+        def commit(res: dict) -> None:
+            with guard.critical():      # a Ctrl-C lands between two cases, never inside one's record
+                _commit(res)
+
+        def _commit(res: dict) -> None:
+            case = by_id[res["case_id"]]
+            if res["envelope"] is not None:
+                store.write_envelope(case.case_id, res["envelope"])
+            if res.get("histories") is not None:
+                write_history(out / "histories", case, *res["histories"], res["metrics"])
+            row = {"case_id": case.case_id, "index": case.index, "campaign": c.name, "mode": c.mode.value,
+                   "status": res["status"], "factors": case.factors, "metrics": res["metrics"],
+                   "error": res["error"], "wall_seconds": res["wall_seconds"], "code_digest": res["code_digest"]}
+            store.append(row)
+            if row["status"] != Status.ERROR.value:
+                done[case.case_id] = row
+            flown.append(case.case_id)
+            if bar:
+                bar.update(row["status"])
+
+        def failed_future(case: Case, exc: BaseException) -> dict:
+            return {"case_id": case.case_id, "envelope": None, "status": Status.ERROR.value, "metrics": {},
+                    "error": f"{type(exc).__name__}: {exc}", "wall_seconds": 0.0, "code_digest": code_digest()}
+
+        executor = None
+        try:
+            if todo:
+                if scheduler:
+                    executor = DaskExecutor(scheduler)
+                else:
+                    n = workers or os.cpu_count() or 1
+                    n = min(n, len(todo))
+                    executor = SerialExecutor() if n == 1 else PoolExecutor(n)
+                (out / "histories").mkdir(exist_ok=True)
+                local = not scheduler
+                specs = {k.case_id: CaseSpec(k, c.scenario_doc, c.mode.value, c.bucket_s, hist.value,
+                                             str(out / "histories") if local else None) for k in todo}
+                t0 = time.perf_counter()
+                futs = {executor.submit(fly_case, s): by_id[cid] for cid, s in specs.items()}
+                try:
+                    for f in executor.as_completed(list(futs)):
+                        try:
+                            res = f.result()
+                        except Exception as exc:  # noqa: BLE001 - a lost worker: an error row, re-flown later
+                            res = failed_future(futs[f], exc)
+                        commit(res)
+                except KeyboardInterrupt as exc:
+                    interrupted = True
+                    guard.stop(getattr(exc, "signum", None))
+                    executor.cancel(list(futs))
+                    recorded = set(flown)     # filled inside commit's deferred-signal block
+                    for f, case in futs.items():        # flights that ended meanwhile are kept
+                        if case.case_id in recorded:
+                            continue
+                        if executor.finished_ok(f):
+                            commit(f.result())
+                        elif executor.stopped_mid_flight(f):
+                            stopped.append(case.case_id)
+        except KeyboardInterrupt as exc:
+            interrupted = True
+            guard.stop(getattr(exc, "signum", None))
+        finally:
+            if executor is not None:
+                executor.close()
+            if bar:
+                bar.close()
+        flying_s = time.perf_counter() - t0
+        rows = [done[k.case_id] for k in all_cases if k.case_id in done]
+        tables = store.write_table(rows)
+        counts = {s.value: sum(1 for r in rows if r["status"] == s.value) for s in Status}
+        errors = [cid for cid in flown if cid not in done]
+        counts[Status.ERROR.value] = len(errors)
+        result = {"campaign": c.name, "out_dir": str(out), "mode": c.mode.value,
+                  "executor": executor.description if executor else "none (nothing to fly)",
+                  "cases": len(all_cases), "selected": len(cases), "finished": len(rows),
+                  "resumed": resumed, "flown": len(flown), "flown_ids": flown,
+                  "pending": len(cases) - sum(1 for k in cases if k.case_id in done),
+                  "status_counts": counts, "interrupted": interrupted,
+                  "stopped_by": signal.Signals(guard.signum).name if interrupted else None,
+                  "exit_status": 128 + guard.signum if interrupted else None,
+                  "stopped_mid_flight": stopped,
+                  "failed": [{"index": r["index"], "case_id": r["case_id"], "status": r["status"],
+                              "factors": r["factors"]} for r in rows if r["status"] != Status.OK.value]
+                  + [{"index": by_id[cid].index, "case_id": cid, "status": Status.ERROR.value,
+                      "factors": by_id[cid].factors} for cid in errors],
+                  "flying_wall_seconds": flying_s,
+                  "flights_per_minute": len(flown) / flying_s * 60 if flown and flying_s > 0 else None,
+                  "resumed_from_other_code": stale, "code_digest": code_digest(),
+                  "dropped_torn_line": store.dropped_torn_line,
+                  "tables": {k: str(v) for k, v in tables.items()}}
+        if report and not interrupted and rows:
+            from telemetry import campaign_report
+
+            rep = campaign_report.make_report(rows, store.read_envelope, out / "report",
+                                              title=f"Campaign {c.name}", description=c.description,
+                                              pulse=_pulse(c.scenario_doc, cases))
+            result["report"] = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v])
+                                for k, v in rep.items() if k != "summary"}
+            result["summary"] = rep["summary"]
+    return result

@@ -1,1 +1,0 @@
-"""Shipped campaign files (``saucer-sitl campaign NAME``); format in :mod:`scripts.campaign`."""

@@ -1,0 +1,52 @@
+"""Tracking error on the simulation clock: h − h_d against the reference filter stepped once a
+period, whatever states reached the autopilot (under loss it writes one row per state it
+received, not one per step).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from autopilot.core import command_at
+from autopilot.reference import discretise, reference_step
+
+
+@njit(cache=True)
+def _reference_run(z: np.ndarray, cmds: np.ndarray, h_start: float, h0: float, period_us: int,
+                   steps: int) -> np.ndarray:
+    out = np.empty(steps)
+    s = np.array([h_start, 0.0])
+    cmd_prev = h0
+    for k in range(steps):
+        if k:
+            s = reference_step(z, s, cmd_prev)
+        out[k] = s[0]
+        cmd_prev = command_at(cmds, k * period_us * 1e-6, h0)
+    return out
+
+
+def ideal_reference(sc, params) -> np.ndarray:
+    """h_d [m] at every step on the simulation clock: the autopilot's reference filter started
+    at rest at the wire altitude of t = 0 and stepped once per period with the scheduled
+    command. Tracking error against it does not depend on which states reached the autopilot
+    (its own h_d rows are one per state it received, not one per step)."""
+    return _reference_run(discretise(params.reference, sc.period_us * 1e-6), sc.command_array(),
+                          round(sc.h0_m * 1000.0) * 1e-3, sc.h0_m, sc.period_us, sc.steps)
+
+
+def tracking(sc, params, sim_hist: np.ndarray) -> dict:
+    """Tracking metrics of a flown history against :func:`ideal_reference`."""
+    from telemetry import history as hc
+
+    n = len(sim_hist)
+    e = sim_hist[:, hc.C_H] - ideal_reference(sc, params)[:n]
+    t = sim_hist[:, hc.C_T]
+    late = e[t > 20.0]
+    return {"max_abs_error_m": float(np.max(np.abs(e))) if n else math.nan,
+            "max_abs_error_after_20s_m": float(np.max(np.abs(late))) if late.size else math.nan,
+            "rms_error_m": float(np.sqrt(np.mean(e * e))) if n else math.nan,
+            "max_abs_elevator_deg": float(np.degrees(np.max(np.abs(sim_hist[:, hc.C_D1])))) if n else math.nan,
+            "sim_seconds": n * sc.period_us * 1e-6}
