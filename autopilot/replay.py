@@ -102,17 +102,10 @@ class ReplayResult:
         d = dataclasses.asdict(self)
         d["overrides"] = [dataclasses.asdict(o) for o in self.overrides]
         if self.difference is not None:
-            d["difference"] = dataclasses.asdict(self.difference) | {"recorded": _jsonable(self.difference.recorded),
-                                                                      "replayed": _jsonable(self.difference.replayed)}
+            diff = self.difference
+            d["difference"] = dataclasses.asdict(diff) | {"recorded": rundir.jsonable(diff.recorded),
+                                                          "replayed": rundir.jsonable(diff.replayed)}
         return d
-
-
-def _jsonable(v):
-    if isinstance(v, bytes):
-        return v.hex()
-    if isinstance(v, float) and not math.isfinite(v):
-        return str(v)
-    return v
 
 
 def build_core(header: dict) -> AutopilotCore:

@@ -126,10 +126,11 @@ def _get(d: dict, key: str, default: Any, where: str, kind=float) -> Any:
     return v
 
 
-def _check_keys(d: dict, allowed: set[str], where: str) -> None:
+def _check_keys(d: dict, allowed: set[str], where: str, error: type[ValueError] = ScenarioError) -> None:
+    """``error`` naming ``where`` if table ``d`` has a key not ``allowed`` (campaign files too)."""
     extra = set(d) - allowed
     if extra:
-        raise ScenarioError(f"{where}: unknown key(s) {sorted(extra)}; allowed: {sorted(allowed)}")
+        raise error(f"{where}: unknown key(s) {sorted(extra)}; allowed: {sorted(allowed)}")
 
 
 def _sines(rows: Any, where: str) -> tuple[DampedSine, ...]:

@@ -29,6 +29,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from telemetry.report import PAPER_BAND_AFTER_20S_M, PAPER_BAND_START_S, PAPER_MAX_ERROR_M
+from telemetry.rundir import jsonable
 
 #: (metric key, title, unit) summarised per controller.
 METRICS = (("max_abs_error_m", "max \\|h − h_d\\|", "m"),
@@ -171,16 +172,6 @@ def _report_md(summary: dict, title: str, description: str, figures: list[Path],
     lines += ["", "## Figures", ""] + [f"- [{f.name}]({f.name})" for f in figures]
     out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return out
-
-
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    return v
 
 
 # ----------------------------------------------------------------------------- envelopes
@@ -362,6 +353,6 @@ def make_report(rows: list[dict], get_envelope: Callable[[str], dict | None], ou
             _fig_elevator(summary, groups, get_envelope, out / FIGURES[1], pulse)]
     md = _report_md(summary, title, description, figs, out / "report.md")
     js = out / "report.json"
-    js.write_text(json.dumps(_jsonable({"title": title, **summary, "figures": [f.name for f in figs]}),
+    js.write_text(json.dumps(jsonable({"title": title, **summary, "figures": [f.name for f in figs]}, nonfinite=None),
                              indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    return {"report_md": md, "report_json": js, "figures": figs, "summary": _jsonable(summary)}
+    return {"report_md": md, "report_json": js, "figures": figs, "summary": jsonable(summary, nonfinite=None)}

@@ -6,6 +6,9 @@ No dependency. On a TTY the line is redrawn in place (``\\r``) at most every
 
     Progress(total_s=100.0).update(sim_s, err_m)     # err_m: h − h_d (or None)
 
+The one progress bar of the package: a campaign's (cases done, flights/min, ETA) is this
+class with its own :meth:`Progress.line` (:class:`sitl.campaign.runner.CampaignProgress`).
+
 :func:`follow_lines` drives a bar from a child process's stderr: progress lines
 ``sim t=… s …`` (:mod:`sitl.process`) or ``autopilot t=… s … err=… m`` move the bar (``err=``
 is optional on either), every other line is passed through above the bar.
@@ -19,6 +22,12 @@ import threading
 import time
 
 BAR_WIDTH = 24
+
+
+def bar(frac: float, width: int = BAR_WIDTH, fill: int | None = None) -> str:
+    """``[####....]``: ``fill`` (default: ``round(frac · width)``) of ``width`` cells done."""
+    n = int(round(frac * width)) if fill is None else fill
+    return f"[{'#' * n}{'.' * (width - n)}]"
 
 
 class Progress:
@@ -53,10 +62,10 @@ class Progress:
         return (self.sim_s - sim0) / wall if wall > 0 else float("nan")
 
     def line(self) -> str:
+        """The text of the bar (a read-out other than a flight's overrides this)."""
         frac = min(max(self.sim_s / self.total_s, 0.0), 1.0) if self.total_s > 0 else 1.0
-        fill = int(round(frac * BAR_WIDTH))
         err = f"  error {self.err_m:+.4f} m" if self.err_m is not None else ""
-        return (f"{self.label} [{'#' * fill}{'.' * (BAR_WIDTH - fill)}] {frac * 100:5.1f}%  "
+        return (f"{self.label} {bar(frac)} {frac * 100:5.1f}%  "
                 f"t={self.sim_s:7.1f}/{self.total_s:.0f} s  RTF {self.rtf():6.1f}{err}")
 
     def update(self, sim_s: float, err_m: float | None = None, force: bool = False) -> None:
@@ -138,4 +147,4 @@ def follow_lines(pipe, bar: Progress, out=None) -> threading.Thread:
     return th
 
 
-__all__ = ["Progress", "follow_lines", "parse_line"]
+__all__ = ["Progress", "bar", "follow_lines", "parse_line"]

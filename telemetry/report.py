@@ -188,7 +188,7 @@ def _runs(run_dirs, labels) -> list[_Run]:
 
 # ----------------------------------------------------------------------------- helpers
 
-def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS):
+def decimate_min_max(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS):
     """(t, y) reduced to at most ~max_points samples keeping each bucket's min and max.
 
     Unlike plain decimation this keeps peaks and the width of any chattering band.
@@ -317,7 +317,7 @@ def _plot_run(ax, r: _Run, y: np.ndarray, label: str | None = None,
     kw.setdefault("zorder", 2.5 - 0.01 * r.index)     # first run (the proposed law) on top
     color = kw.pop("color", r.color)
     if t.size:
-        ax.plot(*envelope(t, y), color=color, label=label, **kw)
+        ax.plot(*decimate_min_max(t, y), color=color, label=label, **kw)
     elif label:
         ax.plot([], [], color=color, label=label, **kw)
     if r.diverged and t.size and (window is None or window[1] >= r.t_end):
@@ -362,7 +362,7 @@ def _fig3(runs, out: Path, t_max: float, pulse) -> Path:
     ref = runs[0]
     for r in runs:
         _plot_run(a, r, r.sim["h_m"], r.legend(prefix="h"))
-    a.plot(*envelope(ref.t, ref.ap["h_d_m"]), "k--", lw=1.2, zorder=3, label="reference h_d")
+    a.plot(*decimate_min_max(ref.t, ref.ap["h_d_m"]), "k--", lw=1.2, zorder=3, label="reference h_d")
     for r in runs[1:]:      # a run with a different reference (scenario/filter) shows its own
         n = min(r.t.size, ref.t.size)
         if n and np.nanmax(np.abs(r.ap["h_d_m"][:n] - ref.ap["h_d_m"][:n])) > 1e-6:
@@ -625,23 +625,6 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, (bool, int, str)) or v is None:
-        if isinstance(v, str) and v.strip().lower() in ("nan", "inf", "-inf", "infinity",
-                                                        "-infinity"):
-            return None
-        return v
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return str(v)
-    return x if math.isfinite(x) else None
-
-
 def _summary_md(runs: list[_Run], figures: list[Path], out: Path) -> Path:
     checks = [_checks(r) for r in runs]
     head = ["Metric"] + [r.label.replace("|", "\\|") for r in runs] + ["Paper (proposed)"]
@@ -675,7 +658,7 @@ def _summary_md(runs: list[_Run], figures: list[Path], out: Path) -> Path:
 
 
 def _summary_json(runs: list[_Run], out: Path) -> Path:
-    data = [{"label": r.label, "run_dir": str(r.path), "metrics": _jsonable(r.metrics),
+    data = [{"label": r.label, "run_dir": str(r.path), "metrics": rundir.jsonable(r.metrics, nonfinite=None),
              "checks": _checks(r)} for r in runs]
     out.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=False) + "\n",
                    encoding="utf-8")

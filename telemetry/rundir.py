@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import math
 import os
 import typing
 from pathlib import Path
@@ -53,21 +54,43 @@ SIM_CSV, AP_CSV, AP_TIME_CSV = "sim.csv", "autopilot.csv", "autopilot_time.csv"
 _PARQUET = {"compression": "zstd", "compression_level": 1, "use_dictionary": False}
 
 
-def _jsonable(obj):
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+#: Strings :func:`jsonable` writes for non-finite floats (and reads as null with ``nonfinite=None``).
+_NONFINITE = ("nan", "inf", "-inf", "infinity", "-infinity")
+
+
+def jsonable(obj, nonfinite=str):
+    """``obj`` in JSON's types, for ``json.dumps``: dataclasses as objects of their fields,
+    enums by lower-case name, keys as strings, tuples as lists, bytes as hex, numpy scalars
+    as Python numbers, any other object as its ``str``.
+
+    A non-finite float becomes ``nonfinite(x)``: by default ``"nan"`` / ``"inf"`` /
+    ``"-inf"``, which :func:`from_jsonable` reads back; with ``nonfinite=None`` JSON null, and
+    so do those strings (a report of run directories written with the default).
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: jsonable(getattr(obj, f.name), nonfinite) for f in dataclasses.fields(obj)}
     if isinstance(obj, enum.Enum):
         return obj.name.lower()
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v, nonfinite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(o) for o in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
+        return [jsonable(o, nonfinite) for o in obj]
+    if isinstance(obj, str):
+        return None if nonfinite is None and obj.strip().lower() in _NONFINITE else obj
+    if obj is None or isinstance(obj, (bool, int)):
+        return obj
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        return None if nonfinite is None else nonfinite(obj)
+    if isinstance(obj, bytes):
+        return obj.hex()
+    if isinstance(obj, np.generic):
+        return jsonable(obj.item(), nonfinite)
+    try:
+        return jsonable(float(obj), nonfinite)
+    except (TypeError, ValueError):
         return str(obj)
-    return obj
-
-
-jsonable = _jsonable
 
 
 def from_jsonable(cls, obj):
@@ -226,8 +249,8 @@ def write(run_dir: str | Path, sim: np.ndarray, ap: np.ndarray, metrics: dict, c
     d = Path(run_dir)
     write_sim(d, sim)
     write_autopilot(d, ap, ap_time_us)
-    (d / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
-    (d / "config.json").write_text(json.dumps(_jsonable(config), indent=2, sort_keys=True) + "\n")
+    (d / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True) + "\n")
+    (d / "config.json").write_text(json.dumps(jsonable(config), indent=2, sort_keys=True) + "\n")
     return d
 
 

@@ -29,7 +29,7 @@ def run_dirs(tmp_path_factory):
         r = fly_compiled(sc, params)
         d = base / f"run_{kind.name.lower()}"
         rundir.write(d, r.sim, r.ap, r.summary(),
-                     {"scenario": rundir._jsonable(sc), "controller": rundir._jsonable(params)})
+                     {"scenario": rundir.jsonable(sc), "controller": rundir.jsonable(params)})
         dirs.append(d)
     return dirs
 
@@ -114,11 +114,11 @@ def test_histories_are_parquet_and_an_older_csv_run_reports_the_same(run_dirs, t
     assert [dict(r, run_dir=None) for r in a] == [dict(r, run_dir=None) for r in b]
 
 
-def test_envelope_keeps_extremes():
+def test_plot_decimation_keeps_extremes():
     t = np.linspace(0.0, 100.0, 100_001)
     y = np.sin(t)
     y[12_345] = 50.0
-    tt, yy = report.envelope(t, y, 1000)
+    tt, yy = report.decimate_min_max(t, y, 1000)
     assert yy.size <= 1100 and yy.max() == 50.0 and yy.min() == pytest.approx(-1.0, abs=1e-3)
     assert np.all(np.diff(tt) > 0)
 

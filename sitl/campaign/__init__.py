@@ -76,7 +76,7 @@ from sitl.campaign.case import CaseSpec, code_digest, envelope, fly_case, write_
 from sitl.campaign.executors import DaskExecutor, PoolExecutor, SerialExecutor
 from sitl.campaign.expansion import build_case, case_document, case_id, expand, plan
 from sitl.campaign.interrupt import InterruptGuard
-from sitl.campaign.runner import ProgressBar, default_out, run_campaign
+from sitl.campaign.runner import CampaignProgress, default_out, run_campaign
 from sitl.campaign.spec import (
     COEFFICIENTS,
     CONTROLLERS,
@@ -98,7 +98,7 @@ from sitl.campaign.store import Store, table_row
 __all__ = [
     "bench", "CaseSpec", "code_digest", "envelope", "fly_case", "write_history", "DaskExecutor",
     "PoolExecutor", "SerialExecutor", "build_case", "case_document", "case_id", "expand", "plan",
-    "InterruptGuard", "ProgressBar", "default_out", "run_campaign", "COEFFICIENTS", "CONTROLLERS", "Campaign",
+    "InterruptGuard", "CampaignProgress", "default_out", "run_campaign", "COEFFICIENTS", "CONTROLLERS", "Campaign",
     "CampaignError", "Case", "Draw", "Histories", "Mode", "Status", "TIMING_FIELDS", "check_factor",
     "format_value", "from_dict", "load_campaign", "Store", "table_row",
 ]

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -14,42 +14,39 @@ from sitl.campaign.expansion import plan
 from sitl.campaign.interrupt import InterruptGuard
 from sitl.campaign.spec import Campaign, Case, Histories, Status
 from sitl.campaign.store import Store
+from telemetry.progress import Progress, bar
 
 
-class ProgressBar:
-    """One line on stderr: done/total, rate, ETA, failures (redrawn on a terminal)."""
+class CampaignProgress(Progress):
+    """The campaign's line on the package's progress bar: cases done of total (and resumed),
+    flights per minute, ETA, failures. Redrawn on a terminal at every case; off one (CI logs)
+    a line at the start, every twentieth of the cases to fly, and the last one at close."""
+
+    WIDTH = 30
 
     def __init__(self, name: str, total: int, resumed: int, stream=None) -> None:
-        self.stream = stream or sys.stderr
-        self.name, self.total, self.done, self.resumed = name, total, resumed, resumed
-        self.failed = 0
-        self.t0 = time.monotonic()
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        super().__init__(total, stream, label=f"campaign {name}:", tty_interval_s=0.0,
+                         line_interval_s=math.inf, clock=time.monotonic)
+        self.total, self.done, self.resumed, self.failed = total, resumed, resumed, 0
         self._every = max(1, (total - resumed) // 20)
-        self.draw(force=True)
+        self.update(resumed, force=True)
 
-    def update(self, status: str) -> None:
+    def case_done(self, status: str) -> None:
+        """One more case recorded, with its :class:`Status` value."""
         self.done += 1
         self.failed += status != Status.OK.value
-        self.draw()
-
-    def draw(self, force: bool = False) -> None:
         flown = self.done - self.resumed
-        if not (self.tty or force or flown % self._every == 0 or self.done == self.total):
-            return
-        dt = time.monotonic() - self.t0
-        rate = flown / dt * 60 if dt > 0 and flown else 0.0
+        self.update(self.done, force=flown % self._every == 0 and self.done < self.total)   # close() draws the last
+
+    def line(self) -> str:
+        flown = self.done - self.resumed
+        dt = self.clock() - self.t0
+        rate = flown / dt * 60 if dt > 0 and flown else 0.0     # flights/min
         eta = (self.total - self.done) / (rate / 60) if rate else float("nan")
-        width = 30
-        fill = int(width * self.done / self.total) if self.total else width
-        line = (f"campaign {self.name}: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total}"
+        fill = int(self.WIDTH * self.done / self.total) if self.total else self.WIDTH
+        return (f"{self.label} {bar(0.0, self.WIDTH, fill)} {self.done}/{self.total}"
                 + (f" ({self.resumed} resumed)" if self.resumed else "")
                 + f"  {rate:.1f} flights/min  ETA {eta:.0f} s" * bool(rate) + f"  failed {self.failed}")
-        print(("\r" if self.tty else "") + line, end="" if self.tty else "\n", file=self.stream, flush=True)
-
-    def close(self) -> None:
-        if self.tty:
-            print(file=self.stream, flush=True)
 
 
 def default_out(c: Campaign) -> Path:
@@ -111,7 +108,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
         flown: list[str] = []
         stopped: list[str] = []       # cases whose flight the stop cut short (flown again on resume)
         interrupted = False
-        bar = ProgressBar(c.name, len(done) + len(todo), resumed) if progress else None
+        progress_line = CampaignProgress(c.name, len(done) + len(todo), resumed) if progress else None
         t0 = time.perf_counter()
 
         def commit(res: dict) -> None:
@@ -131,8 +128,8 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
             if row["status"] != Status.ERROR.value:
                 done[case.case_id] = row
             flown.append(case.case_id)
-            if bar:
-                bar.update(row["status"])
+            if progress_line:
+                progress_line.case_done(row["status"])
 
         def failed_future(case: Case, exc: BaseException) -> dict:
             return {"case_id": case.case_id, "envelope": None, "status": Status.ERROR.value, "metrics": {},
@@ -178,8 +175,8 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
         finally:
             if executor is not None:
                 executor.close()
-            if bar:
-                bar.close()
+            if progress_line:
+                progress_line.close()
         flying_s = time.perf_counter() - t0
         rows = [done[k.case_id] for k in all_cases if k.case_id in done]
         tables = store.write_table(rows)

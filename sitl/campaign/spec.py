@@ -209,12 +209,6 @@ def _draw(name: str, v, where: str) -> Draw:
     return Draw(kind, (lo, hi))
 
 
-def _check_keys(d: dict, allowed: set, where: str) -> None:
-    extra = set(d) - allowed
-    if extra:
-        raise CampaignError(f"{where}: unknown key(s) {sorted(extra)}; allowed: {sorted(allowed)}")
-
-
 def _shipped_names() -> list[str]:
     return sorted(p.name[:-5] for p in resources.files(SHIPPED).iterdir() if p.name.endswith(".toml"))
 
@@ -268,13 +262,15 @@ def load_campaign(spec: str) -> Campaign:
 
 
 def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -> Campaign:
-    _check_keys(doc, {"campaign", "grid", "random"}, source)
+    from sitl.scenario import _check_keys
+
+    _check_keys(doc, {"campaign", "grid", "random"}, source, CampaignError)
     for k in ("campaign", "grid", "random"):
         if not isinstance(doc.get(k, {}), dict):
             raise CampaignError(f"{source}: [{k}] must be a table")
     meta = doc.get("campaign", {})
     _check_keys(meta, {"name", "description", "scenario", "seed", "mode", "histories", "envelope_bucket_s"},
-                f"{source}: [campaign]")
+                f"{source}: [campaign]", CampaignError)
 
     def get(key, default, kind):
         v = meta.get(key, default)
