@@ -66,13 +66,15 @@ import numpy as np
 
 from autopilot import ground_station as gs
 from autopilot import signals as sig
-from autopilot import signing as sgn
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from sitl import endpoints, framing, hil
+from sitl import signing as sgn
 from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
+from sitl.shell import RECV_SIZE, prepare_hil_guard, warm_up_exchange
+from sitl.simulator import SimulatorCore
 from telemetry import rundir
 
 #: PX4's defaults: QGroundControl listens on 14550, MAVSDK / API clients on 14540.
@@ -81,8 +83,6 @@ _clock = time.perf_counter
 _thread_time = time.thread_time   # CPU time of this thread: a turn's own cost, without preemption
 
 
-#: HIL receive size [bytes] (a MAVLink 2 frame is at most 280; longer ones are refused anyway).
-RECV_SIZE = 2048
 #: Real time: datagrams read per HIL wake-up at most (a flood cannot hold the loop). More
 #: than a full socket buffer of HIL frames (~200 at Linux's default 208 KiB): at 64, a
 #: backlog after a stall was read 64 a wake-up and every state answered was 64 ms old for
@@ -545,10 +545,7 @@ class AutopilotShell:
         for tap in self.taps:       # rerun batches: a piece per event-loop turn, not all in a HIL callback
             if hasattr(tap, "defer"):
                 tap.defer = self._schedule_taps
-        if self.guard.signing is not None:      # signing timestamps are Unix time
-            self.guard.signing.unix_offset_s = time.time() - time.monotonic()
-        if self.ep.mode == "serial" and self.guard.peer is None:   # a cable has one other end
-            self.guard.peer, self.guard.bound_by = (self.ep.device, self.ep.baud), "serial device"
+        prepare_hil_guard(self.guard, self.ep)   # signing's Unix clock; a serial device's one peer
         if self.hil_sock is None:     # a serial device is opened before the warm-up (fails fast)
             self.hil_sock = endpoints.open_link(self.ep)
         loop.add_reader(self.hil_sock.fileno(), self.on_hil_readable)
@@ -659,15 +656,14 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
             signing: bool = False) -> None:
     """Compile or load from the cache every compiled function the process can reach, on
     throwaway objects, before the HIL socket opens: both cores' step paths
-    (:func:`sitl.process.warm_up`), the failsafe (stale-stream trim frame, re-initialisation
-    after a gap and the fade back: ``encode_hil_actuator_controls``), and the ground-station
+    (:func:`sitl.shell.warm_up_exchange` with this side's core as the peer), the failsafe
+    (stale-stream trim frame, re-initialisation after a gap and the fade back:
+    ``encode_hil_actuator_controls``), and the ground-station
     link (snapshots, framing, every handler and stream, refused datagrams, signing if
     ``signing``). A first call of these in flight took up to 0.6 s (a compile) or 12 ms (a
     cache load), measured. Then collects and freezes the garbage collector's generations."""
-    from sitl.process import warm_up as warm_up_cores
-    from sitl.simulator import SimulatorCore
-
-    warm_up_cores(sc)
+    warm_up_exchange(sc, AutopilotCore(ControllerParams(), sc).receive,
+                     AutopilotCore(ControllerParams(), sc, lockstep=False).receive)
     # real time over a delayed link: TIMESYNC both ways, the predictor and the reference lead
     # (three periods, whatever the rate: a delay under one period predicts nothing, and at
     # 80 Hz a 3 ms one left the lead to compile in flight, a 0.4 s stall measured at start)
@@ -753,7 +749,7 @@ def numba_overloads() -> dict[str, int]:
 
 def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) -> tuple[bytes, str] | None:
     """(key, source) from a key file or ``$SAUCER_SITL_SIGNING_KEY`` (one line: 64 hex digits or a
-    passphrase, see :mod:`autopilot.signing`), None when neither is given. Raises SigningKeyError
+    passphrase, see :mod:`sitl.signing`), None when neither is given. Raises SigningKeyError
     saying what to fix; never puts the key in a message."""
     env = environ.get(sgn.KEY_ENV)
     if path is not None and env is not None:
@@ -767,7 +763,7 @@ def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) 
 
 def read_key_file(path: str, option: str) -> bytes:
     """The 32-byte key in the file ``path`` given as ``option`` (the formats of
-    :func:`autopilot.signing.parse_key`); warns when others may read it. Raises
+    :func:`sitl.signing.parse_key`); warns when others may read it. Raises
     SigningKeyError saying what to fix; never puts the key in a message."""
     try:
         st = os.stat(path)

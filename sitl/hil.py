@@ -336,7 +336,7 @@ _SIGNED_BYTE, _UNSIGNED_BYTE = bytes((IFLAG_SIGNED,)), bytes((0,))
 
 def with_signed_flag(frame: bytes) -> bytes:
     """An unsigned MAVLink 2 frame with IFLAG_SIGNED set and its CRC changed to match: ready
-    for :meth:`autopilot.signing.Signing.sign_frame` to append the signature block (the
+    for :meth:`sitl.signing.Signing.sign_frame` to append the signature block (the
     compiled encoders frame unsigned; signing is the link's, not the codec's). Unchanged if
     not such a frame.
 

@@ -13,7 +13,7 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
   answered; the simulator: the first actuator it took, or the heartbeat that told a udpin
   simulator where to send). From then on a datagram from any other (host, port) is dropped
   as ``wrong_peer`` before it reaches the core: it never changes the flight.
-* **Signing.** With a :class:`autopilot.signing.Signing` (the ground-station link's signer,
+* **Signing.** With a :class:`sitl.signing.Signing` (the ground-station link's signer,
   reused: one implementation of the spec), every incoming frame must be signed with the
   flight's key, newer than the last one of its stream and not more than a minute behind our
   clock (``unsigned``, ``bad_signature``, ``replayed``, ``stale_signature``); it reaches the
@@ -30,8 +30,8 @@ from __future__ import annotations
 import enum
 from collections import Counter
 
-from autopilot.signing import Signing, Verdict
 from sitl import hil
+from sitl.signing import Signing, Verdict
 
 
 class LinkDrop(enum.Enum):

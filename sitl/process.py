@@ -50,6 +50,8 @@ from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
 from sitl.serial_link import check_serial_rate
+from sitl.shell import RECV_SIZE, held_controls_reply, prepare_hil_guard, warm_up_exchange
+from sitl.signing import Signing
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 
@@ -59,12 +61,6 @@ _clock = time.perf_counter
 
 class SimulationFailed(RuntimeError):
     """The flight could not be completed (peer silent, …); exit status 1."""
-
-
-#: Receive size [bytes]: a MAVLink 2 frame is at most 280 bytes; anything longer is refused
-#: as BAD_LENGTH whether cut here or not. (Stock asyncio's datagram transport reads 256 KiB
-#: per datagram.)
-RECV_SIZE = 2048
 
 
 class SimulatorShell:
@@ -337,12 +333,9 @@ class SimulatorShell:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self.finished = loop.create_future()
-        if self.guard.signing is not None:      # signing timestamps are Unix time
-            self.guard.signing.unix_offset_s = time.time() - time.monotonic()
+        prepare_hil_guard(self.guard, self.ep)   # signing's Unix clock; a serial device's one peer
         if self.ep.mode == "out" and self.guard.peer is None:   # replies come from where we send
             self.guard.peer, self.guard.bound_by = endpoints.resolve(self.ep.host, self.ep.port), "udpout target"
-        if self.ep.mode == "serial" and self.guard.peer is None:   # a cable has one other end
-            self.guard.peer, self.guard.bound_by = (self.ep.device, self.ep.baud), "serial device"
         if self.sock is None:     # a serial device is opened before the warm-up (fails fast)
             self.sock = endpoints.open_link(self.ep, local_port=self.local_port)
         self.stream = self.ep.mode == "serial"
@@ -420,8 +413,6 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     ``hil_peer``: the only (host, port) actuators are taken from (default: the udpout
     target; udpin: the first heartbeat's sender); ``hil_key``: sign and require signatures
     (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from."""
-    from autopilot.signing import Signing
-
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -473,22 +464,10 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
 
 
 def warm_up(sc: Scenario) -> None:
-    """Compile the kernels before the link opens (one throwaway in-memory exchange)."""
-    from autopilot.controller import ControllerParams
-    from autopilot.core import AutopilotCore
-    from sitl.stream import StreamParser  # a serial link's parser: split, glued, noise
-
-    sim = SimulatorCore(sc)                   # lockstep: the reply is flown in the receive call
-    sim.receive(AutopilotCore(ControllerParams(), sc).receive(sim.state_frame()))
-    sim = SimulatorCore(sc, lockstep=False)   # real time: the period is flown on the tick
-    ap = AutopilotCore(ControllerParams(), sc, lockstep=False)
-    sim.receive(ap.receive(sim.state_frame()))
-    sim.advance_holding()
-    sim.advance_holding()                     # a lost state: the autopilot's gap path compiles
-    sim.receive(ap.receive(sim.state_frame()))  # now too, not on the first loss mid-flight
-    frame, parser = sim.state_frame(), StreamParser()
-    parser.feed(b"\xfd\x05\x00" + frame[:9])
-    parser.feed(frame[9:] + frame)
+    """Compile the simulator's kernels before the link opens: one throwaway in-memory exchange
+    (:func:`sitl.shell.warm_up_exchange`) against a fixed reply (the autopilot's kernels are
+    the autopilot process's to compile)."""
+    warm_up_exchange(sc, held_controls_reply, held_controls_reply)
 
 
 async def _run_with_signals(shell: SimulatorShell) -> None:

@@ -59,7 +59,7 @@ what they judge on every frame, as on UDP: a CRC-valid frame that is MAVLink 1
 (not_mavlink2), signed (signed_unexpected) or another message (unknown_msgid) on the HIL
 link, from another system or component (wrong_source), NaN or impossible values
 (not_finite, out_of_range) or old (stale_time). A signature is not checked here (that is
-:mod:`autopilot.signing`'s business). too_short and not_mavlink2 do not arise in a stream:
+:mod:`sitl.signing`'s business). too_short and not_mavlink2 do not arise in a stream:
 a stream has no datagram boundaries, so short or non-MAVLink bytes are garbage.
 
 Speed: the scan, the header checks and the CRC run in one compiled call per read (measured

@@ -187,7 +187,7 @@ sc = dataclasses.replace(scenario.load(), duration_s=2.0)
 params = ControllerParams()
 process.warm_up(sc, params, gs.GcsConfig(storage=True), signing=True)
 ready = process.numba_overloads()
-from autopilot.signing import Signing
+from sitl.signing import Signing
 key = bytes(range(32))
 station = gs.GroundStation(params, gs.GcsConfig(storage=True), signing=Signing(key, unix_offset_s=1.7e9))
 station.add_link("a", ("127.0.0.1", 9))

@@ -14,9 +14,9 @@ from pymavlink.dialects.v20 import common as mav
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from autopilot.signing import Signing
 from sitl import hil, scenario
 from sitl.hil_link import HilLinkGuard, LinkDrop
+from sitl.signing import Signing
 from sitl.simulator import SimulatorCore
 
 KEY = hashlib.sha256(b"hil-link-test").digest()
@@ -124,8 +124,8 @@ def test_the_launchers_key_pipe_carries_the_key_and_is_closed_after_reading():
     import pytest
 
     from autopilot.process import read_key_fd
-    from autopilot.signing import SigningKeyError
     from scripts.launcher import _key_pipe, exit_reason
+    from sitl.signing import SigningKeyError
 
     fd = _key_pipe(KEY.hex().encode())
     assert read_key_fd(fd) == KEY

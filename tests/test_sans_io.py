@@ -29,7 +29,7 @@ CORE = [
     "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.hil",
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
-    "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing", "sitl.stream",
+    "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "sitl.signing", "sitl.stream",
     "sitl.hil_link", "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
         "link", "params", "commands", "targets", "missions", "streams", "statustext", "ftp", "events", "wire")),
 ]

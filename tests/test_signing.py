@@ -20,10 +20,10 @@ from conftest import cli
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot import ground_station as gs
-from autopilot import signing as sgn
 from autopilot.controller import ControllerParams
 from autopilot.gcs_filter import GcsDrop
 from scripts import launcher
+from sitl import signing as sgn
 
 #: Parameters a ground station downloads (the autopilot's whole table).
 N_PARAMS = len(ControllerParams().parameter_table())

@@ -3,7 +3,7 @@ of issue 12 on real traffic.
 
 The traffic is recorded from the two cores flying each other in memory in real-time mode
 (HIL_STATE, HIL_ACTUATOR_CONTROLS and the TIMESYNC requests and answers, exactly the bytes
-the cores produce), re-packed by pymavlink as signed MAVLink 2 (with :mod:`autopilot.signing`'s
+the cores produce), re-packed by pymavlink as signed MAVLink 2 (with :mod:`sitl.signing`'s
 key set-up) and as MAVLink 1. The fuzz oracle is the construction: each stream is built from
 known frames and known mutations, so the frames that must come out, the bytes that must be
 garbage and the number of start bytes that must be judged as drops are known before the
@@ -26,9 +26,9 @@ from pymavlink.dialects.v20 import common as m2
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from autopilot.signing import Signing
 from scripts import flight
 from sitl import hil, scenario
+from sitl.signing import Signing
 from sitl.simulator import SimulatorCore
 from sitl.stream import COUNTERS, FRAME_MAX, StreamParser
 

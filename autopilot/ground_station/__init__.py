@@ -62,7 +62,7 @@ Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILO
   SET_POSITION_TARGET_GLOBAL_INT (altitude), MISSION_ITEM(_INT) with current = 2 (guided)
   or 3 (change altitude, MAVProxy's ``changealt``). Targets outside [alt_min, alt_max] are
   refused. Each target is the input of the reference filter.
-* Signing (``signing``: an :class:`autopilot.signing.Signing`, from ``--signing-key-file`` or
+* Signing (``signing``: an :class:`sitl.signing.Signing`, from ``--signing-key-file`` or
   ``SAUCER_SITL_SIGNING_KEY``): every frame sent on every link is signed (link_id = link
   index) and only frames correctly signed with the key are accepted — no exception (ArduPilot
   lets unsigned RADIO_STATUS through for SiK radios; there are none on UDP links). A dropped

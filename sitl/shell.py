@@ -1,0 +1,67 @@
+"""What both process shells share (the simulator's :mod:`sitl.process` and the autopilot's
+:mod:`autopilot.process`), so that neither shell imports the other.
+
+Here, not in a core: these touch the clock and the link's set-up. The warm-up is one
+implementation of the in-memory exchange both processes fly before their HIL socket opens;
+each side brings its own peer (the simulator a fixed reply, the autopilot its core), so the
+simulator side never imports the autopilot.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from sitl import endpoints, hil
+from sitl.hil_link import HilLinkGuard
+from sitl.scenario import Scenario
+from sitl.simulator import SimulatorCore
+from sitl.stream import StreamParser
+
+#: HIL receive size [bytes]: a MAVLink 2 frame is at most 280 bytes (sitl.framing.FRAME_MAX);
+#: anything longer is refused as BAD_LENGTH whether cut here or not. (Stock asyncio's
+#: datagram transport reads 256 KiB per datagram.)
+RECV_SIZE = 2048
+
+#: A peer of the warm-up exchange: HIL_STATE frame -> its HIL_ACTUATOR_CONTROLS reply.
+Peer = Callable[[bytes], bytes]
+
+
+def held_controls_reply(state: bytes) -> bytes:
+    """The HIL_ACTUATOR_CONTROLS an autopilot with the default ids would send for ``state``:
+    every control 0, the state's time_usec (the simulator side's warm-up peer)."""
+    t_us = hil.decode(state).fields[0]
+    return hil.encode_hil_actuator_controls(t_us, np.zeros(16), hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP, 0,
+                                            hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
+
+
+def warm_up_exchange(sc: Scenario, lockstep_peer: Peer, realtime_peer: Peer) -> None:
+    """Compile (or load from the cache) the step paths of one throwaway in-memory exchange
+    before the link opens: the simulator core in lockstep (the reply flown in the receive
+    call) and in real time (flown on the tick, then a lost state: the peer's gap path), and
+    the serial stream parser on a split frame. ``lockstep_peer`` / ``realtime_peer`` answer
+    the states (:func:`held_controls_reply`, or an autopilot core's ``receive``)."""
+    sim = SimulatorCore(sc)
+    sim.receive(lockstep_peer(sim.state_frame()))
+    sim = SimulatorCore(sc, lockstep=False)
+    sim.receive(realtime_peer(sim.state_frame()))
+    sim.advance_holding()
+    sim.advance_holding()                      # a lost state: the peer's gap path compiles
+    sim.receive(realtime_peer(sim.state_frame()))   # now too, not on the first loss mid-flight
+    frame, parser = sim.state_frame(), StreamParser()   # a serial link's parser: split, glued, noise
+    parser.feed(b"\xfd\x05\x00" + frame[:9])
+    parser.feed(frame[9:] + frame)
+
+
+def prepare_hil_guard(guard: HilLinkGuard, ep: endpoints.Endpoint) -> None:
+    """Before the HIL link opens: signing timestamps are Unix time (the offset from the
+    monotonic clock, set once), and a serial device binds its one other end."""
+    if guard.signing is not None:
+        guard.signing.unix_offset_s = time.time() - time.monotonic()
+    if ep.mode == "serial" and guard.peer is None:   # a cable has one other end
+        guard.peer, guard.bound_by = (ep.device, ep.baud), "serial device"
+
+
+__all__ = ["RECV_SIZE", "Peer", "held_controls_reply", "warm_up_exchange", "prepare_hil_guard"]
