@@ -70,7 +70,7 @@ from autopilot import signals as sig
 from autopilot.command_filter import filter_step
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
 from autopilot.reference import reference_advance
-from sitl.aircraft import DEG, control_model
+from sitl.aircraft import ELEVATOR_LIMIT_RAD, control_model
 from sitl.parameters import ParamBlock, param
 
 
@@ -86,7 +86,7 @@ class ACFBParams(ParamBlock):
     gamma_q: float = param(800.0, 0.0, 1e5, "1/s^2", "adaptation gain γ_q", "CF_GAMMA_Q")
     sigma_mu: float = param(0.001, 0.0, 10.0, "s", "σ-modification, μ loop", "CF_SIGMA_MU")
     sigma_q: float = param(0.001, 0.0, 10.0, "s", "σ-modification, q loop", "CF_SIGMA_Q")
-    elevator_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "CF_DE_LIM")
+    elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "CF_DE_LIM")
 
 
 (A_K1, A_K2, A_K3, A_K4, A_OMEGA, A_ZETA, A_GMU, A_GQ, A_SMU, A_SQ, A_DE_LIM) = range(11)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from numba import njit
 
-from sitl.aircraft import DEG
+from sitl.aircraft import ELEVATOR_LIMIT_RAD
 from sitl.parameters import ParamBlock, param
 
 
@@ -32,7 +32,7 @@ class LawParams(ParamBlock):
     k3: float = param(8.0, 1e-3, 100.0, "-", "pitch gain k3 (Eq. 23)", "BS_K3")
     k4: float = param(10.0, 0.5, 100.0, "-", "pitch-rate gain k4 > 1/2 (Eq. 29)", "BS_K4")
     lambda1: float = param(1.0, 0.05, 20.0, "-", "Young's weight λ1 (Eq. 13)", "BS_LAMBDA1")
-    elevator_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "BS_DE_LIM")
+    elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "BS_DE_LIM")
 
 
 @njit(cache=True)

@@ -36,7 +36,7 @@ from numba import njit
 from autopilot import signals as sig
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
 from autopilot.reference import reference_advance
-from sitl.aircraft import ALPHA0_RAD, DEG, control_model
+from sitl.aircraft import ALPHA0_RAD, DEG, ELEVATOR_LIMIT_RAD, control_model
 from sitl.parameters import ParamBlock, param
 
 
@@ -55,7 +55,7 @@ class PIDParams(ParamBlock):
     k_ff: float = param(0.0, 0.0, 1e3, "1/s", "rate feed-forward", "PID_K_FF")
     i_max: float = param(600.0, 0.0, 1e4, "rad/s^2", "rate integrator clamp", "PID_I_MAX")
     i_gamma_max_rad: float = param(0.8, 0.0, 1.5, "rad", "path-angle integrator clamp", "PID_IG_MAX")
-    elevator_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "PID_DE_LIM")
+    elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "PID_DE_LIM")
 
 
 (K_H, CLIMB_MAX, K_GAM, KI_GAM, A_TRIM, TH_MAX, TAU_TH, Q_MAX, K_P, K_I, K_FF, I_MAX, IG_MAX,

@@ -808,8 +808,8 @@ def read_key_fd(fd: int) -> bytes:
 def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_dir: str | None = None,
                   idle_exit_s: float = 0.0, sysid: int = hil.AUTOPILOT_SYSID,
                   sim_sysid: int = hil.SIM_SYSID, lockstep: bool = True, taps_factory=None,
-                  gcs: Sequence[str] | None = DEFAULT_GCS, gcs_alt_min_m: float = 0.0,
-                  gcs_alt_max_m: float = 5000.0, gcs_link_timeout_s: float = 5.0,
+                  gcs: Sequence[str] | None = DEFAULT_GCS, gcs_alt_min_m: float = gs.ALT_MIN_M,
+                  gcs_alt_max_m: float = gs.ALT_MAX_M, gcs_link_timeout_s: float = 5.0,
                   param_file: str | None = None, allow_remote: bool = False,
                   signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None) -> int:

@@ -64,6 +64,13 @@ RHO_KG_M3 = 1.225064
 IY_KG_M2 = 1.79715
 G_M_S2 = 9.8
 ALPHA0_RAD = 3.41 * DEG
+#: Effector travel of the airframe [rad], defined once: the plant saturates at it
+#: (AircraftParams), the HIL channel map normalises to it (sitl.hil.ChannelMap) and each
+#: controller commands within it (BS_DE_LIM, CF_DE_LIM, PID_DE_LIM); every block keeps its
+#: own parameter and MAVLink name, only the default is this one fact.
+ELEVATOR_LIMIT_RAD = 25 * DEG
+TAILERON_LIMIT_RAD = 25 * DEG
+RUDDER_LIMIT_RAD = 45 * DEG
 
 
 def trim_airspeed_m_s(alpha_rad: float = ALPHA0_RAD, c_l0: float = TABLE2["C_L0"],
@@ -93,9 +100,10 @@ class AircraftParams(ParamBlock):
     C_malpha_per_deg: float = param(TABLE2["C_malpha_per_deg"], -1.0, 1.0, "1/deg", "static stability", "AC_CMA")
     C_mq: float = param(TABLE2["C_mq"], -100.0, 100.0, "-", "pitch damping (per c_A q/2V)", "AC_CMQ")
     C_mdelta_e_per_deg: float = param(TABLE2["C_mdelta_e_per_deg"], -5.0, 5.0, "1/deg", "elevator power", "AC_CMDE")
-    elevator_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "elevator saturation |δ1LR|", "AC_DE_LIM")
-    taileron_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "outboard taileron limit |δ2LR|", "AC_D2_LIM")
-    rudder_limit_rad: float = param(45 * DEG, 0.01, 1.5, "rad", "split drag rudder limit |δ3|", "AC_D3_LIM")
+    elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "elevator saturation |δ1LR|", "AC_DE_LIM")
+    taileron_limit_rad: float = param(TAILERON_LIMIT_RAD, 0.01, 1.5, "rad", "outboard taileron limit |δ2LR|",
+                                      "AC_D2_LIM")
+    rudder_limit_rad: float = param(RUDDER_LIMIT_RAD, 0.01, 1.5, "rad", "split drag rudder limit |δ3|", "AC_D3_LIM")
     servo_tau_s: float = param(0.0, 0.0, 1.0, "s", "first-order elevator lag (0 = none)", "AC_SERVO_TAU")
     coupling_scale: float = param(0.0, 0.0, 10.0, "-", "scale of ΔC_Lδ, ΔC_mδ", "AC_CPL_SCALE")
     c_L1_per_deg: float = param(0.004, -1.0, 1.0, "1/deg", "ΔC_Lδ elevator lift", "AC_CPL_L1")

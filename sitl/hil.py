@@ -38,7 +38,7 @@ import numpy as np
 from numba import njit
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.aircraft import DEG, MU, THETA, Q
+from sitl.aircraft import ELEVATOR_LIMIT_RAD, MU, RUDDER_LIMIT_RAD, TAILERON_LIMIT_RAD, THETA, Q
 from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
 from sitl.parameters import ParamBlock, param
 
@@ -67,9 +67,9 @@ class ChannelMap(ParamBlock):
     ch_taileron: float = param(1, 0, 15, "-", "controls[] index of δ2LR", "HIL_CH_TAIL")
     ch_rudder: float = param(2, 0, 15, "-", "controls[] index of δ3", "HIL_CH_RUDD")
     ch_throttle: float = param(3, 0, 15, "-", "controls[] index of throttle", "HIL_CH_THR")
-    elevator_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "δ1LR at |control| = 1", "HIL_ELEV_LIM")
-    taileron_limit_rad: float = param(25 * DEG, 0.01, 1.5, "rad", "δ2LR at |control| = 1", "HIL_TAIL_LIM")
-    rudder_limit_rad: float = param(45 * DEG, 0.01, 1.5, "rad", "δ3 at |control| = 1", "HIL_RUDD_LIM")
+    elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "δ1LR at |control| = 1", "HIL_ELEV_LIM")
+    taileron_limit_rad: float = param(TAILERON_LIMIT_RAD, 0.01, 1.5, "rad", "δ2LR at |control| = 1", "HIL_TAIL_LIM")
+    rudder_limit_rad: float = param(RUDDER_LIMIT_RAD, 0.01, 1.5, "rad", "δ3 at |control| = 1", "HIL_RUDD_LIM")
 
     def __post_init__(self) -> None:
         super().__post_init__()

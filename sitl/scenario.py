@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl.aircraft import COEFFICIENTS, DEG, AircraftParams
+from sitl.aircraft import ALPHA0_RAD, COEFFICIENTS, DEG, AircraftParams
 from sitl.disturbances import DampedSine, Disturbances
 from sitl.hil import Geodesy
 from sitl.parameters import ParameterError
@@ -43,20 +43,24 @@ class Command:
 
 @dataclass(frozen=True)
 class Scenario:
-    name: str = "paper-section5"
+    """A flight to fly. The defaults are what a scenario file gets for a key it leaves out
+    (:func:`from_dict` reads them from here: one table); the paper's Section 5 is the shipped
+    file ``scenarios/paper_section5.toml``, not these."""
+
+    name: str = "unnamed"
     description: str = ""
     duration_s: float = 100.0
     rate_hz: float = 1000.0
     h0_m: float = 350.0
     mu0_rad: float = 0.0
-    alpha0_rad: float = 3.41 * DEG
+    alpha0_rad: float = ALPHA0_RAD
     q0_rad_s: float = 0.0
     aircraft: AircraftParams = field(default_factory=AircraftParams)   # the true plant
     nominal: AircraftParams = field(default_factory=AircraftParams)    # what the law believes
-    uncertainty: float = 0.15
+    uncertainty: float = 0.0
     signs: tuple[int, ...] = (1, 1, 1, 1, 1, 1)
     disturbances: Disturbances = field(default_factory=Disturbances)
-    commands: tuple[Command, ...] = (Command(0.0, 450.0),)
+    commands: tuple[Command, ...] = ()
     delta2_rad: float = 0.0
     delta3_rad: float = 0.0
     throttle: float = 0.0
@@ -94,6 +98,9 @@ class Scenario:
         return dataclasses.replace(self, aircraft=aircraft, signs=tuple(signs), uncertainty=mag)
 
 
+_DEFAULT = Scenario()   # what from_dict gives a key the file leaves out
+
+
 def period_us(rate_hz: float) -> int:
     """Control period in whole microseconds; the rate must divide 1 s into whole µs."""
     if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and 0.1 <= rate_hz <= 200_000):
@@ -124,6 +131,11 @@ def _get(d: dict, key: str, default: Any, where: str, kind=float) -> Any:
     if not isinstance(v, kind):
         raise ScenarioError(f"{where}.{key} must be {kind.__name__}, got {v!r}")
     return v
+
+
+def _angle(d: dict, key: str, default_rad: float, where: str) -> float:
+    """``d[key]`` [deg] in radians, or ``default_rad`` where the file leaves it out."""
+    return _get(d, key, 0.0, where) * DEG if key in d else default_rad
 
 
 def _check_keys(d: dict, allowed: set[str], where: str) -> None:
@@ -177,7 +189,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         raise ScenarioError(f"{source}: {exc}") from None
     unc = doc.get("uncertainty", {})
     _check_keys(unc, {"magnitude", "signs"}, "uncertainty")
-    magnitude = _get(unc, "magnitude", 0.0, "uncertainty")
+    magnitude = _get(unc, "magnitude", _DEFAULT.uncertainty, "uncertainty")
     if not 0.0 <= magnitude < 1.0:
         raise ScenarioError(f"uncertainty.magnitude must be in [0, 1), got {magnitude}")
     signs_d = unc.get("signs", {})
@@ -187,7 +199,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     for name, v in signs_d.items():
         if isinstance(v, bool) or not isinstance(v, int) or v not in (-1, 0, 1):
             raise ScenarioError(f"uncertainty.signs.{name} must be -1, 0 or 1, got {v!r}")
-    signs = tuple(int(signs_d.get(name, 1)) for name in COEFFICIENTS)
+    signs = tuple(int(signs_d.get(name, s)) for name, s in zip(COEFFICIENTS, _DEFAULT.signs, strict=True))
     try:
         aircraft = _apply_uncertainty(base, nominal, signs, magnitude)
     except ParameterError as exc:
@@ -221,24 +233,25 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     geo = doc.get("geodesy", {})
     _check_keys(geo, {"lat0_deg", "lon0_deg", "heading_deg"}, "geodesy")
     try:
-        geodesy = Geodesy(_get(geo, "lat0_deg", Geodesy().lat0_deg, "geodesy"),
-                          _get(geo, "lon0_deg", Geodesy().lon0_deg, "geodesy"),
-                          _get(geo, "heading_deg", 0.0, "geodesy") * DEG)
+        geodesy = Geodesy(_get(geo, "lat0_deg", _DEFAULT.geodesy.lat0_deg, "geodesy"),
+                          _get(geo, "lon0_deg", _DEFAULT.geodesy.lon0_deg, "geodesy"),
+                          _angle(geo, "heading_deg", _DEFAULT.geodesy.heading_rad, "geodesy"))
     except ParameterError as exc:
         raise ScenarioError(str(exc)) from None
+    d = _DEFAULT
     s = Scenario(
-        name=_get(sc, "name", "unnamed", "scenario", str),
-        description=_get(sc, "description", "", "scenario", str),
-        duration_s=_get(sc, "duration_s", 100.0, "scenario"),
-        rate_hz=_get(sc, "rate_hz", 1000.0, "scenario"),
-        h0_m=_get(ini, "h_m", 350.0, "initial"), mu0_rad=_get(ini, "mu_deg", 0.0, "initial") * DEG,
-        alpha0_rad=_get(ini, "alpha_deg", 3.41, "initial") * DEG,
-        q0_rad_s=_get(ini, "q_deg_s", 0.0, "initial") * DEG,
+        name=_get(sc, "name", d.name, "scenario", str),
+        description=_get(sc, "description", d.description, "scenario", str),
+        duration_s=_get(sc, "duration_s", d.duration_s, "scenario"),
+        rate_hz=_get(sc, "rate_hz", d.rate_hz, "scenario"),
+        h0_m=_get(ini, "h_m", d.h0_m, "initial"), mu0_rad=_angle(ini, "mu_deg", d.mu0_rad, "initial"),
+        alpha0_rad=_angle(ini, "alpha_deg", d.alpha0_rad, "initial"),
+        q0_rad_s=_angle(ini, "q_deg_s", d.q0_rad_s, "initial"),
         aircraft=aircraft, nominal=nominal, uncertainty=magnitude, signs=signs,
         disturbances=disturbances, commands=tuple(commands),
-        delta2_rad=_get(eff, "delta2_deg", 0.0, "effectors") * DEG,
-        delta3_rad=_get(eff, "delta3_deg", 0.0, "effectors") * DEG,
-        throttle=_get(eff, "throttle", 0.0, "effectors"), geodesy=geodesy, source=source)
+        delta2_rad=_angle(eff, "delta2_deg", d.delta2_rad, "effectors"),
+        delta3_rad=_angle(eff, "delta3_deg", d.delta3_rad, "effectors"),
+        throttle=_get(eff, "throttle", d.throttle, "effectors"), geodesy=geodesy, source=source)
     if not 0.0 < s.duration_s <= 1e6:
         raise ScenarioError(f"scenario.duration_s must be in (0, 1e6], got {s.duration_s}")
     try:

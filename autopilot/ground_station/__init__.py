@@ -97,7 +97,15 @@ limit, :mod:`.ftp` the FTP NAK, :mod:`.events` the core's requests and :class:`G
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot.core import Snapshot
-from autopilot.ground_station.events import AltitudeTarget, GcsConfig, LoadParams, ParamsChanged, StoreParams
+from autopilot.ground_station.events import (
+    ALT_MAX_M,
+    ALT_MIN_M,
+    AltitudeTarget,
+    GcsConfig,
+    LoadParams,
+    ParamsChanged,
+    StoreParams,
+)
 from autopilot.ground_station.ftp import FTP_ERR_FAIL, FTP_ERR_FILE_NOT_FOUND, FTP_ERR_UNKNOWN_COMMAND, FTP_NAK
 from autopilot.ground_station.link import DROP_LOG_S, HANDLERS, HEARTBEAT_S, GroundStation
 from autopilot.ground_station.missions import (
@@ -114,7 +122,8 @@ from autopilot.ground_station.wire import REAL32, f32
 #: The vehicle as the ground station sees it: the core's read-only snapshot.
 VehicleSnapshot = Snapshot
 
-__all__ = ["GroundStation", "GcsConfig", "VehicleSnapshot", "ParamsChanged", "AltitudeTarget", "StoreParams",
+__all__ = ["GroundStation", "GcsConfig", "ALT_MIN_M", "ALT_MAX_M", "VehicleSnapshot", "ParamsChanged",
+           "AltitudeTarget", "StoreParams",
            "LoadParams", "format_param_file", "parse_param_file", "apply_param_file", "STREAM_DEFAULT_HZ",
            "HANDLERS", "mav", "NAMED_VALUES", "REAL32", "f32", "DROP_LOG_S", "HEARTBEAT_S", "PARAM_LIST_MIN_S",
            "TEXT_BURST", "TEXT_RATE_HZ", "FTP_NAK", "FTP_ERR_FAIL", "FTP_ERR_UNKNOWN_COMMAND",

@@ -42,6 +42,11 @@ class LoadParams:
     """Read the parameter file and hand its text to :meth:`GroundStation.load_param_text`."""
 
 
+#: Altitude targets a ground station may set, by default [m AMSL] (``--gcs-alt-min/max``).
+ALT_MIN_M, ALT_MAX_M = 0.0, 5000.0
+_GEODESY = hil.Geodesy()   # where the track starts: the scenario's default, defined there
+
+
 @dataclass(frozen=True)
 class GcsConfig:
     """Ground-station link configuration.
@@ -51,12 +56,12 @@ class GcsConfig:
 
     sysid: int = hil.AUTOPILOT_SYSID
     compid: int = hil.AUTOPILOT_COMPID
-    alt_min_m: float = 0.0            # altitude targets accepted from ground stations [m AMSL]
-    alt_max_m: float = 5000.0
+    alt_min_m: float = ALT_MIN_M      # altitude targets accepted from ground stations [m AMSL]
+    alt_max_m: float = ALT_MAX_M
     link_timeout_s: float = 5.0       # a client silent this long is considered gone [s wall]
     home_alt_m: float = 0.0           # home altitude AMSL (relative altitudes are above it)
-    lat0_deg: float = 47.397742
-    lon0_deg: float = 8.545594
+    lat0_deg: float = _GEODESY.lat0_deg   # home: the track's start (run_autopilot passes the scenario's)
+    lon0_deg: float = _GEODESY.lon0_deg
     accept_radius_m: float = 2.0      # default mission acceptance radius
     storage: bool = False             # a parameter file is configured (PREFLIGHT_STORAGE)
     version: tuple[int, int, int] = (0, 1, 0)
