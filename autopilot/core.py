@@ -55,8 +55,8 @@ from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import P_USE_DHAT, RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import reference_step
 from sitl import hil
-from sitl.aircraft import control_model
-from sitl.scenario import Scenario
+from sitl.aircraft import U_DELTA1, U_DELTA2, U_DELTA3, U_THROTTLE, control_model
+from sitl.scenario import Scenario, command_at
 
 
 @njit(cache=True)
@@ -79,21 +79,11 @@ def autopilot_compute(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.n
         est = predict(pc[O_NOM:O_LINK], est, ring, pos, n_pred, period_s, d_mu, d_q)
     s_ctrl, out = controller_step(kind, pc, s_ctrl, est, h_cmd, period_s)
     cmd = np.empty(4)
-    cmd[0] = out[sig.DELTA1]
-    cmd[1] = u_fixed[0]
-    cmd[2] = u_fixed[1]
-    cmd[3] = u_fixed[2]
+    cmd[U_DELTA1] = out[sig.DELTA1]
+    cmd[U_DELTA2] = u_fixed[0]        # u_fixed: [δ2LR, δ3, throttle], the scenario's fixed effectors
+    cmd[U_DELTA3] = u_fixed[1]
+    cmd[U_THROTTLE] = u_fixed[2]
     return s_est, s_ctrl, out, hil.actuators_to_controls(cmd, cmap)
-
-
-@njit(cache=True)
-def command_at(cmds: np.ndarray, t: float, h0: float) -> float:
-    """Altitude commanded at t by the schedule [t_s, altitude_m] rows (h0 before the first)."""
-    alt = h0
-    for i in range(cmds.shape[0]):
-        if cmds[i, 0] <= t + 1e-12:
-            alt = cmds[i, 1]
-    return alt
 
 
 class Fault(enum.IntEnum):
@@ -146,7 +136,7 @@ def guarded_compute(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.nda
     s_est, s_ctrl, out, controls = autopilot_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
                                                      cmap, period_s, ring, pos, n_pred)
     fault = numeric_fault(s_est, s_ctrl, out, m)
-    lim = cmap[4]
+    lim = cmap[hil.CM_ELEVATOR_LIM]
     if abs(out[sig.DELTA1]) > lim:
         out[sig.DELTA1] = min(max(out[sig.DELTA1], -lim), lim)
     return s_est, s_ctrl, out, controls, fault
@@ -539,7 +529,7 @@ class AutopilotCore:
             self._event(f"FAULT {fault.name} latched at time_usec={time_usec}: output held, "
                         f"states re-initialised")
         held = self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
-        lim = self.cmap[4]
+        lim = self.cmap[hil.CM_ELEVATOR_LIM]
         held = min(max(held, -lim), lim)
         prev = self.rows[-1] if self.rows else np.zeros(sig.N_OUT)
         out = np.where(np.isfinite(out), out, prev)   # telemetry: no NaN rows
@@ -559,7 +549,7 @@ class AutopilotCore:
         silent = math.inf if now is None or self.last_rx_s is None else now - self.last_rx_s
         rejected = sum(self.rejected.values())
         cmap = self.cmap
-        channels = (int(cmap[0]), int(cmap[1]), int(cmap[2]), int(cmap[3]))
+        channels = tuple(int(cmap[c]) for c in (hil.CM_ELEVATOR, hil.CM_TAILERON, hil.CM_RUDDER, hil.CM_THROTTLE))
         if not self.rows or self._v_last is None:
             return Snapshot(-1, 0, None, None, _NO_CONTROLS, channels, h_cmd, None, silent, self.stale,
                             self.kind, rejected)

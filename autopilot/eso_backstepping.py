@@ -23,7 +23,7 @@ from autopilot.eso import DHAT, eso_step
 from autopilot.eso import N_STATE as ESO_N
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
 from autopilot.reference import reference_advance
-from sitl.aircraft import control_model
+from sitl.aircraft import P_V, control_model
 
 # state layout
 S_REF = 0          # [h_d, ḣ_d]
@@ -48,7 +48,7 @@ def step(law: np.ndarray, eso_mu: np.ndarray, eso_q: np.ndarray, ftcd: np.ndarra
     out = np.zeros(sig.N_OUT)
     ns = s.copy()
     h, mu, theta, q = est[E_H], est[E_MU], est[E_THETA], est[E_Q]
-    v = nominal[6]
+    v = nominal[P_V]
     first = s[S_INIT] == 0.0
     ns[S_REF:S_REF + 2] = reference_advance(ref_zoh, s[S_REF:S_REF + 2], s[S_CMD_PREV], h, first)
     h_d = ns[S_REF]

@@ -36,7 +36,7 @@ from numba import njit
 from autopilot import signals as sig
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
 from autopilot.reference import reference_advance
-from sitl.aircraft import ALPHA0_RAD, DEG, ELEVATOR_LIMIT_RAD, control_model
+from sitl.aircraft import ALPHA0_RAD, DEG, ELEVATOR_LIMIT_RAD, P_V, control_model
 from sitl.parameters import ParamBlock, param
 
 
@@ -70,7 +70,7 @@ def step(pp: np.ndarray, ref_zoh: np.ndarray, nominal: np.ndarray, s: np.ndarray
     out = np.zeros(sig.N_OUT)
     ns = s.copy()
     h, mu, theta, q = est[E_H], est[E_MU], est[E_THETA], est[E_Q]
-    v = nominal[6]
+    v = nominal[P_V]
     first = s[S_INIT] == 0.0
     ns[S_REF:S_REF + 2] = reference_advance(ref_zoh, s[S_REF:S_REF + 2], s[S_CMD_PREV], h, first)
     h_d, h_d_dot = ns[S_REF], ns[S_REF + 1]

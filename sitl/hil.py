@@ -38,7 +38,18 @@ import numpy as np
 from numba import njit
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.aircraft import ELEVATOR_LIMIT_RAD, MU, RUDDER_LIMIT_RAD, TAILERON_LIMIT_RAD, THETA, Q
+from sitl.aircraft import (
+    ELEVATOR_LIMIT_RAD,
+    MU,
+    RUDDER_LIMIT_RAD,
+    TAILERON_LIMIT_RAD,
+    THETA,
+    U_DELTA1,
+    U_DELTA2,
+    U_DELTA3,
+    U_THROTTLE,
+    Q,
+)
 from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
 from sitl.parameters import ParamBlock, param
 
@@ -78,6 +89,10 @@ class ChannelMap(ParamBlock):
             from sitl.parameters import ParameterError
 
             raise ParameterError(f"channel map needs four distinct integer channels, got {chans}")
+
+
+#: Kernel-side indices of ChannelMap.to_array() (field order).
+CM_ELEVATOR, CM_TAILERON, CM_RUDDER, CM_THROTTLE, CM_ELEVATOR_LIM, CM_TAILERON_LIM, CM_RUDDER_LIM = range(7)
 
 
 @dataclass(frozen=True)
@@ -158,10 +173,10 @@ def _norm(v: float, lim: float, lo: float) -> float:
 def actuators_to_controls(u: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """Effector commands [δ1, δ2, δ3 rad, throttle] → 16 normalised float32 controls."""
     c = np.zeros(16)
-    c[int(cmap[0])] = _norm(u[0], cmap[4], -1.0)
-    c[int(cmap[1])] = _norm(u[1], cmap[5], -1.0)
-    c[int(cmap[2])] = _norm(u[2], cmap[6], -1.0)
-    c[int(cmap[3])] = _norm(u[3], 1.0, 0.0)
+    c[int(cmap[CM_ELEVATOR])] = _norm(u[U_DELTA1], cmap[CM_ELEVATOR_LIM], -1.0)
+    c[int(cmap[CM_TAILERON])] = _norm(u[U_DELTA2], cmap[CM_TAILERON_LIM], -1.0)
+    c[int(cmap[CM_RUDDER])] = _norm(u[U_DELTA3], cmap[CM_RUDDER_LIM], -1.0)
+    c[int(cmap[CM_THROTTLE])] = _norm(u[U_THROTTLE], 1.0, 0.0)
     return c
 
 
@@ -169,7 +184,7 @@ def actuators_to_controls(u: np.ndarray, cmap: np.ndarray) -> np.ndarray:
 def controls_to_actuators(c: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """16 controls → effector commands [δ1, δ2, δ3 rad, throttle]; NaN → 0, clamped."""
     u = np.zeros(4)
-    lims = (cmap[4], cmap[5], cmap[6], 1.0)
+    lims = (cmap[CM_ELEVATOR_LIM], cmap[CM_TAILERON_LIM], cmap[CM_RUDDER_LIM], 1.0)
     los = (-1.0, -1.0, -1.0, 0.0)
     for i in range(4):
         v = c[int(cmap[i])]

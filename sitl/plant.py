@@ -21,6 +21,7 @@ from sitl.aircraft import (
     P_IY,
     THETA,
     U_DELTA1,
+    H,
     Q,
     apply_input,
     control_model,
@@ -90,7 +91,7 @@ def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: floa
                   delta0_rad: float = 0.0) -> np.ndarray:
     """Plant state from the scenario's initial condition (θ0 = μ0 + α0)."""
     x = np.zeros(N_STATE)
-    x[0] = h0_m
+    x[H] = h0_m
     x[MU] = mu0_rad
     x[THETA] = mu0_rad + alpha0_rad
     x[Q] = q0_rad_s

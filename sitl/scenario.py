@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from sitl.aircraft import ALPHA0_RAD, COEFFICIENTS, DEG, AircraftParams
 from sitl.disturbances import DampedSine, Disturbances
@@ -76,16 +77,13 @@ class Scenario:
         return int(round(self.duration_s * 1e6)) // self.period_us
 
     def command_array(self) -> np.ndarray:
-        """(n, 2) float64 [t_s, altitude_m], sorted by time."""
-        return np.array([[c.t_s, c.altitude_m] for c in self.commands], dtype=np.float64)
+        """(n, 2) float64 [t_s, altitude_m], sorted by time (n may be 0)."""
+        return np.array([[c.t_s, c.altitude_m] for c in self.commands], dtype=np.float64).reshape(-1, 2)
 
     def command_at(self, t_s: float) -> float:
-        """The altitude commanded at ``t_s`` (before the first command: the initial altitude)."""
-        alt = self.h0_m
-        for c in self.commands:
-            if c.t_s <= t_s + 1e-12:
-                alt = c.altitude_m
-        return alt
+        """The altitude commanded at ``t_s`` [m] (before the first command: the initial
+        altitude), by the function the autopilot flies (:func:`command_at`)."""
+        return float(command_at(self.command_array(), t_s, self.h0_m))
 
     def with_rate(self, rate_hz: float) -> Scenario:
         period_us(rate_hz)
@@ -99,6 +97,17 @@ class Scenario:
 
 
 _DEFAULT = Scenario()   # what from_dict gives a key the file leaves out
+
+
+@njit(cache=True)
+def command_at(cmds: np.ndarray, t: float, h0: float) -> float:
+    """Altitude commanded at t [s] by the schedule rows [t_s, altitude_m] of
+    :meth:`Scenario.command_array` [m] (h0 before the first)."""
+    alt = h0
+    for i in range(cmds.shape[0]):
+        if cmds[i, 0] <= t + 1e-12:
+            alt = cmds[i, 1]
+    return alt
 
 
 def period_us(rate_hz: float) -> int:
