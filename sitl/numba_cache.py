@@ -11,26 +11,39 @@ from __future__ import annotations
 import hashlib
 import os
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 _PACKAGES = ("sitl", "autopilot")  # the packages that hold compiled kernels
 
 
+ROOT = Path(__file__).resolve().parent.parent   # the repository (or installed tree) root
+
+
+def source_digest(parts: Iterable[str], root: Path = ROOT) -> str:
+    """SHA-1 (40 hex) of the code in ``parts`` (paths under ``root``: a folder's ``*.py``, not
+    recursive, in name order, or one file): each file's name and bytes, in order. The one
+    code digest: it keys numba's cache here and tags a campaign's results with the flight
+    code that produced them."""
+    digest = hashlib.sha1()
+    for part in parts:
+        p = root / part
+        for f in sorted(p.glob("*.py")) if p.is_dir() else [p]:
+            digest.update(f.name.encode())
+            digest.update(f.read_bytes())
+    return digest.hexdigest()
+
+
 def configure() -> None:
+    """Point numba's cache at the directory of the current kernel sources (module docstring)."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         if "numba" in sys.modules:
             import numba.core.config
 
             numba.core.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
         return
-    root = Path(__file__).resolve().parent.parent
-    digest = hashlib.sha1()
-    for pkg in _PACKAGES:
-        for f in sorted((root / pkg).glob("*.py")):
-            digest.update(f.name.encode())
-            digest.update(f.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "saucer-sitl"
-    path = base / f"numba-{digest.hexdigest()[:16]}"
+    path = base / f"numba-{source_digest(_PACKAGES)[:16]}"
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:
