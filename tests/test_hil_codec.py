@@ -608,7 +608,7 @@ def test_gps_checker_refuses_impossible_fixes():
 
 
 def test_signed_sensor_frames_are_what_pymavlink_signs():
-    from autopilot.signing import Signing
+    from sitl.signing import Signing
     from sitl.hil_link import HilLinkGuard
 
     key = bytes(range(32))

@@ -20,9 +20,9 @@ from conftest import cli
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot import ground_station as gs
-from autopilot import signing as sgn
 from autopilot.controller import ControllerParams
 from autopilot.gcs_filter import GcsDrop
+from sitl import signing as sgn
 from sitl.flight import launcher
 
 #: Parameters a ground station downloads (the autopilot's whole table).

@@ -218,7 +218,7 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     import os
 
     from autopilot.controller import ControllerParams
-    from autopilot.signing import Signing
+    from sitl.signing import Signing
     from sitl.flight.launcher import fly_two_process
     from sitl.hil_link import HilLinkGuard
 

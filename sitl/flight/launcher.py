@@ -36,7 +36,7 @@ import uuid
 from pathlib import Path
 
 from autopilot.controller import ControllerParams
-from autopilot.signing import KEY_ENV
+from sitl.signing import KEY_ENV
 from sitl.scenario import Scenario
 from telemetry import history as hc
 from telemetry import metrics as tm
