@@ -244,7 +244,7 @@ class AutopilotCore:
         if not (stale_timeout_s > 0 and reinit_gap_s > 0 and recovery_s >= 0 and engage_hold_s >= 0):
             raise ValueError("stale_timeout_s and reinit_gap_s must be > 0, recovery_s and engage_hold_s >= 0")
         #: The constructor's options besides params and scenario: with them a replay
-        #: (:mod:`autopilot.replay`) builds the same core again.
+        #: (:mod:`sitl.flight.replay`) builds the same core again.
         self.options = {"sysid": sysid, "compid": compid, "sim_sysid": sim_sysid, "sim_compid": sim_compid,
                         "channel_map": channel_map or hil.ChannelMap(), "lockstep": lockstep,
                         "stale_timeout_s": stale_timeout_s, "reinit_gap_s": reinit_gap_s,

@@ -1,6 +1,6 @@
 """``saucer-sitl replay RUN_DIR``: feed a recorded flight back into a fresh autopilot core and
 check that every frame it computes equals the one the flight sent, bit for bit
-(:mod:`autopilot.replay`, the recording :mod:`telemetry.journal`).
+(:mod:`sitl.flight.replay`, the recording :mod:`telemetry.journal`).
 
 Exit status: 0 reproduced, 1 a frame differs (the first is named: step, signal, both
 values), 2 bad input (no run directory, no journal, a journal cut short, an unknown
@@ -26,8 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
-    from autopilot import replay as rp
     from scripts.common import EXIT_FAILED, EXIT_OK, UsageError
+    from sitl.flight import replay as rp
     from sitl.parameters import ParameterError
     from telemetry import journal
 

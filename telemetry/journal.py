@@ -1,6 +1,6 @@
 """The autopilot's input journal (``RUN_DIR/autopilot_journal.bin``): every call its shell
 made into :class:`autopilot.core.AutopilotCore`, with the exact clock value it passed and
-what the core returned, so a run replays bit for bit (:mod:`autopilot.replay`).
+what the core returned, so a run replays bit for bit (:mod:`sitl.flight.replay`).
 
 Why not a second .tlog: a tlog timestamp is whole microseconds with the link number in its
 two low bits, and the core's ``now`` is a float64 of ``time.monotonic()`` [s]. The TIMESYNC

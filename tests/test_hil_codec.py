@@ -608,8 +608,8 @@ def test_gps_checker_refuses_impossible_fixes():
 
 
 def test_signed_sensor_frames_are_what_pymavlink_signs():
-    from sitl.signing import Signing
     from sitl.hil_link import HilLinkGuard
+    from sitl.signing import Signing
 
     key = bytes(range(32))
     offset = 1_750_000_000.0

@@ -9,6 +9,9 @@ The rules:
   ``autopilot/*``) imports neither ``scripts``, ``telemetry``, the harness, nor a shell
   (``sitl.process``, ``autopilot.process``) other than itself; a ``sitl`` core imports no
   ``autopilot`` module;
+* a shell (the I/O wrapper of a core) imports neither ``scripts``, the harness, nor the
+  other shell; it may import ``telemetry``'s writers (tlog, journal, run directory), which
+  is how a process records what it does;
 * ``telemetry`` imports neither ``scripts`` nor the harness;
 * no module outside ``scripts/`` imports ``scripts``;
 * a subcommand module of ``scripts/`` imports no other one (``scripts.common`` is shared,
@@ -29,22 +32,9 @@ SHELLS = ("sitl.process", "autopilot.process")
 SHARED_CLI = ("scripts", "scripts.common")     # the package and the shared module
 DISPATCH = "scripts.cli"
 
-#: Edges that break the rules today; being removed on branch facts (the lead empties this
-#: list when that branch is merged). (importer, imported)
-KNOWN_UPWARD = {
-    ("autopilot.process", "sitl.process"),          # being removed on branch facts
-    ("autopilot.process", "telemetry.journal"),     # being removed on branch facts
-    ("autopilot.process", "telemetry.rundir"),      # being removed on branch facts
-    ("autopilot.process", "telemetry.tlog"),        # being removed on branch facts
-    ("autopilot.replay", "telemetry.journal"),      # being removed on branch facts
-    ("autopilot.replay", "telemetry.rundir"),       # being removed on branch facts
-    ("sitl.hil_link", "autopilot.signing"),         # being removed on branch facts
-    ("sitl.process", "autopilot.controller"),       # being removed on branch facts
-    ("sitl.process", "autopilot.core"),             # being removed on branch facts
-    ("sitl.process", "autopilot.signing"),          # being removed on branch facts
-    ("sitl.process", "telemetry.rundir"),           # being removed on branch facts
-    ("sitl.process", "telemetry.tlog"),             # being removed on branch facts
-}
+#: Edges that break the rules today (importer, imported): none. An entry here is a debt with
+#: a reason beside it, and the test fails once the edge is gone so the list cannot go stale.
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 
 
 def module_name(root: Path, path: Path) -> str:
@@ -95,7 +85,7 @@ def broken_rule(importer: str, imported: str) -> str | None:
         return "only the command line imports scripts"
     core = top == "autopilot" or (top == "sitl" and not _within(importer, HARNESS))
     if core:
-        if _within(imported, ("telemetry",)):
+        if _within(imported, ("telemetry",)) and not _within(importer, SHELLS):
             return "a core imports telemetry"
         if _within(imported, HARNESS):
             return "a core imports the harness"

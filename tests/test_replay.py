@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from conftest import cli
 
-from autopilot import replay as rp
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from sitl import hil, scenario
 from sitl.flight import launcher
+from sitl.flight import replay as rp
 from telemetry import journal, rundir
 
 pytestmark = pytest.mark.e2e

@@ -186,7 +186,7 @@ def test_lockstep_over_a_pty_line_at_921600_baud_is_bit_identical_to_the_in_proc
     up = summary["relay_report"]["measured_delay_ms"]["up"]["mean"]
     assert up >= 0.9 * wire_time_s(93, 921600) * 1e3      # the line's time was really spent
     assert summary["sim_report"]["serial"]["parser"]["frames"] >= sc.steps
-    from autopilot import replay
+    from sitl.flight import replay
     from telemetry import journal
 
     assert replay.replay(*journal.read(out / journal.FILENAME)).reproduced
@@ -211,7 +211,7 @@ def test_real_time_paper_scenario_over_a_pty_line_at_the_highest_rate_it_carries
     rtt = summary["autopilot_link"]["rtt_ms"]["p50"]
     assert rtt >= (wire_time_s(68, 921600) + wire_time_s(28, 921600)) * 1e3 * 0.9
     # and the serial session replays bit for bit from the autopilot's journal (issue 12, item 4)
-    from autopilot import replay
+    from sitl.flight import replay
     from telemetry import journal
 
     result = replay.replay(*journal.read(out / journal.FILENAME))

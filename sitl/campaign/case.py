@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import hashlib
 import math
 import os
 import shutil
@@ -18,6 +17,7 @@ import numpy as np
 
 from sitl.campaign.expansion import build_case, case_document
 from sitl.campaign.spec import Case, Histories, Mode, Status
+from sitl.numba_cache import source_digest
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -39,20 +39,13 @@ class CaseSpec:
 
 
 _FLIGHT_CODE = ("sitl", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py", "telemetry/metrics.py",
-                "telemetry/history.py")
+                "sitl/history.py")
 
 
 @functools.cache
 def code_digest() -> str:
     """SHA-1 (12 hex) of the flight code this process runs: recorded with every result."""
-    root = Path(__file__).resolve().parents[2]
-    h = hashlib.sha1()
-    for part in _FLIGHT_CODE:
-        p = root / part
-        for f in sorted(p.glob("*.py")) if p.is_dir() else [p]:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()[:12]
+    return source_digest(_FLIGHT_CODE)[:12]
 
 
 def envelope(sim: np.ndarray, ap: np.ndarray, bucket_s: float) -> dict[str, np.ndarray]:

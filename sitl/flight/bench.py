@@ -218,9 +218,9 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     import os
 
     from autopilot.controller import ControllerParams
-    from sitl.signing import Signing
     from sitl.flight.launcher import fly_two_process
     from sitl.hil_link import HilLinkGuard
+    from sitl.signing import Signing
 
     state, _ = _wire_frames()
     peer = ("127.0.0.1", 9)

@@ -36,8 +36,8 @@ import uuid
 from pathlib import Path
 
 from autopilot.controller import ControllerParams
-from sitl.signing import KEY_ENV
 from sitl.scenario import Scenario
+from sitl.signing import KEY_ENV
 from telemetry import history as hc
 from telemetry import metrics as tm
 from telemetry import rundir
