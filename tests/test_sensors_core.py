@@ -11,11 +11,11 @@ import pytest
 from sensor_shim import Noise, SensorSim
 
 from autopilot import ins
-from autopilot import replay as rp
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from sitl import hil, scenario
+from sitl.flight import replay as rp
 from sitl.simulator import SimulatorCore
 from telemetry import journal, rundir
 

@@ -4,7 +4,9 @@ Two loops over the same compiled blocks:
 
 * :func:`fly` — the product path: the simulator core and the autopilot core of the SITL
   processes exchange real MAVLink 2 ``HIL_STATE`` / ``HIL_ACTUATOR_CONTROLS`` frames in
-  memory. The two-process lockstep run over UDP reproduces it bit for bit.
+  memory (``protocol="sensors"``: ``HIL_SENSOR`` + ``HIL_GPS`` instead of ``HIL_STATE``,
+  the autopilot flying through its INS). The two-process lockstep run over UDP reproduces
+  it bit for bit.
 * :func:`fly_compiled` — the whole loop compiled (for sweeps, campaigns and the
   continuous-time reference). With ``wire=True`` it quantises exactly as the frames do, so
   it equals :func:`fly` bit for bit (tested); with ``wire=False`` the law gets the exact
@@ -55,6 +57,7 @@ class FlightResult:
     ap: np.ndarray      # columns autopilot.signals.NAMES
     metrics: dict
     wall_seconds: float
+    protocol: str = hil.Protocol.STATE.value   # what the autopilot flew from
 
     def summary(self) -> dict:
         m = dict(self.metrics)
@@ -63,6 +66,7 @@ class FlightResult:
         m["controller"] = self.params.kind.name.lower()
         m["rate_hz"] = self.scenario.rate_hz
         m["scenario"] = self.scenario.name
+        m["protocol"] = self.protocol
         return m
 
 
@@ -131,24 +135,34 @@ def fly_compiled(sc: Scenario, params: ControllerParams | None = None, wire: boo
 
 
 def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H_MAX_S,
-        progress=None, sim_taps=None, ap_taps=None) -> FlightResult:
+        progress=None, sim_taps=None, ap_taps=None,
+        protocol: hil.Protocol | str = hil.Protocol.STATE) -> FlightResult:
     """Fly ``sc`` with the simulator and autopilot cores exchanging MAVLink frames in memory.
 
     ``progress(k, steps, err_m)`` is called about every simulated second if given;
     ``sim_taps(core)`` / ``ap_taps(core)`` make telemetry taps as for the processes.
+    ``protocol`` sensors: the simulator sends each step's HIL_GPS (when due) and HIL_SENSOR
+    from the scenario's sensor models, the autopilot flies through its INS and answers the
+    HIL_SENSOR (issue 13).
     """
     params = params or ControllerParams()
-    sim = SimulatorCore(sc, h_max_s)
-    ap = AutopilotCore(params, sc)
+    protocol = hil.Protocol(protocol)
+    from_sensors = protocol is hil.Protocol.SENSORS
+    sim = SimulatorCore(sc, h_max_s, protocol=protocol) if from_sensors else SimulatorCore(sc, h_max_s)
+    ap = AutopilotCore(params, sc, protocol=protocol)
     taps_s = sim_taps(sim) if sim_taps else []
     taps_a = ap_taps(ap) if ap_taps else []
     t0 = time.perf_counter()
     every = max(1, int(round(1e6 / sc.period_us)))
     is_diverged = False
     while not sim.done:
-        reply = ap.receive(sim.state_frame())
+        if from_sensors:
+            for frame in sim.frames():      # the HIL_GPS, if due, goes in unanswered first
+                reply = ap.receive(frame)
+        else:
+            reply = ap.receive(sim.state_frame())
         if reply is None and ap.last_drop in (hil.Drop.OUT_OF_RANGE, hil.Drop.NOT_FINITE):
-            is_diverged = True       # the aircraft left what a HIL_STATE can carry: a divergence
+            is_diverged = True       # the aircraft left what a HIL_STATE (HIL_SENSOR) can carry: a divergence
             break
         if reply is None or not sim.receive(reply):
             raise RuntimeError(f"in-process HIL exchange failed at step {sim.k}")
@@ -168,7 +182,7 @@ def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H
     hist, aph = sim.flown(), ap.history()
     is_diverged = is_diverged or sim.diverged
     metrics = tm.compute(hist, aph, is_diverged, sc.duration_s, sc.disturbances.pulse_start_s)
-    return FlightResult(sc, params, hist, aph, metrics, wall)
+    return FlightResult(sc, params, hist, aph, metrics, wall, protocol.value)
 
 
 def reference_run(sc: Scenario, params: ControllerParams | None = None,
