@@ -652,6 +652,28 @@ def _client_messages(mav) -> list:
     return msgs
 
 
+def _warm_up_sensors(sc: Scenario, params: ControllerParams) -> None:
+    """The sensors-mode paths of the core (INS step, GPS fusion, the reset bit, a gap) on
+    made-up level-flight readings."""
+    imu = np.zeros(hil.N_IMU)
+    imu[hil.IMU_AZ] = -sc.nominal.g_m_s2
+    imu[hil.IMU_ALT_M] = sc.h0_m
+    imu[hil.IMU_P_ABS_PA] = 1e5
+    gps = np.zeros(hil.N_GPS)
+    gps[hil.GPS_ALT_M] = sc.h0_m
+    gps[hil.GPS_VN] = sc.nominal.V_m_s
+    gps[hil.GPS_FIX] = hil.GPS_FIX_3D
+    ids = (hil.SIM_SYSID, hil.SIM_COMPID)
+    for lockstep in (True, False):
+        core = AutopilotCore(params, sc, lockstep=lockstep, protocol=hil.Protocol.SENSORS)
+        for k in (0, 1, 2, 2 + int(core.reinit_gap_us / core.period_us) + 2):
+            imu[hil.IMU_FIELDS] = hil.UPDATED_ALL | (hil.UPDATED_RESET if k == 2 else 0)
+            t_us = k * core.period_us
+            core.receive(hil.encode_hil_gps(t_us, gps, 0, *ids), 0.0)
+            core.receive(hil.encode_hil_sensor(t_us, imu, 0, *ids), 0.0)
+        core.snapshot(0.0)
+
+
 def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None = None,
             signing: bool = False) -> None:
     """Compile or load from the cache every compiled function the process can reach, on
@@ -692,6 +714,7 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
         sim.receive(core.receive(frame, 10.0))
         sim.advance_holding()
     core.set_params(params.with_parameter("BS_K3", 8.5))
+    _warm_up_sensors(sc, params)
     if config is None:
         return _freeze()
     sg = sgn.Signing(os.urandom(sgn.KEY_LEN), unix_offset_s=time.time()) if signing else None
@@ -812,9 +835,11 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   gcs_alt_max_m: float = gs.ALT_MAX_M, gcs_link_timeout_s: float = 5.0,
                   param_file: str | None = None, allow_remote: bool = False,
                   signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
-                  hil_key: bytes | None = None) -> int:
+                  hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
+    ``protocol``: what the HIL link carries (sensors: HIL_SENSOR answered through the INS,
+    HIL_GPS taken unanswered; :class:`autopilot.core.AutopilotCore`).
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`).
     ``gcs``: ground-station connection strings (udpout: send to a client, udpin: wait for
     one); empty or None for none. ``param_file``: loaded at start if it exists, written on
@@ -848,7 +873,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         if signing is not None:
             print(f"autopilot: MAVLink 2 signing required on every ground-station link "
                   f"(key {signing.fingerprint} from {signing_key[1]})", file=sys.stderr, flush=True)
-    core = AutopilotCore(params, sc, sysid=sysid, sim_sysid=sim_sysid, lockstep=lockstep)
+    core = AutopilotCore(params, sc, sysid=sysid, sim_sysid=sim_sysid, lockstep=lockstep, protocol=protocol)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          sgn.Signing(hil_key) if hil_key is not None else None, link_id=hil.AUTOPILOT_COMPID)

@@ -27,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--idle-exit", type=float, default=0.0, help="exit after this long without HIL_STATE (0: never)")
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--sim-sysid", type=int, default=1)
+    p.add_argument("--protocol", choices=("state", "sensors"), default="state",
+                   help="what the HIL link carries: HIL_STATE, or HIL_SENSOR + HIL_GPS flown through the INS")
     p.add_argument("--no-lockstep-flag", action="store_true", help="clear flags bit 0 (real-time simulators)")
     p.add_argument("--out", metavar="DIR")
     p.add_argument("--gcs", action="append", metavar="URL",
@@ -58,7 +60,8 @@ def run_cli(args) -> int:
     return run_autopilot(controller_params(args), sc, args.hil, out_dir=args.out,
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
-                         signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, **gcs_options(args))
+                         signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,
+                         **gcs_options(args))
 
 
 def gcs_options(args) -> dict:
