@@ -157,6 +157,16 @@ UPDATED_ALL = UPDATED_ACCEL | UPDATED_GYRO | UPDATED_MAG | UPDATED_BARO | UPDATE
 UPDATED_RESET = int(SensorUpdated.RESET)
 assert UPDATED_ALL == 0x1FFF and UPDATED_RESET == 1 << 31
 
+class Protocol(enum.Enum):
+    """What the simulator sends each step: ``STATE`` a HIL_STATE (the state the plant has);
+    ``SENSORS`` a HIL_SENSOR (+ a HIL_GPS when due, sent before it) as a real flight
+    controller in HIL reads them. Either way the autopilot answers each step (the HIL_STATE or
+    the HIL_SENSOR) with one HIL_ACTUATOR_CONTROLS of the same time_usec."""
+
+    STATE = "state"
+    SENSORS = "sensors"
+
+
 #: GPS_FIX_TYPE of a 3D fix, and the largest fix type MAVLink defines.
 GPS_FIX_3D = mavlink2.GPS_FIX_TYPE_3D_FIX
 GPS_FIX_MAX = mavlink2.GPS_FIX_TYPE_ENUM_END - 1
@@ -182,19 +192,31 @@ I32 = 2147483647.0
 
 
 @njit(cache=True)
+def velocity_ned(v_m_s: float, mu: float, hdg: float) -> tuple[float, float, float]:
+    """Velocity [m/s NED] of airspeed ``v_m_s`` at flight-path angle ``mu`` along heading
+    ``hdg`` [rad] (no wind, wings level)."""
+    vh = v_m_s * math.cos(mu)
+    return vh * math.cos(hdg), vh * math.sin(hdg), -v_m_s * math.sin(mu)
+
+
+@njit(cache=True)
+def lat_lon_deg(north_m: float, east_m: float, geo: np.ndarray) -> tuple[float, float]:
+    """Latitude, longitude [deg] of a point ``north_m``, ``east_m`` from the start (flat
+    earth, sphere of EARTH_RADIUS_M; ``geo`` = :meth:`Geodesy.to_array`)."""
+    lat0 = geo[0] * math.pi / 180.0
+    lat = geo[0] + (north_m / EARTH_RADIUS_M) * 180.0 / math.pi
+    lon = geo[1] + (east_m / (EARTH_RADIUS_M * math.cos(lat0))) * 180.0 / math.pi
+    return lat, lon
+
+
+@njit(cache=True)
 def state_to_wire(t_us: int, x: np.ndarray, track_m: float, v_m_s: float, fx: float, fz: float,
                   geo: np.ndarray):
     """Plant state → HIL_STATE field values (wire units, already quantised), in field order."""
-    mu = x[MU]
     theta = x[THETA]
     hdg = geo[2]
-    vh = v_m_s * math.cos(mu)
-    vn = vh * math.cos(hdg)
-    ve = vh * math.sin(hdg)
-    vd = -v_m_s * math.sin(mu)
-    lat0 = geo[0] * math.pi / 180.0
-    lat = geo[0] + (track_m * math.cos(hdg) / EARTH_RADIUS_M) * 180.0 / math.pi
-    lon = geo[1] + (track_m * math.sin(hdg) / (EARTH_RADIUS_M * math.cos(lat0))) * 180.0 / math.pi
+    vn, ve, vd = velocity_ned(v_m_s, x[MU], hdg)
+    lat, lon = lat_lon_deg(track_m * math.cos(hdg), track_m * math.sin(hdg), geo)
     mg = 1000.0 / G0_M_S2
     return (t_us, 0.0, _f32(theta), _f32(hdg), 0.0, _f32(x[Q]), 0.0,
             _round_int(lat * 1e7, -I32, I32), _round_int(lon * 1e7, -I32, I32),

@@ -1,7 +1,11 @@
 """Scenario files (TOML): initial state, true-vs-nominal aircraft, disturbances, command
-schedule, control rate and duration. The paper's Section 5 is the shipped default
-(``sitl/scenarios/paper_section5.toml``). Loading validates everything and raises
-:class:`ScenarioError` with a message that names the offending key.
+schedule, control rate and duration, and the sensor models of sensor-level HIL
+(``[sensors]``: ``seed``, ``noiseless = true`` for every noise, bias and lag at zero, then
+per-sensor overrides of :mod:`sitl.sensors`' blocks in ``[sensors.imu]``, ``[sensors.baro]``,
+``[sensors.mag]``, ``[sensors.gps]``, ``[sensors.airspeed]``, applied after ``noiseless``).
+The paper's Section 5 is the shipped default (``sitl/scenarios/paper_section5.toml``).
+Loading validates everything and raises :class:`ScenarioError` with a message that names
+the offending key.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from sitl.aircraft import COEFFICIENTS, DEG, AircraftParams
 from sitl.disturbances import DampedSine, Disturbances
 from sitl.hil import Geodesy
 from sitl.parameters import ParameterError
+from sitl.sensors import SensorParams
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -61,6 +66,7 @@ class Scenario:
     delta3_rad: float = 0.0
     throttle: float = 0.0
     geodesy: Geodesy = field(default_factory=Geodesy)
+    sensors: SensorParams = field(default_factory=SensorParams)   # sensor-level HIL only
     source: str = "<built-in>"
 
     @property
@@ -158,7 +164,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     if not isinstance(doc, dict):
         raise ScenarioError(f"{source}: a scenario is a TOML table")
     _check_keys(doc, {"scenario", "initial", "aircraft", "nominal", "uncertainty", "disturbance",
-                      "commands", "effectors", "geodesy"}, source)
+                      "commands", "effectors", "geodesy", "sensors"}, source)
     for key in ("scenario", "initial", "aircraft", "nominal", "uncertainty", "disturbance", "effectors", "geodesy"):
         _table(doc, key)
     fields = {f.name for f in dataclasses.fields(AircraftParams)}
@@ -226,6 +232,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
                           _get(geo, "heading_deg", 0.0, "geodesy") * DEG)
     except ParameterError as exc:
         raise ScenarioError(str(exc)) from None
+    sensors = _sensors(_table(doc, "sensors"))
     s = Scenario(
         name=_get(sc, "name", "unnamed", "scenario", str),
         description=_get(sc, "description", "", "scenario", str),
@@ -238,7 +245,8 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         disturbances=disturbances, commands=tuple(commands),
         delta2_rad=_get(eff, "delta2_deg", 0.0, "effectors") * DEG,
         delta3_rad=_get(eff, "delta3_deg", 0.0, "effectors") * DEG,
-        throttle=_get(eff, "throttle", 0.0, "effectors"), geodesy=geodesy, source=source)
+        throttle=_get(eff, "throttle", 0.0, "effectors"), geodesy=geodesy, sensors=sensors,
+        source=source)
     if not 0.0 < s.duration_s <= 1e6:
         raise ScenarioError(f"scenario.duration_s must be in (0, 1e6], got {s.duration_s}")
     try:
@@ -248,6 +256,30 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     if not 0.0 <= s.throttle <= 1.0:
         raise ScenarioError("effectors.throttle must be within 0..1")
     return s
+
+
+_SENSOR_BLOCKS = ("imu", "baro", "mag", "gps", "airspeed")
+
+
+def _sensors(doc: dict) -> SensorParams:
+    """``[sensors]``: seed, noiseless, then one table of overrides per sensor block."""
+    _check_keys(doc, {"seed", "noiseless", *_SENSOR_BLOCKS}, "sensors")
+    seed = _get(doc, "seed", 0, "sensors", int)
+    if isinstance(seed, bool) or not 0 <= seed < 2**63:
+        raise ScenarioError(f"sensors.seed must be an integer in [0, 2^63), got {seed!r}")
+    sp = SensorParams(seed=seed)
+    if _get(doc, "noiseless", False, "sensors", bool):
+        sp = sp.noiseless()
+    changes = {}
+    for name in _SENSOR_BLOCKS:
+        over = _table(doc, name)
+        block = getattr(sp, name)
+        _check_keys(over, {f.name for f in dataclasses.fields(block)}, f"sensors.{name}")
+        try:
+            changes[name] = block.replace(**{k: _get(over, k, 0.0, f"sensors.{name}") for k in over})
+        except ParameterError as exc:
+            raise ScenarioError(f"sensors.{name}: {exc}") from None
+    return dataclasses.replace(sp, **changes)
 
 
 def load(path: str | Path | None = None) -> Scenario:

@@ -2,6 +2,10 @@
 
 Like PX4's simulator it is the clock master: each control period it emits ``HIL_STATE``
 (time_usec = simulation time) and advances only when it has the actuator for that state.
+With ``protocol=Protocol.SENSORS`` it emits what a real flight controller in HIL reads
+instead: one ``HIL_SENSOR`` per step from the sensor models of :mod:`sitl.sensors` and,
+when due, one ``HIL_GPS`` (sent before the step's HIL_SENSOR); the autopilot answers the
+HIL_SENSOR. The plant, its truth history and the lockstep exchange are the same in both.
 ``SimulatorCore`` takes datagrams and returns datagrams; it never touches a socket or a
 clock, so tests fly it against the autopilot core in memory and the asyncio shell
 (:mod:`sitl.process`) flies it over UDP, bit for bit the same.
@@ -16,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sitl import hil
+from sitl import hil, sensors
 from sitl.aircraft import DELTA1, MU, P_V, THETA, TRACK, Q
 from sitl.plant import (
     H_MAX_S,
@@ -31,6 +35,7 @@ from sitl.plant import (
     truth,
 )
 from sitl.scenario import Scenario
+from sitl.sensors import SensorParams, SensorSuite
 from telemetry import history as hc
 
 #: A flight is declared diverged (and stopped) beyond these bounds.
@@ -113,6 +118,61 @@ def sim_take_and_fly(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: np.ndarr
 
 
 @njit(cache=True)
+def sim_sense_sensors(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np.ndarray,
+                      pn: np.ndarray, geo: np.ndarray, ps: np.ndarray, s: np.ndarray, ring: np.ndarray,
+                      z: np.ndarray, zg: np.ndarray, k: int, gps_due: bool, latency_steps: int,
+                      dt_s: float, buf: np.ndarray, buf_gps: np.ndarray, seq: int, sysid: int,
+                      compid: int):
+    """The sensor readings of step k at t (:func:`sitl.sensors.sense_step`; the accelerometer
+    sees the actuator held so far, as :func:`sim_sense`), framed: HIL_GPS into ``buf_gps``
+    when due (sequence number ``seq``), then HIL_SENSOR into ``buf`` (the next number).
+    Updates the sensor state ``s`` and delay line ``ring`` in place; returns (HIL_SENSOR
+    length, HIL_GPS length or 0)."""
+    tr = truth(t_us * 1e-6, x, u_prev, p, w, pn)
+    imu, gps = sensors.sense_step(ps, s, ring, z, zg, k, gps_due, latency_steps, x, tr[TRUTH_FX],
+                                  tr[TRUTH_FZ], p[P_V], geo, dt_s)
+    n_gps = 0
+    if gps_due:
+        n_gps = hil.gps_frame_into(buf_gps, t_us, gps, 0, 0, seq, sysid, compid)
+        seq += 1
+    return hil.sensor_frame_into(buf, t_us, imu, 0, seq, sysid, compid), n_gps
+
+
+@njit(cache=True)
+def sim_period_sensors(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
+                       pn: np.ndarray, geo: np.ndarray, period_us: int, h_max: float, row: np.ndarray,
+                       ps: np.ndarray, s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
+                       gps_due: bool, latency_steps: int, buf: np.ndarray, buf_gps: np.ndarray,
+                       ids: np.ndarray, seq: int):
+    """:func:`sim_period` in sensors mode: one period flown from (t, x) with ``u`` held
+    (history row and state written in place), then the readings of step k + 1 framed
+    (:func:`sim_sense_sensors`; ``ids`` = [k, sysid, compid], ``z``, ``zg``, ``gps_due``
+    those of step k + 1). Returns (HIL_SENSOR length, HIL_GPS length or 0, flight lost)."""
+    r, x_next = sim_advance(t_us, x, u, p, w, pn, period_us, h_max)
+    row[:] = r
+    x[:] = x_next
+    bad = abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
+    for i in range(x.size):
+        bad = bad or not math.isfinite(x[i])
+    n, n_gps = sim_sense_sensors(t_us + period_us, x, u, p, w, pn, geo, ps, s, ring, z, zg, ids[0] + 1,
+                                 gps_due, latency_steps, period_us * 1e-6, buf, buf_gps, seq, ids[1], ids[2])
+    return n, n_gps, bad
+
+
+@njit(cache=True)
+def sim_take_and_fly_sensors(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: np.ndarray,
+                             p: np.ndarray, w: np.ndarray, pn: np.ndarray, geo: np.ndarray,
+                             period_us: int, h_max: float, row: np.ndarray, ps: np.ndarray,
+                             s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
+                             gps_due: bool, latency_steps: int, buf: np.ndarray, buf_gps: np.ndarray,
+                             ids: np.ndarray, seq: int):
+    """Lockstep in sensors mode: as :func:`sim_take_and_fly` with :func:`sim_period_sensors`."""
+    u[:] = hil.controls_to_actuators(c, cmap)
+    return sim_period_sensors(ids[0] * period_us, x, u, p, w, pn, geo, period_us, h_max, row, ps, s, ring,
+                              z, zg, gps_due, latency_steps, buf, buf_gps, ids, seq)
+
+
+@njit(cache=True)
 def diverged(x: np.ndarray, h_d: float) -> bool:
     """Non-finite state, |h − h_d| > 100 m or |α| > 90°."""
     for i in range(x.size):
@@ -133,7 +193,15 @@ class Rejected:
 
 
 class SimulatorCore:
-    """Plant + clock + HIL_STATE/HIL_ACTUATOR_CONTROLS exchange, no I/O.
+    """Plant + clock + HIL_STATE (or HIL_SENSOR/HIL_GPS)/HIL_ACTUATOR_CONTROLS exchange, no I/O.
+
+    ``protocol``: :class:`sitl.hil.Protocol`. STATE sends the HIL_STATE of each step.
+    SENSORS sends the step's HIL_SENSOR (sensor rate = step rate; every field updated each
+    sample, RESET on the first) and, when due at ``sensors.gps.rate_hz``, a HIL_GPS before
+    it (:meth:`frames`); the readings of a step are drawn once, when the step is reached
+    (the models have state and seeded noise), so a re-sent step sends the same bytes and
+    real time does not re-sense when an actuator arrives between ticks. ``sensors``: the
+    suite's parameters (default: the scenario's). Sequence numbers count the frames sent.
 
     Lockstep protocol: :meth:`state_frame` gives the HIL_STATE for the current step;
     :meth:`receive` takes a datagram and returns True when it was the actuator reply for the
@@ -156,8 +224,10 @@ class SimulatorCore:
     def __init__(self, sc: Scenario, h_max_s: float = H_MAX_S, sysid: int = hil.SIM_SYSID,
                  compid: int = hil.SIM_COMPID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
-                 autopilot_compid: int = hil.AUTOPILOT_COMPID) -> None:
+                 autopilot_compid: int = hil.AUTOPILOT_COMPID,
+                 protocol: hil.Protocol = hil.Protocol.STATE, sensors: SensorParams | None = None) -> None:
         self.scenario = sc
+        self.protocol = hil.Protocol(protocol)
         self.p = sc.aircraft.to_array()
         self.pn = sc.nominal.to_array()
         self.w = sc.disturbances.to_array()
@@ -191,6 +261,14 @@ class SimulatorCore:
         # age of the actuator flown over each period [µs]; lockstep flies the reply to its own
         # state, so 0 without a write per step; real time: NaN until an actuator is flown
         self.control_age_us = np.zeros(self.steps) if lockstep else np.full(self.steps, np.nan)
+        self.suite: SensorSuite | None = None   # sensors mode: the sensor models, their state
+        if self.protocol is hil.Protocol.SENSORS:
+            self.suite = SensorSuite(sensors if sensors is not None else sc.sensors, self.period_us,
+                                     self.geo, self.x)
+            self._buf_gps = np.empty(hil.FRAME_MAX, np.uint8)
+            self._gps_frame: bytes | None = None   # the current step's HIL_GPS, if one was due
+            self.frames_framed = 0                  # sequence number of the next frame
+            self._sense_sensors()                   # the readings of step 0
 
     @property
     def t_us(self) -> int:
@@ -201,11 +279,36 @@ class SimulatorCore:
         return self.k >= self.steps or self.diverged
 
     def state_frame(self) -> bytes:
-        """The HIL_STATE of the current step (same bytes when asked again)."""
+        """The HIL_STATE of the current step (same bytes when asked again); in sensors mode
+        its HIL_SENSOR (the frame the reply answers)."""
         if self._frame is None:
             fields = sim_sense(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo)
             self._frame = hil.encode_hil_state(fields, self.k, self.sysid, self.compid)
         return self._frame
+
+    def frames(self) -> list[bytes]:
+        """What to send for the current step, in order: the HIL_STATE; or (sensors mode) the
+        HIL_GPS if one is due at this step, then the HIL_SENSOR. Same bytes when asked again."""
+        if self.suite is None:
+            return [self.state_frame()]
+        return [self._frame] if self._gps_frame is None else [self._gps_frame, self._frame]
+
+    def _sense_sensors(self) -> None:
+        """Sensors mode: the readings of the current step, framed (outside the step kernel:
+        step 0)."""
+        su = self.suite
+        z, zg, due = su.draws(self.t_us)
+        n, n_gps = sim_sense_sensors(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, su.ps,
+                                     su.state, su.ring, z, zg, self.k, due, su.latency_steps,
+                                     self.period_us * 1e-6, self._buf, self._buf_gps, self.frames_framed,
+                                     self.sysid, self.compid)
+        self._sensed(n, n_gps)
+
+    def _sensed(self, n: int, n_gps: int) -> None:
+        self.suite.k = self.k + 1
+        self._frame = self._buf[:n].tobytes()
+        self._gps_frame = self._buf_gps[:n_gps].tobytes() if n_gps else None
+        self.frames_framed += 2 if n_gps else 1
 
     def receive(self, data: bytes, now_sim_ns: int | None = None) -> bool:
         """Take one datagram; True when it was taken as the actuator (never raises).
@@ -242,14 +345,23 @@ class SimulatorCore:
         self.replies += 1
         self._taken_us = time_usec
         self.last_drop = None
-        if self.lockstep:
+        if self.lockstep and self.suite is not None:
+            su = self.suite
+            z, zg, due = su.draws(self.t_us + self.period_us)
+            n, n_gps, bad = sim_take_and_fly_sensors(
+                self.x, self.u, controls, self.cmap, self.p, self.w, self.pn, self.geo, self.period_us,
+                self.h_max_s, self.history[self.k], su.ps, su.state, su.ring, z, zg, due, su.latency_steps,
+                self._buf, self._buf_gps, self._ids, self.frames_framed)
+            self._stepped_sensors(n, n_gps, bad)
+        elif self.lockstep:
             n, bad = sim_take_and_fly(self.x, self.u, controls, self.cmap, self.p, self.w, self.pn,
                                       self.geo, self.period_us, self.h_max_s, self.history[self.k],
                                       self._buf, self._ids)
             self._stepped(n, bad)
         else:
             self.u = hil.controls_to_actuators(controls, self.cmap)
-            self._frame = None           # the accelerometer sees the actuator held so far
+            if self.suite is None:
+                self._frame = None       # the accelerometer sees the actuator held so far
             if time_usec < self.t_us:
                 self.late += 1
             self._fresh = True
@@ -297,6 +409,15 @@ class SimulatorCore:
         return fresh
 
     def _advance(self) -> None:
+        if self.suite is not None:
+            su = self.suite
+            z, zg, due = su.draws(self.t_us + self.period_us)
+            n, n_gps, bad = sim_period_sensors(
+                self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, self.period_us, self.h_max_s,
+                self.history[self.k], su.ps, su.state, su.ring, z, zg, due, su.latency_steps, self._buf,
+                self._buf_gps, self._ids, self.frames_framed)
+            self._stepped_sensors(n, n_gps, bad)
+            return
         n, bad = sim_period(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo,
                             self.period_us, self.h_max_s, self.history[self.k], self._buf, self._ids)
         self._stepped(n, bad)
@@ -309,6 +430,13 @@ class SimulatorCore:
         self.seq += 1
         if bad:
             self.diverged = True
+
+    def _stepped_sensors(self, n: int, n_gps: int, bad: bool) -> None:
+        """Sensors mode: the period is flown and the next step's readings are framed."""
+        self._stepped(n, bad)
+        self._gps_frame = self._buf_gps[:n_gps].tobytes() if n_gps else None
+        self.frames_framed += 2 if n_gps else 1
+        self.suite.k = self.k + 1
 
     def flown(self) -> np.ndarray:
         """History rows flown so far."""

@@ -26,7 +26,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 CORE = [
-    "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.hil",
+    "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.hil", "sitl.sensors",
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
     "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing", "sitl.stream",
