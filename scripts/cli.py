@@ -310,7 +310,7 @@ def cmd_sim(args) -> int:
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
-                         local_port=args.hil_local_port)
+                         local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate)
 
 
 def cmd_autopilot(args) -> int:
@@ -457,6 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(s)
     s.add_argument("--hil", default="udpout:127.0.0.1:14560", help="HIL link (pymavlink connection string)")
     s.add_argument("--real-time", action="store_true")
+    s.add_argument("--protocol", choices=("state", "sensors"), default="state",
+                   help="state: HIL_STATE each step; sensors: HIL_SENSOR each step and HIL_GPS (sitl/sensors.py)")
+    s.add_argument("--gps-rate", type=_positive(float), metavar="HZ",
+                   help="sensors: HIL_GPS rate (default: the scenario's [sensors.gps] rate_hz, 10 Hz)")
     s.add_argument("--speed", type=_positive(float), default=1.0)
     s.add_argument("--timeout", type=_positive(float), default=10.0, help="give up after this long without a reply [s]")
     s.add_argument("--startup-timeout", type=_positive(float), default=120.0,

@@ -18,6 +18,10 @@ state; replies that miss them are held periods) until the clock has caught up, a
 vehicle's time does not stop. Only a stall longer than ``max_catchup_s`` re-bases the clock
 (a "slip", counted, its length reported): the machine, not the link, is then the problem.
 
+Sensors mode (``protocol=Protocol.SENSORS``): each step's frames are the HIL_GPS when one is
+due and the HIL_SENSOR (:meth:`~sitl.simulator.SimulatorCore.frames`), sent and re-sent
+together; the autopilot's reply answers the HIL_SENSOR. Everything else is as above.
+
 TIMESYNC requests from the autopilot are answered from the same callback (the core's
 :meth:`~sitl.simulator.SimulatorCore.datagrams_to_send`), with the simulation clock: lockstep
 t_k; real time the continuous clock on the line the ticks are scheduled on,
@@ -34,6 +38,7 @@ the report's ``tlog`` says how many were not written.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import math
@@ -124,9 +129,10 @@ class SimulatorShell:
             self.first_sent = _clock()   # lockstep: the flight's clock starts with the answered state
         if self.peer is not None and self.sock is not None:
             t0 = _clock()
-            frame = self.core.state_frame()
+            frames = self.core.frames()
             self.core_s += _clock() - t0
-            self._send(frame)
+            for frame in frames:
+                self._send(frame)
 
     def _send(self, frame: bytes) -> None:
         """Send one frame to the peer now (if known) and log it."""
@@ -354,6 +360,7 @@ class SimulatorShell:
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first heartbeat'}, "
               f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}, "
               f"{'real time x' + str(self.speed) if self.realtime else 'lockstep'}, "
+              f"{self._protocol_line()}"
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
         if not self.stream and (line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0])):
             print(line, file=sys.stderr, flush=True)
@@ -381,6 +388,13 @@ class SimulatorShell:
                 self.wall_s = time.perf_counter() - start
                 self.startup_wait_s = start - t0
 
+    def _protocol_line(self) -> str:
+        su = self.core.suite
+        if su is None:
+            return "HIL_STATE each step, "
+        return (f"HIL_SENSOR each step and HIL_GPS at {1e6 / su.gps_period_us:g} Hz "
+                f"(sensor seed {su.params.seed}), ")
+
     def report(self) -> dict:
         r = {"steps": self.core.k, "replies": self.core.replies, "held_periods": self.core.held,
              "rejected": self.rejected(), "hil_link": self.guard.report(),
@@ -390,7 +404,12 @@ class SimulatorShell:
              "send_errors": self.send_errors, "wall_seconds": self.wall_s,
              "core_seconds": self.core_s, "startup_wait_seconds": self.startup_wait_s,
              "timesync_answered": self.core.timesync_answered,
-             "mode": "realtime" if self.realtime else "lockstep"}
+             "mode": "realtime" if self.realtime else "lockstep", "protocol": self.core.protocol.value}
+        if self.core.suite is not None:
+            su = self.core.suite
+            r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": 1e6 / su.gps_period_us,
+                            "gps_latency_steps": su.latency_steps, "seed": su.params.seed,
+                            "frames_framed": self.core.frames_framed}
         r.update(self.core.control_age_report())
         if self.stream and self.sock is not None:
             r["serial"] = self.sock.report()
@@ -412,14 +431,17 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   max_catchup_s: float = 0.02, out_dir: str | None = None,
                   sysid: int = hil.SIM_SYSID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
                   taps_factory=None, allow_remote: bool = False, hil_peer: tuple[str, int] | None = None,
-                  hil_key: bytes | None = None, local_port: int = 0) -> int:
+                  hil_key: bytes | None = None, local_port: int = 0,
+                  protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
     ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.endpoints`).
     ``hil_peer``: the only (host, port) actuators are taken from (default: the udpout
     target; udpin: the first heartbeat's sender); ``hil_key``: sign and require signatures
-    (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from."""
+    (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from;
+    ``protocol``: HIL_STATE or sensor-level HIL (:class:`sitl.hil.Protocol`), ``gps_rate_hz``
+    the HIL_GPS rate of the latter (default: the scenario's ``[sensors.gps] rate_hz``)."""
     from autopilot.signing import Signing
 
     ep = endpoints.parse(hil_spec)
@@ -428,8 +450,13 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         check_serial_rate(ep.baud, sc.rate_hz, speed, signed=hil_key is not None)
     link = endpoints.open_link(ep) if ep.mode == "serial" else None   # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
-    core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime)
-    warm_up(sc)
+    protocol = hil.Protocol(protocol)
+    sensors = sc.sensors
+    if gps_rate_hz is not None:
+        sensors = dataclasses.replace(sensors, gps=sensors.gps.replace(rate_hz=gps_rate_hz))
+    core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
+                         protocol=protocol, sensors=sensors)
+    warm_up(sc, protocol)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID)
@@ -472,8 +499,15 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     return status
 
 
-def warm_up(sc: Scenario) -> None:
+def warm_up(sc: Scenario, protocol: hil.Protocol = hil.Protocol.STATE) -> None:
     """Compile the kernels before the link opens (one throwaway in-memory exchange)."""
+    if protocol is hil.Protocol.SENSORS:     # the reply of an autopilot flying from sensors
+        reply = hil.encode_hil_actuator_controls(0, np.zeros(16), hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP, 0,
+                                                 hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
+        SimulatorCore(sc, protocol=protocol).receive(reply)
+        rt = SimulatorCore(sc, protocol=protocol, lockstep=False)
+        rt.receive(reply)
+        rt.advance_holding()
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore
     from sitl.stream import StreamParser  # a serial link's parser: split, glued, noise

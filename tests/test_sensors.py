@@ -354,3 +354,54 @@ def test_sensors_mode_lockstep_and_real_time_exchange():
     assert SimulatorCore(sc).frames() == [SimulatorCore(sc).state_frame()]   # state mode: one HIL_STATE
     with pytest.raises(ValueError):
         SimulatorCore(sc, protocol="telepathy")
+
+
+# ---------------------------------------------------------------- the simulator process
+
+@pytest.mark.e2e
+def test_sim_process_streams_sensors_over_udp_to_a_stand_in_autopilot(tmp_path, procs, env):
+    """``saucer-sitl sim --protocol sensors --gps-rate 5`` over real UDP, lockstep, against a
+    stand-in autopilot that answers every HIL_SENSOR: one HIL_SENSOR per step, a HIL_GPS every
+    0.2 s, the flight completes and the report says what was sent."""
+    import json
+    import socket
+    import subprocess
+    import time
+
+    from conftest import cli
+
+    ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap.bind(("127.0.0.1", 0))
+    ap.settimeout(1.0)
+    port = ap.getsockname()[1]
+    out = tmp_path / "run"
+    sim = subprocess.Popen(cli("sim", "--hil", f"udpout:127.0.0.1:{port}", "--duration", "1", "--protocol",
+                               "sensors", "--gps-rate", "5", "--out", str(out)),
+                           stderr=subprocess.PIPE, text=True, env=env)
+    procs.append(sim)
+    sensor_t, gps_t = set(), set()
+    deadline = time.monotonic() + 300                  # compile + 1000 steps, bounded
+    try:
+        while sim.poll() is None and time.monotonic() < deadline:
+            try:
+                data, addr = ap.recvfrom(2048)
+            except TimeoutError:
+                continue
+            code, msgid, t, v = hil.decode_sensor_frame(data, hil.SIM_SYSID, hil.SIM_COMPID)
+            assert code == hil.OK, code
+            if msgid == hil.HIL_GPS.msgid:
+                gps_t.add(t)
+                continue
+            sensor_t.add(t)
+            reply = hil.encode_hil_actuator_controls(t, np.zeros(16), hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP,
+                                                     0, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
+            ap.sendto(reply, addr)
+    finally:
+        ap.close()
+    _, err = sim.communicate(timeout=60)
+    assert sim.returncode == 0, err
+    assert "HIL_SENSOR each step and HIL_GPS at 5 Hz" in err
+    assert sensor_t == {k * 1000 for k in range(1000)}
+    assert gps_t == {k * 200_000 for k in range(5)}
+    report = json.loads((out / "sim_report.json").read_text())
+    assert report["protocol"] == "sensors" and report["steps"] == 1000 and report["sensors"]["gps_rate_hz"] == 5.0
