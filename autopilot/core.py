@@ -290,8 +290,8 @@ class AutopilotCore:
                         "stale_timeout_s": stale_timeout_s, "reinit_gap_s": reinit_gap_s,
                         "recovery_s": recovery_s, "engage_hold_s": engage_hold_s,
                         "engage_fade_s": engage_fade_s, "timesync_rate_hz": timesync_rate_hz,
-                        "protocol": hil.Protocol.parse(protocol).value}
-        self.protocol = hil.Protocol.parse(protocol)
+                        "protocol": hil.Protocol(protocol).value}
+        self.protocol = hil.Protocol(protocol)
         self.sensors = self.protocol is hil.Protocol.SENSORS
         #: The sample message of the link, and the other protocol's (ignored and counted).
         self.stream_name = "HIL_SENSOR" if self.sensors else "HIL_STATE"

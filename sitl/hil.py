@@ -84,25 +84,6 @@ SIM_COMPID = 200            # not a MAV_COMP_ID a GCS would use
 AUTOPILOT_SYSID, AUTOPILOT_COMPID = 1, mavlink2.MAV_COMP_ID_AUTOPILOT1
 
 
-class Protocol(enum.Enum):
-    """What the simulator sends the autopilot over the HIL link (``--protocol``)."""
-
-    STATE = "state"        # HIL_STATE (#90) each period: the true state, quantised
-    SENSORS = "sensors"    # HIL_SENSOR (#107) each period and HIL_GPS (#113) at its own rate:
-                           # raw sensors, as a flight controller with SYS_HITL = 1 reads them
-
-    @classmethod
-    def parse(cls, value: Protocol | str) -> Protocol:
-        """A Protocol from itself or its name (ValueError naming the choices)."""
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(str(value).lower())
-        except ValueError:
-            raise ValueError(f"unknown HIL protocol {value!r}; use one of "
-                             f"{', '.join(p.value for p in cls)}") from None
-
-
 @dataclass(frozen=True)
 class ChannelMap(ParamBlock):
     """Which control channel drives which effector, and the normalisation limits."""
