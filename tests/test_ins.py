@@ -203,19 +203,22 @@ def test_baro_lag_compensated():
 
 # ----------------------------------------------------------------------------- the paper flight
 
-def paper_flight(noise, params=None):
-    from sensor_shim import fly_sensors
+def paper_flight(quiet: bool = False, params=None):
+    import dataclasses
 
     from sitl import scenario
+    from sitl.flight import in_process
 
-    return fly_sensors(scenario.load(), params, noise=noise)[2]
+    sc = scenario.load()
+    if quiet:
+        sc = dataclasses.replace(sc, sensors=sc.sensors.noiseless())
+    return in_process.fly(sc, params, protocol="sensors").metrics
 
 
 def test_paper_flight_from_sensors_with_default_noise_is_in_the_band():
-    """Section 5 flown from MPU-6000 / MS5611 / NEO-M8N-class sensors: the paper's band."""
-    from sensor_shim import Noise
-
-    m = paper_flight(Noise())
+    """Section 5 flown from MPU-6000 / MS5611 / NEO-M8N-class sensors (sitl.sensors
+    defaults), in process, lockstep at 1 kHz: the paper's band."""
+    m = paper_flight()
     assert not m["diverged"]
     assert m["max_abs_error_m"] < 0.5 and m["max_abs_error_after_20s_m"] < 0.2
     assert m["est_h_rms_error_after_2s_m"] < 0.1 and m["est_theta_rms_error_after_2s_rad"] < 0.01
@@ -223,14 +226,13 @@ def test_paper_flight_from_sensors_with_default_noise_is_in_the_band():
 
 def test_paper_flight_from_noiseless_sensors_estimates_the_truth():
     """All noise, biases and the baro lag zero (the INS told so): the estimates the law flew
-    on equal the truth within 5 mm, 0.5 mrad, 1 mrad and 1 mrad/s after 2 s."""
-    from sensor_shim import Noise
-
+    on equal the truth within 5 mm, 0.5 mrad, 1 mrad and 1 mrad/s after 2 s, and the flight
+    is within 2 cm of the truth-fed one (state mode: max |e| 0.015 m, 0.0026 m after 20 s)."""
     from autopilot.controller import ControllerParams
 
-    m = paper_flight(Noise.zero(), ControllerParams(ins=NO_LAG))
+    m = paper_flight(quiet=True, params=ControllerParams(ins=NO_LAG))
     assert m["est_h_max_abs_error_after_2s_m"] < 5e-3
     assert m["est_mu_max_abs_error_after_2s_rad"] < 5e-4
     assert m["est_theta_max_abs_error_after_2s_rad"] < 1e-3
     assert m["est_q_max_abs_error_after_2s_rad_s"] < 1e-3
-    assert m["max_abs_error_m"] < 0.05 and m["max_abs_error_after_20s_m"] < 0.01
+    assert m["max_abs_error_m"] < 0.035 and m["max_abs_error_after_20s_m"] < 0.01

@@ -1,6 +1,7 @@
 """The autopilot core in sensors mode (issue 13): HIL_SENSOR answered through the INS,
 HIL_GPS taken unanswered, the other protocol's messages ignored and counted, the reset bit,
-the journal replayed bit for bit. Flights are lockstep in memory (tests/sensor_shim.py)."""
+the journal replayed bit for bit. Flights are lockstep in memory against the simulator core
+in sensors mode (sitl.sensors models)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from sensor_shim import Noise, SensorSim
 
 from autopilot import ins
 from autopilot import signals as sig
@@ -19,33 +19,39 @@ from sitl.flight import replay as rp
 from sitl.simulator import SimulatorCore
 from telemetry import journal, rundir
 
+SENSORS = hil.Protocol.SENSORS
+
 
 def short(duration_s: float):
     return dataclasses.replace(scenario.load(), duration_s=duration_s)
 
 
-def fly(sc, ap: AutopilotCore, shim: SensorSim, record=None, steps: int | None = None) -> None:
+def noiseless(sc):
+    return dataclasses.replace(sc, sensors=sc.sensors.noiseless())
+
+
+def fly(ap: AutopilotCore, sim: SimulatorCore, record=None, steps: int | None = None) -> None:
     """Lockstep: every frame of a step to the core, its reply to the simulator."""
     n = 0
-    while not shim.sim.done and (steps is None or n < steps):
+    while not sim.done and (steps is None or n < steps):
         reply = None
-        for f in shim.frames():
+        for f in sim.frames():
             got = ap.receive(f, None)
             if record is not None:
                 record(0.0, f, got)
             reply = got or reply
-        assert reply is not None and shim.sim.receive(reply)
+        assert reply is not None and sim.receive(reply)
         n += 1
 
 
 def test_sensor_samples_are_answered_and_fixes_are_not():
     sc = short(0.5)
     ap = AutopilotCore(ControllerParams(), sc, protocol="sensors")
-    shim = SensorSim(sc)
+    sim = SimulatorCore(sc, protocol=SENSORS)
     replies = fixes = 0
-    while not shim.sim.done:
+    while not sim.done:
         reply = None
-        for f in shim.frames():
+        for f in sim.frames():
             got = ap.receive(f)
             if hil.decode(f).msgid == hil.HIL_GPS.msgid:
                 fixes += 1
@@ -53,10 +59,11 @@ def test_sensor_samples_are_answered_and_fixes_are_not():
             else:
                 replies += got is not None
                 reply = got
-        assert shim.sim.receive(reply)
+        assert sim.receive(reply)
     assert replies == sc.steps == len(ap.rows)
-    assert fixes == ap.gps_fixes == 4        # fixes at 0, 0.1, 0.2, 0.3 s arrive 0.1 s late
-    assert not ap.rejected and not ap.ignored
+    # fixes at 0, 0.1, ..., 0.4 s; the first comes before the first sample: nothing to fuse into
+    assert fixes == 5 and ap.gps_fixes == 4 and ap.ignored == {"HIL_GPS": 1}
+    assert not ap.rejected
     assert ap.failsafe_report()["protocol"] == "sensors"
 
 
@@ -64,7 +71,7 @@ def test_hil_state_in_sensors_mode_and_hil_sensor_in_state_mode_are_ignored_and_
     sc = short(0.1)
     sim = SimulatorCore(sc)
     state = sim.state_frame()
-    sensor = SensorSim(sc).frames()[-1]
+    sensor = SimulatorCore(sc, protocol=SENSORS).frames()[-1]
     ap_s = AutopilotCore(ControllerParams(), sc, protocol="sensors")
     assert ap_s.receive(state) is None and ap_s.ignored == {"HIL_STATE": 1} and not ap_s.rejected
     assert not ap_s.rows
@@ -72,8 +79,7 @@ def test_hil_state_in_sensors_mode_and_hil_sensor_in_state_mode_are_ignored_and_
     assert ap_t.receive(sensor) is None and ap_t.ignored == {"HIL_SENSOR": 1} and not ap_t.rejected
     assert ap_t.receive(state) is not None and len(ap_t.rows) == 1      # its own message flies
     # a refusal is still a refusal: a HIL_SENSOR from another system
-    other = SensorSim(sc)
-    other.sim.sysid = 7
+    other = SimulatorCore(sc, sysid=7, protocol=SENSORS)
     assert ap_s.receive(other.frames()[-1]) is None and ap_s.rejected[hil.Drop.WRONG_SOURCE] == 1
 
 
@@ -89,10 +95,10 @@ def test_a_fix_before_the_first_sample_is_ignored():
 def test_reset_bit_reinitialises_the_ins_and_the_law():
     sc = short(2.0)
     ap = AutopilotCore(ControllerParams(), sc, protocol="sensors")
-    shim = SensorSim(sc, Noise.zero())
-    fly(sc, ap, shim, steps=1000)
+    sim = SimulatorCore(noiseless(sc), protocol=SENSORS)
+    fly(ap, sim, steps=1000)
     assert ap.reinits == 0 and ap.s_ins[ins.S_K] == 999
-    frames = shim.frames()
+    frames = sim.frames()
     v = hil.decode(frames[-1]).fields
     imu = np.array([*v[1:14], v[14]], dtype=float)
     imu[hil.IMU_P_ABS_PA] *= 100.0
@@ -112,7 +118,7 @@ def test_a_sensors_mode_flight_replays_bit_for_bit(tmp_path):
     path = tmp_path / journal.FILENAME
     w = journal.JournalWriter(path, {"scenario": rundir.jsonable(sc), "params": rundir.jsonable(params),
                                      "core": rundir.jsonable(ap.options), "clock": "none"})
-    fly(sc, ap, SensorSim(sc), record=w.receive)
+    fly(ap, SimulatorCore(sc, protocol=SENSORS), record=w.receive)
     w.close()
     header, records = journal.read(path)
     assert header["core"]["protocol"] == "sensors"
@@ -128,7 +134,7 @@ def test_history_records_the_estimate_the_law_flew_on(protocol):
     sc = short(0.3)
     ap = AutopilotCore(ControllerParams(), sc, protocol=protocol)
     if protocol == "sensors":
-        fly(sc, ap, SensorSim(sc, Noise.zero()))
+        fly(ap, SimulatorCore(noiseless(sc), protocol=SENSORS))
     else:
         sim = SimulatorCore(sc)
         while not sim.done:
