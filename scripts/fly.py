@@ -28,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     controller_args(p)
     p.add_argument("--in-process", action="store_true", help="fly the same closed loop in one process")
     p.add_argument("--real-time", action="store_true", help="step the simulator on the wall clock")
+    p.add_argument("--protocol", choices=("state", "sensors"), default="state",
+                   help="HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS) flown through the autopilot's INS")
     p.add_argument("--link", choices=("udp", "pty"), default="udp",
                    help="HIL link of the two processes: udp (default), or pty: a serial line over two "
                         "pseudo-terminals with the wire time of --baud emulated (try a baud rate before "
@@ -167,7 +169,8 @@ def run_cli(args) -> int:
             bar.update(k * sc.period_us * 1e-6, err)
 
         res = in_process.fly(sc, params, progress=progress if bar else None,
-                         sim_taps=telemetry_factory("sim", args), ap_taps=telemetry_factory("autopilot", args))
+                         sim_taps=telemetry_factory("sim", args), ap_taps=telemetry_factory("autopilot", args),
+                         protocol=args.protocol)
         if bar:
             bar.close()
         summary = res.summary()
@@ -195,9 +198,11 @@ def run_cli(args) -> int:
             ap_args += ["--signing-key-file", os.path.abspath(args.signing_key_file)]   # a path, never the key
         if args.allow_remote:
             ap_args += ["--allow-remote"]
+        protocol_args = ["--protocol", args.protocol] if args.protocol != "state" else []
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
-            timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice, child_args=telemetry_passthrough(args),
+            timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice,
+            child_args=telemetry_passthrough(args) + protocol_args,
             autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
             reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms)
         summary["run_dir"] = str(out)
