@@ -37,6 +37,11 @@ EKF's gains come from the sensor figures (the same table the datasheets give) an
 weights GPS by the receiver's own epv. Horizontal accelerometer bias and pitch are
 separable only when θ changes (in steady flight δθ = b_ax / g: 5 mrad for 50 mg).
 
+Height reference: the barometer, as PX4's EKF2 with EKF2_HGT_REF = baro. GPS altitude
+(σ 3.2 m for an M8N) corrects the baro bias only slowly (INS_BARO_B_SD0 = 5 cm, walk
+1 mm/√s): with 0.5 m the estimate followed the GPS noise and ĥ wandered 0.10 m in the
+paper flight, 0.036 m with 5 cm (measured).
+
 What is not fused: the magnetometer (the heading is the GPS course; pitch from it would
 need the field model the simulator uses), the differential pressure (the law flies the
 nominal airspeed), the GPS horizontal position (nothing longitudinal depends on it).
@@ -119,7 +124,7 @@ class INSParams(ParamBlock):
     vel_sd0: float = param(2.0, 1e-3, 50.0, "m/s", "initial velocity uncertainty", "INS_VEL_SD0")
     baro_noise: float = param(0.1, 1e-4, 10.0, "m", "barometric altitude noise (per sample)", "INS_BARO_NSE")
     baro_tau_s: float = param(0.01, 0.0, 1.0, "s", "barometer lag compensated", "INS_BARO_TAU")
-    baro_bias_sd0: float = param(0.5, 1e-4, 100.0, "m", "initial baro bias uncertainty", "INS_BARO_B_SD0")
+    baro_bias_sd0: float = param(0.05, 1e-4, 100.0, "m", "initial baro bias uncertainty", "INS_BARO_B_SD0")
     baro_bias_walk: float = param(1e-3, 1e-9, 1.0, "m/sqrt(s)", "baro bias random walk", "INS_BARO_BRW")
     gps_alt_noise: float = param(1.5, 0.01, 100.0, "m", "GPS altitude noise (floor of epv)", "INS_GPS_ALT_NSE")
     gps_vel_noise: float = param(0.1, 1e-3, 10.0, "m/s", "GPS velocity noise", "INS_GPS_VEL_NSE")
