@@ -19,7 +19,7 @@ noise densities below), and corrected by scalar updates:
 
 * barometer, every sample that has a new one (``fields_updated``):
   z = alt_baro − τ_b v_d ≈ h + b_baro (first-order lag τ_b compensated with the estimated
-  climb rate, exact for a lag at constant ḣ; 10 cm at 5 m/s and τ_b = 20 ms), R = σ_baro²;
+  climb rate, exact for a lag at constant ḣ: 5 cm at 5 m/s and the MS5611's 10 ms), R = σ_baro²;
 * GPS (5-10 Hz), each fix against the state ``INS_GPS_DELAY`` earlier, kept in a ring of
   [h, v_h, v_d] per sample (with every later correction added: :func:`delayed`): alt
   (R = max(epv, σ_gps,alt)²), horizontal speed √(v_n² + v_e²) and v_d (R = σ_gps,vel²).
@@ -31,11 +31,11 @@ noise densities below), and corrected by scalar updates:
 Why a Kalman filter rather than a complementary filter. θ is observable only through the
 velocity error it makes (a pitch error δθ tilts gravity into v̇_h: δv̇_h ≈ −g δθ), and b_q
 only through θ; the coupling is three integrators deep, the time constants follow from
-the noise figures (gyro bias in about 10 s, measured in tests/test_ins.py), and a fixed-
-gain complementary filter would have to hand-tune a 3rd-order loop per sensor set. The
+the noise figures (a 0.3 °/s gyro bias within 0.5 mrad/s in 20 s: tests/test_ins.py),
+and a fixed-gain complementary filter would have to hand-tune a 3rd-order loop per sensor set. The
 EKF's gains come from the sensor figures (the same table the datasheets give) and it
 weights GPS by the receiver's own epv. Horizontal accelerometer bias and pitch are
-separable only when θ changes (in steady flight δθ = b_ax / g: 5 mrad for 50 mg).
+separable only when θ changes (in steady flight δθ = b_ax / g: 2 mrad for 2 mg).
 
 Height reference: the barometer, as PX4's EKF2 with EKF2_HGT_REF = baro. GPS altitude
 (σ 3.2 m for an M8N) corrects the baro bias only slowly (INS_BARO_B_SD0 = 5 cm, walk
@@ -47,10 +47,18 @@ need the field model the simulator uses), the differential pressure (the law fli
 nominal airspeed), the GPS horizontal position (nothing longitudinal depends on it).
 
 Output, the :mod:`autopilot.estimator` measurement [h, v_n, v_e, v_d, θ, q, f_x, f_z]:
-the filter's h and v (v_h split along the GPS course), θ, the bias-corrected gyro through
-a first-order low-pass at ``INS_Q_LPF`` (0: none) and the bias-corrected specific force.
-The law differentiates q (Eqs. (23), (29) through the FTCD), so white gyro noise reaches the
-elevator at full bandwidth; the low-pass is the trade (README: elevator total variation).
+the filter's h and v (v_h split along the GPS course), θ, the bias-corrected gyro (through
+a first-order low-pass at ``INS_Q_LPF``, default none) and the bias-corrected specific
+force (low-pass ``INS_F_LPF``, default none). The law differentiates its estimates through
+the FTCD chain (Eqs. (16), (23), (29)), so sensor noise reaches the elevator at full
+bandwidth: over the paper flight from MPU-6000-class sensors the elevator travels 1017°
+(34° from HIL_STATE), almost all of it the accelerometer's 400 µg/√Hz through the
+estimator's μ̇ path (accelerometer noise alone: 1003°). Measured: INS_Q_LPF 100 rad/s
+1012°, 300 rad/s 1017° (the gyro's noise reaches the law through θ̂ = ∫ q, not through q);
+INS_F_LPF 100 rad/s 260° (251° with INS_Q_LPF 100), tracking unchanged; it stays off by
+default because its lag adds to the estimator's 200 rad/s accelerometer low-pass, whose
+lag at 60 rad/s let 40 of the 64 corners diverge (autopilot/estimator.py), and with an
+interim noise model INS_Q_LPF 100 + INS_F_LPF 100 diverged at 0.85 s.
 
 Initial alignment (first IMU sample): h from the barometer, θ = atan2(f_x, −f_z) (the
 specific force taken as gravity: an error of a_n / g under a normal acceleration a_n),
