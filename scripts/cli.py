@@ -98,6 +98,23 @@ def _signing_args(p: argparse.ArgumentParser) -> None:
                         "or set $SAUCER_SITL_SIGNING_KEY. Unsigned or wrongly signed messages are dropped")
 
 
+def _board_args(p: argparse.ArgumentParser) -> None:
+    """``sim --board``: drive a real flight controller in HITL (sitl/board.py)."""
+    p.add_argument("--protocol", choices=("state", "sensors"), default="state",
+                   help="what the HIL link carries: HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS)")
+    p.add_argument("--board", choices=("px4",), default=None,
+                   help="drive a flight controller on --hil DEVICE,BAUD as jMAVSim/Gazebo do a PX4 board in "
+                        "HITL: heartbeats, sensors, its HIL_ACTUATOR_CONTROLS applied (real time)")
+    p.add_argument("--gcs-forward", metavar="ENDPOINT",
+                   help="--board: the board's other traffic to this ground station and back (udpout:HOST:PORT)")
+    p.add_argument("--channel-map", metavar="NAME=CH,...",
+                   help="--board: controls[] index of each effector (default PX4's fixed-wing AERT order: "
+                        "ch_taileron=0,ch_elevator=1,ch_rudder=2,ch_throttle=3)")
+    p.add_argument("--sensor-rate", type=_positive(float), default=250.0, metavar="HZ",
+                   help="--board: HIL_SENSOR rate [Hz]")
+    p.add_argument("--gps-rate", type=_positive(float), default=10.0, metavar="HZ", help="--board: HIL_GPS rate [Hz]")
+
+
 def _host_port(s: str) -> tuple[str, int]:
     host, sep, port = s.rpartition(":")
     try:
@@ -310,7 +327,24 @@ def cmd_sim(args) -> int:
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
-                         local_port=args.hil_local_port)
+                         local_port=args.hil_local_port, **board_options(args))
+
+
+def board_options(args) -> dict:
+    """``sim --board``: the HITL board link's options (sitl/board.py), checked here."""
+    if args.board is None:
+        if args.gcs_forward or args.channel_map:
+            raise UsageError("--gcs-forward and --channel-map are for a HITL board (--board px4)")
+        return {}
+    from sitl.board import BoardRates, parse_channel_map
+
+    if args.protocol != "sensors":
+        raise UsageError("a HITL board reads raw sensors: --board needs --protocol sensors")
+    if args.speed != 1.0:
+        raise UsageError("a HITL board runs on its own clock: --board flies at --speed 1 only")
+    return {"board": args.board, "gcs_forward": args.gcs_forward,
+            "channel_map": parse_channel_map(args.channel_map or ""),
+            "board_rates": BoardRates(sensor_hz=args.sensor_rate, gps_hz=args.gps_rate)}
 
 
 def cmd_autopilot(args) -> int:
@@ -473,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     _hil_link_args(s, "actuators")
     _allow_remote_arg(s)
     _telemetry_args(s)
+    _board_args(s)
     s.set_defaults(func=cmd_sim)
 
     a = sub.add_parser("autopilot", help="the autopilot process on its own")

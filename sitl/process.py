@@ -412,15 +412,23 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   max_catchup_s: float = 0.02, out_dir: str | None = None,
                   sysid: int = hil.SIM_SYSID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
                   taps_factory=None, allow_remote: bool = False, hil_peer: tuple[str, int] | None = None,
-                  hil_key: bytes | None = None, local_port: int = 0) -> int:
+                  hil_key: bytes | None = None, local_port: int = 0, board: str | None = None,
+                  **board_options) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
     ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.endpoints`).
     ``hil_peer``: the only (host, port) actuators are taken from (default: the udpout
     target; udpin: the first heartbeat's sender); ``hil_key``: sign and require signatures
-    (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from."""
+    (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from; ``board``:
+    drive a HITL flight controller instead (:mod:`sitl.board_process`, ``board_options``)."""
     from autopilot.signing import Signing
+
+    if board is not None:
+        from sitl.board_process import run_board
+
+        return run_board(sc, hil_spec, board, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s,
+                         out_dir=out_dir, sysid=sysid, allow_remote=allow_remote, **board_options)
 
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)

@@ -255,6 +255,16 @@ class SimulatorCore:
             self._fresh = True
         return True
 
+    def apply_controls(self, controls: np.ndarray) -> None:
+        """Real time: fly these 16 controls from the next tick on (a HITL board's, already
+        judged by :class:`sitl.board.BoardLink`: its time_usec is the board's clock, not ours).
+        Their age is counted from now, the step they arrived in."""
+        self.u = hil.controls_to_actuators(np.asarray(controls, dtype=np.float64), self.cmap)
+        self._frame = None
+        self._taken_us = self.t_us
+        self.replies += 1
+        self._fresh = True
+
     def _timesync(self, data: bytes, now_sim_ns: int | None) -> None:
         """Answer a TIMESYNC request (tc1 = 0) from the autopilot; an answer (tc1 ≠ 0) is ignored.
 

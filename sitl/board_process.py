@@ -1,0 +1,303 @@
+"""The simulator process towards a HITL board (``sim --board px4``): a thin asyncio shell.
+
+It owns the serial line to the board, the ground-station socket and the clock, and feeds
+:class:`sitl.board.BoardLink` (heartbeats, sensor streams, forwarding) and the simulator core
+(the plant, real time only). The plant is held at its initial state until the board first
+sends armed controls (a board needs sensors to pass its preflight checks and arm; the flight
+starts then, as the real-time loop of :mod:`sitl.process` starts with the first actuator);
+from then on it steps at the scenario's rate on the wall clock, flying the newest controls.
+
+    sensors  board's heartbeat heard ─┐
+    heartbeat 1 Hz ──────────────────►├─ HIL_SENSOR 250 Hz, HIL_GPS 10 Hz ──► serial ──► board
+    plant ◄── controls (armed in HIL) ◄── HIL_ACTUATOR_CONTROLS ◄────────────────────────┘
+    ground station ◄──► every other frame, whole and unchanged ◄──► board
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl import endpoints, hil
+from sitl.board import Board, BoardLink, BoardRates
+from sitl.scenario import Scenario
+from sitl.simulator import SimulatorCore
+from sitl.stream import StreamParser
+from telemetry import rundir
+
+_clock = time.perf_counter
+
+# ISA troposphere (ICAO Doc 7488), for the temporary sensor shim below
+_P0_HPA, _T0_K, _LAPSE_K_M, _EXP = 1013.25, 288.15, 0.0065, 5.25588
+_RHO0 = 1.225
+#: Earth's field at the start point, NED [gauss] (jMAVSim's Zurich default, 63.3° inclination)
+_MAG_NED_GAUSS = (0.21523, 0.00799, 0.42906)
+
+
+class PlantSensors:
+    """TEMPORARY shim: HIL_SENSOR / HIL_GPS from the plant's HIL_STATE values, noise-free.
+
+    Stands in for the sensor models of ``SimulatorCore(protocol="sensors")`` until they are
+    on this branch; then the board link takes its frames from there and this class goes.
+    Accelerometer = the specific force of HIL_STATE [m/s²], gyro = its body rates [rad/s],
+    barometer = ISA pressure at the altitude [hPa], magnetometer = a fixed NED field rotated
+    into the body by pitch and heading [gauss], GPS = the position and NED velocity."""
+
+    def __init__(self, core: SimulatorCore, sysid: int, compid: int) -> None:
+        self.core = core
+        self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+    def _state(self) -> tuple:
+        return hil.decode(self.core.state_frame()).fields
+
+    def _frame(self, msg, seq: int) -> bytes:
+        self._mav.seq = seq
+        return bytes(msg.pack(self._mav))
+
+    def hil_sensor(self, seq: int) -> bytes:
+        t, roll, pitch, yaw, p, q, r, _, _, alt_mm, vn, ve, vd, ax, ay, az = self._state()
+        g = hil.G0_M_S2 * 1e-3
+        h = alt_mm * 1e-3
+        temp_k = _T0_K - _LAPSE_K_M * h
+        v2 = (vn * vn + ve * ve + vd * vd) * 1e-4
+        rho = _RHO0 * (temp_k / _T0_K) ** (_EXP - 1.0)
+        # NED -> body for roll 0: about z by the heading, then about y by the pitch
+        mn, me, md = _MAG_NED_GAUSS
+        cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+        x1, y1 = cy * mn + sy * me, -sy * mn + cy * me
+        mx, mz = cp * x1 - sp * md, sp * x1 + cp * md
+        return self._frame(mavlink2.MAVLink_hil_sensor_message(
+            t, ax * g, ay * g, az * g, p, q, r, mx, y1, mz, _P0_HPA * (temp_k / _T0_K) ** _EXP,
+            0.5 * rho * v2 * 1e-2, h, temp_k - 273.15, 0x1FFF, 0), seq)
+
+    def hil_gps(self, seq: int) -> bytes:
+        t, _, _, _, _, _, _, lat, lon, alt_mm, vn, ve, vd, _, _, _ = self._state()
+        vel = math.hypot(vn, ve)      # ground speed [cm/s]; course 65535 = unknown
+        cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000 if vel > 0 else 65535
+        return self._frame(mavlink2.MAVLink_hil_gps_message(
+            t, 3, lat, lon, alt_mm, 30, 50, min(round(vel), 65534), vn, ve, vd, cog, 10, 0, 0), seq)
+
+
+class BoardFailed(RuntimeError):
+    """The board did not answer (no heartbeat, no controls); exit status 1."""
+
+
+class BoardShell:
+    """Serial line, ground-station socket and clock around a :class:`BoardLink` and the plant."""
+
+    def __init__(self, core: SimulatorCore, link: BoardLink, serial, gcs_ep=None, *,
+                 timeout_s: float = 10.0, startup_timeout_s: float = 120.0) -> None:
+        self.core, self.link, self.serial = core, link, serial
+        self.gcs_ep = gcs_ep
+        self.gcs_sock = None
+        self.gcs_addr = None if gcs_ep is None or gcs_ep.mode == "in" else endpoints.resolve(gcs_ep.host, gcs_ep.port)
+        self.gcs_parser = StreamParser()
+        self.timeout_s, self.startup_timeout_s = timeout_s, startup_timeout_s
+        self.t0 = math.nan            # link open [perf_counter s]
+        self.started_s = math.nan     # first armed controls: the plant's clock starts [s of the link]
+        self.last_controls_s = math.nan
+        self.send_errors = {"board": 0, "gcs": 0}
+        self.wall_s = math.nan
+        self.finished: asyncio.Future | None = None
+        self._sleeper: asyncio.Future | None = None   # the loop's sleep, cut short by _wake
+        self._sleep_until = math.inf
+
+    def now(self) -> float:
+        return _clock() - self.t0
+
+    def _flush(self) -> None:
+        for frame in self.link.to_board():
+            try:
+                self.serial.sendto(frame)
+            except OSError:
+                self.send_errors["board"] += 1
+        frames = self.link.to_gcs()
+        if self.gcs_sock is not None and self.gcs_addr is not None:
+            for frame in frames:
+                try:
+                    self.gcs_sock.sendto(frame, self.gcs_addr)
+                except OSError:
+                    self.send_errors["gcs"] += 1
+
+    def _on_serial(self) -> None:
+        while True:
+            try:
+                frame, _ = self.serial.recvfrom()
+            except BlockingIOError:
+                break
+            except ConnectionError as exc:
+                asyncio.get_running_loop().remove_reader(self.serial.fileno())
+                self._finish(BoardFailed(f"serial line lost: {exc}"))
+                return
+            now = self.now()
+            self.link.receive_board(frame, now)
+            if self.link.fresh:
+                self.link.taken()
+                self.last_controls_s = now
+                if math.isnan(self.started_s) and self.link.armed:
+                    self.started_s = now
+                    self._wake()             # the plant's clock starts now
+                if not math.isnan(self.started_s):
+                    self.core.apply_controls(self.link.controls)
+            if not self.serial.pending:
+                break
+        if self.link.get_timer() < self._sleep_until:
+            self._wake()                     # the board's heartbeat started the sensor streams
+        self._flush()
+
+    def _wake(self) -> None:
+        if self._sleeper is not None and not self._sleeper.done():
+            self._sleeper.set_result(None)
+
+    async def _sleep_to(self, t: float) -> None:
+        """Sleep until ``t`` [s of the link clock], or until a frame moves the next deadline."""
+        loop = asyncio.get_running_loop()
+        fut = self._sleeper = loop.create_future()
+        self._sleep_until = t
+        handle = loop.call_later(max(0.0, t - self.now()), lambda: fut.done() or fut.set_result(None))
+        try:
+            await fut
+        finally:
+            handle.cancel()
+            self._sleeper, self._sleep_until = None, math.inf
+
+    def _on_gcs(self) -> None:
+        try:
+            data, addr = self.gcs_sock.recvfrom(65536)
+        except (BlockingIOError, InterruptedError, ConnectionError):
+            return
+        if self.gcs_ep.mode == "in":
+            self.gcs_addr = addr        # udpin: answer whoever spoke last, as pymavlink does
+        for frame in self.gcs_parser.feed(data):
+            self.link.receive_gcs(frame, self.now())
+        self._flush()
+
+    def _finish(self, exc: Exception | None = None) -> None:
+        if self.finished is not None and not self.finished.done():
+            if exc is None:
+                self.finished.set_result(True)
+            else:
+                self.finished.set_exception(exc)
+
+    async def _loop(self) -> None:
+        core, link = self.core, self.link
+        period = core.period_us * 1e-6
+        while not core.done:
+            now = self.now()
+            link.handle_timer(now)
+            self._flush()
+            if not math.isnan(self.started_s):
+                due = int((now - self.started_s) / period)   # ticks the wall clock has reached
+                while core.k < due and not core.done:
+                    core.advance_holding()
+                if now - self.last_controls_s > self.timeout_s:
+                    raise BoardFailed(f"no HIL_ACTUATOR_CONTROLS from the board for {self.timeout_s:g} s "
+                                      f"(step {core.k}); controls {link.report()['from_board']}")
+                nxt = min(link.get_timer(), self.started_s + (core.k + 1) * period)
+            else:
+                if now > self.startup_timeout_s:
+                    raise BoardFailed(self._silent_board(now))
+                nxt = link.get_timer()
+            await self._sleep_to(nxt)
+        self.wall_s = self.now() - self.started_s
+        self._finish()
+
+    def _silent_board(self, now: float) -> str:
+        link = self.link
+        if link.board is None:
+            return (f"no heartbeat from a flight controller on {self.serial.ep} in {now:.0f} s "
+                    f"({link.sent['HEARTBEAT']} heartbeats sent): is it powered, is its MAVLink instance "
+                    f"on this port, and is this the right baud rate?")
+        return (f"the board (system {link.board.sysid}) sent no armed HIL controls in {now:.0f} s "
+                f"({link.applied + link.disarmed} controls, {link.disarmed} disarmed): is SYS_HITL = 1, "
+                f"a HIL airframe set, and the vehicle armed?")
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.finished = loop.create_future()
+        if self.gcs_ep is not None:
+            self.gcs_sock = endpoints.udp_socket(self.gcs_ep)
+            loop.add_reader(self.gcs_sock.fileno(), self._on_gcs)
+        loop.add_reader(self.serial.fileno(), self._on_serial)
+        for sig_ in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig_, lambda: self._finish(BoardFailed("stopped by signal")))
+        self.t0 = _clock()
+        gcs = "none" if self.gcs_ep is None else str(self.gcs_ep)
+        print(f"sim: board {Board.PX4.value} on {self.serial.ep} (real time, {self.core.steps} steps of "
+              f"{self.core.period_us} µs once armed), ground station {gcs}", file=sys.stderr, flush=True)
+        task = asyncio.ensure_future(self._loop())
+        task.add_done_callback(lambda t: t.cancelled() or self._finish(t.exception()))
+        try:
+            await self.finished
+        finally:
+            task.cancel()
+            loop.remove_reader(self.serial.fileno())
+            if self.gcs_sock is not None:
+                loop.remove_reader(self.gcs_sock.fileno())
+                self.gcs_sock.close()
+            self.serial.close()
+
+    def report(self) -> dict:
+        r = {"mode": "board", "board": Board.PX4.value, "steps": self.core.k, "replies": self.core.replies,
+             "held_periods": self.core.held, "wall_seconds": self.wall_s,
+             "started_after_s": self.started_s, "send_errors": self.send_errors,
+             "applied_u": self.core.u.tolist(), "gcs_parser": self.gcs_parser.counters(),
+             "board_link": self.link.report(), "serial": self.serial.report()}
+        r.update(self.core.control_age_report())
+        return r
+
+
+def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | None = None,
+              channel_map: hil.ChannelMap | None = None, board_rates: BoardRates | None = None,
+              timeout_s: float = 10.0, startup_timeout_s: float = 120.0, out_dir: str | None = None,
+              sysid: int = hil.SIM_SYSID, allow_remote: bool = False) -> int:
+    """Drive a HITL board on serial ``hil_spec`` to the end of the scenario; the exit status."""
+    from sitl.board import PX4_FW_CHANNEL_MAP
+
+    Board(board)
+    ep = endpoints.parse(hil_spec)
+    if ep.mode != "serial":
+        raise endpoints.EndpointError(f"--board needs a serial device (DEVICE,BAUD), not {ep}")
+    gcs_ep = None
+    if gcs_forward is not None:
+        gcs_ep = endpoints.parse(gcs_forward)
+        if gcs_ep.mode == "serial":
+            raise endpoints.EndpointError(f"--gcs-forward needs a UDP endpoint, not {gcs_ep}")
+        endpoints.check_endpoint("sim: ground-station forward", gcs_ep, allow_remote)
+    serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
+    endpoints.install_event_loop_policy()
+    core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False)
+    from sitl.process import warm_up
+
+    warm_up(sc)
+    link = BoardLink(PlantSensors(core, sysid, hil.SIM_COMPID), board_rates, sysid=sysid)
+    shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s)
+    status = 0
+    try:
+        asyncio.run(shell.run())
+    except BoardFailed as exc:
+        print(f"sim: ERROR: {exc}", file=sys.stderr, flush=True)
+        status = 1
+    report = shell.report()
+    if out_dir:
+        d = Path(out_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        rundir.write_sim(d, core.flown())
+        (d / "sim_report.json").write_text(json.dumps(report, indent=2) + "\n")
+    hb = report["board_link"]["board_heartbeat"]
+    who = f"system {hb['sysid']} type {hb['type']} autopilot {hb['autopilot']}" if hb else "silent"
+    print(f"sim: board {who}, {report['steps']} steps, controls applied {link.applied} / disarmed {link.disarmed}, "
+          f"sent {dict(link.sent)}", file=sys.stderr, flush=True)
+    if core.diverged:
+        status = status or 1
+    return status
+
+
+__all__ = ["BoardShell", "PlantSensors", "run_board"]

@@ -1,0 +1,1 @@
+"""Stand-in flight controllers: processes that speak a real board's HITL protocol, for tests."""
