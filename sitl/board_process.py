@@ -254,6 +254,22 @@ class BoardShell:
         return r
 
 
+def check_line(baud: float, rates: BoardRates) -> None:
+    """Refuse (EndpointError, exit 2) sensor rates the line to the board cannot carry: HIL_SENSOR
+    and HIL_GPS at their longest, and the heartbeat, within :data:`~sitl.serial_link.MAX_UTILISATION`."""
+    from sitl.serial_link import BITS_PER_BYTE, MAX_UTILISATION, frame_bytes
+
+    need = (rates.sensor_hz * frame_bytes(mavlink2.MAVLink_hil_sensor_message.unpacker.size)
+            + rates.gps_hz * frame_bytes(mavlink2.MAVLink_hil_gps_message.unpacker.size)
+            + rates.heartbeat_hz * frame_bytes(hil.HEARTBEAT.length))
+    have = MAX_UTILISATION * baud / BITS_PER_BYTE
+    if need > have:
+        raise endpoints.EndpointError(
+            f"HIL_SENSOR at {rates.sensor_hz:g} Hz and HIL_GPS at {rates.gps_hz:g} Hz need {need:.0f} bytes/s; "
+            f"a {baud:g} baud line carries {have:.0f} ({MAX_UTILISATION:.0%}): use 921600 baud (a board's USB "
+            f"port) or lower --sensor-rate")
+
+
 def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | None = None,
               channel_map: hil.ChannelMap | None = None, board_rates: BoardRates | None = None,
               timeout_s: float = 10.0, startup_timeout_s: float = 120.0, out_dir: str | None = None,
@@ -271,6 +287,7 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
         if gcs_ep.mode == "serial":
             raise endpoints.EndpointError(f"--gcs-forward needs a UDP endpoint, not {gcs_ep}")
         endpoints.check_endpoint("sim: ground-station forward", gcs_ep, allow_remote)
+    check_line(ep.baud, board_rates or BoardRates())
     serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
     core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False)

@@ -167,6 +167,24 @@ def test_channel_map_option():
         parse_channel_map("ch_flaps=4")
 
 
+def test_the_command_line_refuses_what_a_board_cannot_do(tmp_path, capsys):
+    from scripts.cli import main
+
+    base = ["sim", "--hil", "/dev/ttyACM_no_such_board,921600", "--board", "px4", "--duration", "1"]
+    assert main([*base, "--protocol", "state"]) == 2
+    assert "needs --protocol sensors" in capsys.readouterr().err
+    assert main([*base, "--protocol", "sensors", "--speed", "2"]) == 2
+    assert "--speed 1 only" in capsys.readouterr().err
+    assert main([*base, "--protocol", "sensors"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["sim", "--hil", "udpout:127.0.0.1:14560", "--protocol", "sensors", "--board", "px4"]) == 2
+    assert "needs a serial device" in capsys.readouterr().err
+    assert main([*base[:2], "/dev/ttyACM_no_such_board,57600", *base[3:], "--protocol", "sensors"]) == 2
+    assert "57600 baud line carries" in capsys.readouterr().err
+    assert main(["sim", "--gcs-forward", "udpout:127.0.0.1:14550"]) == 2
+    assert "for a HITL board" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------- the stand-in board
 
 def test_standin_is_silent_until_a_heartbeat_and_answers_sensors_at_200_hz():
@@ -232,7 +250,8 @@ def test_the_simulator_drives_a_standin_px4_board_over_a_pty(tmp_path, env, proc
     try:
         standin = subprocess.Popen(
             [sys.executable, "-m", "sitl.boards.px4_standin", "--fd", str(master), "--param", "SI_PITCH_DAMP=0",
-             "--param", f"SI_ELEV_TRIM={elevator}", "--report", str(tmp_path / "standin.json")],
+             "--param", f"SI_ELEV_TRIM={elevator}", "--armed-after", "0.5",
+             "--report", str(tmp_path / "standin.json")],
             pass_fds=(master,), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(standin)
         sim = subprocess.Popen(
@@ -273,7 +292,9 @@ def test_the_simulator_drives_a_standin_px4_board_over_a_pty(tmp_path, env, proc
     assert 0.7 * 250 <= fc["rates_hz"]["HIL_SENSOR"] <= 1.3 * 250
     assert 0.7 * 10 <= fc["rates_hz"]["HIL_GPS"] <= 1.3 * 10
     # the board's controls were flown through the channel map: elevator = 0.2 of its limit
-    assert link["controls_applied"] > 100 and link["controls_disarmed"] == 0 and link["motor_outputs"] == [3]
+    assert link["controls_applied"] > 100 and link["motor_outputs"] == [3]
+    # disarmed for its first 0.5 s: counted, and the plant waited for the armed board
+    assert link["controls_disarmed"] > 10 and rep["started_after_s"] >= link["board_heartbeat"]["at_s"] + 0.4
     assert rep["steps"] == 6000
     _, sim_rows = rundir.read_sim(tmp_path / "run")
     want = float(np.float32(elevator)) * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad

@@ -30,7 +30,7 @@ CORE = [
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
     "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "autopilot.signing", "sitl.stream",
-    "sitl.hil_link", "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
+    "sitl.hil_link", "sitl.board", "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
         "link", "params", "commands", "targets", "missions", "streams", "statustext", "ftp", "events", "wire")),
 ]
 FORBIDDEN = {"asyncio", "socket", "time", "rerun"}
