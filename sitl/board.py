@@ -52,6 +52,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl import hil
+from sitl.framing import msgid_of
 from sitl.parameters import ParamBlock, ParameterError, param
 
 
@@ -96,13 +97,6 @@ def parse_channel_map(spec: str, base: hil.ChannelMap = PX4_FW_CHANNEL_MAP) -> h
         except ValueError:
             raise ParameterError(f"channel map {item!r}: {value!r} is not a number") from None
     return base.replace(**changes)
-
-
-def msgid_of(frame: bytes) -> int:
-    """Message id of a whole MAVLink 1 or 2 frame (from its header)."""
-    if frame[0] == mavlink2.PROTOCOL_MARKER_V2:
-        return frame[7] | frame[8] << 8 | frame[9] << 16
-    return frame[5]
 
 
 def msg_name(msgid: int) -> str:

@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink2
+import numpy as np
 
 from sitl import endpoints, hil
 from sitl.board import Board, BoardLink, BoardRates
@@ -35,54 +35,57 @@ from telemetry import rundir
 _clock = time.perf_counter
 
 # ISA troposphere (ICAO Doc 7488), for the temporary sensor shim below
-_P0_HPA, _T0_K, _LAPSE_K_M, _EXP = 1013.25, 288.15, 0.0065, 5.25588
+_P0_PA, _T0_K, _LAPSE_K_M, _EXP = 101325.0, 288.15, 0.0065, 5.25588
 _RHO0 = 1.225
 #: Earth's field at the start point, NED [gauss] (jMAVSim's Zurich default, 63.3° inclination)
 _MAG_NED_GAUSS = (0.21523, 0.00799, 0.42906)
 
 
 class PlantSensors:
-    """TEMPORARY shim: HIL_SENSOR / HIL_GPS from the plant's HIL_STATE values, noise-free.
+    """TEMPORARY shim: HIL_SENSOR / HIL_GPS of the plant's HIL_STATE values, noise-free.
 
     Stands in for the sensor models of ``SimulatorCore(protocol="sensors")`` until they are
     on this branch; then the board link takes its frames from there and this class goes.
-    Accelerometer = the specific force of HIL_STATE [m/s²], gyro = its body rates [rad/s],
-    barometer = ISA pressure at the altitude [hPa], magnetometer = a fixed NED field rotated
-    into the body by pitch and heading [gauss], GPS = the position and NED velocity."""
+    Frames by the project's codec (:func:`sitl.hil.encode_hil_sensor`, ``encode_hil_gps``).
+    Accelerometer = the specific force of HIL_STATE [m/s², FRD], gyro = its body rates
+    [rad/s], barometer = ISA pressure at the altitude [Pa], magnetometer = a fixed NED field
+    rotated into the body by pitch and heading [gauss], GPS = the position and NED velocity."""
 
     def __init__(self, core: SimulatorCore, sysid: int, compid: int) -> None:
         self.core = core
-        self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.sysid, self.compid = sysid, compid
 
     def _state(self) -> tuple:
         return hil.decode(self.core.state_frame()).fields
 
-    def _frame(self, msg, seq: int) -> bytes:
-        self._mav.seq = seq
-        return bytes(msg.pack(self._mav))
-
     def hil_sensor(self, seq: int) -> bytes:
-        t, roll, pitch, yaw, p, q, r, _, _, alt_mm, vn, ve, vd, ax, ay, az = self._state()
+        t, _, pitch, yaw, p, q, r, _, _, alt_mm, vn, ve, vd, ax, ay, az = self._state()
         g = hil.G0_M_S2 * 1e-3
         h = alt_mm * 1e-3
         temp_k = _T0_K - _LAPSE_K_M * h
-        v2 = (vn * vn + ve * ve + vd * vd) * 1e-4
         rho = _RHO0 * (temp_k / _T0_K) ** (_EXP - 1.0)
         # NED -> body for roll 0: about z by the heading, then about y by the pitch
         mn, me, md = _MAG_NED_GAUSS
         cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
         x1, y1 = cy * mn + sy * me, -sy * mn + cy * me
-        mx, mz = cp * x1 - sp * md, sp * x1 + cp * md
-        return self._frame(mavlink2.MAVLink_hil_sensor_message(
-            t, ax * g, ay * g, az * g, p, q, r, mx, y1, mz, _P0_HPA * (temp_k / _T0_K) ** _EXP,
-            0.5 * rho * v2 * 1e-2, h, temp_k - 273.15, 0x1FFF, 0), seq)
+        v = np.zeros(hil.N_IMU)
+        v[hil.IMU_AX:hil.IMU_AZ + 1] = ax * g, ay * g, az * g
+        v[hil.IMU_GX:hil.IMU_GZ + 1] = p, q, r
+        v[hil.IMU_MX:hil.IMU_MZ + 1] = cp * x1 - sp * md, y1, sp * x1 + cp * md
+        v[hil.IMU_P_ABS_PA] = _P0_PA * (temp_k / _T0_K) ** _EXP
+        v[hil.IMU_P_DIFF_PA] = 0.5 * rho * (vn * vn + ve * ve + vd * vd) * 1e-4
+        v[hil.IMU_ALT_M], v[hil.IMU_TEMP_DEGC] = h, temp_k - 273.15
+        v[hil.IMU_FIELDS] = hil.UPDATED_ALL
+        return hil.encode_hil_sensor(t, v, seq, self.sysid, self.compid)
 
     def hil_gps(self, seq: int) -> bytes:
         t, _, _, _, _, _, _, lat, lon, alt_mm, vn, ve, vd, _, _, _ = self._state()
-        vel = math.hypot(vn, ve)      # ground speed [cm/s]; course 65535 = unknown
-        cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000 if vel > 0 else 65535
-        return self._frame(mavlink2.MAVLink_hil_gps_message(
-            t, 3, lat, lon, alt_mm, 30, 50, min(round(vel), 65534), vn, ve, vd, cog, 10, 0, 0), seq)
+        v = np.zeros(hil.N_GPS)
+        v[hil.GPS_LAT_DEG], v[hil.GPS_LON_DEG], v[hil.GPS_ALT_M] = lat * 1e-7, lon * 1e-7, alt_mm * 1e-3
+        v[hil.GPS_VN:hil.GPS_VD + 1] = vn * 1e-2, ve * 1e-2, vd * 1e-2
+        v[hil.GPS_EPH_M], v[hil.GPS_EPV_M] = 0.3, 0.5
+        v[hil.GPS_FIX], v[hil.GPS_SATS] = hil.GPS_FIX_3D, 10
+        return hil.encode_hil_gps(t, v, seq, self.sysid, self.compid)
 
 
 class BoardFailed(RuntimeError):
@@ -259,8 +262,8 @@ def check_line(baud: float, rates: BoardRates) -> None:
     and HIL_GPS at their longest, and the heartbeat, within :data:`~sitl.serial_link.MAX_UTILISATION`."""
     from sitl.serial_link import BITS_PER_BYTE, MAX_UTILISATION, frame_bytes
 
-    need = (rates.sensor_hz * frame_bytes(mavlink2.MAVLink_hil_sensor_message.unpacker.size)
-            + rates.gps_hz * frame_bytes(mavlink2.MAVLink_hil_gps_message.unpacker.size)
+    need = (rates.sensor_hz * frame_bytes(hil.HIL_SENSOR.length)
+            + rates.gps_hz * frame_bytes(hil.HIL_GPS.length)
             + rates.heartbeat_hz * frame_bytes(hil.HEARTBEAT.length))
     have = MAX_UTILISATION * baud / BITS_PER_BYTE
     if need > have:

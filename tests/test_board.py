@@ -185,6 +185,23 @@ def test_the_command_line_refuses_what_a_board_cannot_do(tmp_path, capsys):
     assert "for a HITL board" in capsys.readouterr().err
 
 
+def test_the_temporary_sensor_shim_frames_the_plant_state():
+    from sitl import scenario
+    from sitl.board_process import PlantSensors
+    from sitl.simulator import SimulatorCore
+
+    core = SimulatorCore(scenario.load(), lockstep=False)
+    src = PlantSensors(core, hil.SIM_SYSID, hil.SIM_COMPID)
+    state = hil.decode(core.state_frame()).fields
+    dec = mavlink2.MAVLink(None)
+    s, g = dec.decode(bytearray(src.hil_sensor(7))), dec.decode(bytearray(src.hil_gps(8)))
+    assert (s.get_seq(), s.get_srcComponent(), g.get_seq()) == (7, hil.SIM_COMPID, 8)
+    assert s.ygyro == pytest.approx(state[5]) and s.pressure_alt == pytest.approx(350.0)
+    assert s.abs_pressure == pytest.approx(971.9, abs=0.1)    # ISA at 350 m [hPa]
+    assert s.zacc == pytest.approx(state[15] * hil.G0_M_S2 * 1e-3, rel=1e-6)
+    assert (g.lat, g.lon, g.alt, g.fix_type) == (state[7], state[8], state[9], 3)
+
+
 # ---------------------------------------------------------------- the stand-in board
 
 def test_standin_is_silent_until_a_heartbeat_and_answers_sensors_at_200_hz():
