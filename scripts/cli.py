@@ -335,6 +335,8 @@ def board_options(args) -> dict:
     if args.board is None:
         if args.gcs_forward or args.channel_map:
             raise UsageError("--gcs-forward and --channel-map are for a HITL board (--board px4)")
+        if args.protocol == "sensors":   # until SimulatorCore(protocol="sensors") is on this branch
+            raise UsageError("--protocol sensors is for a HITL board (--board px4) until the sensor models land")
         return {}
     from sitl.board import BoardRates, parse_channel_map
 
