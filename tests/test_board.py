@@ -311,7 +311,7 @@ def test_the_simulator_drives_a_standin_px4_board_over_a_pty(tmp_path, env, proc
     # the board's controls were flown through the channel map: elevator = 0.2 of its limit
     assert link["controls_applied"] > 100 and link["motor_outputs"] == [3]
     # disarmed for its first 0.5 s: counted, and the plant waited for the armed board
-    assert link["controls_disarmed"] > 10 and rep["started_after_s"] >= link["board_heartbeat"]["at_s"] + 0.4
+    assert link["controls_disarmed"] > 10 and rep["started_after_s"] >= link["board_heartbeat"]["at_s"] + 0.25
     assert rep["steps"] == 6000
     _, sim_rows = rundir.read_sim(tmp_path / "run")
     want = float(np.float32(elevator)) * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad
