@@ -28,6 +28,7 @@ import numpy as np
 from sitl import endpoints, hil
 from sitl.board import Board, BoardLink, BoardRates
 from sitl.scenario import Scenario
+from sitl.shell import held_controls_reply, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from sitl.stream import StreamParser
 from telemetry import rundir
@@ -294,9 +295,7 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
     serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
     core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False)
-    from sitl.process import warm_up
-
-    warm_up(sc)
+    warm_up_exchange(sc, held_controls_reply, held_controls_reply)   # the kernels, before the link opens
     link = BoardLink(PlantSensors(core, sysid, hil.SIM_COMPID), board_rates, sysid=sysid)
     shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s)
     status = 0

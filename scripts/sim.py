@@ -1,0 +1,94 @@
+"""``saucer-sitl sim``: the plant-simulator process on its own (:func:`sitl.process.run_simulator`)."""
+
+from __future__ import annotations
+
+import argparse
+
+from scripts.common import (
+    UsageError,
+    allow_remote_arg,
+    hil_key,
+    hil_link_args,
+    load_scenario,
+    positive,
+    scenario_args,
+    telemetry_args,
+    telemetry_factory,
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    scenario_args(p)
+    p.add_argument("--hil", default="udpout:127.0.0.1:14560", help="HIL link (pymavlink connection string)")
+    p.add_argument("--real-time", action="store_true")
+    p.add_argument("--speed", type=positive(float), default=1.0)
+    p.add_argument("--timeout", type=positive(float), default=10.0, help="give up after this long without a reply [s]")
+    p.add_argument("--startup-timeout", type=positive(float), default=120.0,
+                   help="how long to wait for the first reply (the autopilot may still be compiling) [s]")
+    p.add_argument("--max-catchup", type=positive(float), default=0.02, metavar="S",
+                   help="real time: fly ticks missed in a stall up to this long back to back to keep "
+                        "sim time on the wall clock; a longer stall re-bases the clock (a counted slip) [s]")
+    p.add_argument("--sysid", type=int, default=1)
+    p.add_argument("--autopilot-sysid", type=int, default=1)
+    p.add_argument("--out", metavar="DIR")
+    p.add_argument("--hil-local-port", type=int, default=0, metavar="PORT",
+                   help="udpout: send from this local port (default: an ephemeral one), so that the "
+                        "autopilot can be told to accept this simulator only (--hil-peer)")
+    hil_link_args(p, "actuators")
+    allow_remote_arg(p)
+    telemetry_args(p)
+    board_args(p)
+
+
+def board_args(p: argparse.ArgumentParser) -> None:
+    """``sim --board``: drive a real flight controller in HITL (sitl/board.py)."""
+    p.add_argument("--protocol", choices=("state", "sensors"), default="state",
+                   help="what the HIL link carries: HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS)")
+    p.add_argument("--board", choices=("px4",), default=None,
+                   help="drive a flight controller on --hil DEVICE,BAUD as jMAVSim/Gazebo do a PX4 board in "
+                        "HITL: heartbeats, sensors, its HIL_ACTUATOR_CONTROLS applied (real time)")
+    p.add_argument("--gcs-forward", metavar="ENDPOINT",
+                   help="--board: the board's other traffic to this ground station and back (udpout:HOST:PORT)")
+    p.add_argument("--channel-map", metavar="NAME=CH,...",
+                   help="--board: controls[] index of each effector (default PX4's fixed-wing AERT order: "
+                        "ch_taileron=0,ch_elevator=1,ch_rudder=2,ch_throttle=3)")
+    p.add_argument("--sensor-rate", type=positive(float), default=250.0, metavar="HZ",
+                   help="--board: HIL_SENSOR rate [Hz]")
+    p.add_argument("--gps-rate", type=positive(float), default=10.0, metavar="HZ", help="--board: HIL_GPS rate [Hz]")
+
+
+def board_options(args) -> dict:
+    """``sim --board``: the HITL board link's options (sitl/board.py), checked here."""
+    if args.board is None:
+        if args.gcs_forward or args.channel_map:
+            raise UsageError("--gcs-forward and --channel-map are for a HITL board (--board px4)")
+        if args.protocol == "sensors":   # until SimulatorCore(protocol="sensors") is on this branch
+            raise UsageError("--protocol sensors is for a HITL board (--board px4) until the sensor models land")
+        return {}
+    from sitl.board import BoardRates, parse_channel_map
+
+    if args.protocol != "sensors":
+        raise UsageError("a HITL board reads raw sensors: --board needs --protocol sensors")
+    if args.speed != 1.0:
+        raise UsageError("a HITL board runs on its own clock: --board flies at --speed 1 only")
+    return {"board": args.board, "gcs_forward": args.gcs_forward,
+            "channel_map": parse_channel_map(args.channel_map or ""),
+            "board_rates": BoardRates(sensor_hz=args.sensor_rate, gps_hz=args.gps_rate)}
+
+
+def run_cli(args) -> int:
+    from sitl.process import run_simulator
+
+    sc = load_scenario(args)
+    if (board := board_options(args)):     # a HITL flight controller: its own shell (sitl/board_process.py)
+        from sitl.board_process import run_board
+
+        return run_board(sc, args.hil, timeout_s=args.timeout, startup_timeout_s=args.startup_timeout,
+                         out_dir=args.out, sysid=args.sysid, allow_remote=args.allow_remote, **board)
+    return run_simulator(sc, args.hil, realtime=args.real_time, speed=args.speed,
+                         timeout_s=args.timeout, startup_timeout_s=args.startup_timeout,
+                         max_catchup_s=args.max_catchup,
+                         out_dir=args.out, sysid=args.sysid,
+                         autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
+                         allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
+                         local_port=args.hil_local_port)
