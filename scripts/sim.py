@@ -71,6 +71,9 @@ def board_options(args) -> dict:
         raise UsageError("a HITL board reads raw sensors: --board needs --protocol sensors")
     if args.speed != 1.0:
         raise UsageError("a HITL board runs on its own clock: --board flies at --speed 1 only")
+    if args.rate is not None and args.rate != args.sensor_rate:
+        raise UsageError("--board: the plant steps at the sensor rate (one HIL_SENSOR a step): "
+                         "set --sensor-rate, not --rate")
     return {"board": args.board, "gcs_forward": args.gcs_forward,
             "channel_map": parse_channel_map(args.channel_map or ""),
             "board_rates": BoardRates(sensor_hz=args.sensor_rate, gps_hz=args.gps_rate)}

@@ -11,7 +11,8 @@ PX4-Autopilot ``src/modules/mavlink/mavlink_receiver.cpp``):
                 ``set_has_received_messages``).
     HIL_SENSOR  at 250 Hz (jMAVSim's DEFAULT_SIM_RATE; ``jmavsim_run.sh -r 250`` in PX4's HITL
                 guide), and HIL_GPS at 5-10 Hz, once the board's heartbeat has been heard
-                (jMAVSim starts them on the board's heartbeat). The receiver decodes them only
+                (jMAVSim starts them on the board's heartbeat); the simulator core frames
+                them, one step each (:meth:`BoardLink.send_sensors`). The receiver decodes them only
                 in HIL mode (``_mavlink->get_hil_enabled()``); it has no handler for HIL_STATE
                 (#90) at all.
     no lockstep: real time only; the board runs on its own clock and its ``time_usec`` is its
@@ -155,30 +156,28 @@ class BoardHeartbeat:
 class BoardLink:
     """The simulator's side of a HITL link to a PX4 board, no I/O.
 
-    ``source`` makes the sensor frames: ``source.hil_sensor(seq)`` and ``source.hil_gps(seq)``
-    return a whole HIL_SENSOR / HIL_GPS frame of the plant now (the shell's
-    :class:`~sitl.board_process.PlantSensors`). Calls, as the other cores:
+    Calls, as the other cores (``now``: the shell's link clock [s]):
 
         link.receive_board(frame, now)   a whole frame from the serial line
         link.receive_gcs(frame, now)     a whole frame from the ground station
-        link.handle_timer(now)           heartbeats and sensors now due
+        link.handle_timer(now)           heartbeats now due
         link.get_timer()                 when to call handle_timer next [s]
+        link.send_sensors(frames)        the plant's HIL_GPS / HIL_SENSOR frames for the board
         link.to_board(), link.to_gcs()   the frames to send now, oldest first
 
-    After ``receive_board`` took a HIL_ACTUATOR_CONTROLS, ``fresh`` is True and ``controls``
-    holds the 16 controls to fly (the board's, or :data:`SAFE_CONTROLS` when it is not armed in
-    HIL); the shell hands them to the simulator core and calls :meth:`taken`.
+    The sensor frames come from the simulator core, one step each (the shell sends them only
+    once :attr:`streaming`: the board's heartbeat has been heard). After ``receive_board``
+    took a HIL_ACTUATOR_CONTROLS, ``fresh`` is True and ``controls`` holds the 16 controls to
+    fly (the board's, or :data:`SAFE_CONTROLS` when it is not armed in HIL); the shell hands
+    them to the simulator core and calls :meth:`taken`.
     """
 
-    def __init__(self, source, rates: BoardRates | None = None, sysid: int = hil.SIM_SYSID,
+    def __init__(self, rates: BoardRates | None = None, sysid: int = hil.SIM_SYSID,
                  compid: int = hil.SIM_COMPID, start: float = 0.0) -> None:
-        self.source = source
         self.rates = rates or BoardRates()
         self.sysid, self.compid = sysid, compid
         self.seq = 0
         self.heartbeats = Schedule(self.rates.heartbeat_hz, start)
-        self.sensors: Schedule | None = None    # started by the board's heartbeat
-        self.gps: Schedule | None = None
         self.board: BoardHeartbeat | None = None
         self.first_heartbeat_sent_s = math.nan
         self.controls = SAFE_CONTROLS.copy()
@@ -186,7 +185,7 @@ class BoardLink:
         self.armed = False
         self.motor_flags: int | None = None      # the board's last ``flags``: outputs that are motors
         self.last_mode: int | None = None
-        self.sent = Counter()                    # frames this link made, by message name
+        self.sent = Counter()                    # frames for the board (own and the plant's), by name
         self.from_board = Counter()              # whole frames from the board, by message name
         self.to_gcs_count = Counter()            # of those, forwarded to the ground station
         self.from_gcs = Counter()                # whole frames from the ground station (all forwarded)
@@ -197,32 +196,33 @@ class BoardLink:
         self._gcs_out: list[bytes] = []
         self._mav = mavlink2.MAVLink(None)      # pymavlink's decoder for the heartbeat (v1 or v2)
 
+    @property
+    def streaming(self) -> bool:
+        """The board has been heard: the sensor streams go to it."""
+        return self.board is not None
+
     # -- timers ------------------------------------------------------------------------------
     def get_timer(self) -> float:
-        """The next deadline [s]: heartbeat, and the sensor streams once the board is heard."""
-        t = self.heartbeats.next
-        for s in (self.sensors, self.gps):
-            if s is not None:
-                t = min(t, s.next)
-        return t
+        """The next heartbeat [s]."""
+        return self.heartbeats.next
 
     def handle_timer(self, now: float) -> None:
-        """Queue every frame due at ``now`` for the board: HEARTBEAT, HIL_SENSOR, HIL_GPS."""
+        """Queue the HEARTBEAT for the board when it is due at ``now`` (MAV_TYPE_GENERIC,
+        MAV_AUTOPILOT_INVALID, base_mode 0: Gazebo's)."""
         if self.heartbeats.due(now):
             if math.isnan(self.first_heartbeat_sent_s):
                 self.first_heartbeat_sent_s = now
-            self._own(hil.frame(hil.HEARTBEAT, hil.HEARTBEAT.packer.pack(
+            self._board_out.append(hil.frame(hil.HEARTBEAT, hil.HEARTBEAT.packer.pack(
                 0, mavlink2.MAV_TYPE_GENERIC, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 3), self.seq,
-                self.sysid, self.compid), "HEARTBEAT")
-        if self.sensors is not None and self.sensors.due(now):
-            self._own(self.source.hil_sensor(self.seq), "HIL_SENSOR")
-        if self.gps is not None and self.gps.due(now):
-            self._own(self.source.hil_gps(self.seq), "HIL_GPS")
+                self.sysid, self.compid))
+            self.sent["HEARTBEAT"] += 1
+            self.seq = (self.seq + 1) & 0xFF
 
-    def _own(self, frame: bytes, name: str) -> None:
-        self._board_out.append(frame)
-        self.sent[name] += 1
-        self.seq = (self.seq + 1) & 0xFF
+    def send_sensors(self, frames: list[bytes]) -> None:
+        """The plant's frames for the board (HIL_GPS, HIL_SENSOR), whole, counted by name."""
+        for f in frames:
+            self._board_out.append(f)
+            self.sent[msg_name(msgid_of(f))] += 1
 
     # -- receive -----------------------------------------------------------------------------
     def receive_board(self, frame: bytes, now: float) -> None:
@@ -239,7 +239,7 @@ class BoardLink:
         self.to_gcs_count[name] += 1
 
     def _heartbeat(self, frame: bytes, now: float) -> None:
-        """The board's first heartbeat: remember it and start the sensor streams now."""
+        """The board's first heartbeat: remember it (the sensor streams start now)."""
         try:
             m = self._mav.decode(bytearray(frame))
         except Exception:        # pymavlink raises its own MAVError on a frame it cannot take
@@ -248,8 +248,6 @@ class BoardLink:
             return
         self.board = BoardHeartbeat(m.get_srcSystem(), m.get_srcComponent(), m.type, m.autopilot, m.base_mode,
                                     m.custom_mode, m.system_status, m.mavlink_version, now)
-        self.sensors = Schedule(self.rates.sensor_hz, now)
-        self.gps = Schedule(self.rates.gps_hz, now)
 
     def _controls(self, frame: bytes) -> None:
         """HIL_ACTUATOR_CONTROLS (the codec of :mod:`sitl.hil`): applied when armed in HIL."""
@@ -304,6 +302,4 @@ class BoardLink:
                 "controls_applied": self.applied, "controls_disarmed": self.disarmed,
                 "controls_refused": dict(self.refused), "last_mode": self.last_mode,
                 "motor_outputs": None if flags is None else [i for i in range(16) if flags >> i & 1],
-                "skipped_deadlines": {"heartbeat": self.heartbeats.skipped,
-                                      "sensor": self.sensors.skipped if self.sensors else 0,
-                                      "gps": self.gps.skipped if self.gps else 0}}
+                "heartbeats_skipped": self.heartbeats.skipped}

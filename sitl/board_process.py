@@ -1,11 +1,16 @@
 """The simulator process towards a HITL board (``sim --board px4``): a thin asyncio shell.
 
 It owns the serial line to the board, the ground-station socket and the clock, and feeds
-:class:`sitl.board.BoardLink` (heartbeats, sensor streams, forwarding) and the simulator core
-(the plant, real time only). The plant is held at its initial state until the board first
-sends armed controls (a board needs sensors to pass its preflight checks and arm; the flight
-starts then, as the real-time loop of :mod:`sitl.process` starts with the first actuator);
-from then on it steps at the scenario's rate on the wall clock, flying the newest controls.
+:class:`sitl.board.BoardLink` (heartbeats, forwarding, the board's controls) and the
+simulator core (the plant, real time only). The plant steps at the sensor rate: each step's
+readings (a HIL_SENSOR, and a HIL_GPS when due) go to the board, as the sensors mode of the
+simulator core frames them. It is held at its initial state until the board first sends armed
+controls (a board needs sensors to pass its preflight checks and arm; the flight starts then,
+as the real-time loop of :mod:`sitl.process` starts with the first actuator): meanwhile the
+held step's HIL_SENSOR is re-sent at the sensor rate and its HIL_GPS at the GPS rate. From
+then on the plant steps on the wall clock, flying the newest controls; steps flown back to
+back after a stall send only the newest step's frames (``steps_not_sent``), as the serial
+real-time loop of :mod:`sitl.process` does.
 
     sensors  board's heartbeat heard ─┐
     heartbeat 1 Hz ──────────────────►├─ HIL_SENSOR 250 Hz, HIL_GPS 10 Hz ──► serial ──► board
@@ -26,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl import endpoints, hil
-from sitl.board import Board, BoardLink, BoardRates
+from sitl.board import Board, BoardLink, BoardRates, Schedule
 from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, warm_up_exchange
 from sitl.simulator import SimulatorCore
@@ -43,24 +48,44 @@ _MAG_NED_GAUSS = (0.21523, 0.00799, 0.42906)
 
 
 class PlantSensors:
-    """TEMPORARY shim: HIL_SENSOR / HIL_GPS of the plant's HIL_STATE values, noise-free.
+    """TEMPORARY shim: the frames of ``SimulatorCore.frames()`` in sensors mode, noise-free,
+    from the plant's HIL_STATE values.
 
     Stands in for the sensor models of ``SimulatorCore(protocol="sensors")`` until they are
-    on this branch; then the board link takes its frames from there and this class goes.
-    Frames by the project's codec (:func:`sitl.hil.encode_hil_sensor`, ``encode_hil_gps``).
-    Accelerometer = the specific force of HIL_STATE [m/s², FRD], gyro = its body rates
-    [rad/s], barometer = ISA pressure at the altitude [Pa], magnetometer = a fixed NED field
-    rotated into the body by pitch and heading [gauss], GPS = the position and NED velocity."""
+    on this branch; then the shell takes ``core.frames()`` and this class goes. Per step: a
+    HIL_GPS when due (every ``1 / gps_hz`` of simulated time, step 0 included), then the
+    HIL_SENSOR; the same bytes when asked again in the same step. Frames by the project's codec
+    (:func:`sitl.hil.encode_hil_sensor`, ``encode_hil_gps``). Accelerometer = the specific
+    force of HIL_STATE [m/s², FRD], gyro = its body rates [rad/s], barometer = ISA pressure at
+    the altitude [Pa], magnetometer = a fixed NED field rotated into the body by pitch and
+    heading [gauss], GPS = the position and NED velocity."""
 
-    def __init__(self, core: SimulatorCore, sysid: int, compid: int) -> None:
+    def __init__(self, core: SimulatorCore, gps_hz: float) -> None:
         self.core = core
-        self.sysid, self.compid = sysid, compid
+        self.gps_period_us = round(1e6 / gps_hz)
+        self.next_gps_us = 0
+        self.seq = 0
+        self._k = -1
+        self._frames: list[bytes] = []
 
-    def _state(self) -> tuple:
-        return hil.decode(self.core.state_frame()).fields
+    def frames(self) -> list[bytes]:
+        core = self.core
+        if core.k != self._k:
+            self._k = core.k
+            fields = hil.decode(core.state_frame()).fields
+            self._frames = []
+            if core.t_us >= self.next_gps_us:
+                self.next_gps_us += self.gps_period_us
+                self._frames.append(self._gps(fields))
+            self._frames.append(self._sensor(fields))
+        return self._frames
 
-    def hil_sensor(self, seq: int) -> bytes:
-        t, _, pitch, yaw, p, q, r, _, _, alt_mm, vn, ve, vd, ax, ay, az = self._state()
+    def _next_seq(self) -> int:
+        self.seq = (self.seq + 1) & 0xFF
+        return (self.seq - 1) & 0xFF
+
+    def _sensor(self, fields: tuple) -> bytes:
+        t, _, pitch, yaw, p, q, r, _, _, alt_mm, vn, ve, vd, ax, ay, az = fields
         g = hil.G0_M_S2 * 1e-3
         h = alt_mm * 1e-3
         temp_k = _T0_K - _LAPSE_K_M * h
@@ -77,16 +102,16 @@ class PlantSensors:
         v[hil.IMU_P_DIFF_PA] = 0.5 * rho * (vn * vn + ve * ve + vd * vd) * 1e-4
         v[hil.IMU_ALT_M], v[hil.IMU_TEMP_DEGC] = h, temp_k - 273.15
         v[hil.IMU_FIELDS] = hil.UPDATED_ALL
-        return hil.encode_hil_sensor(t, v, seq, self.sysid, self.compid)
+        return hil.encode_hil_sensor(t, v, self._next_seq(), self.core.sysid, self.core.compid)
 
-    def hil_gps(self, seq: int) -> bytes:
-        t, _, _, _, _, _, _, lat, lon, alt_mm, vn, ve, vd, _, _, _ = self._state()
+    def _gps(self, fields: tuple) -> bytes:
+        t, _, _, _, _, _, _, lat, lon, alt_mm, vn, ve, vd, _, _, _ = fields
         v = np.zeros(hil.N_GPS)
         v[hil.GPS_LAT_DEG], v[hil.GPS_LON_DEG], v[hil.GPS_ALT_M] = lat * 1e-7, lon * 1e-7, alt_mm * 1e-3
         v[hil.GPS_VN:hil.GPS_VD + 1] = vn * 1e-2, ve * 1e-2, vd * 1e-2
         v[hil.GPS_EPH_M], v[hil.GPS_EPV_M] = 0.3, 0.5
         v[hil.GPS_FIX], v[hil.GPS_SATS] = hil.GPS_FIX_3D, 10
-        return hil.encode_hil_gps(t, v, seq, self.sysid, self.compid)
+        return hil.encode_hil_gps(t, v, self._next_seq(), self.core.sysid, self.core.compid)
 
 
 class BoardFailed(RuntimeError):
@@ -96,9 +121,13 @@ class BoardFailed(RuntimeError):
 class BoardShell:
     """Serial line, ground-station socket and clock around a :class:`BoardLink` and the plant."""
 
-    def __init__(self, core: SimulatorCore, link: BoardLink, serial, gcs_ep=None, *,
+    def __init__(self, core: SimulatorCore, link: BoardLink, serial, sensors, gcs_ep=None, *,
                  timeout_s: float = 10.0, startup_timeout_s: float = 120.0) -> None:
-        self.core, self.link, self.serial = core, link, serial
+        """``sensors.frames()``: the current step's HIL_GPS (when due) and HIL_SENSOR."""
+        self.core, self.link, self.serial, self.sensors = core, link, serial, sensors
+        self.held_sensor: Schedule | None = None   # before the flight: the held step's readings
+        self.held_gps: Schedule | None = None
+        self.steps_not_sent = 0       # steps flown back to back whose frames were not sent
         self.gcs_ep = gcs_ep
         self.gcs_sock = None
         self.gcs_addr = None if gcs_ep is None or gcs_ep.mode == "in" else endpoints.resolve(gcs_ep.host, gcs_ep.port)
@@ -111,7 +140,6 @@ class BoardShell:
         self.wall_s = math.nan
         self.finished: asyncio.Future | None = None
         self._sleeper: asyncio.Future | None = None   # the loop's sleep, cut short by _wake
-        self._sleep_until = math.inf
 
     def now(self) -> float:
         return _clock() - self.t0
@@ -131,6 +159,7 @@ class BoardShell:
                     self.send_errors["gcs"] += 1
 
     def _on_serial(self) -> None:
+        streaming = self.link.streaming
         while True:
             try:
                 frame, _ = self.serial.recvfrom()
@@ -152,8 +181,8 @@ class BoardShell:
                     self.core.apply_controls(self.link.controls)
             if not self.serial.pending:
                 break
-        if self.link.get_timer() < self._sleep_until:
-            self._wake()                     # the board's heartbeat started the sensor streams
+        if self.link.streaming != streaming:
+            self._wake()                     # the board's heartbeat starts the sensor streams now
         self._flush()
 
     def _wake(self) -> None:
@@ -164,13 +193,12 @@ class BoardShell:
         """Sleep until ``t`` [s of the link clock], or until a frame moves the next deadline."""
         loop = asyncio.get_running_loop()
         fut = self._sleeper = loop.create_future()
-        self._sleep_until = t
         handle = loop.call_later(max(0.0, t - self.now()), lambda: fut.done() or fut.set_result(None))
         try:
             await fut
         finally:
             handle.cancel()
-            self._sleeper, self._sleep_until = None, math.inf
+            self._sleeper = None
 
     def _on_gcs(self) -> None:
         try:
@@ -196,19 +224,32 @@ class BoardShell:
         while not core.done:
             now = self.now()
             link.handle_timer(now)
-            self._flush()
+            nxt = link.get_timer()
             if not math.isnan(self.started_s):
-                due = int((now - self.started_s) / period)   # ticks the wall clock has reached
+                due = int((now - self.started_s) / period)   # steps the wall clock has reached
+                k = core.k
                 while core.k < due and not core.done:
                     core.advance_holding()
+                if core.k > k:
+                    self.steps_not_sent += core.k - k - 1
+                    link.send_sensors(self.sensors.frames())
                 if now - self.last_controls_s > self.timeout_s:
                     raise BoardFailed(f"no HIL_ACTUATOR_CONTROLS from the board for {self.timeout_s:g} s "
                                       f"(step {core.k}); controls {link.report()['from_board']}")
-                nxt = min(link.get_timer(), self.started_s + (core.k + 1) * period)
-            else:
-                if now > self.startup_timeout_s:
-                    raise BoardFailed(self._silent_board(now))
-                nxt = link.get_timer()
+                nxt = min(nxt, self.started_s + (core.k + 1) * period)
+            elif link.streaming:
+                if self.held_sensor is None:
+                    self.held_sensor = Schedule(link.rates.sensor_hz, link.board.at_s)
+                    self.held_gps = Schedule(link.rates.gps_hz, link.board.at_s)
+                frames = self.sensors.frames()
+                if self.held_gps.due(now) and len(frames) == 2:
+                    link.send_sensors(frames[:1])
+                if self.held_sensor.due(now):
+                    link.send_sensors(frames[-1:])
+                nxt = min(nxt, self.held_sensor.next, self.held_gps.next)
+            if math.isnan(self.started_s) and now > self.startup_timeout_s:
+                raise BoardFailed(self._silent_board(now))
+            self._flush()
             await self._sleep_to(nxt)
         self.wall_s = self.now() - self.started_s
         self._finish()
@@ -252,6 +293,7 @@ class BoardShell:
         r = {"mode": "board", "board": Board.PX4.value, "steps": self.core.k, "replies": self.core.replies,
              "held_periods": self.core.held, "wall_seconds": self.wall_s,
              "started_after_s": self.started_s, "send_errors": self.send_errors,
+             "steps_not_sent": self.steps_not_sent, "rate_hz": 1e6 / self.core.period_us,
              "applied_u": self.core.u.tolist(), "gcs_parser": self.gcs_parser.counters(),
              "board_link": self.link.report(), "serial": self.serial.report()}
         r.update(self.core.control_age_report())
@@ -291,13 +333,16 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
         if gcs_ep.mode == "serial":
             raise endpoints.EndpointError(f"--gcs-forward needs a UDP endpoint, not {gcs_ep}")
         endpoints.check_endpoint("sim: ground-station forward", gcs_ep, allow_remote)
-    check_line(ep.baud, board_rates or BoardRates())
+    rates = board_rates or BoardRates()
+    check_line(ep.baud, rates)
+    sc = sc.with_rate(rates.sensor_hz)     # one HIL_SENSOR per plant step, as the sensors mode
     serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
     core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False)
     warm_up_exchange(sc, held_controls_reply, held_controls_reply)   # the kernels, before the link opens
-    link = BoardLink(PlantSensors(core, sysid, hil.SIM_COMPID), board_rates, sysid=sysid)
-    shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s)
+    link = BoardLink(rates, sysid=sysid)
+    shell = BoardShell(core, link, serial, PlantSensors(core, rates.gps_hz), gcs_ep, timeout_s=timeout_s,
+                       startup_timeout_s=startup_timeout_s)
     status = 0
     try:
         asyncio.run(shell.run())

@@ -26,7 +26,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl import board, hil
-from sitl.board import BoardLink, BoardRates, Schedule, parse_channel_map
+from sitl.board import BoardLink, Schedule, parse_channel_map
 from sitl.boards.px4_standin import StandinCore, bytewise_int
 from sitl.parameters import ParameterError
 from telemetry import history as hc
@@ -51,16 +51,6 @@ def controls_frame(controls, mode: int, flags: int = 8, t_us: int = 123) -> byte
     return pack(PX4, mavlink2.MAVLink_hil_actuator_controls_message(t_us, list(controls), mode, flags))
 
 
-class FakeSensors:
-    """A sensor source that says which frame it made."""
-
-    def hil_sensor(self, seq: int) -> bytes:
-        return b"S%d" % seq
-
-    def hil_gps(self, seq: int) -> bytes:
-        return b"G%d" % seq
-
-
 def drive(link: BoardLink, t_end: float, step: float = 0.001, t0: float = 0.0) -> list[tuple[float, bytes]]:
     """Run the link's timer on a 1 ms grid, 0.1 ms after each whole ms (no ties with a deadline
     in floating point), from ``t0`` to ``t_end``; (time, frame) of everything sent."""
@@ -76,7 +66,7 @@ def drive(link: BoardLink, t_end: float, step: float = 0.001, t0: float = 0.0) -
 # ---------------------------------------------------------------- the board link's core
 
 def test_heartbeats_at_1_hz_and_no_sensors_until_the_board_is_heard():
-    link = BoardLink(FakeSensors())
+    link = BoardLink()
     sent = drive(link, 3.5)
     assert [t for t, _ in sent] == pytest.approx([1e-4, 1.0001, 2.0001, 3.0001])
     hb = hil.decode(sent[0][1])
@@ -86,19 +76,18 @@ def test_heartbeats_at_1_hz_and_no_sensors_until_the_board_is_heard():
     assert link.report()["board_heartbeat"] is None and link.first_heartbeat_sent_s == 1e-4
 
 
-def test_the_board_heartbeat_starts_sensors_at_250_hz_and_gps_at_10_hz():
-    link = BoardLink(FakeSensors(), BoardRates(sensor_hz=250.0, gps_hz=10.0))
-    drive(link, 0.5)
+def test_the_board_heartbeat_starts_the_sensor_streams_which_go_whole_and_counted():
+    link = BoardLink()
+    assert not link.streaming
     link.receive_board(board_heartbeat(v1=True), 0.5)   # PX4 may speak MAVLink 1 until it hears 2
-    assert link.board.autopilot == mavlink2.MAV_AUTOPILOT_PX4 and link.board.at_s == 0.5
-    sent = drive(link, 2.5, t0=0.5)
-    sensors = [t for t, f in sent if f.startswith(b"S")]
-    gps = [t for t, f in sent if f.startswith(b"G")]
-    assert sensors[0] == pytest.approx(0.5001) and gps[0] == pytest.approx(0.5001)
-    assert len(sensors) == 500 and len(gps) == 20           # 2.0 s at 250 Hz and 10 Hz
-    assert np.allclose(np.diff(sensors), 0.004) and np.allclose(np.diff(gps), 0.1)
-    seqs = [int(f[1:]) for _, f in sent if f[:1] in b"SG"]
-    assert len(set(seqs[:200])) == 200                       # one sequence for all own frames
+    assert link.streaming and link.board.autopilot == mavlink2.MAV_AUTOPILOT_PX4 and link.board.at_s == 0.5
+    sim = mavlink2.MAVLink(None, srcSystem=1, srcComponent=200)
+    gps = pack(sim, mavlink2.MAVLink_hil_gps_message(0, 3, 0, 0, 0, 30, 50, 0, 0, 0, 0, 65535, 10, 0, 0))
+    sensor = pack(sim, mavlink2.MAVLink_hil_sensor_message(0, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1013, 0, 0, 15, 8191, 0))
+    link.send_sensors([gps, sensor])
+    link.send_sensors([sensor])
+    assert link.to_board() == [gps, sensor, sensor]
+    assert link.report()["sent"] == {"HIL_GPS": 1, "HIL_SENSOR": 2}
 
 
 def test_a_rate_that_does_not_divide_the_tick_keeps_its_mean_and_a_stall_sends_no_burst():
@@ -112,7 +101,7 @@ def test_a_rate_that_does_not_divide_the_tick_keeps_its_mean_and_a_stall_sends_n
 
 
 def test_armed_controls_are_applied_and_disarmed_ones_go_to_the_safe_values():
-    link = BoardLink(FakeSensors())
+    link = BoardLink()
     link.receive_board(board_heartbeat(), 0.0)
     c = [0.1, -0.4, 0.2, 0.7] + [0.0] * 12
     link.receive_board(controls_frame(c, board.MODE_REQUIRED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 0.01)
@@ -133,7 +122,7 @@ def test_armed_controls_are_applied_and_disarmed_ones_go_to_the_safe_values():
 
 
 def test_bad_controls_are_refused_and_counted():
-    link = BoardLink(FakeSensors())
+    link = BoardLink()
     link.receive_board(board_heartbeat(), 0.0)
     link.receive_board(controls_frame([1.5] + [0.0] * 15, board.MODE_REQUIRED), 0.01)
     link.receive_board(controls_frame([math.nan] + [0.0] * 15, board.MODE_REQUIRED), 0.01)
@@ -144,7 +133,7 @@ def test_bad_controls_are_refused_and_counted():
 
 
 def test_everything_else_is_forwarded_whole_both_ways():
-    link = BoardLink(FakeSensors())
+    link = BoardLink()
     hb = board_heartbeat()
     att = pack(PX4, mavlink2.MAVLink_attitude_message(1, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0))
     for f in (hb, att):
@@ -183,6 +172,8 @@ def test_the_command_line_refuses_what_a_board_cannot_do(tmp_path, capsys):
     assert "57600 baud line carries" in capsys.readouterr().err
     assert main(["sim", "--gcs-forward", "udpout:127.0.0.1:14550"]) == 2
     assert "for a HITL board" in capsys.readouterr().err
+    assert main([*base, "--protocol", "sensors", "--rate", "1000"]) == 2
+    assert "set --sensor-rate, not --rate" in capsys.readouterr().err
 
 
 def test_the_temporary_sensor_shim_frames_the_plant_state():
@@ -190,16 +181,25 @@ def test_the_temporary_sensor_shim_frames_the_plant_state():
     from sitl.board_process import PlantSensors
     from sitl.simulator import SimulatorCore
 
-    core = SimulatorCore(scenario.load(), lockstep=False)
-    src = PlantSensors(core, hil.SIM_SYSID, hil.SIM_COMPID)
+    core = SimulatorCore(scenario.load().with_rate(250.0), lockstep=False)
+    src = PlantSensors(core, gps_hz=10.0)
     state = hil.decode(core.state_frame()).fields
+    frames = src.frames()
+    assert src.frames() == frames and len(frames) == 2      # step 0: HIL_GPS, then HIL_SENSOR
     dec = mavlink2.MAVLink(None)
-    s, g = dec.decode(bytearray(src.hil_sensor(7))), dec.decode(bytearray(src.hil_gps(8)))
-    assert (s.get_seq(), s.get_srcComponent(), g.get_seq()) == (7, hil.SIM_COMPID, 8)
+    g, s = (dec.decode(bytearray(f)) for f in frames)
+    assert (g.get_type(), s.get_type(), g.get_seq(), s.get_seq()) == ("HIL_GPS", "HIL_SENSOR", 0, 1)
+    assert s.get_srcComponent() == hil.SIM_COMPID
     assert s.ygyro == pytest.approx(state[5]) and s.pressure_alt == pytest.approx(350.0)
     assert s.abs_pressure == pytest.approx(971.9, abs=0.1)    # ISA at 350 m [hPa]
     assert s.zacc == pytest.approx(state[15] * hil.G0_M_S2 * 1e-3, rel=1e-6)
     assert (g.lat, g.lon, g.alt, g.fix_type) == (state[7], state[8], state[9], 3)
+    gps_steps = []
+    for k in range(1, 60):
+        core.advance_holding()
+        if len(src.frames()) == 2:
+            gps_steps.append(k)
+    assert gps_steps == [25, 50]                            # 10 Hz of a 250 Hz plant
 
 
 # ---------------------------------------------------------------- the stand-in board
@@ -312,7 +312,7 @@ def test_the_simulator_drives_a_standin_px4_board_over_a_pty(tmp_path, env, proc
     assert link["controls_applied"] > 100 and link["motor_outputs"] == [3]
     # disarmed for its first 0.5 s: counted, and the plant waited for the armed board
     assert link["controls_disarmed"] > 10 and rep["started_after_s"] >= link["board_heartbeat"]["at_s"] + 0.25
-    assert rep["steps"] == 6000
+    assert rep["steps"] == 1500 and rep["rate_hz"] == 250.0   # 6 s, one HIL_SENSOR a step
     _, sim_rows = rundir.read_sim(tmp_path / "run")
     want = float(np.float32(elevator)) * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad
     assert np.all(sim_rows[:, hc.C_D1] == pytest.approx(want, rel=1e-9))   # the plant starts with them
