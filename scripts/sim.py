@@ -21,6 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     scenario_args(p)
     p.add_argument("--hil", default="udpout:127.0.0.1:14560", help="HIL link (pymavlink connection string)")
     p.add_argument("--real-time", action="store_true")
+    p.add_argument("--protocol", choices=("state", "sensors"), default="state",
+                   help="state: HIL_STATE each step; sensors: HIL_SENSOR each step and HIL_GPS (sitl/sensors.py)")
+    p.add_argument("--gps-rate", type=positive(float), metavar="HZ",
+                   help="sensors: HIL_GPS rate (default: the scenario's [sensors.gps] rate_hz, 10 Hz)")
     p.add_argument("--speed", type=positive(float), default=1.0)
     p.add_argument("--timeout", type=positive(float), default=10.0, help="give up after this long without a reply [s]")
     p.add_argument("--startup-timeout", type=positive(float), default=120.0,
@@ -94,4 +98,4 @@ def run_cli(args) -> int:
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
-                         local_port=args.hil_local_port)
+                         local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate)
