@@ -46,8 +46,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def board_args(p: argparse.ArgumentParser) -> None:
     """``sim --board``: drive a real flight controller in HITL (sitl/board.py)."""
-    p.add_argument("--protocol", choices=("state", "sensors"), default="state",
-                   help="what the HIL link carries: HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS)")
     p.add_argument("--board", choices=("px4",), default=None,
                    help="drive a flight controller on --hil DEVICE,BAUD as jMAVSim/Gazebo do a PX4 board in "
                         "HITL: heartbeats, sensors, its HIL_ACTUATOR_CONTROLS applied (real time)")
@@ -57,8 +55,7 @@ def board_args(p: argparse.ArgumentParser) -> None:
                    help="--board: controls[] index of each effector (default PX4's fixed-wing AERT order: "
                         "ch_taileron=0,ch_elevator=1,ch_rudder=2,ch_throttle=3)")
     p.add_argument("--sensor-rate", type=positive(float), default=250.0, metavar="HZ",
-                   help="--board: HIL_SENSOR rate [Hz]")
-    p.add_argument("--gps-rate", type=positive(float), default=10.0, metavar="HZ", help="--board: HIL_GPS rate [Hz]")
+                   help="--board: HIL_SENSOR rate, the plant's step rate [Hz]")
 
 
 def board_options(args) -> dict:
@@ -66,10 +63,8 @@ def board_options(args) -> dict:
     if args.board is None:
         if args.gcs_forward or args.channel_map:
             raise UsageError("--gcs-forward and --channel-map are for a HITL board (--board px4)")
-        if args.protocol == "sensors":   # until SimulatorCore(protocol="sensors") is on this branch
-            raise UsageError("--protocol sensors is for a HITL board (--board px4) until the sensor models land")
         return {}
-    from sitl.board import BoardRates, parse_channel_map
+    from sitl.board import parse_channel_map
 
     if args.protocol != "sensors":
         raise UsageError("a HITL board reads raw sensors: --board needs --protocol sensors")
@@ -80,7 +75,7 @@ def board_options(args) -> dict:
                          "set --sensor-rate, not --rate")
     return {"board": args.board, "gcs_forward": args.gcs_forward,
             "channel_map": parse_channel_map(args.channel_map or ""),
-            "board_rates": BoardRates(sensor_hz=args.sensor_rate, gps_hz=args.gps_rate)}
+            "sensor_rate_hz": args.sensor_rate, "gps_rate_hz": args.gps_rate}
 
 
 def run_cli(args) -> int:

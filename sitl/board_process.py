@@ -21,6 +21,7 @@ real-time loop of :mod:`sitl.process` does.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import signal
@@ -40,80 +41,6 @@ from telemetry import rundir
 
 _clock = time.perf_counter
 
-# ISA troposphere (ICAO Doc 7488), for the temporary sensor shim below
-_P0_PA, _T0_K, _LAPSE_K_M, _EXP = 101325.0, 288.15, 0.0065, 5.25588
-_RHO0 = 1.225
-#: Earth's field at the start point, NED [gauss] (jMAVSim's Zurich default, 63.3° inclination)
-_MAG_NED_GAUSS = (0.21523, 0.00799, 0.42906)
-
-
-class PlantSensors:
-    """TEMPORARY shim: the frames of ``SimulatorCore.frames()`` in sensors mode, noise-free,
-    from the plant's HIL_STATE values.
-
-    Stands in for the sensor models of ``SimulatorCore(protocol="sensors")`` until they are
-    on this branch; then the shell takes ``core.frames()`` and this class goes. Per step: a
-    HIL_GPS when due (every ``1 / gps_hz`` of simulated time, step 0 included), then the
-    HIL_SENSOR; the same bytes when asked again in the same step. Frames by the project's codec
-    (:func:`sitl.hil.encode_hil_sensor`, ``encode_hil_gps``). Accelerometer = the specific
-    force of HIL_STATE [m/s², FRD], gyro = its body rates [rad/s], barometer = ISA pressure at
-    the altitude [Pa], magnetometer = a fixed NED field rotated into the body by pitch and
-    heading [gauss], GPS = the position and NED velocity."""
-
-    def __init__(self, core: SimulatorCore, gps_hz: float) -> None:
-        self.core = core
-        self.gps_period_us = round(1e6 / gps_hz)
-        self.next_gps_us = 0
-        self.seq = 0
-        self._k = -1
-        self._frames: list[bytes] = []
-
-    def frames(self) -> list[bytes]:
-        core = self.core
-        if core.k != self._k:
-            self._k = core.k
-            fields = hil.decode(core.state_frame()).fields
-            self._frames = []
-            if core.t_us >= self.next_gps_us:
-                self.next_gps_us += self.gps_period_us
-                self._frames.append(self._gps(fields))
-            self._frames.append(self._sensor(fields))
-        return self._frames
-
-    def _next_seq(self) -> int:
-        self.seq = (self.seq + 1) & 0xFF
-        return (self.seq - 1) & 0xFF
-
-    def _sensor(self, fields: tuple) -> bytes:
-        t, _, pitch, yaw, p, q, r, _, _, alt_mm, vn, ve, vd, ax, ay, az = fields
-        g = hil.G0_M_S2 * 1e-3
-        h = alt_mm * 1e-3
-        temp_k = _T0_K - _LAPSE_K_M * h
-        rho = _RHO0 * (temp_k / _T0_K) ** (_EXP - 1.0)
-        # NED -> body for roll 0: about z by the heading, then about y by the pitch
-        mn, me, md = _MAG_NED_GAUSS
-        cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
-        x1, y1 = cy * mn + sy * me, -sy * mn + cy * me
-        v = np.zeros(hil.N_IMU)
-        v[hil.IMU_AX:hil.IMU_AZ + 1] = ax * g, ay * g, az * g
-        v[hil.IMU_GX:hil.IMU_GZ + 1] = p, q, r
-        v[hil.IMU_MX:hil.IMU_MZ + 1] = cp * x1 - sp * md, y1, sp * x1 + cp * md
-        v[hil.IMU_P_ABS_PA] = _P0_PA * (temp_k / _T0_K) ** _EXP
-        v[hil.IMU_P_DIFF_PA] = 0.5 * rho * (vn * vn + ve * ve + vd * vd) * 1e-4
-        v[hil.IMU_ALT_M], v[hil.IMU_TEMP_DEGC] = h, temp_k - 273.15
-        v[hil.IMU_FIELDS] = hil.UPDATED_ALL
-        return hil.encode_hil_sensor(t, v, self._next_seq(), self.core.sysid, self.core.compid)
-
-    def _gps(self, fields: tuple) -> bytes:
-        t, _, _, _, _, _, _, lat, lon, alt_mm, vn, ve, vd, _, _, _ = fields
-        v = np.zeros(hil.N_GPS)
-        v[hil.GPS_LAT_DEG], v[hil.GPS_LON_DEG], v[hil.GPS_ALT_M] = lat * 1e-7, lon * 1e-7, alt_mm * 1e-3
-        v[hil.GPS_VN:hil.GPS_VD + 1] = vn * 1e-2, ve * 1e-2, vd * 1e-2
-        v[hil.GPS_EPH_M], v[hil.GPS_EPV_M] = 0.3, 0.5
-        v[hil.GPS_FIX], v[hil.GPS_SATS] = hil.GPS_FIX_3D, 10
-        return hil.encode_hil_gps(t, v, self._next_seq(), self.core.sysid, self.core.compid)
-
-
 class BoardFailed(RuntimeError):
     """The board did not answer (no heartbeat, no controls); exit status 1."""
 
@@ -121,10 +48,11 @@ class BoardFailed(RuntimeError):
 class BoardShell:
     """Serial line, ground-station socket and clock around a :class:`BoardLink` and the plant."""
 
-    def __init__(self, core: SimulatorCore, link: BoardLink, serial, sensors, gcs_ep=None, *,
+    def __init__(self, core: SimulatorCore, link: BoardLink, serial, gcs_ep=None, *,
                  timeout_s: float = 10.0, startup_timeout_s: float = 120.0) -> None:
-        """``sensors.frames()``: the current step's HIL_GPS (when due) and HIL_SENSOR."""
-        self.core, self.link, self.serial, self.sensors = core, link, serial, sensors
+        """``core``: real time, sensors mode (``core.frames()``: the current step's HIL_GPS when
+        due, then its HIL_SENSOR, from the sensor models of :mod:`sitl.sensors`)."""
+        self.core, self.link, self.serial = core, link, serial
         self.held_sensor: Schedule | None = None   # before the flight: the held step's readings
         self.held_gps: Schedule | None = None
         self.steps_not_sent = 0       # steps flown back to back whose frames were not sent
@@ -232,7 +160,7 @@ class BoardShell:
                     core.advance_holding()
                 if core.k > k:
                     self.steps_not_sent += core.k - k - 1
-                    link.send_sensors(self.sensors.frames())
+                    link.send_sensors(self.core.frames())
                 if now - self.last_controls_s > self.timeout_s:
                     raise BoardFailed(f"no HIL_ACTUATOR_CONTROLS from the board for {self.timeout_s:g} s "
                                       f"(step {core.k}); controls {link.report()['from_board']}")
@@ -241,7 +169,7 @@ class BoardShell:
                 if self.held_sensor is None:
                     self.held_sensor = Schedule(link.rates.sensor_hz, link.board.at_s)
                     self.held_gps = Schedule(link.rates.gps_hz, link.board.at_s)
-                frames = self.sensors.frames()
+                frames = self.core.frames()
                 if self.held_gps.due(now) and len(frames) == 2:
                     link.send_sensors(frames[:1])
                 if self.held_sensor.due(now):
@@ -300,6 +228,19 @@ class BoardShell:
         return r
 
 
+def warm_up(sc: Scenario, sensors) -> None:
+    """Compile (or load) the real-time sensors-mode step paths before the link opens: a
+    throwaway core flies two periods and takes controls (:func:`sitl.shell.warm_up_exchange`
+    for the parser and the shared kernels)."""
+    warm_up_exchange(sc, held_controls_reply, held_controls_reply)
+    sim = SimulatorCore(sc, lockstep=False, protocol=hil.Protocol.SENSORS, sensors=sensors)
+    sim.frames()
+    sim.apply_controls(np.zeros(16))
+    sim.advance_holding()
+    sim.advance_holding()
+    sim.frames()
+
+
 def check_line(baud: float, rates: BoardRates) -> None:
     """Refuse (EndpointError, exit 2) sensor rates the line to the board cannot carry: HIL_SENSOR
     and HIL_GPS at their longest, and the heartbeat, within :data:`~sitl.serial_link.MAX_UTILISATION`."""
@@ -317,10 +258,14 @@ def check_line(baud: float, rates: BoardRates) -> None:
 
 
 def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | None = None,
-              channel_map: hil.ChannelMap | None = None, board_rates: BoardRates | None = None,
+              channel_map: hil.ChannelMap | None = None, sensor_rate_hz: float = 250.0,
+              gps_rate_hz: float | None = None,
               timeout_s: float = 10.0, startup_timeout_s: float = 120.0, out_dir: str | None = None,
               sysid: int = hil.SIM_SYSID, allow_remote: bool = False) -> int:
-    """Drive a HITL board on serial ``hil_spec`` to the end of the scenario; the exit status."""
+    """Drive a HITL board on serial ``hil_spec`` to the end of the scenario; the exit status.
+
+    The plant steps at ``sensor_rate_hz`` (one HIL_SENSOR a step); ``gps_rate_hz``: the
+    HIL_GPS rate (default: the scenario's ``[sensors.gps] rate_hz``)."""
     from sitl.board import PX4_FW_CHANNEL_MAP
 
     Board(board)
@@ -333,16 +278,19 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
         if gcs_ep.mode == "serial":
             raise endpoints.EndpointError(f"--gcs-forward needs a UDP endpoint, not {gcs_ep}")
         endpoints.check_endpoint("sim: ground-station forward", gcs_ep, allow_remote)
-    rates = board_rates or BoardRates()
+    sensors = sc.sensors
+    if gps_rate_hz is not None:
+        sensors = dataclasses.replace(sensors, gps=sensors.gps.replace(rate_hz=gps_rate_hz))
+    rates = BoardRates(sensor_hz=sensor_rate_hz, gps_hz=sensors.gps.rate_hz)
     check_line(ep.baud, rates)
-    sc = sc.with_rate(rates.sensor_hz)     # one HIL_SENSOR per plant step, as the sensors mode
+    sc = sc.with_rate(sensor_rate_hz)      # one HIL_SENSOR per plant step (the sensors mode)
     serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
-    core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False)
-    warm_up_exchange(sc, held_controls_reply, held_controls_reply)   # the kernels, before the link opens
+    core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False,
+                         protocol=hil.Protocol.SENSORS, sensors=sensors)
+    warm_up(sc, sensors)
     link = BoardLink(rates, sysid=sysid)
-    shell = BoardShell(core, link, serial, PlantSensors(core, rates.gps_hz), gcs_ep, timeout_s=timeout_s,
-                       startup_timeout_s=startup_timeout_s)
+    shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s)
     status = 0
     try:
         asyncio.run(shell.run())
@@ -364,4 +312,4 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
     return status
 
 
-__all__ = ["BoardShell", "PlantSensors", "run_board"]
+__all__ = ["BoardShell", "run_board", "check_line"]

@@ -372,7 +372,8 @@ class SimulatorCore:
         judged by :class:`sitl.board.BoardLink`: its time_usec is the board's clock, not ours).
         Their age is counted from now, the step they arrived in."""
         self.u = hil.controls_to_actuators(np.asarray(controls, dtype=np.float64), self.cmap)
-        self._frame = None
+        if self.suite is None:
+            self._frame = None           # the accelerometer sees the actuator held so far
         self._taken_us = self.t_us
         self.replies += 1
         self._fresh = True

@@ -176,30 +176,28 @@ def test_the_command_line_refuses_what_a_board_cannot_do(tmp_path, capsys):
     assert "set --sensor-rate, not --rate" in capsys.readouterr().err
 
 
-def test_the_temporary_sensor_shim_frames_the_plant_state():
+def test_board_controls_in_sensors_mode_keep_the_step_readings_and_gps_comes_at_its_rate():
+    """What the board shell does with the core: the readings of a step are drawn once (a
+    board's controls between ticks do not re-sense), HIL_GPS at 10 Hz of a 250 Hz plant."""
     from sitl import scenario
-    from sitl.board_process import PlantSensors
     from sitl.simulator import SimulatorCore
 
-    core = SimulatorCore(scenario.load().with_rate(250.0), lockstep=False)
-    src = PlantSensors(core, gps_hz=10.0)
-    state = hil.decode(core.state_frame()).fields
-    frames = src.frames()
-    assert src.frames() == frames and len(frames) == 2      # step 0: HIL_GPS, then HIL_SENSOR
+    core = SimulatorCore(scenario.load().with_rate(250.0), lockstep=False, protocol=hil.Protocol.SENSORS,
+                         channel_map=board.PX4_FW_CHANNEL_MAP)
+    frames = core.frames()
     dec = mavlink2.MAVLink(None)
-    g, s = (dec.decode(bytearray(f)) for f in frames)
-    assert (g.get_type(), s.get_type(), g.get_seq(), s.get_seq()) == ("HIL_GPS", "HIL_SENSOR", 0, 1)
-    assert s.get_srcComponent() == hil.SIM_COMPID
-    assert s.ygyro == pytest.approx(state[5]) and s.pressure_alt == pytest.approx(350.0)
-    assert s.abs_pressure == pytest.approx(971.9, abs=0.1)    # ISA at 350 m [hPa]
-    assert s.zacc == pytest.approx(state[15] * hil.G0_M_S2 * 1e-3, rel=1e-6)
-    assert (g.lat, g.lon, g.alt, g.fix_type) == (state[7], state[8], state[9], 3)
+    assert [dec.decode(bytearray(f)).get_type() for f in frames] == ["HIL_GPS", "HIL_SENSOR"]
+    c = np.zeros(16)
+    c[1] = 0.5                                              # PX4's elevator output
+    core.apply_controls(c)
+    assert core.frames() == frames and core.fresh
+    assert core.u[0] == pytest.approx(0.5 * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad)
     gps_steps = []
     for k in range(1, 60):
         core.advance_holding()
-        if len(src.frames()) == 2:
+        if len(core.frames()) == 2:
             gps_steps.append(k)
-    assert gps_steps == [25, 50]                            # 10 Hz of a 250 Hz plant
+    assert gps_steps == [25, 50]
 
 
 # ---------------------------------------------------------------- the stand-in board
