@@ -9,7 +9,8 @@ The rules:
   ``autopilot/*``) imports neither ``scripts``, ``telemetry``, the harness, nor a shell
   (``sitl.process``, ``autopilot.process``) other than itself; a ``sitl`` core imports no
   ``autopilot`` module;
-* ``telemetry`` imports neither ``scripts`` nor the harness;
+* ``telemetry`` imports neither ``scripts`` nor the harness (but the campaign's row format,
+  ``sitl.campaign.spec``, which its campaign report reads);
 * no module outside ``scripts/`` imports ``scripts``;
 * a subcommand module of ``scripts/`` imports no other one (``scripts.common`` is shared,
   ``scripts.cli`` dispatches and may import them all).
@@ -28,6 +29,8 @@ HARNESS = ("sitl.flight", "sitl.campaign")
 SHELLS = ("sitl.process", "autopilot.process")
 SHARED_CLI = ("scripts", "scripts.common")     # the package and the shared module
 DISPATCH = "scripts.cli"
+#: Harness modules telemetry may read: the campaign's file and row format (its report's input).
+CONTRACTS = ("sitl.campaign.spec",)
 
 #: Edges that break the rules today; being removed on branch facts (the lead empties this
 #: list when that branch is merged). (importer, imported)
@@ -103,7 +106,7 @@ def broken_rule(importer: str, imported: str) -> str | None:
             return "a core imports a shell"
         if top == "sitl" and _within(imported, ("autopilot",)):
             return "a sitl core imports autopilot"
-    if top == "telemetry" and _within(imported, HARNESS):
+    if top == "telemetry" and _within(imported, HARNESS) and imported not in CONTRACTS:
         return "telemetry imports the harness"
     if (top == "scripts" and importer not in (*SHARED_CLI, DISPATCH) and _within(imported, ("scripts",))
             and imported not in SHARED_CLI and imported != importer):

@@ -109,11 +109,13 @@ class Case:
         return " ".join(f"{n}={format_value(self.factors[n])}" for n in names if n in self.factors)
 
 
-def format_value(v) -> str:
+def format_value(v, digits: int = 6) -> str:
+    """A factor's value as labels and tables show it: signs as ``+-0`` (``[1, -1, 0]`` →
+    ``+-0``), floats to ``digits`` significant digits."""
     if isinstance(v, list):
         return "".join("+" if s > 0 else ("-" if s < 0 else "0") for s in v)
     if isinstance(v, float):
-        return f"{v:.6g}"
+        return f"{v:.{digits}g}"
     return str(v)
 
 
