@@ -1,4 +1,4 @@
-"""Launchers, the command line and benchmarks."""
+"""The command line (`saucer-sitl`, :mod:`scripts.cli`): one module per subcommand and their shared `common`."""
 
 import os as _os
 

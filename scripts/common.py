@@ -17,8 +17,7 @@ import sys
 from sitl.flight.link_model import TX_BUFFER_BYTES, Jitter
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-
-
+#: Keys every ``fly --json`` summary holds (the command-line contract).
 CONTRACT_KEYS = ("max_abs_error_m", "max_abs_error_after_20s_m", "rms_error_m",
                  "max_abs_elevator_deg", "elevator_total_variation_deg",
                  "peak_abs_q_after_2s_deg_s", "diverged", "sim_seconds", "wall_seconds",
@@ -26,10 +25,11 @@ CONTRACT_KEYS = ("max_abs_error_m", "max_abs_error_after_20s_m", "rms_error_m",
 
 
 class UsageError(Exception):
-    pass
+    """Bad usage or input: the message says what to fix (exit status 2)."""
 
 
 def positive(kind):
+    """argparse type: a finite number of ``kind`` (int or float) > 0."""
     def conv(s: str):
         try:
             v = kind(s)
