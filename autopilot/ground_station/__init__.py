@@ -62,7 +62,7 @@ Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILO
   SET_POSITION_TARGET_GLOBAL_INT (altitude), MISSION_ITEM(_INT) with current = 2 (guided)
   or 3 (change altitude, MAVProxy's ``changealt``). Targets outside [alt_min, alt_max] are
   refused. Each target is the input of the reference filter.
-* Signing (``signing``: an :class:`autopilot.signing.Signing`, from ``--signing-key-file`` or
+* Signing (``signing``: an :class:`sitl.signing.Signing`, from ``--signing-key-file`` or
   ``SAUCER_SITL_SIGNING_KEY``): every frame sent on every link is signed (link_id = link
   index) and only frames correctly signed with the key are accepted — no exception (ArduPilot
   lets unsigned RADIO_STATUS through for SiK radios; there are none on UDP links). A dropped
@@ -97,7 +97,15 @@ limit, :mod:`.ftp` the FTP NAK, :mod:`.events` the core's requests and :class:`G
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot.core import Snapshot
-from autopilot.ground_station.events import AltitudeTarget, GcsConfig, LoadParams, ParamsChanged, StoreParams
+from autopilot.ground_station.events import (
+    ALT_MAX_M,
+    ALT_MIN_M,
+    AltitudeTarget,
+    GcsConfig,
+    LoadParams,
+    ParamsChanged,
+    StoreParams,
+)
 from autopilot.ground_station.ftp import FTP_ERR_FAIL, FTP_ERR_FILE_NOT_FOUND, FTP_ERR_UNKNOWN_COMMAND, FTP_NAK
 from autopilot.ground_station.link import DROP_LOG_S, HANDLERS, HEARTBEAT_S, GroundStation
 from autopilot.ground_station.missions import (
@@ -114,7 +122,8 @@ from autopilot.ground_station.wire import REAL32, f32
 #: The vehicle as the ground station sees it: the core's read-only snapshot.
 VehicleSnapshot = Snapshot
 
-__all__ = ["GroundStation", "GcsConfig", "VehicleSnapshot", "ParamsChanged", "AltitudeTarget", "StoreParams",
+__all__ = ["GroundStation", "GcsConfig", "ALT_MIN_M", "ALT_MAX_M", "VehicleSnapshot", "ParamsChanged",
+           "AltitudeTarget", "StoreParams",
            "LoadParams", "format_param_file", "parse_param_file", "apply_param_file", "STREAM_DEFAULT_HZ",
            "HANDLERS", "mav", "NAMED_VALUES", "REAL32", "f32", "DROP_LOG_S", "HEARTBEAT_S", "PARAM_LIST_MIN_S",
            "TEXT_BURST", "TEXT_RATE_HZ", "FTP_NAK", "FTP_ERR_FAIL", "FTP_ERR_UNKNOWN_COMMAND",

@@ -1,4 +1,4 @@
-"""MAVLink 2 message signing of the ground-station link (sans-IO: no clock, no socket, no file).
+"""MAVLink 2 message signing of the ground-station and HIL links (sans-IO: no clock, no socket, no file).
 
 Follows the MAVLink 2 signing spec (mavlink.io/en/guide/message_signing.html) as ArduPilot
 and PX4 implement it:
