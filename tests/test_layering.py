@@ -12,7 +12,8 @@ The rules:
 * a shell (the I/O wrapper of a core) imports neither ``scripts``, the harness, nor the
   other shell; it may import ``telemetry``'s writers (tlog, journal, run directory), which
   is how a process records what it does;
-* ``telemetry`` imports neither ``scripts`` nor the harness;
+* ``telemetry`` imports neither ``scripts`` nor the harness (but the campaign's row format,
+  ``sitl.campaign.spec``, which its campaign report reads);
 * no module outside ``scripts/`` imports ``scripts``;
 * a subcommand module of ``scripts/`` imports no other one (``scripts.common`` is shared,
   ``scripts.cli`` dispatches and may import them all).
@@ -31,6 +32,8 @@ HARNESS = ("sitl.flight", "sitl.campaign")
 SHELLS = ("sitl.process", "autopilot.process")
 SHARED_CLI = ("scripts", "scripts.common")     # the package and the shared module
 DISPATCH = "scripts.cli"
+#: Harness modules telemetry may read: the campaign's file and row format (its report's input).
+CONTRACTS = ("sitl.campaign.spec",)
 
 #: Edges that break the rules today (importer, imported): none. An entry here is a debt with
 #: a reason beside it, and the test fails once the edge is gone so the list cannot go stale.
@@ -93,7 +96,7 @@ def broken_rule(importer: str, imported: str) -> str | None:
             return "a core imports a shell"
         if top == "sitl" and _within(imported, ("autopilot",)):
             return "a sitl core imports autopilot"
-    if top == "telemetry" and _within(imported, HARNESS):
+    if top == "telemetry" and _within(imported, HARNESS) and imported not in CONTRACTS:
         return "telemetry imports the harness"
     if (top == "scripts" and importer not in (*SHARED_CLI, DISPATCH) and _within(imported, ("scripts",))
             and imported not in SHARED_CLI and imported != importer):
