@@ -192,7 +192,6 @@ class AutopilotShell:
         self.idle_exit_s = idle_exit_s
         self.errors = 0
         self.last_state_wall = 0.0
-        self.last_state: bytes | None = None
         self.stop: asyncio.Event | None = None
         self.gcs = gcs
         self.gcs_endpoints = list(gcs_endpoints)
@@ -348,7 +347,6 @@ class AutopilotShell:
             return
         if reply:  # a reply to a new or repeated state
             self.last_state_wall = now
-            self.last_state = data
             self.hil_peer = addr
             if self.guard.handshake(addr):   # standalone: the first state answered binds its sender
                 print(f"autopilot: HIL peer {addr[0]}:{addr[1]} bound (first state answered); datagrams "

@@ -74,7 +74,7 @@ def test_real_time_answers_only_the_newest_state_of_a_wake_up():
     assert reply_times(sock) == [3000]                  # the newest only, once
     assert shell.superseded == 2 and len(core.rows) == 2   # the superseded ones never stepped the law
     assert core.rejected[hil.Drop.BAD_CRC] == 1        # the corrupt one counted as before
-    assert shell.reply_latency.n == 2 and shell.last_state == frames[3]
+    assert shell.reply_latency.n == 2 and core.last_time_usec == 3000   # the newest state stepped the law
     shell.hil_sock = sock = FakeSock([frames[2]])       # older than one answered: refused, not answered
     shell.on_hil_readable()
     assert reply_times(sock) == [] and core.rejected[hil.Drop.STALE_TIME] == 1
