@@ -8,6 +8,7 @@ import math
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot.ground_station import missions, params, streams
+from autopilot.ground_station.events import Rx
 from autopilot.ground_station.targets import target_in_frame
 
 #: COMMAND_LONG/INT params (0-based) that are integers: ids, frames, indices, actions.
@@ -22,18 +23,19 @@ def whole(v: float) -> float | None:
     return v if math.isfinite(v) and v == int(v) and abs(v) < 2**31 else None
 
 
-def on_command_long(gcs, link_id, link, m, addr, snap, src):
+def on_command_long(rx: Rx, m):
     p = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
-    command(gcs, link_id, m.command, p, None, addr, snap, src)
+    command(rx, m.command, p, None)
 
 
-def on_command_int(gcs, link_id, link, m, addr, snap, src):
+def on_command_int(rx: Rx, m):
     p = (m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z)
-    command(gcs, link_id, m.command, p, m.frame, addr, snap, src)
+    command(rx, m.command, p, m.frame)
 
 
-def command(gcs, link_id, cmd, p, frame, addr, snap, src):
+def command(rx: Rx, cmd: int, p: tuple, frame: int | None) -> None:
     """Execute ``cmd`` with params ``p`` (``frame`` of a COMMAND_INT, else None); ACK, then what it asked for."""
+    gcs, link_id, snap, src = rx.gcs, rx.link_id, rx.snap, rx.src
     gcs.stats[f"command_{cmd}"] += 1
     after = []
     result = mav.MAV_RESULT_UNSUPPORTED
@@ -82,6 +84,6 @@ def command(gcs, link_id, cmd, p, frame, addr, snap, src):
         result = missions.set_current(gcs, int(p[0]))
     if result != mav.MAV_RESULT_ACCEPTED:
         gcs.stats["command_refused"] += 1
-    gcs.send(link_id, mav.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]), addr)
+    rx.reply(mav.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]))
     for msg in after:
-        gcs.send(link_id, msg, addr)
+        rx.reply(msg)

@@ -7,10 +7,34 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 from autopilot.controller import ControllerParams
 from sitl import hil
 from sitl.parameters import ParameterError
+
+if TYPE_CHECKING:
+    from autopilot.core import Snapshot
+    from autopilot.ground_station.link import GroundStation, Link
+
+
+@dataclass(frozen=True, slots=True)
+class Rx:
+    """What a handler of :data:`autopilot.ground_station.link.HANDLERS` knows beside the
+    message it handles, ``handler(rx, msg)``: the :class:`GroundStation`, the link it came on
+    (index and :class:`Link`), the sender's address and (sysid, compid), and the core's
+    :class:`autopilot.core.Snapshot` at its arrival."""
+
+    gcs: GroundStation
+    link_id: int
+    link: Link
+    addr: Any
+    snap: Snapshot
+    src: tuple[int, int]
+
+    def reply(self, msg) -> None:
+        """Queue ``msg`` for the sender: on its link, to its address."""
+        self.gcs.send(self.link_id, msg, self.addr)
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,10 @@
 """The link shell of the ground-station endpoint (sans-IO): links, the receive path, the
 dispatch table, timers, framing and signing; the MAVLink services are the sibling modules.
 
-Every handler of :data:`HANDLERS` is ``handler(gcs, link_id, link, msg, addr, snap, src)``:
-the :class:`GroundStation`, the link (index and :class:`Link`), the parsed message, the
-sender's address, the :class:`autopilot.core.Snapshot` and the sender's (sysid, compid).
-Services change the link's state through ``gcs`` and queue replies with ``gcs.send``,
+Every handler of :data:`HANDLERS` is ``handler(rx, msg)``: the parsed message and its
+:class:`~autopilot.ground_station.events.Rx` (the :class:`GroundStation`, the link, the
+sender's address and ids, the core's :class:`autopilot.core.Snapshot`). Services change the
+link's state through ``rx.gcs`` and queue replies with ``rx.reply``, ``gcs.send``,
 ``gcs.broadcast`` and ``gcs.text``; nothing is framed until the shell takes it.
 """
 
@@ -20,7 +20,7 @@ from autopilot.controller import ControllerKind, ControllerParams
 from autopilot.core import Snapshot
 from autopilot.gcs_filter import GcsDrop, classify
 from autopilot.ground_station import commands, ftp, missions, params, streams, targets
-from autopilot.ground_station.events import GcsConfig
+from autopilot.ground_station.events import GcsConfig, Rx
 from autopilot.ground_station.statustext import TextLimiter
 from sitl.ratelimit import BurstLog
 from sitl.signing import Signing, Verdict
@@ -350,28 +350,28 @@ class GroundStation:
             if hasattr(m, "target_component") and m.target_component not in (0, self.config.compid):
                 link.stats["not_for_us"] += 1
                 return
-            handler(self, link_id, link, m, addr, snap, src)
+            handler(Rx(self, link_id, link, addr, snap, src), m)
 
 
 # ---------------------------------------------------------------------------- link-level messages
 
-def on_heartbeat(gcs, link_id, link, m, addr, snap, src):
+def on_heartbeat(rx: Rx, m):
     """A ground station's HEARTBEAT: liveness only (every message counts, :meth:`GroundStation._on_message`)."""
 
 
-def on_setup_signing(gcs, link_id, link, m, addr, snap, src):
+def on_setup_signing(rx: Rx, m):
     """The key is the autopilot's configuration, never set over the link (MAVProxy ``signing setup``)."""
-    gcs.text(mav.MAV_SEVERITY_WARNING, "SETUP_SIGNING ignored: the key comes from the autopilot's "
+    rx.gcs.text(mav.MAV_SEVERITY_WARNING, "SETUP_SIGNING ignored: the key comes from the autopilot's "
                                        "--signing-key-file or SAUCER_SITL_SIGNING_KEY")
 
 
-def on_timesync(gcs, link_id, link, m, addr, snap, src):
+def on_timesync(rx: Rx, m):
     """Answer a TIMESYNC request (tc1 = 0) with the link's wall clock [ns]."""
-    if m.tc1 == 0 and gcs.last_now is not None:
-        gcs.send(link_id, mav.MAVLink_timesync_message(int(gcs.last_now * 1e9), m.ts1), addr)
+    if m.tc1 == 0 and rx.gcs.last_now is not None:
+        rx.reply(mav.MAVLink_timesync_message(int(rx.gcs.last_now * 1e9), m.ts1))
 
 
-#: Every message the link understands, and its service: ``handler(gcs, link_id, link, msg, addr, snap, src)``.
+#: Every message the link understands, and its service: ``handler(rx, msg)``.
 #: A message for another system or component (target_system / target_component) is not handled.
 HANDLERS = {
     mav.MAVLINK_MSG_ID_HEARTBEAT: on_heartbeat,

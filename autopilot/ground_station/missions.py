@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot import signals as sig
+from autopilot.ground_station.events import Rx
 from autopilot.ground_station.targets import target, target_in_frame
 from autopilot.ground_station.wire import clamp_i32
 
@@ -31,8 +32,8 @@ class Item:
     alt_m: float         # absolute target altitude [m AMSL]
 
 
-def mission_ack(gcs, link_id, addr, src, result, mission_type=mav.MAV_MISSION_TYPE_MISSION):
-    gcs.send(link_id, mav.MAVLink_mission_ack_message(src[0], src[1], result, mission_type), addr)
+def mission_ack(rx: Rx, result: int, mission_type: int = mav.MAV_MISSION_TYPE_MISSION) -> None:
+    rx.reply(mav.MAVLink_mission_ack_message(rx.src[0], rx.src[1], result, mission_type))
 
 
 def mission_current(gcs):
@@ -43,9 +44,9 @@ def mission_current(gcs):
     return mav.MAVLink_mission_current_message(gcs.mission_seq if n else 0, n, state, 0)
 
 
-def on_mission_request_list(gcs, link_id, link, m, addr, snap, src):
-    n = len(gcs.mission) if m.mission_type == mav.MAV_MISSION_TYPE_MISSION else 0
-    gcs.send(link_id, mav.MAVLink_mission_count_message(src[0], src[1], n, m.mission_type), addr)
+def on_mission_request_list(rx: Rx, m):
+    n = len(rx.gcs.mission) if m.mission_type == mav.MAV_MISSION_TYPE_MISSION else 0
+    rx.reply(mav.MAVLink_mission_count_message(rx.src[0], rx.src[1], n, m.mission_type))
 
 
 def item_message(gcs, it: Item, src, as_int: bool):
@@ -58,88 +59,88 @@ def item_message(gcs, it: Item, src, as_int: bool):
                                             mav.MAV_MISSION_TYPE_MISSION)
 
 
-def on_mission_request_int(gcs, link_id, link, m, addr, snap, src, as_int=True):
-    if link.upload is not None:
+def on_mission_request_int(rx: Rx, m, as_int=True):
+    if rx.link.upload is not None:
         return
-    if m.mission_type != mav.MAV_MISSION_TYPE_MISSION or not 0 <= m.seq < len(gcs.mission):
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_INVALID_SEQUENCE, m.mission_type)
+    if m.mission_type != mav.MAV_MISSION_TYPE_MISSION or not 0 <= m.seq < len(rx.gcs.mission):
+        mission_ack(rx, mav.MAV_MISSION_INVALID_SEQUENCE, m.mission_type)
         return
-    gcs.send(link_id, item_message(gcs, gcs.mission[m.seq], src, as_int), addr)
+    rx.reply(item_message(rx.gcs, rx.gcs.mission[m.seq], rx.src, as_int))
 
 
-def on_mission_request(gcs, link_id, link, m, addr, snap, src):
-    on_mission_request_int(gcs, link_id, link, m, addr, snap, src, as_int=False)
+def on_mission_request(rx: Rx, m):
+    on_mission_request_int(rx, m, as_int=False)
 
 
-def on_mission_count(gcs, link_id, link, m, addr, snap, src):
+def on_mission_count(rx: Rx, m):
     if m.mission_type != mav.MAV_MISSION_TYPE_MISSION:
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_ACCEPTED if m.count == 0
+        mission_ack(rx, mav.MAV_MISSION_ACCEPTED if m.count == 0
                     else mav.MAV_MISSION_UNSUPPORTED, m.mission_type)
         return
     if m.count == 0:
-        clear(gcs)
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_ACCEPTED)
+        clear(rx.gcs)
+        mission_ack(rx, mav.MAV_MISSION_ACCEPTED)
         return
-    link.upload = {"count": m.count, "items": [], "src": src}
-    gcs.send(link_id, mav.MAVLink_mission_request_int_message(src[0], src[1], 0), addr)
+    rx.link.upload = {"count": m.count, "items": [], "src": rx.src}
+    rx.reply(mav.MAVLink_mission_request_int_message(rx.src[0], rx.src[1], 0))
 
 
-def on_mission_item_int(gcs, link_id, link, m, addr, snap, src, scale=1):
+def on_mission_item_int(rx: Rx, m, scale=1):
     current = m.current
     if current in (2, 3):   # guided target (ArduPilot) / change altitude (MAVProxy changealt)
         ok = m.command == mav.MAV_CMD_NAV_WAYPOINT and \
-            target_in_frame(gcs, m.z, m.frame, "guided MISSION_ITEM") == mav.MAV_RESULT_ACCEPTED
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_ACCEPTED if ok else mav.MAV_MISSION_DENIED)
+            target_in_frame(rx.gcs, m.z, m.frame, "guided MISSION_ITEM") == mav.MAV_RESULT_ACCEPTED
+        mission_ack(rx, mav.MAV_MISSION_ACCEPTED if ok else mav.MAV_MISSION_DENIED)
         return
-    up = link.upload
+    up = rx.link.upload
     if up is None or m.mission_type != mav.MAV_MISSION_TYPE_MISSION:
         return
     if m.seq != len(up["items"]):
-        gcs.send(link_id, mav.MAVLink_mission_request_int_message(src[0], src[1], len(up["items"])), addr)
+        rx.reply(mav.MAVLink_mission_request_int_message(rx.src[0], rx.src[1], len(up["items"])))
         return
     if m.command != mav.MAV_CMD_NAV_WAYPOINT:
-        link.upload = None
-        gcs.text(mav.MAV_SEVERITY_WARNING, f"mission item {m.seq}: only NAV_WAYPOINT (altitude) supported")
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_UNSUPPORTED)
+        rx.link.upload = None
+        rx.gcs.text(mav.MAV_SEVERITY_WARNING, f"mission item {m.seq}: only NAV_WAYPOINT (altitude) supported")
+        mission_ack(rx, mav.MAV_MISSION_UNSUPPORTED)
         return
     if m.frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
         alt = m.z
     elif m.frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-        alt = m.z + gcs.config.home_alt_m
+        alt = m.z + rx.gcs.config.home_alt_m
     else:
-        link.upload = None
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_UNSUPPORTED_FRAME)
+        rx.link.upload = None
+        mission_ack(rx, mav.MAV_MISSION_UNSUPPORTED_FRAME)
         return
-    if not (math.isfinite(alt) and gcs.config.alt_min_m <= alt <= gcs.config.alt_max_m):
-        link.upload = None
-        gcs.text(mav.MAV_SEVERITY_WARNING, f"mission item {m.seq}: altitude {alt:g} m outside limits")
-        mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_INVALID_PARAM7)
+    if not (math.isfinite(alt) and rx.gcs.config.alt_min_m <= alt <= rx.gcs.config.alt_max_m):
+        rx.link.upload = None
+        rx.gcs.text(mav.MAV_SEVERITY_WARNING, f"mission item {m.seq}: altitude {alt:g} m outside limits")
+        mission_ack(rx, mav.MAV_MISSION_INVALID_PARAM7)
         return
     x, y = (m.x, m.y) if scale == 1 else (clamp_i32(m.x * 1e7), clamp_i32(m.y * 1e7))
     up["items"].append(Item(m.seq, m.frame, m.command, (m.param1, m.param2, m.param3, m.param4), x, y, m.z, alt))
     if len(up["items"]) < up["count"]:
-        gcs.send(link_id, mav.MAVLink_mission_request_int_message(src[0], src[1], len(up["items"])), addr)
+        rx.reply(mav.MAVLink_mission_request_int_message(rx.src[0], rx.src[1], len(up["items"])))
         return
-    gcs.mission = up["items"]
-    link.upload = None
-    gcs.mission_seq = 0
-    gcs.mission_active = False
-    mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_ACCEPTED)
-    gcs.text(mav.MAV_SEVERITY_INFO, f"mission of {len(gcs.mission)} altitude waypoints stored")
+    rx.gcs.mission = up["items"]
+    rx.link.upload = None
+    rx.gcs.mission_seq = 0
+    rx.gcs.mission_active = False
+    mission_ack(rx, mav.MAV_MISSION_ACCEPTED)
+    rx.gcs.text(mav.MAV_SEVERITY_INFO, f"mission of {len(rx.gcs.mission)} altitude waypoints stored")
 
 
-def on_mission_item(gcs, link_id, link, m, addr, snap, src):
-    on_mission_item_int(gcs, link_id, link, m, addr, snap, src, scale=1e7)
+def on_mission_item(rx: Rx, m):
+    on_mission_item_int(rx, m, scale=1e7)
 
 
-def on_mission_clear_all(gcs, link_id, link, m, addr, snap, src):
+def on_mission_clear_all(rx: Rx, m):
     if m.mission_type == mav.MAV_MISSION_TYPE_MISSION:
-        clear(gcs)
-    mission_ack(gcs, link_id, addr, src, mav.MAV_MISSION_ACCEPTED, m.mission_type)
+        clear(rx.gcs)
+    mission_ack(rx, mav.MAV_MISSION_ACCEPTED, m.mission_type)
 
 
-def on_mission_set_current(gcs, link_id, link, m, addr, snap, src):
-    set_current(gcs, m.seq)
+def on_mission_set_current(rx: Rx, m):
+    set_current(rx.gcs, m.seq)
 
 
 def clear(gcs) -> None:

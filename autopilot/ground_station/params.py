@@ -10,7 +10,7 @@ import math
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot.controller import ControllerParams
-from autopilot.ground_station.events import LoadParams, ParamsChanged, StoreParams
+from autopilot.ground_station.events import LoadParams, ParamsChanged, Rx, StoreParams
 from autopilot.ground_station.wire import REAL32, cstr, f32
 from sitl.parameters import ParameterError
 
@@ -63,13 +63,13 @@ def param_value(gcs, i: int) -> mav.MAVLink_param_value_message:
     return mav.MAVLink_param_value_message(name.encode(), f32(value), REAL32, len(gcs.rows), i)
 
 
-def on_param_request_list(gcs, link_id, link, m, addr, snap, src):
-    now = gcs.last_now    # one datagram in, len(rows) out: unthrottled, a flood of these is a reply flood
-    if now is not None and now - link.last_list < PARAM_LIST_MIN_S:
-        link.stats["param_list_throttled"] += 1
+def on_param_request_list(rx: Rx, m):
+    now = rx.gcs.last_now    # one datagram in, len(rows) out: unthrottled, a flood of these is a reply flood
+    if now is not None and now - rx.link.last_list < PARAM_LIST_MIN_S:
+        rx.link.stats["param_list_throttled"] += 1
         return
-    link.last_list = now if now is not None else -math.inf
-    link.list_next, link.list_addr = 0, addr    # (re)start the list: sent as it is taken
+    rx.link.last_list = now if now is not None else -math.inf
+    rx.link.list_next, rx.link.list_addr = 0, rx.addr    # (re)start the list: sent as it is taken
 
 
 def next_list_item(gcs):
@@ -91,28 +91,28 @@ def next_list_item(gcs):
     return None
 
 
-def on_param_request_read(gcs, link_id, link, m, addr, snap, src):
+def on_param_request_read(rx: Rx, m):
     name = cstr(m.param_id)
-    i = m.param_index if m.param_index >= 0 else gcs.index.get(name, -1)
-    if 0 <= i < len(gcs.rows):
-        gcs.send(link_id, param_value(gcs, i), addr)
+    i = m.param_index if m.param_index >= 0 else rx.gcs.index.get(name, -1)
+    if 0 <= i < len(rx.gcs.rows):
+        rx.reply(param_value(rx.gcs, i))
     else:
-        link.stats["param_unknown"] += 1
+        rx.link.stats["param_unknown"] += 1
 
 
-def on_param_set(gcs, link_id, link, m, addr, snap, src):
+def on_param_set(rx: Rx, m):
     name = cstr(m.param_id)
-    if name not in gcs.index:
-        gcs.stats["param_rejected"] += 1
-        gcs.text(mav.MAV_SEVERITY_WARNING, f"param set: no parameter {name}")
+    if name not in rx.gcs.index:
+        rx.gcs.stats["param_rejected"] += 1
+        rx.gcs.text(mav.MAV_SEVERITY_WARNING, f"param set: no parameter {name}")
         return
     if m.param_type != REAL32:
-        gcs.stats["param_rejected"] += 1
-        gcs.text(mav.MAV_SEVERITY_WARNING, f"param set {name}: type {m.param_type} refused, all are REAL32")
-        gcs.send(link_id, param_value(gcs, gcs.index[name]), addr)
+        rx.gcs.stats["param_rejected"] += 1
+        rx.gcs.text(mav.MAV_SEVERITY_WARNING, f"param set {name}: type {m.param_type} refused, all are REAL32")
+        rx.reply(param_value(rx.gcs, rx.gcs.index[name]))
         return
-    if not set_param(gcs, name, float(m.param_value)):
-        gcs.send(link_id, param_value(gcs, gcs.index[name]), addr)
+    if not set_param(rx.gcs, name, float(m.param_value)):
+        rx.reply(param_value(rx.gcs, rx.gcs.index[name]))
 
 
 def set_param(gcs, name: str, value: float, quiet: bool = False) -> bool:

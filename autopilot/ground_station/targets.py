@@ -9,7 +9,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mav
 
-from autopilot.ground_station.events import AltitudeTarget
+from autopilot.ground_station.events import AltitudeTarget, Rx
 
 
 def target_in_frame(gcs, alt: float, frame: int, source: str) -> int:
@@ -43,7 +43,7 @@ def target(gcs, alt_m: float, source: str, from_mission: bool = False) -> bool:
     return True
 
 
-def on_set_position_target_global_int(gcs, link_id, link, m, addr, snap, src):
+def on_set_position_target_global_int(rx: Rx, m):
     if m.type_mask & mav.POSITION_TARGET_TYPEMASK_Z_IGNORE:
         return
-    target_in_frame(gcs, m.alt, m.coordinate_frame, "SET_POSITION_TARGET")
+    target_in_frame(rx.gcs, m.alt, m.coordinate_frame, "SET_POSITION_TARGET")
