@@ -1,3 +1,12 @@
-"""The autopilot: estimator, ESO-backstepping law and comparators, and its process."""
+"""The autopilot: estimator, ESO-backstepping law and comparators, and its process.
+
+Layering (see sitl/__init__.py; tests/test_layering.py checks it): the sans-IO cores
+(:mod:`autopilot.core`, the estimator, the controllers and their blocks, the
+ground-station link :mod:`autopilot.ground_station`, signing and filters) import sitl's
+contracts (:mod:`sitl.hil`, :mod:`sitl.framing`, :mod:`sitl.signing`, :mod:`sitl.parameters`)
+and never a shell, telemetry or scripts. The shell :mod:`autopilot.process` and the replay
+harness :mod:`autopilot.replay` may import telemetry (journal, tlog, run directory) and
+:mod:`sitl.shell`, never :mod:`sitl.process`.
+"""
 
 from sitl import numba_cache as _numba_cache  # noqa: F401  (before numba is imported)

@@ -1,4 +1,22 @@
-"""The saucer UAV plant and its simulator process (the side that owns simulation time)."""
+"""The saucer UAV plant and its simulator process (the side that owns simulation time),
+and the base layer both processes import.
+
+Layering (dependencies point one way; tests/test_layering.py checks it)::
+
+    scripts/    the command line: imports shells, cores and telemetry
+       |
+    shells      sitl.process, autopilot.process (asyncio, sockets); sitl.shell holds what both
+       |        share, sitl.endpoints / sitl.serial_link the links; neither imports the other
+    cores       sitl.simulator, plant, aircraft, ...; autopilot.core, estimator, controllers,
+       |        ground_station (sans-IO: messages and `now` in, messages and deadlines out)
+    contracts   sitl.hil (HIL wire contract), sitl.framing (MAVLink framing), sitl.signing,
+                sitl.parameters (ParamBlock), sitl.history / autopilot.signals (history columns)
+
+    telemetry   observes cores and shells (histories, run directories, tlogs, rerun);
+                imported by shells and scripts, never by a core
+
+sitl is the base: it imports nothing of autopilot; autopilot imports sitl's contracts.
+"""
 
 import warnings as _warnings
 
