@@ -3,7 +3,9 @@ and the base layer both processes import.
 
 Layering (dependencies point one way; tests/test_layering.py checks it)::
 
-    scripts/    the command line: imports shells, cores and telemetry
+    scripts/    the command line: imports the harness, shells, cores and telemetry
+       |
+    harness     sitl.flight (in-process loop, launcher, relay, replay), sitl.campaign
        |
     shells      sitl.process, autopilot.process (asyncio, sockets); sitl.shell holds what both
        |        share, sitl.endpoints / sitl.serial_link the links; neither imports the other
@@ -13,7 +15,7 @@ Layering (dependencies point one way; tests/test_layering.py checks it)::
                 sitl.parameters (ParamBlock), sitl.history / autopilot.signals (history columns)
 
     telemetry   observes cores and shells (histories, run directories, tlogs, rerun);
-                imported by shells and scripts, never by a core
+                imported by the harness, shells (its writers) and scripts, never by a core
 
 sitl is the base: it imports nothing of autopilot; autopilot imports sitl's contracts.
 """
