@@ -28,7 +28,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from telemetry.report import PAPER_BAND_AFTER_20S_M, PAPER_BAND_START_S, PAPER_MAX_ERROR_M
+from telemetry.report import PAPER_BAND_AFTER_20S_M, PAPER_BAND_START_S, PAPER_MAX_ERROR_M, as_float
 from telemetry.rundir import jsonable
 
 #: (metric key, title, unit) summarised per controller.
@@ -47,15 +47,6 @@ _DPI = 120
 
 def controller_of(row: dict) -> str:
     return str(row.get("factors", {}).get("controller", "eso"))
-
-
-def _num(v) -> float:
-    if isinstance(v, bool) or v is None:
-        return float("nan")
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return float("nan")
 
 
 def _fmt_value(v) -> str:
@@ -99,25 +90,25 @@ def summarise(rows: list[dict]) -> dict:
         failed = [r for r in g if r["status"] != "ok"]
         stats = {}
         for key, _, _ in METRICS:
-            v = np.array([_num(r["metrics"].get(key)) for r in ok], dtype=float)
+            v = np.array([as_float(r["metrics"].get(key)) for r in ok], dtype=float)
             v = v[np.isfinite(v)]
             stats[key] = {**{f"p{p}": float(np.percentile(v, p)) if v.size else float("nan")
                              for p in PERCENTILES},
                           "max": float(v.max()) if v.size else float("nan")}
-        worst = max(ok, key=lambda r: _num(r["metrics"].get("max_abs_error_m")), default=None)
-        e = [_num(r["metrics"].get("max_abs_error_m")) for r in ok]
-        e20 = [_num(r["metrics"].get("max_abs_error_after_20s_m")) for r in ok]
+        worst = max(ok, key=lambda r: as_float(r["metrics"].get("max_abs_error_m")), default=None)
+        e = [as_float(r["metrics"].get("max_abs_error_m")) for r in ok]
+        e20 = [as_float(r["metrics"].get("max_abs_error_after_20s_m")) for r in ok]
         out[k] = {
             "cases": len(g), "ok": len(ok), "failed": len(failed),
             "metrics": stats,
             "worst": None if worst is None else {
                 "index": worst["index"], "case_id": worst["case_id"], "label": label(worst, names),
-                **{key: _num(worst["metrics"].get(key)) for key, _, _ in METRICS}},
+                **{key: as_float(worst["metrics"].get(key)) for key, _, _ in METRICS}},
             "outside_max_error_0.5m": int(sum(x >= PAPER_MAX_ERROR_M for x in e)),
             "outside_band_0.2m_after_20s": int(sum(x > PAPER_BAND_AFTER_20S_M for x in e20 if math.isfinite(x))),
             "failed_cases": [{"index": r["index"], "case_id": r["case_id"], "status": r["status"],
-                              "label": label(r, names), "sim_seconds": _num(r["metrics"].get("sim_seconds")),
-                              "max_abs_error_m": _num(r["metrics"].get("max_abs_error_m")),
+                              "label": label(r, names), "sim_seconds": as_float(r["metrics"].get("sim_seconds")),
+                              "max_abs_error_m": as_float(r["metrics"].get("max_abs_error_m")),
                               "error": r.get("error")} for r in failed],
         }
     return {"cases": len(rows), "varying_factors": names, "controllers": out}
@@ -266,7 +257,7 @@ def _ctrl_title(k: str, s: dict) -> str:
 def _fig_error(summary, groups, get_env, out: Path, pulse) -> Path:
     ks = list(summary["controllers"])
     # column (b), t > 20 s against the paper's band, only when some flight gets there
-    late = any(_num(r["metrics"].get("sim_seconds")) > PAPER_BAND_START_S for g in groups.values() for r in g)
+    late = any(as_float(r["metrics"].get("sim_seconds")) > PAPER_BAND_START_S for g in groups.values() for r in g)
     fig = _new_figure(13.0 if late else 9.0, 3.2 * len(ks) + 0.6)
     fig.suptitle("Tracking error h − h_d across the campaign (envelope per controller)", fontsize=13)
     axes = fig.subplots(len(ks), 2 if late else 1, squeeze=False,

@@ -105,7 +105,7 @@ class _Run:
         return s
 
 
-def _as_float(v) -> float:
+def as_float(v) -> float:
     """A metric value as float (JSON may hold NaN, 'nan', 'inf' strings, bools, None)."""
     if isinstance(v, bool) or v is None:
         return float("nan")
@@ -265,9 +265,9 @@ def _pulse(runs: list[_Run]) -> tuple[float, float] | None:
         dist = sc.get("disturbances") if isinstance(sc, dict) else None
         if not isinstance(dist, dict):
             continue
-        t0 = _as_float(dist.get("pulse_start_s"))
-        dt = _as_float(dist.get("pulse_duration_s"))
-        mom = _as_float(dist.get("pulse_moment_Nm"))
+        t0 = as_float(dist.get("pulse_start_s"))
+        dt = as_float(dist.get("pulse_duration_s"))
+        mom = as_float(dist.get("pulse_moment_Nm"))
         if math.isfinite(t0) and math.isfinite(dt) and dt > 0 and math.isfinite(mom) and mom != 0:
             return t0, dt
     return None
