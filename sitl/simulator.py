@@ -85,6 +85,20 @@ def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nd
 
 
 @njit(cache=True)
+def _fly_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
+                pn: np.ndarray, period_us: int, h_max: float, row: np.ndarray) -> bool:
+    """:func:`sim_advance` with the history row and the new state written into ``row`` and
+    ``x`` in place; True when the flight is lost (non-finite state or |α| > 90°)."""
+    r, x_next = sim_advance(t_us, x, u, p, w, pn, period_us, h_max)
+    row[:] = r
+    x[:] = x_next
+    bad = abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
+    for i in range(x.size):
+        bad = bad or not math.isfinite(x[i])
+    return bad
+
+
+@njit(cache=True)
 def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                pn: np.ndarray, geo: np.ndarray, period_us: int, h_max: float, row: np.ndarray,
                buf: np.ndarray, ids: np.ndarray):
@@ -97,12 +111,7 @@ def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nda
     more than the plant itself here (measured, scripts/bench.py). Returns (frame length,
     flight lost: non-finite state or |α| > 90°).
     """
-    r, x_next = sim_advance(t_us, x, u, p, w, pn, period_us, h_max)
-    row[:] = r
-    x[:] = x_next
-    bad = abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
-    for i in range(x.size):
-        bad = bad or not math.isfinite(x[i])
+    bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)
     fields = sim_sense(t_us + period_us, x, u, p, w, pn, geo)
     return hil.state_frame_into(buf, fields, ids[0] + 1, ids[1], ids[2]), bad
 
@@ -148,12 +157,7 @@ def sim_period_sensors(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w
     (history row and state written in place), then the readings of step k + 1 framed
     (:func:`sim_sense_sensors`; ``ids`` = [k, sysid, compid], ``z``, ``zg``, ``gps_due``
     those of step k + 1). Returns (HIL_SENSOR length, HIL_GPS length or 0, flight lost)."""
-    r, x_next = sim_advance(t_us, x, u, p, w, pn, period_us, h_max)
-    row[:] = r
-    x[:] = x_next
-    bad = abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
-    for i in range(x.size):
-        bad = bad or not math.isfinite(x[i])
+    bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)
     n, n_gps = sim_sense_sensors(t_us + period_us, x, u, p, w, pn, geo, ps, s, ring, z, zg, ids[0] + 1,
                                  gps_due, latency_steps, period_us * 1e-6, buf, buf_gps, seq, ids[1], ids[2])
     return n, n_gps, bad
