@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from scripts.common import (
+    UsageError,
     allow_remote_arg,
     hil_key,
     hil_link_args,
@@ -40,12 +41,52 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     hil_link_args(p, "actuators")
     allow_remote_arg(p)
     telemetry_args(p)
+    board_args(p)
+
+
+def board_args(p: argparse.ArgumentParser) -> None:
+    """``sim --board``: drive a real flight controller in HITL (sitl/board.py)."""
+    p.add_argument("--board", choices=("px4",), default=None,
+                   help="drive a flight controller on --hil DEVICE,BAUD as jMAVSim/Gazebo do a PX4 board in "
+                        "HITL: heartbeats, sensors, its HIL_ACTUATOR_CONTROLS applied (real time)")
+    p.add_argument("--gcs-forward", metavar="ENDPOINT",
+                   help="--board: the board's other traffic to this ground station and back (udpout:HOST:PORT)")
+    p.add_argument("--channel-map", metavar="NAME=CH,...",
+                   help="--board: controls[] index of each effector (default PX4's fixed-wing AERT order: "
+                        "ch_taileron=0,ch_elevator=1,ch_rudder=2,ch_throttle=3)")
+    p.add_argument("--sensor-rate", type=positive(float), default=250.0, metavar="HZ",
+                   help="--board: HIL_SENSOR rate, the plant's step rate [Hz]")
+
+
+def board_options(args) -> dict:
+    """``sim --board``: the HITL board link's options (sitl/board.py), checked here."""
+    if args.board is None:
+        if args.gcs_forward or args.channel_map:
+            raise UsageError("--gcs-forward and --channel-map are for a HITL board (--board px4)")
+        return {}
+    from sitl.board import parse_channel_map
+
+    if args.protocol != "sensors":
+        raise UsageError("a HITL board reads raw sensors: --board needs --protocol sensors")
+    if args.speed != 1.0:
+        raise UsageError("a HITL board runs on its own clock: --board flies at --speed 1 only")
+    if args.rate is not None and args.rate != args.sensor_rate:
+        raise UsageError("--board: the plant steps at the sensor rate (one HIL_SENSOR a step): "
+                         "set --sensor-rate, not --rate")
+    return {"board": args.board, "gcs_forward": args.gcs_forward,
+            "channel_map": parse_channel_map(args.channel_map or ""),
+            "sensor_rate_hz": args.sensor_rate, "gps_rate_hz": args.gps_rate}
 
 
 def run_cli(args) -> int:
     from sitl.process import run_simulator
 
     sc = load_scenario(args)
+    if (board := board_options(args)):     # a HITL flight controller: its own shell (sitl/board_process.py)
+        from sitl.board_process import run_board
+
+        return run_board(sc, args.hil, timeout_s=args.timeout, startup_timeout_s=args.startup_timeout,
+                         out_dir=args.out, sysid=args.sysid, allow_remote=args.allow_remote, **board)
     return run_simulator(sc, args.hil, realtime=args.real_time, speed=args.speed,
                          timeout_s=args.timeout, startup_timeout_s=args.startup_timeout,
                          max_catchup_s=args.max_catchup,
