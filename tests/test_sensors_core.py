@@ -145,3 +145,23 @@ def test_history_records_the_estimate_the_law_flew_on(protocol):
     assert np.all(np.isfinite(rows[:, sig.THETA_EST])) and np.ptp(rows[:, sig.THETA_EST]) > 0
     snap = ap.snapshot()
     assert snap.state[2] == pytest.approx(rows[-1, sig.THETA_EST], abs=1e-6)
+
+
+@pytest.mark.e2e
+def test_two_process_lockstep_from_sensors_equals_in_process_and_replays(tmp_path):
+    """Both children with --protocol sensors over UDP: the flight is the in-process one to
+    the bit (metrics) and the autopilot's journal replays every reply."""
+    from sitl.flight import in_process, launcher
+
+    sc = short(3.0)
+    summary, out, status = launcher.fly_two_process(sc, ControllerParams(), None, str(tmp_path / "run"),
+                                                    timeout_s=60.0, child_args=["--protocol", "sensors"],
+                                                    autopilot_args=["--no-gcs"])
+    assert status == 0
+    ref = in_process.fly(sc, protocol="sensors").metrics
+    for k in ("max_abs_error_m", "elevator_total_variation_deg", "est_h_rms_error_after_2s_m",
+              "est_theta_max_abs_error_after_2s_rad"):
+        assert summary[k] == ref[k], k
+    header, records = journal.read(out / journal.FILENAME)
+    res = rp.replay(header, records)
+    assert res.reproduced and res.steps == sc.steps
