@@ -167,7 +167,7 @@ def autopilot_step(kind: int, pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndar
 
     The new estimator and controller states and the reply are written into ``s_est``,
     ``s_ctrl`` and ``buf`` in place: output arguments, against the house style, because
-    boxing fresh arrays per step is a measurable share of the step (scripts/bench.py). On a
+    boxing fresh arrays per step is a measurable share of the step (sitl/flight/bench.py). On a
     fault the caller re-initialises both states and frames the held output instead
     (:meth:`AutopilotCore._on_fault`).
     """

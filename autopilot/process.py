@@ -235,7 +235,7 @@ class AutopilotShell:
 
         A plain ``recvfrom`` from ``loop.add_reader`` rather than a DatagramProtocol: the
         transport machinery around each datagram was a measurable share of a lockstep step
-        (scripts/bench.py). No task switch on the hot path.
+        (sitl/flight/bench.py). No task switch on the hot path.
         """
         if self.newest_only:
             self._drain_hil()
@@ -279,10 +279,13 @@ class AutopilotShell:
     def _drain_hil(self) -> None:
         """Read what waits (at most HIL_DRAIN_MAX datagrams) and answer the newest sound state.
 
-        The time is peeked with the core's own compiled decode (:func:`sitl.hil.decode_state`);
-        only the newest sound state reaches ``core.receive`` (so a superseded state never steps
-        the law), while every datagram that is not a sound state does, in arrival order, to be
-        counted as a drop (or ignored, a heartbeat) as in lockstep."""
+        The time is peeked with the core's own compiled decode (:func:`sitl.hil.decode_state`;
+        in sensors mode :func:`sitl.hil.decode_sensor_frame`, where the state is a HIL_SENSOR
+        sample without the reset bit); only the newest sound state reaches ``core.receive``
+        (so a superseded state never steps the law and is never answered late: the core steps
+        over the gap to the newest), while every datagram that is not a sound state does, in
+        arrival order, to be counted as a drop (or ignored, a heartbeat; a HIL_GPS fix is
+        fused), as in lockstep."""
         t_wake = _clock()
         now = time.monotonic()
         sock = self.hil_sock
@@ -305,7 +308,13 @@ class AutopilotShell:
             if data is None:
                 self._guard_drop(now)
                 continue
-            code, t_us, _ = hil.decode_state(data, core.sim_sysid, core.sim_compid)
+            if core.sensors:     # a HIL_SENSOR is the sample; a fix or a reset goes in order
+                code, msgid, t_us, v = hil.decode_sensor_frame(data, core.sim_sysid, core.sim_compid)
+                if code == hil.OK and (msgid != hil.HIL_SENSOR.msgid
+                                       or int(v[hil.IMU_FIELDS]) & hil.UPDATED_RESET):
+                    code = -1
+            else:
+                code, t_us, _ = hil.decode_state(data, core.sim_sysid, core.sim_compid)
             if code != hil.OK:
                 self._answer(data, addr, now, t_wake, state=False)
                 continue

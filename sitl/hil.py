@@ -34,7 +34,7 @@ Receive-path validation (what a receiver accepts beyond a well-formed frame: fin
 physically possible values) is one table at the end of this module, used by both cores.
 
 Conversions are compiled functions, so the in-process loop that skips the bytes
-(``wire=True`` in :mod:`scripts.flight`) quantises exactly as the frames do.
+(``wire=True`` in :mod:`sitl.flight.in_process`) quantises exactly as the frames do.
 """
 
 from __future__ import annotations
@@ -345,7 +345,7 @@ FRAME_MAX = HEADER_V2 + max(_ST_LEN, _AC_LEN, _SE_LEN, _GP_LEN) + CRC_LEN
 # ---------------------------------------------------------------- compiled codec
 #
 # The frames of the hot path are packed and parsed in compiled code (one call per side per
-# step instead of a dozen Python calls: measured, scripts/bench.py). The Python API below
+# step instead of a dozen Python calls: measured, sitl/flight/bench.py). The Python API below
 # (frame, encode_*, decode, check_*) is built on the same compiled functions, so there is one
 # codec, and the tests hold it byte-identical to pymavlink.
 

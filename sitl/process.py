@@ -157,7 +157,7 @@ class SimulatorShell:
 
         A plain ``recvfrom`` from ``loop.add_reader`` instead of a DatagramProtocol: in
         lockstep this process only sends a state and waits for its reply, and the transport
-        machinery around each datagram was a measurable share of the step (scripts/bench.py).
+        machinery around each datagram was a measurable share of the step (sitl/flight/bench.py).
         """
         while True:
             try:

@@ -108,7 +108,7 @@ def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nda
     with sequence number k + 1 (``ids`` = [t / T, sysid, compid]) into ``buf``. The history
     row, the new state and the frame are written into ``row``, ``x`` and ``buf`` in place:
     output arguments, against the house style, because boxing fresh arrays per step costs
-    more than the plant itself here (measured, scripts/bench.py). Returns (frame length,
+    more than the plant itself here (measured, sitl/flight/bench.py). Returns (frame length,
     flight lost: non-finite state or |α| > 90°).
     """
     bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)

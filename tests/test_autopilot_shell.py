@@ -80,6 +80,30 @@ def test_real_time_answers_only_the_newest_state_of_a_wake_up():
     assert reply_times(sock) == [] and core.rejected[hil.Drop.STALE_TIME] == 1
 
 
+def test_real_time_from_sensors_answers_only_the_newest_sample_and_fuses_every_fix():
+    sc = dataclasses.replace(scenario.load(), duration_s=1.0)
+    sim = SimulatorCore(sc, lockstep=False, protocol=hil.Protocol.SENSORS)
+    steps = []
+    for _ in range(120):            # a GPS fix (10 Hz) at step 0 (before the first sample:
+        #                             the INS has nothing to fuse it into) and at step 100
+        steps.append(sim.frames())
+        sim.advance_holding()
+    core = AutopilotCore(ControllerParams(), sc, lockstep=False, protocol=hil.Protocol.SENSORS)
+    shell = AutopilotShell(core, endpoints.parse("udpin:127.0.0.1:0"), newest_only=True)
+    for k in range(99):             # flown as it comes, one sample a wake-up
+        shell.hil_sock = FakeSock(steps[k])
+        shell.on_hil_readable()
+    assert core.gps_fixes == 0 and shell.superseded == 0
+    assert shell.reply_latency.n == 98     # the first sample (reset bit) goes in order, unmeasured
+    # a stall: samples 99..119 (and the fix of step 100 among them) wait; only the newest
+    # sample is answered, late data never, and the fix is fused all the same
+    shell.hil_sock = sock = FakeSock([f for k in range(99, 120) for f in steps[k]])
+    shell.on_hil_readable()
+    assert reply_times(sock) == [119_000]
+    assert shell.superseded == 20 and core.gps_fixes == 1 and core.last_time_usec == 119_000
+    assert core.gap_steps == 20     # the law stepped over the gap to the newest sample
+
+
 def test_real_time_drains_at_most_hil_drain_max_datagrams_per_wake_up():
     sc, frames = states(process.HIL_DRAIN_MAX + 5)
     core = AutopilotCore(ControllerParams(), sc, lockstep=False)

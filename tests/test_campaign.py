@@ -1,4 +1,4 @@
-"""Campaigns (scripts/campaign.py): expansion and seeding, the same results on the local
+"""Campaigns (sitl/campaign/): expansion and seeding, the same results on the local
 process pool, in this process and on a Dask LocalCluster, resume after an interrupt
 without re-flying finished cases, bad input -> exit 2, and the faithful two-process mode
 against the in-process one.
