@@ -366,6 +366,31 @@ def test_a_changed_gain_flies_the_same_in_process_and_over_udp(tmp_path):
     assert ra[0]["metrics"] != ra[1]["metrics"]           # the gain flew
 
 
+@pytest.mark.e2e
+def test_a_campaign_flies_from_sensors_in_process_and_over_udp_alike(tmp_path):
+    """protocol = "sensors" (issue 13): each case flies the raw-sensor link (HIL_SENSOR +
+    HIL_GPS into the INS), the same in process and over UDP, and not the HIL_STATE flight."""
+    doc = {"campaign": {"name": "sens", "envelope_bucket_s": 0.1, "protocol": "sensors"},
+           "grid": {"controller": "eso", "signs": [[1, -1, 1, -1, 1, -1]], "duration_s": 2.5}}
+    rows = {}
+    for tag, meta in (("state", {"protocol": "state"}), ("sensors", {}), ("udp", {"mode": "two-process"})):
+        c = cp.from_dict({**doc, "campaign": {**doc["campaign"], **meta}}, "<test>")
+        res = cp.run_campaign(c, tmp_path / tag, workers=1, report=False)
+        assert res["status_counts"]["ok"] == 1, res
+        rows[tag] = json.loads((tmp_path / tag / "results.jsonl").read_text())["metrics"]
+    assert json.dumps(rows["sensors"], sort_keys=True) == json.dumps(rows["udp"], sort_keys=True)
+    assert rows["sensors"]["max_abs_error_m"] != rows["state"]["max_abs_error_m"]
+    assert math.isfinite(rows["sensors"]["est_theta_max_abs_error_after_2s_rad"])
+
+
+def test_the_campaign_protocols_are_the_wire_contracts():
+    from sitl import hil
+
+    assert cp.spec.PROTOCOLS == tuple(p.value for p in hil.Protocol)
+    with pytest.raises(cp.CampaignError, match="protocol: state | sensors"):
+        cp.from_dict({"campaign": {"name": "x", "protocol": "raw"}, "grid": {"controller": "eso"}}, "<test>")
+
+
 def test_the_launcher_hands_the_autopilot_the_resolved_parameters(tmp_path):
     from autopilot.controller import ControllerKind
     from autopilot.ground_station import apply_param_file

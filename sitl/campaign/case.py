@@ -36,6 +36,7 @@ class CaseSpec:
     bucket_s: float
     histories: str
     history_dir: str | None     # the worker writes kept histories here; None: it returns them
+    protocol: str = "state"     # sitl.hil.Protocol value
 
 
 _FLIGHT_CODE = ("sitl", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py", "telemetry/metrics.py",
@@ -91,6 +92,8 @@ def _fly_two_process(spec: CaseSpec, sc, params):
         # flights writing 10 s of histories each at once took the launchers 0.7 s of the 1 s)
         summary, out, _ = launcher.fly_two_process(sc, params, str(path), str(Path(tmp) / "run"),
                                                    pin_cpu=None, stop_grace_s=0.0,
+                                                   child_args=(["--protocol", spec.protocol]
+                                                               if spec.protocol != "state" else None),
                                                    stop_event=executors.worker_stop_event())
         _, sim = rundir.read_sim(out)
         _, ap, _ = rundir.read_autopilot(out)
@@ -109,6 +112,11 @@ def fly_case(spec: CaseSpec) -> dict:
         sc, params = build_case(spec.scenario_doc, spec.case.factors, f"<case {spec.case.case_id}>")
         if spec.mode == Mode.TWO_PROCESS.value:
             sim, ap, div = _fly_two_process(spec, sc, params)
+        elif spec.protocol != "state":     # from sensors: the cores' byte path (no compiled loop)
+            from sitl.flight.in_process import fly
+
+            r = fly(sc, params, protocol=spec.protocol)
+            sim, ap, div = r.sim, r.ap, bool(r.metrics["diverged"])
         else:
             from sitl.flight.in_process import fly_compiled
 

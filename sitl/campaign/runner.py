@@ -147,7 +147,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                 (out / "histories").mkdir(exist_ok=True)
                 local = not scheduler
                 specs = {k.case_id: CaseSpec(k, c.scenario_doc, c.mode.value, c.bucket_s, hist.value,
-                                             str(out / "histories") if local else None) for k in todo}
+                                             str(out / "histories") if local else None, c.protocol) for k in todo}
                 t0 = time.perf_counter()
                 futs = {executor.submit(fly_case, s): by_id[cid] for cid, s in specs.items()}
                 try:

@@ -27,6 +27,8 @@ else:  # pragma: no cover
 
 # sitl.aircraft.COEFFICIENTS, spelled here so the CLI parser does not import numba kernels;
 # checked against the source of truth in build_case().
+#: sitl.hil.Protocol's values, spelled here for the same reason (checked by a test).
+PROTOCOLS = ("state", "sensors")
 COEFFICIENTS = ("C_L0", "C_Lalpha_per_deg", "C_m0", "C_malpha_per_deg", "C_mq", "C_mdelta_e_per_deg")
 CONTROLLERS = ("eso", "acfb", "pid")
 SHIPPED = "sitl.campaign.files"
@@ -91,6 +93,7 @@ class Campaign:
     scenario_source: str
     seed: int
     mode: Mode
+    protocol: str               # what the HIL link carries: "state" (HIL_STATE) or "sensors" (issue 13)
     histories: Histories
     bucket_s: float
     grid: tuple                 # ((factor, (value, ...)), ...) in file order
@@ -271,7 +274,8 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
         if not isinstance(doc.get(k, {}), dict):
             raise CampaignError(f"{source}: [{k}] must be a table")
     meta = doc.get("campaign", {})
-    _check_keys(meta, {"name", "description", "scenario", "seed", "mode", "histories", "envelope_bucket_s"},
+    _check_keys(meta, {"name", "description", "scenario", "seed", "mode", "protocol", "histories",
+                       "envelope_bucket_s"},
                 f"{source}: [campaign]", CampaignError)
 
     def get(key, default, kind):
@@ -293,9 +297,12 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
     try:
         mode = Mode(get("mode", Mode.IN_PROCESS.value, str))
         histories = Histories(get("histories", Histories.NONE.value, str))
+        protocol = get("protocol", PROTOCOLS[0], str)
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"{protocol!r} is not a valid protocol")
     except ValueError as exc:
         raise CampaignError(f"{source}: {exc} (mode: in-process | two-process; "
-                            "histories: none | failed | all)") from None
+                            "protocol: state | sensors; histories: none | failed | all)") from None
     bucket_s = get("envelope_bucket_s", 0.2, float)
     if not 1e-3 <= bucket_s <= 1e3:
         raise CampaignError(f"{source}: campaign.envelope_bucket_s must be in [0.001, 1000] s, got {bucket_s}")
@@ -324,4 +331,4 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
         raise CampaignError(f"{source}: random.draws = {draws} but no random factor to draw")
     return Campaign(name=name, description=get("description", "", str), source=source,
                     scenario_doc=scenario_doc, scenario_source=scenario_source, seed=seed, mode=mode,
-                    histories=histories, bucket_s=bucket_s, grid=grid, draws=draws, random=tuple(random))
+                    protocol=protocol, histories=histories, bucket_s=bucket_s, grid=grid, draws=draws, random=tuple(random))
