@@ -331,4 +331,5 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
         raise CampaignError(f"{source}: random.draws = {draws} but no random factor to draw")
     return Campaign(name=name, description=get("description", "", str), source=source,
                     scenario_doc=scenario_doc, scenario_source=scenario_source, seed=seed, mode=mode,
-                    protocol=protocol, histories=histories, bucket_s=bucket_s, grid=grid, draws=draws, random=tuple(random))
+                    protocol=protocol, histories=histories, bucket_s=bucket_s, grid=grid, draws=draws,
+                    random=tuple(random))
