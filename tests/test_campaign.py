@@ -387,6 +387,13 @@ def test_the_campaign_protocols_are_the_wire_contracts():
     from sitl import hil
 
     assert cp.spec.PROTOCOLS == tuple(p.value for p in hil.Protocol)
+    doc = {"campaign": {"name": "x"}, "grid": {"controller": ["eso", "pid"]}}
+    state = [k.case_id for k in cp.expand(cp.from_dict(doc, "<test>"))]
+    sensors = [k.case_id for k in cp.expand(cp.from_dict(
+        {**doc, "campaign": {"name": "x", "protocol": "sensors"}}, "<test>"))]
+    assert not set(state) & set(sensors)       # a resume never takes one for the other
+    assert state == [k.case_id for k in cp.expand(cp.from_dict(
+        {**doc, "campaign": {"name": "x", "protocol": "state"}}, "<test>"))]
     with pytest.raises(cp.CampaignError, match="protocol: state | sensors"):
         cp.from_dict({"campaign": {"name": "x", "protocol": "raw"}, "grid": {"controller": "eso"}}, "<test>")
 

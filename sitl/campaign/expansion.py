@@ -14,10 +14,13 @@ import numpy as np
 from sitl.campaign.spec import COEFFICIENTS, Campaign, CampaignError, Case, Mode
 
 
-def case_id(scenario_doc: dict, factors: dict, mode: Mode, bucket_s: float) -> str:
-    """Stable id: SHA-256 of the canonical JSON of everything that determines the result."""
-    blob = json.dumps({"scenario": scenario_doc, "factors": factors, "mode": Mode(mode).value,
-                       "envelope_bucket_s": bucket_s}, sort_keys=True, separators=(",", ":"))
+def case_id(scenario_doc: dict, factors: dict, mode: Mode, bucket_s: float, protocol: str = "state") -> str:
+    """Stable id: SHA-256 of the canonical JSON of everything that determines the result (the
+    protocol only when it is not HIL_STATE, so the ids of state campaigns stay what they were)."""
+    doc = {"scenario": scenario_doc, "factors": factors, "mode": Mode(mode).value, "envelope_bucket_s": bucket_s}
+    if protocol != "state":
+        doc["protocol"] = protocol
+    blob = json.dumps(doc, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -37,7 +40,7 @@ def expand(c: Campaign) -> list[Case]:
                 f["draw"] = d
                 for name, draw in c.random:
                     f[name] = draw.sample(np.random.default_rng([c.seed, d, zlib.crc32(name.encode())]))
-            cid = case_id(c.scenario_doc, f, c.mode, c.bucket_s)
+            cid = case_id(c.scenario_doc, f, c.mode, c.bucket_s, c.protocol)
             if cid in seen:
                 raise CampaignError(f"{c.source}: cases {seen[cid]} and {len(cases)} are the same flight "
                                     f"({Case(0, cid, f).label()})")

@@ -56,7 +56,7 @@ def default_out(c: Campaign) -> Path:
 def _manifest(c: Campaign, cases: list[Case]) -> dict:
     return {"name": c.name, "description": c.description, "source": c.source,
             "scenario_source": c.scenario_source, "seed": c.seed, "mode": c.mode.value,
-            "histories": c.histories.value, "envelope_bucket_s": c.bucket_s, "draws": c.draws,
+            "protocol": c.protocol, "histories": c.histories.value, "envelope_bucket_s": c.bucket_s, "draws": c.draws,
             "grid": [[n, list(v)] for n, v in c.grid],
             "random": [[n, d.kind, list(d.args)] for n, d in c.random],
             "scenario": c.scenario_doc,
@@ -122,7 +122,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
             if res.get("histories") is not None:
                 write_history(out / "histories", case, *res["histories"], res["metrics"])
             row = {"case_id": case.case_id, "index": case.index, "campaign": c.name, "mode": c.mode.value,
-                   "status": res["status"], "factors": case.factors, "metrics": res["metrics"],
+                   "protocol": c.protocol, "status": res["status"], "factors": case.factors, "metrics": res["metrics"],
                    "error": res["error"], "wall_seconds": res["wall_seconds"], "code_digest": res["code_digest"]}
             store.append(row)
             if row["status"] != Status.ERROR.value:
@@ -183,7 +183,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
         counts = {s.value: sum(1 for r in rows if r["status"] == s.value) for s in Status}
         errors = [cid for cid in flown if cid not in done]
         counts[Status.ERROR.value] = len(errors)
-        result = {"campaign": c.name, "out_dir": str(out), "mode": c.mode.value,
+        result = {"campaign": c.name, "out_dir": str(out), "mode": c.mode.value, "protocol": c.protocol,
                   "executor": executor.description if executor else "none (nothing to fly)",
                   "cases": len(all_cases), "selected": len(cases), "finished": len(rows),
                   "resumed": resumed, "flown": len(flown), "flown_ids": flown,
