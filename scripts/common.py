@@ -51,6 +51,9 @@ def controller_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="eso", choices=("eso", "acfb", "pid"),
                    help="eso: proposed ESO backstepping; acfb: adaptive command-filtered backstepping; "
                         "pid: cascaded PID")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a controller parameter by its MAVLink name, as a ground station would "
+                        "(repeatable), e.g. --param INS_F_LPF=100 --param BS_K3=8")
 
 
 def telemetry_args(p: argparse.ArgumentParser) -> None:
@@ -139,9 +142,25 @@ def load_scenario(args):
 
 
 def controller_params(args):
+    """The controller's parameters: ``--controller``, then each ``--param NAME=VALUE`` in order
+    (bounds checked by the parameter table; a bad one is a UsageError naming it)."""
     from autopilot.controller import ControllerKind, ControllerParams
+    from sitl.parameters import ParameterError
 
-    return ControllerParams(kind=ControllerKind.parse(args.controller))
+    params = ControllerParams(kind=ControllerKind.parse(args.controller))
+    for item in getattr(args, "param", None) or []:
+        name, sep, text = item.partition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            value = None
+        if not sep or not name.strip() or value is None:
+            raise UsageError(f"--param {item!r}: expected NAME=VALUE with a number, e.g. --param BS_K3=8")
+        try:
+            params = params.with_parameter(name.strip().upper(), value)
+        except ParameterError as exc:
+            raise UsageError(f"--param {item}: {exc}") from None
+    return params
 
 
 def emit(result: dict, as_json: bool, human: str) -> None:

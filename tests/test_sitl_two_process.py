@@ -125,6 +125,21 @@ def test_niceness_choice():
     assert r.returncode == 2 and "niceness is between -20 and 19" in r.stderr
 
 
+def test_fly_sets_parameters_by_their_mavlink_names(tmp_path):
+    """--param NAME=VALUE: the gain flies (and is recorded); a bad name or value is exit 2."""
+    def fly(*extra):
+        return subprocess.run(cli("fly", "--in-process", "--duration", "3", "--json", *extra),
+                              capture_output=True, text=True, timeout=300)
+    base, changed = fly(), fly("--param", "bs_k3=6", "--out", str(tmp_path / "run"))
+    assert base.returncode == changed.returncode == 0, changed.stderr
+    assert json.loads(base.stdout)["rms_error_m"] != json.loads(changed.stdout)["rms_error_m"]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["controller"]["law"]["k3"] == 6.0
+    for bad, says in (("NOPE=1", "no parameter named 'NOPE'"), ("BS_K3=x", "expected NAME=VALUE"),
+                      ("BS_K3=-1", "BS_K3")):
+        r = fly("--param", bad)
+        assert r.returncode == 2 and says in r.stderr, (bad, r.stderr[-300:])
+
+
 @pytest.mark.parametrize("stall_s, slips", [(0.1, 0), (1.0, 1)])
 def test_real_time_clock_catches_up_after_a_stall_and_re_bases_after_a_long_one(tmp_path, procs, env,
                                                                                  stall_s, slips):
