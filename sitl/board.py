@@ -53,7 +53,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl import hil
-from sitl.framing import msgid_of
+from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, STX_V2, msgid_of
 from sitl.parameters import ParamBlock, ParameterError, param
 
 
@@ -82,6 +82,8 @@ SAFE_CONTROLS = np.zeros(16)
 
 _HEARTBEAT_ID = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 _CONTROLS_ID = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+#: CRC_EXTRA of each message of the dialect (the board link renumbers the frames it sends).
+_CRC_EXTRA = {i: c.crc_extra for i, c in mavlink2.mavlink_map.items()}
 
 
 def parse_channel_map(spec: str, base: hil.ChannelMap = PX4_FW_CHANNEL_MAP) -> hil.ChannelMap:
@@ -219,10 +221,28 @@ class BoardLink:
             self.seq = (self.seq + 1) & 0xFF
 
     def send_sensors(self, frames: list[bytes]) -> None:
-        """The plant's frames for the board (HIL_GPS, HIL_SENSOR), whole, counted by name."""
+        """The plant's frames for the board (HIL_GPS, HIL_SENSOR), whole, counted by name, each
+        with the next number of this link's one sequence counter (:meth:`_numbered`)."""
         for f in frames:
-            self._board_out.append(f)
+            self._board_out.append(self._numbered(f))
             self.sent[msg_name(msgid_of(f))] += 1
+
+    def _numbered(self, f: bytes) -> bytes:
+        """``f`` (an unsigned MAVLink 2 frame of this component) renumbered with the link's
+        next sequence number and its CRC made again. The heartbeat and the plant's frames
+        leave one component (sysid/compid), so they share one counter, as Gazebo's
+        mavlink_interface does: with two, the board's MAVLink receiver counts every switch
+        between them as lost frames. A signed frame is left as it is (its signature covers
+        the number; the board link is not signed)."""
+        if f[0] != STX_V2 or f[2] & IFLAG_SIGNED:
+            return f
+        b = bytearray(f)
+        b[4] = self.seq
+        self.seq = (self.seq + 1) & 0xFF
+        end = HEADER_V2 + b[1]
+        crc = hil.x25_crc(bytes(b[1:end]) + bytes([_CRC_EXTRA[msgid_of(f)]]))
+        b[end:end + CRC_LEN] = crc.to_bytes(CRC_LEN, "little")
+        return bytes(b)
 
     # -- receive -----------------------------------------------------------------------------
     def receive_board(self, frame: bytes, now: float) -> None:

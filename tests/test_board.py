@@ -86,8 +86,32 @@ def test_the_board_heartbeat_starts_the_sensor_streams_which_go_whole_and_counte
     sensor = pack(sim, mavlink2.MAVLink_hil_sensor_message(0, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1013, 0, 0, 15, 8191, 0))
     link.send_sensors([gps, sensor])
     link.send_sensors([sensor])
-    assert link.to_board() == [gps, sensor, sensor]
+    sent = link.to_board()
+    but_number = lambda f: f[:4] + f[5:-2]                                      # noqa: E731
+    assert [but_number(f) for f in sent] == [but_number(f) for f in (gps, sensor, sensor)]   # whole
+    rx = mavlink2.MAVLink(None)
+    assert [rx.decode(bytearray(f)).get_seq() for f in sent] == [0, 1, 2]      # CRC made again
     assert link.report()["sent"] == {"HIL_GPS": 1, "HIL_SENSOR": 2}
+
+
+def test_heartbeats_and_plant_frames_share_one_sequence_counter():
+    """One component, one counter (Gazebo's mavlink_interface): the board's receiver sees no
+    gap where the heartbeat and the sensor stream interleave."""
+    link = BoardLink()
+    link.receive_board(board_heartbeat(), 0.0)
+    sim = mavlink2.MAVLink(None, srcSystem=1, srcComponent=200)
+    sensor = pack(sim, mavlink2.MAVLink_hil_sensor_message(0, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1013, 0, 0, 15, 8191, 0))
+    sent = []
+    for i in range(700):                      # 2.8 s at 250 Hz: three heartbeats among them
+        now = i * 0.004 + 1e-4
+        if now >= link.get_timer():
+            link.handle_timer(now)
+        link.send_sensors([sensor])
+        sent += link.to_board()
+    rx = mavlink2.MAVLink(None)
+    msgs = [rx.decode(bytearray(f)) for f in sent]
+    assert sum(m.get_type() == "HEARTBEAT" for m in msgs) == 3
+    assert [m.get_seq() for m in msgs] == [k & 0xFF for k in range(len(msgs))]
 
 
 def test_a_rate_that_does_not_divide_the_tick_keeps_its_mean_and_a_stall_sends_no_burst():
