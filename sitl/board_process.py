@@ -34,7 +34,7 @@ import numpy as np
 from sitl import endpoints, hil
 from sitl.board import Board, BoardLink, BoardRates, Schedule
 from sitl.scenario import Scenario
-from sitl.shell import held_controls_reply, warm_up_exchange
+from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from sitl.stream import StreamParser
 from telemetry import rundir
@@ -140,11 +140,7 @@ class BoardShell:
         self._flush()
 
     def _finish(self, exc: Exception | None = None) -> None:
-        if self.finished is not None and not self.finished.done():
-            if exc is None:
-                self.finished.set_result(True)
-            else:
-                self.finished.set_exception(exc)
+        settle(self.finished, exc)
 
     async def _loop(self) -> None:
         core, link = self.core, self.link

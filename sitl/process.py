@@ -55,7 +55,7 @@ from sitl.hil_link import HilLinkGuard
 from sitl.ratelimit import BurstLog
 from sitl.scenario import Scenario
 from sitl.serial_link import check_serial_rate
-from sitl.shell import RECV_SIZE, held_controls_reply, prepare_hil_guard, warm_up_exchange
+from sitl.shell import RECV_SIZE, held_controls_reply, prepare_hil_guard, settle, warm_up_exchange
 from sitl.signing import Signing
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
@@ -244,11 +244,7 @@ class SimulatorShell:
         return {k.value: v for k, v in self.core.rejected.counts.items()} | self.guard.counts()
 
     def _finish(self, exc: Exception | None = None) -> None:
-        if self.finished is not None and not self.finished.done():
-            if exc is None:
-                self.finished.set_result(True)
-            else:
-                self.finished.set_exception(exc)
+        settle(self.finished, exc)
 
     async def _watchdog(self) -> None:
         start = time.monotonic()

@@ -29,6 +29,16 @@ RECV_SIZE = 2048
 Peer = Callable[[bytes], bytes]
 
 
+def settle(finished, exc: Exception | None = None) -> None:
+    """End a shell's run once: the asyncio future ``finished`` gets True, or ``exc``; a second
+    call (the flight ended and a signal came, say) does nothing."""
+    if finished is not None and not finished.done():
+        if exc is None:
+            finished.set_result(True)
+        else:
+            finished.set_exception(exc)
+
+
 def held_controls_reply(state: bytes) -> bytes:
     """The HIL_ACTUATOR_CONTROLS an autopilot with the default ids would send for ``state``:
     every control 0, the state's time_usec (the simulator side's warm-up peer)."""
