@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 import math
 import signal
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -295,10 +293,7 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
         status = 1
     report = shell.report()
     if out_dir:
-        d = Path(out_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        rundir.write_sim(d, core.flown())
-        (d / "sim_report.json").write_text(json.dumps(report, indent=2) + "\n")
+        rundir.write_simulator_run(out_dir, core.flown(), report)
     hb = report["board_link"]["board_heartbeat"]
     who = f"system {hb['sysid']} type {hb['type']} autopilot {hb['autopilot']}" if hb else "silent"
     print(f"sim: board {who}, {report['steps']} steps, controls applied {link.applied} / disarmed {link.disarmed}, "

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 import logging
 import math
 import signal
@@ -471,10 +470,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         shell.tlog.close()
     report = shell.report()
     if out_dir:
-        d = Path(out_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        rundir.write_sim(d, core.flown())
-        (d / "sim_report.json").write_text(json.dumps(report, indent=2) + "\n")
+        rundir.write_simulator_run(out_dir, core.flown(), report)
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"
              if 'drift_ms' in report else "")

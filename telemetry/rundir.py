@@ -43,6 +43,7 @@ from autopilot.signals import UNITS as AP_UNITS
 from telemetry.history import SIM_COLUMNS, SIM_UNITS
 
 SIM_FILE = "sim.parquet"
+SIM_REPORT_FILE = "sim_report.json"
 AP_FILE = "autopilot.parquet"
 #: the autopilot history's time column (int64, the sim clock of the state each row answers)
 AP_TIME = "time_usec"
@@ -175,6 +176,13 @@ def write_sim(run_dir: str | Path, sim: np.ndarray) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     _write_parquet(d / SIM_FILE, "sim", SIM_COLUMNS, SIM_UNITS, sim)
     return d / SIM_FILE
+
+
+def write_simulator_run(run_dir: str | Path, sim: np.ndarray, report: dict) -> None:
+    """What a simulator process leaves in RUN_DIR: its history (:func:`write_sim`) and its
+    report, ``sim_report.json`` (the directory is created)."""
+    write_sim(run_dir, sim)
+    (Path(run_dir) / SIM_REPORT_FILE).write_text(json.dumps(report, indent=2) + "\n")
 
 
 def write_autopilot(run_dir: str | Path, ap: np.ndarray, time_us=None) -> Path:
