@@ -256,29 +256,27 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
 
 # ------------------------------------------------------------- transport alone (ping-pong)
 
-class _EchoSimCore:
-    """Stands in for SimulatorCore in the real SimulatorShell: same-size frames, no work."""
+def _echo_sim_core(frame: bytes, steps: int):
+    """A SimulatorCore for the real SimulatorShell that does no work: it sends ``frame`` each
+    step and takes any datagram as the reply. A subclass, so every attribute the shell reads
+    (counters, reports, protocol) is the real core's and cannot drift from it."""
+    from sitl.scenario import load
+    from sitl.simulator import SimulatorCore
 
-    def __init__(self, frame: bytes, steps: int) -> None:
-        from collections import Counter
+    class EchoSimCore(SimulatorCore):
+        def state_frame(self) -> bytes:
+            return frame
 
-        from sitl.simulator import Rejected
+        def frames(self) -> list[bytes]:
+            return [frame]
 
-        self.frame, self.steps, self.k, self.period_us = frame, steps, 0, 1000
-        self.rejected, self.replies, self.held, self.late, self.duplicates = Rejected(Counter()), 0, 0, 0, 0
-        self.last_drop, self.diverged, self.fresh = None, False, False
-        self.history = np.zeros((1, 13))
+        def receive(self, data: bytes) -> bool:
+            self.k += 1
+            self.replies += 1
+            return True
 
-    t_us = property(lambda self: self.k * self.period_us)
-    done = property(lambda self: self.k >= self.steps)
-
-    def state_frame(self) -> bytes:
-        return self.frame
-
-    def receive(self, data: bytes) -> bool:
-        self.k += 1
-        self.replies += 1
-        return True
+    sc = load()
+    return EchoSimCore(dataclasses.replace(sc, duration_s=steps * sc.period_us * 1e-6))
 
 
 class _EchoAutopilotCore:
@@ -323,7 +321,7 @@ def pingpong_child(role: str, port: int, steps: int) -> None:
     if role == "sim":
         from sitl.process import SimulatorShell
 
-        shell = SimulatorShell(_EchoSimCore(state, steps), endpoints.parse(f"udpout:127.0.0.1:{port}"),
+        shell = SimulatorShell(_echo_sim_core(state, steps), endpoints.parse(f"udpout:127.0.0.1:{port}"),
                                timeout_s=10.0, progress_s=1e9)
         asyncio.run(shell.run())
         print(f"{shell.wall_s!r}", flush=True)
