@@ -65,8 +65,8 @@ from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import P_USE_DHAT, RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import reference_step
-from sitl import framing, hil
 from sitl.aircraft import P_V, U_DELTA1, U_DELTA2, U_DELTA3, U_THROTTLE, control_model
+from sitl.link import framing, hil
 from sitl.scenario import Scenario, command_at
 
 

@@ -25,9 +25,9 @@ import enum
 
 from pymavlink.dialects.v20 import common as mav
 
-from sitl.framing import HEADER_V1, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V1, STX_V2
-from sitl.framing import MIN_FRAME_V1 as MIN_FRAME  # the smallest frame: MAVLink 1, empty payload
-from sitl.hil import x25_crc
+from sitl.link.framing import HEADER_V1, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V1, STX_V2
+from sitl.link.framing import MIN_FRAME_V1 as MIN_FRAME  # the smallest frame: MAVLink 1, empty payload
+from sitl.link.hil import x25_crc
 
 #: msgid -> (CRC_EXTRA, longest payload: every field, extensions included) [bytes]
 _MSGS: dict[int, tuple[int, int]] = {i: (c.crc_extra, c.unpacker.size) for i, c in mav.mavlink_map.items()}

@@ -79,7 +79,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sitl.hil import (
+from sitl.link.hil import (
     GPS_ALT_M,
     GPS_EPV_M,
     GPS_FIX,

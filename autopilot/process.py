@@ -68,10 +68,10 @@ from autopilot import ground_station as gs
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import endpoints, framing, hil
-from sitl import signing as sgn
-from sitl.hil_link import HilLinkGuard
-from sitl.ratelimit import BurstLog
+from sitl.link import endpoints, framing, hil
+from sitl.link import signing as sgn
+from sitl.link.hil_link import HilLinkGuard
+from sitl.link.ratelimit import BurstLog
 from sitl.scenario import Scenario
 from sitl.shell import RECV_SIZE, prepare_hil_guard, warm_up_exchange
 from sitl.simulator import SimulatorCore

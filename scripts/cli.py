@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from autopilot.core import AutopilotCore  # noqa: F401  (import errors surface as crashes, not usage)
-    from sitl.endpoints import EndpointError
+    from sitl.link.endpoints import EndpointError
     from sitl.parameters import ParameterError
     from sitl.scenario import ScenarioError
 

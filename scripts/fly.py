@@ -181,8 +181,8 @@ def run_cli(args) -> int:
                                                                "scenario_file": args.scenario})
         mode = "in-process (MAVLink frames in memory)"
     else:
-        from sitl import endpoints
         from sitl.flight import launcher
+        from sitl.link import endpoints
 
         if (isinstance(args.pin_cpu, int) and hasattr(os, "sched_getaffinity")
                 and args.pin_cpu not in os.sched_getaffinity(0)):

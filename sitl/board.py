@@ -52,8 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl import hil
-from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, STX_V2, msgid_of
+from sitl.link import hil
+from sitl.link.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, STX_V2, msgid_of
 from sitl.parameters import ParamBlock, ParameterError, param
 
 

@@ -29,12 +29,12 @@ import time
 
 import numpy as np
 
-from sitl import endpoints, hil
 from sitl.board import Board, BoardLink, BoardRates, Schedule
+from sitl.link import endpoints, hil
+from sitl.link.stream import StreamParser
 from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
-from sitl.stream import StreamParser
 from telemetry import rundir
 
 _clock = time.perf_counter
@@ -238,7 +238,7 @@ def warm_up(sc: Scenario, sensors) -> None:
 def check_line(baud: float, rates: BoardRates) -> None:
     """Refuse (EndpointError, exit 2) sensor rates the line to the board cannot carry: HIL_SENSOR
     and HIL_GPS at their longest, and the heartbeat, within :data:`~sitl.serial_link.MAX_UTILISATION`."""
-    from sitl.serial_link import BITS_PER_BYTE, MAX_UTILISATION, frame_bytes
+    from sitl.link.serial_link import BITS_PER_BYTE, MAX_UTILISATION, frame_bytes
 
     need = (rates.sensor_hz * frame_bytes(hil.HIL_SENSOR.length)
             + rates.gps_hz * frame_bytes(hil.HIL_GPS.length)

@@ -2,7 +2,8 @@
 
 numba's cache checks only the timestamp of a function's own file, not of the modules whose
 functions it inlined, so editing e.g. the differentiator would leave a stale compiled
-controller. Keying the cache directory on every source file of the packages avoids that.
+controller. Keying the cache directory on every source file of the packages, subpackages
+included (the link's kernels are in ``sitl/link/``), avoids that.
 A user-set NUMBA_CACHE_DIR is respected. Must run before numba is imported.
 """
 
@@ -14,22 +15,22 @@ import sys
 from collections.abc import Iterable
 from pathlib import Path
 
-_PACKAGES = ("sitl", "autopilot")  # the packages that hold compiled kernels
+_PACKAGES = ("sitl", "autopilot")  # the packages that hold compiled kernels (with their subpackages)
 
 
 ROOT = Path(__file__).resolve().parent.parent   # the repository (or installed tree) root
 
 
-def source_digest(parts: Iterable[str], root: Path = ROOT) -> str:
-    """SHA-1 (40 hex) of the code in ``parts`` (paths under ``root``: a folder's ``*.py``, not
-    recursive, in name order, or one file): each file's name and bytes, in order. The one
-    code digest: it keys numba's cache here and tags a campaign's results with the flight
-    code that produced them."""
+def source_digest(parts: Iterable[str], root: Path = ROOT, recursive: bool = False) -> str:
+    """SHA-1 (40 hex) of the code in ``parts`` (paths under ``root``: a folder's ``*.py``, its
+    subfolders' too when ``recursive``, in path order, or one file): each file's path relative
+    to ``root`` and its bytes, in order. The one code digest: it keys numba's cache here and
+    tags a campaign's results with the flight code that produced them."""
     digest = hashlib.sha1()
     for part in parts:
         p = root / part
-        for f in sorted(p.glob("*.py")) if p.is_dir() else [p]:
-            digest.update(f.name.encode())
+        for f in sorted(p.rglob("*.py") if recursive else p.glob("*.py")) if p.is_dir() else [p]:
+            digest.update(f.relative_to(root).as_posix().encode())
             digest.update(f.read_bytes())
     return digest.hexdigest()
 
@@ -43,7 +44,7 @@ def configure() -> None:
             numba.core.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
         return
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "saucer-sitl"
-    path = base / f"numba-{source_digest(_PACKAGES)[:16]}"
+    path = base / f"numba-{source_digest(_PACKAGES, recursive=True)[:16]}"
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:

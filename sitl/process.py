@@ -48,14 +48,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl import endpoints, hil
 from sitl import history as hc
-from sitl.hil_link import HilLinkGuard
-from sitl.ratelimit import BurstLog
+from sitl.link import endpoints, hil
+from sitl.link.hil_link import HilLinkGuard
+from sitl.link.ratelimit import BurstLog
+from sitl.link.serial_link import check_serial_rate
+from sitl.link.signing import Signing
 from sitl.scenario import Scenario
-from sitl.serial_link import check_serial_rate
 from sitl.shell import RECV_SIZE, held_controls_reply, prepare_hil_guard, settle, warm_up_exchange
-from sitl.signing import Signing
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 

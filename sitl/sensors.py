@@ -54,8 +54,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from sitl import hil
 from sitl.aircraft import DEG, MU, THETA, TRACK, Q
+from sitl.link import hil
 from sitl.parameters import ParamBlock, ParameterError, param
 
 G0_M_S2 = hil.G0_M_S2

@@ -14,11 +14,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sitl import endpoints, hil
-from sitl.hil_link import HilLinkGuard
+from sitl.link import endpoints, hil
+from sitl.link.hil_link import HilLinkGuard
+from sitl.link.stream import StreamParser
 from sitl.scenario import Scenario
 from sitl.simulator import SimulatorCore
-from sitl.stream import StreamParser
 
 #: HIL receive size [bytes]: a MAVLink 2 frame is at most 280 bytes (sitl.framing.FRAME_MAX);
 #: anything longer is refused as BAD_LENGTH whether cut here or not. (Stock asyncio's

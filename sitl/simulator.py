@@ -20,9 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sitl import hil, sensors
 from sitl import history as hc
+from sitl import sensors
 from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
+from sitl.link import hil
 from sitl.plant import (
     H_MAX_S,
     TRUTH_D_MU,

@@ -29,7 +29,7 @@ import struct
 import time
 from pathlib import Path
 
-from sitl.framing import CRC_LEN, FRAME_MAX, HEADER_V2, IFLAG_SIGNED, SIGNATURE_LEN, STX_V1, STX_V2, frame_length
+from sitl.link.framing import CRC_LEN, FRAME_MAX, HEADER_V2, IFLAG_SIGNED, SIGNATURE_LEN, STX_V1, STX_V2, frame_length
 
 _pack = struct.Struct(">Q").pack
 _time_ns = time.time_ns

@@ -23,7 +23,8 @@ from autopilot import process
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.process import AutopilotShell, DurationLog
-from sitl import endpoints, hil, scenario
+from sitl import scenario
+from sitl.link import endpoints, hil
 from sitl.simulator import SimulatorCore
 
 SIM = ("127.0.0.1", 40000)
@@ -211,7 +212,7 @@ sc = dataclasses.replace(scenario.load(), duration_s=2.0)
 params = ControllerParams()
 process.warm_up(sc, params, gs.GcsConfig(storage=True), signing=True)
 ready = process.numba_overloads()
-from sitl.signing import Signing
+from sitl.link.signing import Signing
 key = bytes(range(32))
 station = gs.GroundStation(params, gs.GcsConfig(storage=True), signing=Signing(key, unix_offset_s=1.7e9))
 station.add_link("a", ("127.0.0.1", 9))

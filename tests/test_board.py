@@ -25,9 +25,10 @@ from conftest import cli
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl import board, hil
+from sitl import board
 from sitl.board import BoardLink, Schedule, parse_channel_map
 from sitl.boards.px4_standin import StandinCore, bytewise_int
+from sitl.link import hil
 from sitl.parameters import ParameterError
 from telemetry import history as hc
 from telemetry import rundir

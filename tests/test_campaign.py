@@ -384,7 +384,7 @@ def test_a_campaign_flies_from_sensors_in_process_and_over_udp_alike(tmp_path):
 
 
 def test_the_campaign_protocols_are_the_wire_contracts():
-    from sitl import hil
+    from sitl.link import hil
 
     assert cp.spec.PROTOCOLS == tuple(p.value for p in hil.Protocol)
     doc = {"campaign": {"name": "x"}, "grid": {"controller": ["eso", "pid"]}}

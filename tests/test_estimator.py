@@ -21,7 +21,7 @@ from autopilot.estimator import (
 )
 from sitl import aircraft as ac
 from sitl.aircraft import ALPHA0_RAD, MU, THETA, AircraftParams, Q
-from sitl.hil import Geodesy, state_to_wire, wire_to_measurement
+from sitl.link.hil import Geodesy, state_to_wire, wire_to_measurement
 
 AC = AircraftParams()
 PA = AC.to_array()

@@ -14,8 +14,8 @@ from conftest import cli
 
 from autopilot.process import DEFAULT_GCS
 from scripts import cli as sitl_cli
-from sitl import endpoints
 from sitl.flight import launcher
+from sitl.link import endpoints
 
 
 def _udp_binds(pid: int) -> list[tuple[str, int]]:

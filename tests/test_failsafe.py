@@ -24,10 +24,11 @@ from autopilot import signals as sig
 from autopilot.controller import ControllerKind, ControllerParams
 from autopilot.core import AutopilotCore, Fault, trim_elevator_rad
 from autopilot.estimator import path_angle
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import in_process, launcher
 from sitl.flight.tracking import ideal_reference
-from sitl.hil import Drop
+from sitl.link import hil
+from sitl.link.hil import Drop
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 

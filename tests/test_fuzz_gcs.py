@@ -47,8 +47,9 @@ from autopilot import ground_station as gs
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.gcs_filter import GcsDrop, classify
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import in_process, launcher
+from sitl.link import hil
 from sitl.simulator import SimulatorCore
 from telemetry import metrics as tm
 from telemetry import rundir

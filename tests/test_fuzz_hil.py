@@ -33,10 +33,11 @@ from pymavlink.dialects.v10 import common as m1
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import in_process, launcher
-from sitl.hil import Drop
-from sitl.ratelimit import BurstLog
+from sitl.link import hil
+from sitl.link.hil import Drop
+from sitl.link.ratelimit import BurstLog
 from sitl.simulator import SimulatorCore
 from telemetry import metrics as tm
 from telemetry import rundir

@@ -11,9 +11,9 @@ from pymavlink.dialects.v10 import common as m1
 from pymavlink.dialects.v20 import common as m
 from pymavlink.generator.mavcrc import x25crc_slow
 
-from sitl import hil
 from sitl.aircraft import MU, N_STATE, THETA, Q
-from sitl.hil import (
+from sitl.link import hil
+from sitl.link.hil import (
     HIL_ACTUATOR_CONTROLS,
     HIL_STATE,
     ChannelMap,
@@ -608,8 +608,8 @@ def test_gps_checker_refuses_impossible_fixes():
 
 
 def test_signed_sensor_frames_are_what_pymavlink_signs():
-    from sitl.hil_link import HilLinkGuard
-    from sitl.signing import Signing
+    from sitl.link.hil_link import HilLinkGuard
+    from sitl.link.signing import Signing
 
     key = bytes(range(32))
     offset = 1_750_000_000.0

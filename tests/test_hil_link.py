@@ -14,9 +14,10 @@ from pymavlink.dialects.v20 import common as mav
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil, scenario
-from sitl.hil_link import HilLinkGuard, LinkDrop
-from sitl.signing import Signing
+from sitl import scenario
+from sitl.link import hil
+from sitl.link.hil_link import HilLinkGuard, LinkDrop
+from sitl.link.signing import Signing
 from sitl.simulator import SimulatorCore
 
 KEY = hashlib.sha256(b"hil-link-test").digest()
@@ -125,7 +126,7 @@ def test_the_launchers_key_pipe_carries_the_key_and_is_closed_after_reading():
 
     from autopilot.process import read_key_fd
     from sitl.flight.launcher import _key_pipe, exit_reason
-    from sitl.signing import SigningKeyError
+    from sitl.link.signing import SigningKeyError
 
     fd = _key_pipe(KEY.hex().encode())
     assert read_key_fd(fd) == KEY

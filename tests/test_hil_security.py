@@ -23,8 +23,9 @@ import pytest
 from conftest import REPO, cli
 
 from autopilot.controller import ControllerParams
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import launcher
+from sitl.link import hil
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 

@@ -10,8 +10,8 @@ import pytest
 
 from autopilot import ins
 from autopilot.estimator import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
-from sitl import hil
 from sitl.aircraft import V_TRIM_M_S
+from sitl.link import hil
 
 G = 9.8
 V = V_TRIM_M_S

@@ -19,9 +19,10 @@ from conftest import cli
 
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import launcher
 from sitl.flight import replay as rp
+from sitl.link import hil
 from telemetry import journal, rundir
 
 pytestmark = pytest.mark.e2e

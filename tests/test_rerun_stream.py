@@ -240,7 +240,8 @@ def test_autopilot_progress_line_feeds_the_bar_its_tracking_error(capsys):
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore
     from autopilot.process import AutopilotShell
-    from sitl import endpoints, scenario
+    from sitl import scenario
+    from sitl.link import endpoints
     from sitl.simulator import SimulatorCore
     from telemetry.progress import parse_line
 

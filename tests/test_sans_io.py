@@ -26,11 +26,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 CORE = [
-    "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.hil", "sitl.sensors",
+    "sitl.aircraft", "sitl.plant", "sitl.integrators", "sitl.disturbances", "sitl.link.hil", "sitl.sensors",
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
-    "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "sitl.signing", "sitl.stream",
-    "sitl.hil_link", "sitl.board", "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
+    "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "sitl.link.signing", "sitl.link.stream",
+    "sitl.link.hil_link", "sitl.board", "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
         "link", "params", "commands", "targets", "missions", "streams", "statustext", "ftp", "events", "wire")),
 ]
 FORBIDDEN = {"asyncio", "socket", "time", "rerun"}

@@ -11,9 +11,10 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.aircraft import DEG, MU, N_STATE, P_V, THETA, TRACK, Q
-from sitl.hil import Geodesy, Protocol
+from sitl.link import hil
+from sitl.link.hil import Geodesy, Protocol
 from sitl.parameters import ParameterError
 from sitl.plant import TRUTH_FX, TRUTH_FZ, truth
 from sitl.sensors import (

@@ -14,8 +14,9 @@ from autopilot import ins
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import replay as rp
+from sitl.link import hil
 from sitl.simulator import SimulatorCore
 from telemetry import journal, rundir
 

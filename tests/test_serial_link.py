@@ -13,10 +13,11 @@ import pytest
 from conftest import cli
 
 from autopilot.controller import ControllerParams
-from sitl import endpoints, hil, scenario
-from sitl.endpoints import EndpointError
+from sitl import scenario
 from sitl.flight import in_process, launcher
-from sitl.serial_link import (
+from sitl.link import endpoints, hil
+from sitl.link.endpoints import EndpointError
+from sitl.link.serial_link import (
     SerialEndpoint,
     SerialLink,
     check_serial_rate,
@@ -221,7 +222,7 @@ def test_real_time_paper_scenario_over_a_pty_line_at_the_highest_rate_it_carries
 def test_a_saturated_line_drops_whole_frames_and_never_cuts_one(pty_pair):
     """Nobody reads the other end: the device's buffer fills, a frame is refused whole
     (BlockingIOError, counted), and what went on the line is whole frames only."""
-    from sitl.stream import StreamParser
+    from sitl.link.stream import StreamParser
 
     master, path = pty_pair
     link = SerialLink(SerialEndpoint(path, 921600))

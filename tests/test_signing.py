@@ -22,8 +22,8 @@ from pymavlink.dialects.v20 import common as mav
 from autopilot import ground_station as gs
 from autopilot.controller import ControllerParams
 from autopilot.gcs_filter import GcsDrop
-from sitl import signing as sgn
 from sitl.flight import launcher
+from sitl.link import signing as sgn
 
 #: Parameters a ground station downloads (the autopilot's whole table).
 N_PARAMS = len(ControllerParams().parameter_table())

@@ -11,9 +11,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import in_process
-from sitl.hil import Drop
+from sitl.link import hil
+from sitl.link.hil import Drop
 from sitl.simulator import SimulatorCore
 
 AP = (hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)

@@ -211,7 +211,7 @@ class FakeAutopilot:
         self.thread.start()
 
     def _run(self) -> None:
-        from sitl import hil
+        from sitl.link import hil
 
         first_seen = None
         answered = 0
@@ -244,7 +244,7 @@ class FakeAutopilot:
             answered += 1
 
     def _request(self, ts1: int, t_us: int, addr) -> None:
-        from sitl import hil
+        from sitl.link import hil
 
         self.requests[ts1] = t_us
         self.sock.sendto(hil.encode_timesync(0, ts1, 0, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID), addr)

@@ -26,11 +26,12 @@ from pymavlink.dialects.v20 import common as m2
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import in_process
-from sitl.signing import Signing
+from sitl.link import hil
+from sitl.link.signing import Signing
+from sitl.link.stream import COUNTERS, FRAME_MAX, StreamParser
 from sitl.simulator import SimulatorCore
-from sitl.stream import COUNTERS, FRAME_MAX, StreamParser
 
 STARTS = (m2.PROTOCOL_MARKER_V1, m2.PROTOCOL_MARKER_V2)
 DROPS = ("bad_crc", "bad_length", "unknown_msgid", "truncated")

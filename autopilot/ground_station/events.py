@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from autopilot.controller import ControllerParams
-from sitl import hil
+from sitl.link import hil
 from sitl.parameters import ParameterError
 
 if TYPE_CHECKING:

@@ -22,8 +22,8 @@ from autopilot.gcs_filter import GcsDrop, classify
 from autopilot.ground_station import commands, ftp, missions, params, streams, targets
 from autopilot.ground_station.events import GcsConfig, Rx
 from autopilot.ground_station.statustext import TextLimiter
-from sitl.ratelimit import BurstLog
-from sitl.signing import Signing, Verdict
+from sitl.link.ratelimit import BurstLog
+from sitl.link.signing import Signing, Verdict
 
 DROP_LOG_S = 1.0         # a dropped-datagram kind is logged (and told) at most once per this [s wall]
 HEARTBEAT_S = 1.0

@@ -232,8 +232,8 @@ class _FdPort:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sitl import endpoints
-    from sitl.serial_link import SerialEndpoint, SerialLink
+    from sitl.link import endpoints
+    from sitl.link.serial_link import SerialEndpoint, SerialLink
 
     ap = argparse.ArgumentParser(prog="python -m sitl.boards.px4_standin", description=__doc__.splitlines()[0])
     ap.add_argument("device", nargs="?", help="DEVICE,BAUD (a serial device; or --fd)")

@@ -39,8 +39,8 @@ class CaseSpec:
     protocol: str = "state"     # sitl.hil.Protocol value
 
 
-_FLIGHT_CODE = ("sitl", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py", "telemetry/metrics.py",
-                "sitl/history.py")
+_FLIGHT_CODE = ("sitl", "sitl/link", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py",
+                "telemetry/metrics.py", "sitl/history.py")
 
 
 @functools.cache

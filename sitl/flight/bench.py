@@ -60,7 +60,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     cores around them (whole core step minus those four calls)."""
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore, autopilot_step, guarded_compute
-    from sitl import hil
+    from sitl.link import hil
     from sitl.simulator import SimulatorCore, sim_advance, sim_sense, sim_take_and_fly
 
     sim = SimulatorCore(sc)
@@ -116,8 +116,8 @@ def bench_stream(sc, repeat: int, steps: int = 5000) -> dict:
     parser per direction; the difference is the stream path's cost of the step's two frames."""
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore
+    from sitl.link.stream import StreamParser
     from sitl.simulator import SimulatorCore
-    from sitl.stream import StreamParser
 
     sc = dataclasses.replace(sc, duration_s=steps * sc.period_us * 1e-6)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
@@ -219,8 +219,8 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
 
     from autopilot.controller import ControllerParams
     from sitl.flight.launcher import fly_two_process
-    from sitl.hil_link import HilLinkGuard
-    from sitl.signing import Signing
+    from sitl.link.hil_link import HilLinkGuard
+    from sitl.link.signing import Signing
 
     state, _ = _wire_frames()
     peer = ("127.0.0.1", 9)
@@ -302,7 +302,7 @@ class _EchoAutopilotCore:
 
 def _wire_frames() -> tuple[bytes, bytes]:
     """A HIL_STATE and a HIL_ACTUATOR_CONTROLS of the sizes a flight sends (68 and 93 bytes)."""
-    from sitl import hil
+    from sitl.link import hil
 
     state = (5_000_000, 0.0, 0.03, 0.0, 0.0, 0.01, 0.0, 473977420, 85455940, 400_000, 3000, 0, -10,
              -20, 0, -1000)
@@ -316,7 +316,7 @@ def pingpong_child(role: str, port: int, steps: int) -> None:
     """One side of the transport ping-pong: the real process shell around an echo core."""
     import asyncio
 
-    from sitl import endpoints
+    from sitl.link import endpoints
 
     endpoints.install_event_loop_policy()
     state, reply = _wire_frames()

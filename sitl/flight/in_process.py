@@ -32,7 +32,7 @@ from autopilot.controller import (
 )
 from autopilot.core import AutopilotCore, autopilot_compute, command_at
 from autopilot.estimator import N_STATE as N_EST_STATE
-from sitl import hil
+from sitl.link import hil
 from sitl.plant import (
     H_MAX_S,
     initial_state,

@@ -36,8 +36,8 @@ import uuid
 from pathlib import Path
 
 from autopilot.controller import ControllerParams
+from sitl.link.signing import KEY_ENV
 from sitl.scenario import Scenario
-from sitl.signing import KEY_ENV
 from telemetry import history as hc
 from telemetry import metrics as tm
 from telemetry import rundir
@@ -333,7 +333,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     if link not in ("udp", "pty"):
         raise ValueError(f"link {link!r}: udp or pty")
     if link == "pty" and realtime:
-        from sitl.serial_link import check_serial_rate
+        from sitl.link.serial_link import check_serial_rate
 
         check_serial_rate(baud, sc.rate_hz, speed, signed=hil_signing)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="saucer-run-"))

@@ -336,7 +336,7 @@ def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
 
     Both sockets bind the listen host, so it and the target must be on loopback unless
     ``allow_remote`` (:mod:`sitl.endpoints`; EndpointError otherwise)."""
-    from sitl import endpoints
+    from sitl.link import endpoints
 
     endpoints.check_exposure("relay --listen", listen[0], allow_remote)
     endpoints.check_exposure("relay --target", target[0], allow_remote,

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil
+from sitl.link import hil
 from sitl.scenario import Scenario
 from telemetry import rundir
 from telemetry.journal import Kind, Record, f64

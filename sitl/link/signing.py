@@ -29,7 +29,7 @@ import hashlib
 import hmac
 import re
 
-from sitl.framing import IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
+from sitl.link.framing import IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
 
 try:
     # CPython's own SHA-256 (C) for the per-frame signatures: in the two lockstep processes,

@@ -62,7 +62,7 @@ from sitl.aircraft import (
     U_THROTTLE,
     Q,
 )
-from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
+from sitl.link.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
 from sitl.parameters import ParamBlock, param
 
 MSG_HIL_STATE = mavlink2.MAVLink_hil_state_message

@@ -39,7 +39,7 @@ import os
 from collections import deque
 from dataclasses import dataclass
 
-from sitl.framing import MIN_FRAME_V2, SIGNATURE_LEN
+from sitl.link.framing import MIN_FRAME_V2, SIGNATURE_LEN
 
 #: pymavlink's default baud rate for a device named without one (mavutil.mavlink_connection)
 DEFAULT_BAUD = 115200
@@ -101,7 +101,7 @@ def frame_bytes(payload_len: int, signed: bool = False) -> int:
 def hil_step_bytes(signed: bool = False) -> dict[str, int]:
     """Bytes each control step puts on each direction of the HIL line (HIL_STATE down to the
     autopilot, HIL_ACTUATOR_CONTROLS up), at their longest."""
-    from sitl import hil
+    from sitl.link import hil
 
     return {"state": frame_bytes(hil._ST_LEN, signed), "controls": frame_bytes(hil._AC_LEN, signed),
             "timesync": frame_bytes(hil._TS_LEN, signed)}
@@ -117,7 +117,7 @@ def rate_limit_hz(baud: float, signed: bool = False, timesync_hz: float = 10.0) 
 def check_serial_rate(baud: float, rate_hz: float, speed: float = 1.0, signed: bool = False) -> None:
     """Refuse (EndpointError, exit 2) a real-time rate the line cannot carry, naming the highest
     one that fits. ``speed``: the real-time factor (at 2x, twice the frames per wall second)."""
-    from sitl.endpoints import EndpointError
+    from sitl.link.endpoints import EndpointError
 
     limit = rate_limit_hz(baud, signed) / speed
     if rate_hz <= limit:
@@ -150,7 +150,7 @@ class SerialLink:
     """
 
     def __init__(self, ep: SerialEndpoint, parser=None, port=None) -> None:
-        from sitl.stream import StreamParser
+        from sitl.link.stream import StreamParser
 
         self.ep = ep
         self.port = port if port is not None else open_serial(ep)
@@ -245,7 +245,7 @@ def open_serial(ep: SerialEndpoint):
     """Open ``ep`` with pyserial: exclusive, raw, non-blocking; EndpointError naming what is wrong."""
     import serial
 
-    from sitl.endpoints import EndpointError
+    from sitl.link.endpoints import EndpointError
 
     if not os.path.exists(ep.device) and not ep.device.upper().startswith("COM"):
         hint = " (is the board plugged in? see ls /dev/serial/by-id)" if ep.device.startswith("/dev/tty") else ""

@@ -72,7 +72,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from sitl.framing import (  # pymavlink's framing constants, one place (and the codec's dialect)
+from sitl.link.framing import (  # pymavlink's framing constants, one place (and the codec's dialect)
     CRC_LEN,
     DIALECT,
     FRAME_MAX,
@@ -83,7 +83,7 @@ from sitl.framing import (  # pymavlink's framing constants, one place (and the 
     STX_V1,
     STX_V2,
 )
-from sitl.hil import Drop, _x25
+from sitl.link.hil import Drop, _x25
 
 #: Counter names, in the order of the compiled counter array.
 COUNTERS = ("frames", "mavlink1", "signed", "garbage_bytes", Drop.BAD_CRC.value, Drop.BAD_LENGTH.value,

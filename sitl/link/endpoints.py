@@ -27,7 +27,7 @@ import re
 import socket
 from dataclasses import dataclass
 
-from sitl.serial_link import DEFAULT_BAUD, SerialEndpoint, SerialLink
+from sitl.link.serial_link import DEFAULT_BAUD, SerialEndpoint, SerialLink
 
 
 class EndpointError(ValueError):

@@ -30,8 +30,8 @@ from __future__ import annotations
 import enum
 from collections import Counter
 
-from sitl import hil
-from sitl.signing import Signing, Verdict
+from sitl.link import hil
+from sitl.link.signing import Signing, Verdict
 
 
 class LinkDrop(enum.Enum):
