@@ -1,4 +1,4 @@
-"""``saucer-sitl``: the one console entry point (command-line contract of DEVELOPERS.md).
+"""``saucer-sitl``: the one console entry point (command-line contract: docs/command-line.md).
 
 Exit status: 0 success, 1 a flight diverged or a check failed (or one of ``fly``'s processes
 ended early), 2 bad usage or bad input, 130 / 143 ``fly`` or ``campaign`` stopped by SIGINT / SIGTERM.

@@ -1,4 +1,4 @@
-"""``saucer-sitl report``: PNG figures like the paper's Figures 3-9 and a metrics summary
+"""``saucer-sitl report``: PNG figures like the paper's Figures 3-9, Figure 10 (estimation) and a metrics summary
 (:mod:`telemetry.report`)."""
 
 from __future__ import annotations

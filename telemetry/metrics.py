@@ -18,7 +18,7 @@ def _max_abs(a: np.ndarray) -> float:
 
 def compute(sim: np.ndarray, ap: np.ndarray, diverged: bool, duration_s: float,
             pulse_start_s: float = 60.0) -> dict:
-    """Metrics of the JSON contract (DEVELOPERS.md) plus the flight-core acceptance figures.
+    """Metrics of ``fly --json``'s contract (docs/results.md) plus the flight-core acceptance figures.
 
     Tracking error is true altitude minus the autopilot's h_d at the same step; elevator
     figures use the applied deflection; "after 2 s" windows exclude the ESO/FTCD start-up.

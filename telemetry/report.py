@@ -1,4 +1,4 @@
-"""Flight report: figures mirroring Deng et al. 2020 (Figures 3-9) plus a metrics summary.
+"""Flight report: figures mirroring Deng et al. 2020 (Figures 3-9, and Figure 10 for estimation) plus a metrics summary.
 
 :func:`make_report` reads one or more run directories (:mod:`telemetry.rundir`), overlays
 them and writes to ``out_dir``::
@@ -718,7 +718,7 @@ def _summary_json(runs: list[_Run], out: Path) -> Path:
 
 def make_report(run_dirs: list[str | Path], out_dir: str | Path,
                 labels: list[str] | None = None) -> dict:
-    """Write Figures 3-9 (PNG), summary.md and summary.json for the runs into ``out_dir``.
+    """Write Figures 3-10 (PNG), summary.md and summary.json for the runs into ``out_dir``.
 
     Runs are overlaid in the given order (put the proposed controller first: its reference
     h_d is the one drawn). Labels default to config['label'], then metrics['controller'],
