@@ -14,17 +14,18 @@ shown for an option with choices is one of them (each of ``a|b|c``); a command w
 placeholders parses, exactly as written, with the real parser (types included).
 
 **Which commands are also run** (:data:`RULES`, first match by subcommand and the options
-present; anything not matched is only checked as above — ``sim``, ``autopilot`` (a peer,
+shown; anything not matched is only checked as above — ``sim``, ``autopilot`` (a peer,
 a serial device or a board), ``relay`` (runs until stopped), ``compare``, ``bench``,
 ``faults`` and flying ``campaign``s (minutes of flights), and anything new, e.g. commands
 that need a PX4 directory):
 
-* ``fly`` in lockstep: shortened to ``--duration 2`` (2 s of simulated time), ``--out`` a
-  temporary directory. The front page's ``saucer-sitl fly`` runs as written, two processes
-  over UDP, in a subprocess; every other lockstep ``fly`` runs with ``--in-process`` added
+* ``fly`` in lockstep, showing only options of :data:`FLY_RUN_OPTIONS`: shortened to
+  ``--duration 2`` (2 s of simulated time), ``--out`` a temporary directory. The front
+  page's ``saucer-sitl fly`` runs as written, two processes over UDP, in a subprocess;
+  every other lockstep ``fly`` runs with ``--in-process`` added
   (the same cores, bit-identical to two processes, tested elsewhere) in this process.
-  Real time, ``--link pty``, ``--rerun``, ``--signing-key-file`` and ``--gcs`` flights are
-  only checked.
+  Real time, ``--link pty``, ``--rerun``, ``--signing-key-file``, ``--gcs`` and any other
+  option's flights are only checked.
 * ``report``, ``export``, ``replay``: their run directory (whatever the doc names it) is the
   one the two-process flight above left; ``replay … --param …`` must exit 1 (the documented
   status: the changed parameter's first effect is reported as a difference).
@@ -58,20 +59,23 @@ PENDING_PAGES = {"docs/px4.md", "docs/px4-sitl-link.md", "docs/ground-stations-v
 
 RUN, CHECK = "run", "check"
 
-#: (subcommand, options that select the rule (all present), mode, expected exit status, why).
-RULES: tuple[tuple[str, frozenset[str], str, int, str], ...] = (
-    ("fly", frozenset({"--real-time"}), CHECK, 0, "flies on the wall clock; a loaded machine may fail it"),
-    ("fly", frozenset({"--link"}), CHECK, 0, "a pty pair and a relay: real time or slow lockstep"),
-    ("fly", frozenset({"--rerun"}), CHECK, 0, "a viewer or a recording"),
-    ("fly", frozenset({"--viewer"}), CHECK, 0, "a viewer"),
-    ("fly", frozenset({"--signing-key-file"}), CHECK, 0, "a key file the reader writes"),
-    ("fly", frozenset({"--gcs"}), CHECK, 0, "a ground station the reader runs"),
-    ("fly", frozenset(), RUN, 0, "lockstep, shortened to --duration 2"),
-    ("report", frozenset(), RUN, 0, "on the flight's run directory"),
-    ("export", frozenset(), RUN, 0, "on the flight's run directory"),
-    ("replay", frozenset({"--param"}), RUN, 1, "a changed parameter is reported as a difference"),
-    ("replay", frozenset(), RUN, 0, "on the flight's run directory"),
-    ("campaign", frozenset({"--list"}), RUN, 0, "expands the cases, flies nothing"),
+#: The options a lockstep ``fly`` may show and still be run (shortened): anything else —
+#: ``--real-time`` (the wall clock; a loaded machine may fail it), ``--link`` (a pty pair and a
+#: relay), ``--rerun``/``--viewer``, ``--signing-key-file``, ``--gcs``, any new option — is
+#: only checked.
+FLY_RUN_OPTIONS = frozenset({"--in-process", "--json", "--quiet", "--out", "--duration", "--rate",
+                             "--controller", "--protocol", "--param", "--no-gcs", "--no-hil-signing",
+                             "--pin-cpu", "--nice"})
+
+#: (subcommand, options that select the rule (all present), options it allows (None: any),
+#: mode, expected exit status, why). First match wins; no match: CHECK.
+RULES: tuple[tuple[str, frozenset[str], frozenset[str] | None, str, int, str], ...] = (
+    ("fly", frozenset(), FLY_RUN_OPTIONS, RUN, 0, "lockstep, shortened to --duration 2"),
+    ("report", frozenset(), None, RUN, 0, "on the flight's run directory"),
+    ("export", frozenset(), None, RUN, 0, "on the flight's run directory"),
+    ("replay", frozenset({"--param"}), None, RUN, 1, "a changed parameter is reported as a difference"),
+    ("replay", frozenset(), None, RUN, 0, "on the flight's run directory"),
+    ("campaign", frozenset({"--list"}), None, RUN, 0, "expands the cases, flies nothing"),
 )
 
 #: Subcommands whose positional arguments are run directories.
@@ -234,7 +238,7 @@ def static_problems(cmd: DocCommand, subs: dict[str, argparse.ArgumentParser] | 
 
 def rule_for(name: str, flags: set[str]):
     for rule in RULES:
-        if rule[0] == name and rule[1] <= flags:
+        if rule[0] == name and rule[1] <= flags and (rule[2] is None or flags <= rule[2]):
             return rule
     return None
 
@@ -268,7 +272,7 @@ def runnable(cmd: DocCommand, subs: dict[str, argparse.ArgumentParser]) -> Run |
     name, sub, rest = toks[0], subs[toks[0]], toks[1:]
     flags = {_bare(t).split("=", 1)[0] for t in rest if _bare(t).startswith("-")}
     rule = rule_for(name, flags)
-    if rule is None or rule[2] != RUN or any(_bare(t) != t for t in rest):
+    if rule is None or rule[3] != RUN or any(_bare(t) != t for t in rest):
         return None
     argv, k, positional = [name], 0, 0
     while k < len(rest):
@@ -300,7 +304,7 @@ def runnable(cmd: DocCommand, subs: dict[str, argparse.ArgumentParser]) -> Run |
             argv += ["--out", "<out>"]
         if _extra(argv) and "--in-process" not in argv:
             argv.insert(1, "--in-process")
-    return Run(tuple(argv), rule[3], cmd)
+    return Run(tuple(argv), rule[4], cmd)
 
 
 def _key(run: Run) -> tuple[str, ...]:
@@ -462,3 +466,19 @@ def test_documented_commands_run(tmp_path, capsys):
             break       # the rest need its run directory
     print("\n".join(timings))
     assert not failures, "documented commands that fail:\n" + "\n".join(failures)
+
+
+def test_run_check_catches_a_failing_command(tmp_path, capsys):
+    """A documented command that still parses but no longer does its job fails the run check:
+    ``export`` of a directory without histories exits 2, not the 0 the rules expect."""
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "README.md").write_text("`saucer-sitl export RUN_DIR --csv`\n", encoding="utf-8")
+    (cmd,) = all_commands(tmp_path)
+    assert static_problems(cmd) == []
+    run = runnable(cmd, _subparsers())
+    assert run is not None and run.argv == ("export", "<flight>", "--csv") and run.expected == 0
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    status = cli.main([str(empty) if t == "<flight>" else t for t in run.argv])
+    capsys.readouterr()
+    assert status == 2 != run.expected
