@@ -433,7 +433,7 @@ def test_checker_catches_rot(tmp_path):
 
 
 @pytest.mark.e2e
-def test_documented_commands_run(tmp_path, capsys):
+def test_documented_commands_run(tmp_path, capsys, env):
     """Run every documented command the rules select, shortened (see the module docstring)."""
     subs = _subparsers()
     runs: dict[tuple[str, ...], Run] = {}
@@ -452,7 +452,7 @@ def test_documented_commands_run(tmp_path, capsys):
                     else t) for t in r.argv]
         t0 = time.monotonic()
         if n == 0:      # two processes over UDP, as the front page runs it
-            p = subprocess.run([sys.executable, "-m", "scripts.cli", *argv], cwd=tmp_path,
+            p = subprocess.run([sys.executable, "-m", "scripts.cli", *argv], cwd=tmp_path, env=env,
                                capture_output=True, text=True, timeout=300)
             status, err = p.returncode, p.stderr
         else:
