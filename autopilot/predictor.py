@@ -3,7 +3,7 @@
 Over a real link the elevator computed from the state sampled at t_k takes effect only at
 t_k + D (D = n periods: uplink, computation, downlink, and the wait for the simulator's
 next tick). The law of Section 3 is designed for D = 0; with its high-gain observers and
-finite-time differentiators it diverges from D ≈ 5 ms (measured, README).
+finite-time differentiators it diverges from D ≈ 5 ms (measured, docs/real-time.md).
 
 **Predictor.** Every controller flies on the state predicted over D instead of the
 measured one (one block for all of them). The prediction integrates the nominal
@@ -33,7 +33,7 @@ Morari & Zafiriou, *Robust Process Control*, 1989, ch. 4; Palmor, *The Control H
 q at Section 5's gains), ε the uncertainty the law is designed for (Section 5: ±15 %), so
 D_max ≈ 83 ms. Inside it the law needs no retuning, and slowing it hurts: at D = 39 ms
 (20 ms each way) halving k3, k4 and the ESO bandwidths raised max |h − h_d| from 0.05 m to
-0.31 m, since a slower ESO's held d̂ predicts worse (measured, README). The paper's gains
+0.31 m, since a slower ESO's held d̂ predicts worse (measured, docs/real-time.md). The paper's gains
 therefore fly unchanged at every delay; past D_max the autopilot says so (an event, and
 ``beyond_delay_margin`` in its report): no retuning tried there (k3, k4, ESO ς or w, FTCD
 ε, outer gains, each ×0.5 or ×0.25) kept D = 79 ms from diverging. The bound takes

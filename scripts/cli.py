@@ -20,7 +20,7 @@ SUBCOMMANDS = (
     ("compare", compare, "tables: proposed vs comparators, 64 uncertainty corners, smoothness"),
     ("sim", sim, "the plant-simulator process on its own"),
     ("autopilot", autopilot, "the autopilot process on its own"),
-    ("report", report, "PNG figures like the paper's Figures 3-9 and a metrics summary"),
+    ("report", report, "PNG figures like the paper's Figures 3-10 and a metrics summary"),
     ("campaign", campaign, "Monte Carlo / sweep campaign of many flights (see sitl/campaign/)"),
     ("bench", bench, "benchmarks: real-time factors measured side by side in one run"),
     ("faults", faults, "table: tracking error vs link loss and delay (real time through a fault relay)"),

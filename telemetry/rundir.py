@@ -51,7 +51,7 @@ AP_TIME_UNIT = "us"
 #: the CSV files of ``export --csv`` (and of run directories written before Parquet)
 SIM_CSV, AP_CSV, AP_TIME_CSV = "sim.csv", "autopilot.csv", "autopilot_time.csv"
 
-#: Parquet writer options. Measured on the 100 s 1 kHz paper flight (README, run directories).
+#: Parquet writer options. Measured on the 100 s 1 kHz paper flight (docs/run-directories.md).
 _PARQUET = {"compression": "zstd", "compression_level": 1, "use_dictionary": False}
 
 
