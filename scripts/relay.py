@@ -37,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", metavar="FILE", help="write the counts here as JSON on exit")
     p.add_argument("--json", action="store_true", help="print the report on stdout on exit")
     p.add_argument("--allow-remote", action="store_true",
-                   help="allow addresses off loopback (the relay binds the listen host; docs/ground-stations-and-security.md)")
+                   help=("allow addresses off loopback (the relay binds the listen host; "
+                         "docs/ground-stations-and-security.md)"))
 
 
 def faults_from_args(args) -> tuple[LinkFaults, LinkFaults]:
