@@ -3,7 +3,7 @@
 Layering (see sitl/__init__.py; tests/test_layering.py checks it): the sans-IO cores
 (:mod:`autopilot.core`, the estimator, the controllers and their blocks, the
 ground-station link :mod:`autopilot.ground_station`, the filters) import sitl's contracts
-(:mod:`sitl.hil`, :mod:`sitl.framing`, :mod:`sitl.signing`, :mod:`sitl.parameters`) and
+(:mod:`sitl.link.hil`, :mod:`sitl.link.framing`, :mod:`sitl.link.signing`, :mod:`sitl.parameters`) and
 never a shell, telemetry, the harness (:mod:`sitl.flight`, :mod:`sitl.campaign`) or
 scripts. The shell :mod:`autopilot.process` may import telemetry's writers (journal, tlog,
 run directory) and :mod:`sitl.shell`, never :mod:`sitl.process`.

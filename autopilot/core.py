@@ -60,13 +60,14 @@ from autopilot.controller import (
     estimate,
 )
 from autopilot.eso import DHAT, XHAT
-from autopilot.estimator import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN, P_G, S_H, S_MU, path_angle
 from autopilot.estimator import N_STATE as N_EST_STATE
+from autopilot.estimator import P_G, S_H, S_MU, path_angle
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import P_USE_DHAT, RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import reference_step
 from sitl.aircraft import P_V, U_DELTA1, U_DELTA2, U_DELTA3, U_THROTTLE, control_model
 from sitl.link import framing, hil
+from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 from sitl.scenario import Scenario, command_at
 
 
@@ -681,10 +682,8 @@ class AutopilotCore:
         m = ins.measurement(self.s_ins)
         g = self._gps_last
         lat, lon = (0.0, 0.0) if g is None else (g[hil.GPS_LAT_DEG], g[hil.GPS_LON_DEG])
-        mg = 1000.0 / hil.G0_M_S2
-        return (t_us, 0.0, float(m[M_PITCH]), float(self.s_ins[ins.S_PSI]), 0.0, float(m[M_Q]), 0.0,
-                round(lat * 1e7), round(lon * 1e7), round(m[M_H] * 1000.0), round(m[M_VN] * 100.0),
-                round(m[M_VE] * 100.0), round(m[M_VD] * 100.0), round(m[M_FX] * mg), 0, round(m[M_FZ] * mg))
+        return hil.state_fields(t_us, 0.0, m[M_PITCH], self.s_ins[ins.S_PSI], 0.0, m[M_Q], 0.0, lat, lon,
+                                m[M_H], m[M_VN], m[M_VE], m[M_VD], m[M_FX], 0.0, m[M_FZ])
 
     # -- timer (stale-stream failsafe) -------------------------------------------------------
     def get_timer(self) -> float | None:

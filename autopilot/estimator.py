@@ -25,7 +25,7 @@ does, with elevator total variation 34° (400 rad/s: 80°). ``use_accel`` = 0 dr
 accelerometer (μ̂ then follows μ_meas alone).
 
 State: [ĥ, μ̂, r1, r2, cμ1, cμ2, ch1, ch2, ch3, climb bias, initialised]. Measurement vector (SI, from
-sitl.hil.wire_to_measurement): [h, v_n, v_e, v_d, pitch, pitch rate, f_x, f_z].
+sitl.link.hil.wire_to_measurement): [h, v_n, v_e, v_d, pitch, pitch rate, f_x, f_z].
 """
 
 from __future__ import annotations
@@ -36,10 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN  # the measurement, the link's layout
 from sitl.parameters import ParamBlock, param
 
-M_H, M_VN, M_VE, M_VD, M_PITCH, M_Q, M_FX, M_FZ = range(8)
-N_MEAS = 8
 S_H, S_MU, S_R1, S_R2, S_CM1, S_CM2, S_CH1, S_CH2, S_CH3, S_BIAS, S_INIT = range(11)
 N_STATE = 11
 # Estimate vector handed to the controllers:

@@ -42,7 +42,7 @@ class GcsDrop(enum.Enum):
     UNKNOWN_MSG = "unknown_msgid"
     BAD_CRC = "bad_crc"
     WRONG_SOURCE = "wrong_source"
-    #: parsed, but every frame in it failed the signature check (:mod:`sitl.signing`,
+    #: parsed, but every frame in it failed the signature check (:mod:`sitl.link.signing`,
     #: counted there per verdict); returned by ``GroundStation.receive_datagram`` only
     SIGNING_REJECTED = "signing_rejected"
 

@@ -92,6 +92,15 @@ from sitl.link.hil import (
     IMU_AZ,
     IMU_FIELDS,
     IMU_GY,
+    M_FX,
+    M_FZ,
+    M_H,
+    M_PITCH,
+    M_Q,
+    M_VD,
+    M_VE,
+    M_VN,
+    N_MEAS,
     UPDATED_BARO,
 )
 from sitl.parameters import ParamBlock, param
@@ -282,15 +291,15 @@ def delayed(s: np.ndarray, back: int) -> np.ndarray:
 @njit(cache=True)
 def measurement(s: np.ndarray) -> np.ndarray:
     """The estimator's measurement vector [h, v_n, v_e, v_d, θ, q, f_x, f_z] of INS state ``s``."""
-    m = np.empty(8)
-    m[0] = s[X_H]
-    m[1] = s[X_VH] * math.cos(s[S_PSI])
-    m[2] = s[X_VH] * math.sin(s[S_PSI])
-    m[3] = s[X_VD]
-    m[4] = s[X_TH]
-    m[5] = s[S_QF]
-    m[6] = s[S_FX]
-    m[7] = s[S_FZ]
+    m = np.empty(N_MEAS)
+    m[M_H] = s[X_H]
+    m[M_VN] = s[X_VH] * math.cos(s[S_PSI])
+    m[M_VE] = s[X_VH] * math.sin(s[S_PSI])
+    m[M_VD] = s[X_VD]
+    m[M_PITCH] = s[X_TH]
+    m[M_Q] = s[S_QF]
+    m[M_FX] = s[S_FX]
+    m[M_FZ] = s[S_FZ]
     return m
 
 

@@ -70,10 +70,11 @@ from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from sitl.link import endpoints, framing, hil
 from sitl.link import signing as sgn
+from sitl.link.endpoints import RECV_SIZE, prepare_hil_guard
 from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
 from sitl.scenario import Scenario
-from sitl.shell import RECV_SIZE, prepare_hil_guard, warm_up_exchange
+from sitl.shell import warm_up_exchange
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 

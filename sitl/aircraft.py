@@ -39,7 +39,7 @@ from sitl.parameters import ParamBlock, param
 
 DEG = math.pi / 180.0
 
-# State and input indices (the wire contract in sitl.hil uses these too).
+# State and input indices (the wire contract in sitl.link.hil uses these too).
 H, MU, THETA, Q, DELTA1, TRACK = range(6)
 N_STATE = 6
 U_DELTA1, U_DELTA2, U_DELTA3, U_THROTTLE = range(4)
@@ -65,7 +65,7 @@ IY_KG_M2 = 1.79715
 G_M_S2 = 9.8
 ALPHA0_RAD = 3.41 * DEG
 #: Effector travel of the airframe [rad], defined once: the plant saturates at it
-#: (AircraftParams), the HIL channel map normalises to it (sitl.hil.ChannelMap) and each
+#: (AircraftParams), the HIL channel map normalises to it (sitl.link.hil.ChannelMap) and each
 #: controller commands within it (BS_DE_LIM, CF_DE_LIM, PID_DE_LIM); every block keeps its
 #: own parameter and MAVLink name, only the default is this one fact.
 ELEVATOR_LIMIT_RAD = 25 * DEG
@@ -128,13 +128,14 @@ class AircraftParams(ParamBlock):
 (P_M, P_S, P_C, P_RHO, P_IY, P_G, P_V, P_CL0, P_CLA, P_CM0, P_CMA, P_CMQ, P_CMDE, P_DE_LIM,
  P_D2_LIM, P_D3_LIM, P_TAU, P_CPL, P_L1, P_L2, P_L3, P_L13, P_M2, P_M3) = range(24)
 
-_R2D = 180.0 / math.pi
+#: Degrees per radian (the inverse of DEG).
+R2D = 180.0 / math.pi
 _D0_DEG = 1.0
 
 
 @njit(cache=True)
 def _abs_smooth_deg(delta_rad: float) -> float:
-    d = delta_rad * _R2D
+    d = delta_rad * R2D
     return math.sqrt(d * d + _D0_DEG * _D0_DEG) - _D0_DEG
 
 
@@ -143,7 +144,7 @@ def coupling_coefficients(p: np.ndarray, d1: float, d2: float, d3: float) -> tup
     """(ΔC_Lδ, ΔC_mδ) of Section 2 in the default smooth form (module docstring)."""
     a2 = _abs_smooth_deg(d2)
     a3 = _abs_smooth_deg(d3)
-    d1_deg = d1 * _R2D
+    d1_deg = d1 * R2D
     dcl = p[P_L1] * d1_deg + p[P_L2] * a2 + p[P_L3] * a3 + p[P_L13] * d1_deg * a3
     dcm = p[P_M2] * a2 + p[P_M3] * a3
     return p[P_CPL] * dcl, p[P_CPL] * dcm
@@ -154,12 +155,12 @@ def lift_and_moment(p: np.ndarray, mu: float, theta: float, q: float, d1: float,
                     d3: float) -> tuple[float, float]:
     """L [N] and M [N m] of Section 2 (α = θ − μ; derivatives per degree, see module doc)."""
     qs = 0.5 * p[P_RHO] * p[P_V] * p[P_V] * p[P_S]
-    alpha_deg = (theta - mu) * _R2D
+    alpha_deg = (theta - mu) * R2D
     dcl, dcm = coupling_coefficients(p, d1, d2, d3)
     lift = qs * (p[P_CL0] + p[P_CLA] * alpha_deg + dcl)
     c = p[P_C]
     cm = (p[P_CM0] + p[P_CMA] * alpha_deg + p[P_CMQ] * c * q / (2.0 * p[P_V])
-          + p[P_CMDE] * d1 * _R2D + dcm)
+          + p[P_CMDE] * d1 * R2D + dcm)
     return lift, qs * c * cm
 
 
@@ -228,9 +229,9 @@ def control_model(p: np.ndarray, mu: float, theta: float, q: float) -> tuple[flo
     v = p[P_V]
     m = p[P_M]
     qs = 0.5 * p[P_RHO] * v * v * p[P_S]
-    cla = p[P_CLA] * _R2D
-    cma = p[P_CMA] * _R2D
-    cmde = p[P_CMDE] * _R2D
+    cla = p[P_CLA] * R2D
+    cma = p[P_CMA] * R2D
+    cmde = p[P_CMDE] * R2D
     c = p[P_C]
     f_mu = (qs * (p[P_CL0] - cla * mu) - m * p[P_G] * math.cos(mu)) / (m * v)
     phi2 = qs * cla / (m * v)

@@ -38,7 +38,7 @@ MAIN1 aileron, MAIN2 elevator, MAIN3 rudder, MAIN4 throttle``; HIL_ACT_FUNC1..4 
 203, 101): controls[0] aileron -> our outboard tailerons δ2LR, [1] elevator -> δ1LR, [2]
 rudder -> the split drag rudders δ3, [3] throttle. ``--channel-map`` changes it.
 
-The core takes whole frames (the stream parser's, :mod:`sitl.stream`) and ``now`` [s, the
+The core takes whole frames (the stream parser's, :mod:`sitl.link.stream`) and ``now`` [s, the
 shell's monotonic clock], and returns frames; it owns no socket and reads no clock.
 """
 
@@ -270,7 +270,7 @@ class BoardLink:
                                     m.custom_mode, m.system_status, m.mavlink_version, now)
 
     def _controls(self, frame: bytes) -> None:
-        """HIL_ACTUATOR_CONTROLS (the codec of :mod:`sitl.hil`): applied when armed in HIL."""
+        """HIL_ACTUATOR_CONTROLS (the codec of :mod:`sitl.link.hil`): applied when armed in HIL."""
         got = hil.decode(frame)
         if isinstance(got, hil.Drop):
             self.refused[got.value] += 1

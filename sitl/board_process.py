@@ -237,7 +237,7 @@ def warm_up(sc: Scenario, sensors) -> None:
 
 def check_line(baud: float, rates: BoardRates) -> None:
     """Refuse (EndpointError, exit 2) sensor rates the line to the board cannot carry: HIL_SENSOR
-    and HIL_GPS at their longest, and the heartbeat, within :data:`~sitl.serial_link.MAX_UTILISATION`."""
+    and HIL_GPS at their longest, and the heartbeat, within :data:`~sitl.link.serial_link.MAX_UTILISATION`."""
     from sitl.link.serial_link import BITS_PER_BYTE, MAX_UTILISATION, frame_bytes
 
     need = (rates.sensor_hz * frame_bytes(hil.HIL_SENSOR.length)

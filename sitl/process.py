@@ -29,7 +29,7 @@ k0 T + (wall − clock start) × speed (re-based with each slip), so a late tick
 as old as it is.
 
 Refused datagrams are counted per kind in the report and logged once per burst
-(:class:`sitl.ratelimit.BurstLog`). ``out_dir/hil.tlog`` records every frame sent and every
+(:class:`sitl.link.ratelimit.BurstLog`). ``out_dir/hil.tlog`` records every frame sent and every
 datagram accepted (or ignored: a heartbeat), but refused ones only up to the writer's drop
 budget (:meth:`telemetry.tlog.TlogWriter.write_dropped`), so a flood cannot fill the disk;
 the report's ``tlog`` says how many were not written.
@@ -50,12 +50,13 @@ import numpy as np
 
 from sitl import history as hc
 from sitl.link import endpoints, hil
+from sitl.link.endpoints import RECV_SIZE, prepare_hil_guard
 from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
 from sitl.link.serial_link import check_serial_rate
 from sitl.link.signing import Signing
 from sitl.scenario import Scenario
-from sitl.shell import RECV_SIZE, held_controls_reply, prepare_hil_guard, settle, warm_up_exchange
+from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 
@@ -424,11 +425,11 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
-    ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.endpoints`).
+    ``allow_remote`` permits a HIL socket that is not on loopback (:mod:`sitl.link.endpoints`).
     ``hil_peer``: the only (host, port) actuators are taken from (default: the udpout
     target; udpin: the first heartbeat's sender); ``hil_key``: sign and require signatures
-    (:mod:`sitl.hil_link`); ``local_port``: the port a udpout simulator sends from;
-    ``protocol``: HIL_STATE or sensor-level HIL (:class:`sitl.hil.Protocol`), ``gps_rate_hz``
+    (:mod:`sitl.link.hil_link`); ``local_port``: the port a udpout simulator sends from;
+    ``protocol``: HIL_STATE or sensor-level HIL (:class:`sitl.link.hil.Protocol`), ``gps_rate_hz``
     the HIL_GPS rate of the latter (default: the scenario's ``[sensors.gps] rate_hz``)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)

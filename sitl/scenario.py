@@ -23,7 +23,7 @@ from numba import njit
 
 from sitl.aircraft import ALPHA0_RAD, COEFFICIENTS, DEG, AircraftParams
 from sitl.disturbances import DampedSine, Disturbances
-from sitl.link.hil import Geodesy
+from sitl.geodesy import Geodesy
 from sitl.parameters import ParameterError
 from sitl.sensors import SensorParams
 

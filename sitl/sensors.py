@@ -54,11 +54,24 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from sitl import geodesy
 from sitl.aircraft import DEG, MU, THETA, TRACK, Q
 from sitl.link import hil
 from sitl.parameters import ParamBlock, ParameterError, param
 
 G0_M_S2 = hil.G0_M_S2
+
+
+@njit(cache=True)
+def state_to_wire(t_us: int, x: np.ndarray, track_m: float, v_m_s: float, fx: float, fz: float,
+                  geo: np.ndarray):
+    """Plant state → HIL_STATE field values (wire units, already quantised), in field order:
+    the state a HIL_STATE carries (wings level, along the track's heading), converted by the
+    link's one SI → wire conversion (:func:`sitl.link.units.state_fields`)."""
+    hdg = geo[2]
+    vn, ve, vd = geodesy.velocity_ned(v_m_s, x[MU], hdg)
+    lat, lon = geodesy.lat_lon_deg(track_m * math.cos(hdg), track_m * math.sin(hdg), geo)
+    return hil.state_fields(t_us, 0.0, x[THETA], hdg, 0.0, x[Q], 0.0, lat, lon, x[0], vn, ve, vd, fx, 0.0, fz)
 
 # ISA (ICAO standard atmosphere), troposphere.
 ISA_P0_PA = 101325.0           # sea-level pressure
@@ -281,12 +294,12 @@ def sensor_sample(ps: np.ndarray, s: np.ndarray, z: np.ndarray, h_m: float, thet
 @njit(cache=True)
 def gps_truth(x: np.ndarray, v_air_m_s: float, psi: float) -> np.ndarray:
     """The delay line's row of the plant state ``x``: north, east [m from the start along the
-    track], altitude [m], velocity NED [m/s] (:func:`sitl.hil.velocity_ned`)."""
+    track], altitude [m], velocity NED [m/s] (:func:`sitl.geodesy.velocity_ned`)."""
     row = np.empty(N_GPS_TRUTH)
     row[GT_N] = x[TRACK] * math.cos(psi)
     row[GT_E] = x[TRACK] * math.sin(psi)
     row[GT_ALT] = x[0]
-    vn, ve, vd = hil.velocity_ned(v_air_m_s, x[MU], psi)
+    vn, ve, vd = geodesy.velocity_ned(v_air_m_s, x[MU], psi)
     row[GT_VN] = vn
     row[GT_VE] = ve
     row[GT_VD] = vd
@@ -298,7 +311,7 @@ def gps_fix(ps: np.ndarray, row: np.ndarray, zg: np.ndarray, geo: np.ndarray) ->
     """A HIL_GPS fix (float64[N_GPS]) of the delayed truth ``row`` plus white noise (``zg``:
     N_ZG standard normals); eph, epv report the noise σ [m]."""
     out = np.empty(hil.N_GPS)
-    lat, lon = hil.lat_lon_deg(row[GT_N] + ps[S_GPS_PH] * zg[ZG_POS],
+    lat, lon = geodesy.lat_lon_deg(row[GT_N] + ps[S_GPS_PH] * zg[ZG_POS],
                                row[GT_E] + ps[S_GPS_PH] * zg[ZG_POS + 1], geo)
     out[hil.GPS_LAT_DEG] = lat
     out[hil.GPS_LON_DEG] = lon

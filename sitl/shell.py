@@ -1,7 +1,7 @@
 """What both process shells share (the simulator's :mod:`sitl.process` and the autopilot's
 :mod:`autopilot.process`), so that neither shell imports the other.
 
-Here, not in a core: these touch the clock and the link's set-up. The warm-up is one
+Here, not in a core: these end a shell's run and compile its kernels. The warm-up is one
 implementation of the in-memory exchange both processes fly before their HIL socket opens;
 each side brings its own peer (the simulator a fixed reply, the autopilot its core), so the
 simulator side never imports the autopilot.
@@ -9,21 +9,14 @@ simulator side never imports the autopilot.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 import numpy as np
 
-from sitl.link import endpoints, hil
-from sitl.link.hil_link import HilLinkGuard
+from sitl.link import hil
 from sitl.link.stream import StreamParser
 from sitl.scenario import Scenario
 from sitl.simulator import SimulatorCore
-
-#: HIL receive size [bytes]: a MAVLink 2 frame is at most 280 bytes (sitl.framing.FRAME_MAX);
-#: anything longer is refused as BAD_LENGTH whether cut here or not. (Stock asyncio's
-#: datagram transport reads 256 KiB per datagram.)
-RECV_SIZE = 2048
 
 #: A peer of the warm-up exchange: HIL_STATE frame -> its HIL_ACTUATOR_CONTROLS reply.
 Peer = Callable[[bytes], bytes]
@@ -65,13 +58,4 @@ def warm_up_exchange(sc: Scenario, lockstep_peer: Peer, realtime_peer: Peer) -> 
     parser.feed(frame[9:] + frame)
 
 
-def prepare_hil_guard(guard: HilLinkGuard, ep: endpoints.Endpoint) -> None:
-    """Before the HIL link opens: signing timestamps are Unix time (the offset from the
-    monotonic clock, set once), and a serial device binds its one other end."""
-    if guard.signing is not None:
-        guard.signing.unix_offset_s = time.time() - time.monotonic()
-    if ep.mode == "serial" and guard.peer is None:   # a cable has one other end
-        guard.peer, guard.bound_by = (ep.device, ep.baud), "serial device"
-
-
-__all__ = ["RECV_SIZE", "Peer", "held_controls_reply", "warm_up_exchange", "prepare_hil_guard"]
+__all__ = ["Peer", "settle", "held_controls_reply", "warm_up_exchange"]

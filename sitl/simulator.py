@@ -58,7 +58,7 @@ def sim_sense(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np
               pn: np.ndarray, geo: np.ndarray):
     """HIL_STATE field values at t (the accelerometer sees the actuator held so far)."""
     tr = truth(t_us * 1e-6, x, u_prev, p, w, pn)
-    return hil.state_to_wire(t_us, x, x[TRACK], p[P_V], tr[TRUTH_FX], tr[TRUTH_FZ], geo)
+    return sensors.state_to_wire(t_us, x, x[TRACK], p[P_V], tr[TRUTH_FX], tr[TRUTH_FZ], geo)
 
 
 @njit(cache=True)
@@ -189,7 +189,7 @@ def diverged(x: np.ndarray, h_d: float) -> bool:
 
 @dataclass
 class Rejected:
-    """Counters of datagrams the core did not accept, per :class:`sitl.hil.Drop` kind."""
+    """Counters of datagrams the core did not accept, per :class:`sitl.link.hil.Drop` kind."""
 
     counts: Counter
 
@@ -200,7 +200,7 @@ class Rejected:
 class SimulatorCore:
     """Plant + clock + HIL_STATE (or HIL_SENSOR/HIL_GPS)/HIL_ACTUATOR_CONTROLS exchange, no I/O.
 
-    ``protocol``: :class:`sitl.hil.Protocol`. STATE sends the HIL_STATE of each step.
+    ``protocol``: :class:`sitl.link.hil.Protocol`. STATE sends the HIL_STATE of each step.
     SENSORS sends the step's HIL_SENSOR (sensor rate = step rate; every field updated each
     sample, RESET on the first) and, when due at ``sensors.gps.rate_hz``, a HIL_GPS before
     it (:meth:`frames`); the readings of a step are drawn once, when the step is reached
@@ -213,7 +213,7 @@ class SimulatorCore:
     current step (matched by time_usec), after which the plant has advanced one period.
     Real time: :meth:`receive` takes the newest actuator; :meth:`advance_holding` advances
     one period on the wall clock's tick, with the last actuator when no new one came.
-    Every refused datagram is counted in ``rejected`` under its :class:`sitl.hil.Drop` kind.
+    Every refused datagram is counted in ``rejected`` under its :class:`sitl.link.hil.Drop` kind.
 
     TIMESYNC (MAVLink time synchronisation, as PX4's simulator answers it): a request
     (tc1 = 0) from the autopilot is answered at once with tc1 = the simulation clock [ns] and
@@ -322,9 +322,9 @@ class SimulatorCore:
         (real time: the shell's continuous clock between ticks); None: t_k, the time of the
         current step (lockstep, where simulation time moves only with the steps).
 
-        Checks, in order, each refusal counted under its :class:`sitl.hil.Drop` kind: framing
-        (:func:`sitl.hil.decode`), message (HIL_ACTUATOR_CONTROLS; a heartbeat is ignored
-        uncounted), source (system and component id), content (:func:`sitl.hil.check_controls`),
+        Checks, in order, each refusal counted under its :class:`sitl.link.hil.Drop` kind: framing
+        (:func:`sitl.link.hil.decode`), message (HIL_ACTUATOR_CONTROLS; a heartbeat is ignored
+        uncounted), source (system and component id), content (:func:`sitl.link.hil.check_controls`),
         time. Lockstep takes only the reply for the current step (time_usec = t). Real time
         takes the newest reply not from the future (last taken < time_usec ≤ t): under link
         delay the reply to an earlier state is still the freshest actuator; an older or

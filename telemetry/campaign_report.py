@@ -28,7 +28,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from sitl.campaign.spec import format_value
+from telemetry.labels import format_value
 from telemetry.report import PAPER_BAND_AFTER_20S_M, PAPER_BAND_START_S, PAPER_MAX_ERROR_M, as_float
 from telemetry.rundir import jsonable
 

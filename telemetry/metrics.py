@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from autopilot import signals as sig
+from sitl.aircraft import R2D
 from telemetry import history as hc
-
-R2D = 180.0 / math.pi
 
 
 def _max_abs(a: np.ndarray) -> float:

@@ -33,9 +33,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
+from sitl.aircraft import R2D
 from telemetry import rundir
-
-R2D = 180.0 / math.pi
 
 #: Paper claims for the proposed controller (Section 5).
 PAPER_MAX_ERROR_M = 0.5

@@ -71,7 +71,7 @@ Sinks (``--rerun``; ``--viewer`` is ``--rerun spawn``):
 * ``serve``: the autopilot process serves gRPC on port 9876 for a viewer elsewhere
   (``rerun --connect rerun+http://HOST:9876/proxy``). rerun 0.41's ``serve_grpc`` binds every
   interface (0.0.0.0; it has no bind address), so ``serve`` needs ``--allow-remote`` like any
-  socket off loopback (:mod:`sitl.endpoints`) and says so at start. The simulator connects to it, so one
+  socket off loopback (:mod:`sitl.link.endpoints`) and says so at start. The simulator connects to it, so one
   address carries both sides. The autopilot hosts because it exits last (the launcher
   stops it after the simulator); the server buffers from the start (up to 1 GiB), but a
   viewer must connect before the run ends.

@@ -1,5 +1,5 @@
 """autopilot.estimator: kinematics of the inputs, convergence on known trajectories, and the
-effect of the HIL wire quantisation (sitl.hil)."""
+effect of the HIL wire quantisation (sitl.link.hil)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,9 @@ from autopilot.estimator import (
 )
 from sitl import aircraft as ac
 from sitl.aircraft import ALPHA0_RAD, MU, THETA, AircraftParams, Q
-from sitl.link.hil import Geodesy, state_to_wire, wire_to_measurement
+from sitl.geodesy import Geodesy
+from sitl.link.hil import wire_to_measurement
+from sitl.sensors import state_to_wire
 
 AC = AircraftParams()
 PA = AC.to_array()

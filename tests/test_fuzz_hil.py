@@ -118,7 +118,7 @@ class Hostile:
                 b[0] = 0xFE ^ (i & 1)
             return bytes(b)
         if kind == "mavlink1":   # a well-formed MAVLink 1 HIL_STATE (magic 0xFE)
-            payload = hil._HIL_STATE_PACK.pack(*self._state_fields(rng, self._time(rng)))
+            payload = hil.HIL_STATE_PACK.pack(*self._state_fields(rng, self._time(rng)))
             head = bytes((0xFE, len(payload), i & 0xFF, self.src[0], self.src[1], hil.HIL_STATE.msgid))
             crc = hil.x25_crc(head[1:] + payload + bytes((hil.HIL_STATE.crc_extra,)))
             return head + payload + crc.to_bytes(2, "little")

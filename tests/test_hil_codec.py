@@ -1,4 +1,4 @@
-"""sitl.hil: frames byte-identical to pymavlink, robust decode, channel map and wire units."""
+"""sitl.link.hil: frames byte-identical to pymavlink, robust decode, channel map and wire units."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ from pymavlink.dialects.v10 import common as m1
 from pymavlink.dialects.v20 import common as m
 from pymavlink.generator.mavcrc import x25crc_slow
 
+from sitl import geodesy
 from sitl.aircraft import MU, N_STATE, THETA, Q
+from sitl.geodesy import Geodesy
 from sitl.link import hil
 from sitl.link.hil import (
     HIL_ACTUATOR_CONTROLS,
@@ -19,17 +21,16 @@ from sitl.link.hil import (
     ChannelMap,
     Drop,
     Frame,
-    Geodesy,
     actuators_to_controls,
     controls_to_actuators,
     decode,
     encode_hil_actuator_controls,
     encode_hil_state,
-    state_to_wire,
     wire_to_measurement,
     x25_crc,
 )
 from sitl.parameters import ParameterError
+from sitl.sensors import state_to_wire
 
 I32 = 2**31 - 1
 I16 = 2**15 - 1
@@ -324,7 +325,7 @@ def test_state_to_wire_units():
 
 
 def test_state_to_wire_track_and_heading():
-    r = hil.EARTH_RADIUS_M
+    r = geodesy.EARTH_RADIUS_M
     g = Geodesy(lat0_deg=10.0, lon0_deg=20.0, heading_rad=0.0)
     f = state_to_wire(0, _state(), 1000.0, 20.0, 0.0, -9.8, g.to_array())
     assert f[7] == round((10.0 + 1000.0 / r * 180 / math.pi) * 1e7) and f[8] == 200000000

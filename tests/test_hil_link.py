@@ -1,4 +1,4 @@
-"""sitl.hil_link: one peer per flight and MAVLink 2 signing of the HIL link (sans-IO, literal times).
+"""sitl.link.hil_link: one peer per flight and MAVLink 2 signing of the HIL link (sans-IO, literal times).
 
 Known answers come from pymavlink's own signing code (an independent implementation): it
 verifies what the guard signs, and the guard verifies what it signs.

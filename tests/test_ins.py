@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from autopilot import ins
-from autopilot.estimator import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 from sitl.aircraft import V_TRIM_M_S
 from sitl.link import hil
+from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 
 G = 9.8
 V = V_TRIM_M_S

@@ -5,18 +5,25 @@ Every module's imports are read from its source (``ast``: also the imports insid
 and ``__import__`` / ``importlib.import_module`` of a literal name), nothing is imported.
 The rules:
 
-* a core module (``sitl/*`` but the harness ``sitl/flight/`` and ``sitl/campaign/``;
-  ``autopilot/*``) imports neither ``scripts``, ``telemetry``, the harness, nor a shell
-  (``sitl.process``, ``autopilot.process``) other than itself; a ``sitl`` core imports no
-  ``autopilot`` module;
-* a shell (the I/O wrapper of a core) imports neither ``scripts``, the harness, nor the
-  other shell; it may import ``telemetry``'s writers (tlog, journal, run directory), which
-  is how a process records what it does;
-* ``telemetry`` imports neither ``scripts`` nor the harness (but the campaign's row format,
-  ``sitl.campaign.spec``, which its campaign report reads);
+* a core module (``sitl/*`` but the harness ``sitl/flight/``, ``sitl/campaign/``,
+  ``sitl/px4/``; ``autopilot/*``; not a shell) imports neither ``scripts``, ``telemetry``, the
+  harness, a shell, what the shells share (``sitl.shell``), nor the link's I/O (its
+  endpoints: sockets and serial devices); a ``sitl`` module imports no ``autopilot`` module;
+* the autopilot imports from ``sitl`` only the link (``sitl.link``), the parameter blocks
+  (``sitl.parameters``), the aircraft's nominal model (``sitl.aircraft``) and the scenario's
+  schedule (``sitl.scenario``), and ``sitl.numba_cache``, which every package runs first;
+* a shell (the I/O wrapper of a core: :data:`SHELLS`) imports neither ``scripts``, the
+  harness, nor another shell; of ``telemetry`` only the writers (tlog, journal, run
+  directory), which is how a process records what it does;
+* ``telemetry`` imports neither ``scripts`` nor the harness;
 * no module outside ``scripts/`` imports ``scripts``;
 * a subcommand module of ``scripts/`` imports no other one (``scripts.common`` is shared,
-  ``scripts.cli`` dispatches and may import them all).
+  ``scripts.cli`` dispatches and may import them all);
+* the launcher builds child command lines from values, never by searching argv strings
+  (``cmd[cmd.index("udpin:…")] = …``, ``"--rerun" in args``): :func:`argv_searches`.
+
+:func:`layer` says which layer a module is in; tests/test_sans_io.py checks every core it
+finds, so a new core module is checked without being listed.
 """
 
 from __future__ import annotations
@@ -28,16 +35,29 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("sitl", "autopilot", "telemetry", "scripts")
-HARNESS = ("sitl.flight", "sitl.campaign")
-SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process")
+HARNESS = ("sitl.flight", "sitl.campaign", "sitl.px4")
+#: The processes' I/O wrappers: the simulator, the simulator driving a board, the autopilot,
+#: and the stand-in board (a process of its own on a serial line).
+SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process", "sitl.boards.px4_standin")
+#: What the simulator shells share (ending a run, the warm-up): shells import it, cores not.
+SHELL_SHARED = ("sitl.shell",)
+#: The link's I/O: UDP endpoints and serial devices (imported by shells and the harness).
+LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link")
+#: What the autopilot may import from sitl (the module docstring).
+AUTOPILOT_FROM_SITL = ("sitl.link", "sitl.parameters", "sitl.aircraft", "sitl.scenario", "sitl.numba_cache")
+#: The telemetry a shell may import: its writers.
+TELEMETRY_WRITERS = ("telemetry.tlog", "telemetry.journal", "telemetry.rundir")
 SHARED_CLI = ("scripts", "scripts.common")     # the package and the shared module
 DISPATCH = "scripts.cli"
-#: Harness modules telemetry may read: the campaign's file and row format (its report's input).
-CONTRACTS = ("sitl.campaign.spec",)
 
-#: Edges that break the rules today (importer, imported): none. An entry here is a debt with
-#: a reason beside it, and the test fails once the edge is gone so the list cannot go stale.
-KNOWN_UPWARD: set[tuple[str, str]] = set()
+#: Edges that break the rules today (importer, imported), each a debt with its reason; the
+#: test fails once the edge is gone, so the list cannot go stale (and the rule turns strict).
+KNOWN_UPWARD: dict[tuple[str, str], str] = {
+    # the autopilot's warm-up flies a throwaway simulator core (issue 23: warm-up from fixed
+    # frames without building a simulator, the autopilot branch's work)
+    ("autopilot.process", "sitl.simulator"): "warm-up builds a SimulatorCore",
+    ("autopilot.process", "sitl.shell"): "warm-up calls sitl.shell.warm_up_exchange",
+}
 
 
 def module_name(root: Path, path: Path) -> str:
@@ -81,22 +101,47 @@ def _within(name: str, prefixes) -> bool:
     return any(name == p or name.startswith(p + ".") for p in prefixes)
 
 
+def layer(name: str) -> str:
+    """The layer of module ``name``: "cli", "telemetry", "harness", "shell" (a shell, or what
+    the shells share), "link-io" (the link's endpoints) or "core"."""
+    top = name.split(".")[0]
+    if top in ("scripts", "telemetry"):
+        return "cli" if top == "scripts" else "telemetry"
+    if _within(name, HARNESS):
+        return "harness"
+    if _within(name, SHELLS + SHELL_SHARED):
+        return "shell"
+    if _within(name, LINK_IO):
+        return "link-io"
+    return "core"
+
+
 def broken_rule(importer: str, imported: str) -> str | None:
     """Which rule the edge importer → imported breaks, or None."""
     top = importer.split(".")[0]
     if top != "scripts" and _within(imported, ("scripts",)):
         return "only the command line imports scripts"
-    core = top == "autopilot" or (top == "sitl" and not _within(importer, HARNESS))
-    if core:
-        if _within(imported, ("telemetry",)) and not _within(importer, SHELLS):
+    kind = layer(importer)
+    if top == "sitl" and kind != "harness" and _within(imported, ("autopilot",)):
+        return "a sitl module imports autopilot"
+    if kind in ("core", "shell", "link-io"):
+        if _within(imported, ("telemetry",)) and kind != "shell":
             return "a core imports telemetry"
+        if _within(imported, ("telemetry",)) and not _within(imported, TELEMETRY_WRITERS):
+            return "a shell imports telemetry other than its writers"
         if _within(imported, HARNESS):
             return "a core imports the harness"
         if _within(imported, SHELLS) and not _within(importer, (imported,)):
-            return "a core imports a shell"
-        if top == "sitl" and _within(imported, ("autopilot",)):
-            return "a sitl core imports autopilot"
-    if top == "telemetry" and _within(imported, HARNESS) and imported not in CONTRACTS:
+            return "a shell imports another shell" if kind == "shell" else "a core imports a shell"
+        if _within(imported, SHELL_SHARED) and kind != "shell":
+            return "a core imports what the shells share"
+        if _within(imported, LINK_IO) and kind == "core":
+            return "a core imports the link's I/O"
+    if (top == "autopilot" and _within(imported, ("sitl",)) and imported != "sitl"
+            and not _within(imported, AUTOPILOT_FROM_SITL)):
+        return ("the autopilot imports from sitl only the link, the parameter blocks, the aircraft's "
+                "nominal model and the scenario's schedule")
+    if top == "telemetry" and _within(imported, HARNESS):
         return "telemetry imports the harness"
     if (top == "scripts" and importer not in (*SHARED_CLI, DISPATCH) and _within(imported, ("scripts",))
             and imported not in SHARED_CLI and imported != importer):
@@ -117,12 +162,60 @@ def violations(root: Path) -> dict[tuple[str, str], str]:
     return out
 
 
+def modules(root: Path, packages=PACKAGES) -> list[str]:
+    """Every module under ``root`` in ``packages`` (packages too), by absolute name."""
+    return sorted(module_name(root, path) for pkg in packages for path in (root / pkg).rglob("*.py"))
+
+
+def core_modules(root: Path = ROOT) -> list[str]:
+    """The sans-IO cores: every module of ``sitl`` and ``autopilot`` whose :func:`layer` is "core"."""
+    return [m for m in modules(root, ("sitl", "autopilot")) if layer(m) == "core"]
+
+
+#: A child command line edited by searching its strings: ``X.index("...")`` or ``"--flag" in X``.
+_ARGV_NAMES = ("cmd", "args", "argv")
+
+
+def argv_searches(root: Path, paths=("sitl/flight/launcher.py",)) -> list[tuple[str, int]]:
+    """(file, line) of each place in ``paths`` that finds a command-line argument by its text:
+    ``NAME.index(...)`` or ``"literal" in NAME`` / ``not in`` on a list named like a command
+    line (``*cmd``, ``*args``, ``*argv``). Command lines are built from values instead."""
+    out = []
+    for rel in paths:
+        path = root / rel
+        if not path.exists():
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "index"
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id.endswith(_ARGV_NAMES)):
+                out.append((rel, node.lineno))
+            elif (isinstance(node, ast.Compare) and isinstance(node.left, ast.Constant)
+                  and isinstance(node.left.value, str) and any(isinstance(o, (ast.In, ast.NotIn)) for o in node.ops)
+                  and any(isinstance(c, ast.Name) and c.id.endswith(_ARGV_NAMES) for c in node.comparators)):
+                out.append((rel, node.lineno))
+    return out
+
+
 def test_dependencies_point_one_way():
     found = violations(ROOT)
     new = {e: r for e, r in found.items() if e not in KNOWN_UPWARD}
     assert not new, "imports against the layering:\n" + "\n".join(f"  {a} -> {b}: {r}" for (a, b), r in new.items())
-    gone = KNOWN_UPWARD - set(found)
-    assert not gone, f"no longer imported, drop them from KNOWN_UPWARD: {sorted(gone)}"
+    gone = set(KNOWN_UPWARD) - set(found)
+    assert not gone, f"no longer imported, drop them from KNOWN_UPWARD (the rule is strict now): {sorted(gone)}"
+
+
+def test_the_launcher_builds_command_lines_from_values():
+    assert argv_searches(ROOT) == []
+
+
+def test_the_argv_search_check_fails_on_a_small_tree(tmp_path):
+    f = tmp_path / "sitl" / "flight" / "launcher.py"
+    f.parent.mkdir(parents=True)
+    f.write_text('ap_cmd = ["x", "udpin:h"]\nap_cmd[ap_cmd.index("udpin:h")] = "y"\n'
+                 'def f(child_args):\n    if "--rerun" in child_args and "--id" not in child_args:\n        pass\n'
+                 'ok = "a" in {"a": 1}\n')
+    assert argv_searches(tmp_path) == [("sitl/flight/launcher.py", 2), ("sitl/flight/launcher.py", 4),
+                                       ("sitl/flight/launcher.py", 4)]
 
 
 def _tree(root: Path, files: dict[str, str]) -> Path:
@@ -136,13 +229,36 @@ def _tree(root: Path, files: dict[str, str]) -> Path:
     return root
 
 
+AUTOPILOT_RULE = ("the autopilot imports from sitl only the link, the parameter blocks, the aircraft's nominal "
+                  "model and the scenario's schedule")
+
+
 @pytest.mark.parametrize(("files", "edge", "rule"), [
     ({"sitl/plant2.py": "def f():\n    from telemetry import history\n", "telemetry/history.py": ""},
      ("sitl.plant2", "telemetry.history"), "a core imports telemetry"),
     ({"autopilot/law.py": "import sitl.process\n", "sitl/process.py": ""},
      ("autopilot.law", "sitl.process"), "a core imports a shell"),
     ({"sitl/hil2.py": "from autopilot import core\n", "autopilot/core.py": ""},
-     ("sitl.hil2", "autopilot.core"), "a sitl core imports autopilot"),
+     ("sitl.hil2", "autopilot.core"), "a sitl module imports autopilot"),
+    ({"autopilot/warm.py": "from sitl.simulator import SimulatorCore\n", "sitl/simulator.py": ""},
+     ("autopilot.warm", "sitl.simulator"), AUTOPILOT_RULE),
+    ({"autopilot/process.py": "from sitl.shell import warm_up_exchange\n", "sitl/shell.py": ""},
+     ("autopilot.process", "sitl.shell"), AUTOPILOT_RULE),
+    ({"autopilot/ins.py": "from sitl import sensors\n", "sitl/sensors.py": ""},
+     ("autopilot.ins", "sitl.sensors"), AUTOPILOT_RULE),
+    ({"sitl/process.py": "from telemetry import report\n", "telemetry/report.py": ""},
+     ("sitl.process", "telemetry.report"), "a shell imports telemetry other than its writers"),
+    ({"telemetry/campaign_report.py": "from sitl.campaign.spec import format_value\n",
+      "sitl/campaign/__init__.py": "", "sitl/campaign/spec.py": ""},
+     ("telemetry.campaign_report", "sitl.campaign.spec"), "telemetry imports the harness"),
+    ({"sitl/board.py": "from sitl.link import endpoints\n", "sitl/link/__init__.py": "",
+      "sitl/link/endpoints.py": ""}, ("sitl.board", "sitl.link.endpoints"), "a core imports the link's I/O"),
+    ({"sitl/simulator.py": "from sitl.shell import settle\n", "sitl/shell.py": ""},
+     ("sitl.simulator", "sitl.shell"), "a core imports what the shells share"),
+    ({"sitl/process.py": "from autopilot import process\n", "autopilot/process.py": ""},
+     ("sitl.process", "autopilot.process"), "a sitl module imports autopilot"),
+    ({"sitl/board_process.py": "import sitl.process\n", "sitl/process.py": ""},
+     ("sitl.board_process", "sitl.process"), "a shell imports another shell"),
     ({"sitl/hil3.py": "from sitl.flight import launcher\n", "sitl/flight/__init__.py": "",
       "sitl/flight/launcher.py": ""}, ("sitl.hil3", "sitl.flight.launcher"), "a core imports the harness"),
     ({"telemetry/x.py": "import importlib\nimportlib.import_module('scripts.fly')\n", "scripts/fly.py": ""},
@@ -161,10 +277,15 @@ def test_the_check_fails_on_an_upward_import(tmp_path, files, edge, rule):
 
 
 def test_the_allowed_directions_pass(tmp_path):
-    harness = "from autopilot import core\nimport sitl.process\nfrom telemetry import rundir\n"
+    harness = "from autopilot import core\nimport sitl.process\nfrom telemetry import rundir, report\n"
     files = {"sitl/flight/__init__.py": "", "sitl/flight/launcher.py": harness,
-             "autopilot/core.py": "from sitl import hil\n", "sitl/hil.py": "",
-             "telemetry/rundir.py": "from autopilot import core\n", "sitl/process.py": "from sitl import hil\n",
+             "autopilot/core.py": "from sitl.link import hil\nfrom sitl import aircraft, parameters, scenario\n",
+             "sitl/link/__init__.py": "", "sitl/link/hil.py": "", "sitl/link/endpoints.py": "",
+             "sitl/aircraft.py": "", "sitl/parameters.py": "", "sitl/scenario.py": "", "sitl/shell.py": "",
+             "autopilot/process.py": "from sitl.link import endpoints\nfrom telemetry import tlog, journal\n",
+             "telemetry/tlog.py": "", "telemetry/journal.py": "", "telemetry/report.py": "",
+             "telemetry/rundir.py": "from autopilot import core\n",
+             "sitl/process.py": "from sitl.link import hil, endpoints\nfrom sitl import shell\n",
              "scripts/cli.py": "from scripts import fly, common\n",
              "scripts/fly.py": "from scripts.common import emit\n",
              "scripts/common.py": "from sitl.flight import launcher\n"}

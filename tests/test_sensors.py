@@ -11,10 +11,11 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from sitl import scenario
+from sitl import geodesy, scenario
 from sitl.aircraft import DEG, MU, N_STATE, P_V, THETA, TRACK, Q
+from sitl.geodesy import Geodesy
 from sitl.link import hil
-from sitl.link.hil import Geodesy, Protocol
+from sitl.link.hil import Protocol
 from sitl.parameters import ParameterError
 from sitl.plant import TRUTH_FX, TRUTH_FZ, truth
 from sitl.sensors import (
@@ -111,9 +112,9 @@ def test_noiseless_readings_are_exact_functions_of_the_true_state():
     assert tuple(v[hil.IMU_MX:hil.IMU_MZ + 1]) == mag
     assert v[hil.IMU_FIELDS] == hil.UPDATED_ALL | hil.UPDATED_RESET          # the first sample
     assert su.sample(1000, x, FX, FZ, V)[0][hil.IMU_FIELDS] == hil.UPDATED_ALL
-    lat, lon = hil.lat_lon_deg(1234.0, 0.0, GEO)                            # heading north
+    lat, lon = geodesy.lat_lon_deg(1234.0, 0.0, GEO)                            # heading north
     assert (g[hil.GPS_LAT_DEG], g[hil.GPS_LON_DEG], g[hil.GPS_ALT_M]) == (lat, lon, 412.5)
-    assert (g[hil.GPS_VN], g[hil.GPS_VE], g[hil.GPS_VD]) == hil.velocity_ned(V, 0.03, GEO[2])
+    assert (g[hil.GPS_VN], g[hil.GPS_VE], g[hil.GPS_VD]) == geodesy.velocity_ned(V, 0.03, GEO[2])
     assert (g[hil.GPS_FIX], g[hil.GPS_SATS], g[hil.GPS_EPH_M]) == (3.0, 12.0, 0.0)
 
 
@@ -132,7 +133,7 @@ def test_noiseless_sensors_flight_reads_the_plant_exactly_and_flies_the_same_pla
     while not sim.done:
         frames = sim.frames()
         t = sim.t_us
-        vel.append(hil.velocity_ned(sim.p[P_V], sim.x[MU], sc.geodesy.heading_rad))
+        vel.append(geodesy.velocity_ned(sim.p[P_V], sim.x[MU], sc.geodesy.heading_rad))
         if len(frames) == 2:
             code, tg, g = hil.decode_hil_gps(frames[0], hil.SIM_SYSID, hil.SIM_COMPID)
             assert code == hil.OK and tg == t and sim.k % 100 == 0
@@ -194,7 +195,7 @@ def test_gps_noise_sigma_and_reported_accuracy():
                      "vel_noise_h_m_s": 0.05, "vel_noise_v_m_s": 0.1})
     _, gps = _run(sp, 100_000, rate_hz=10.0)      # a fix at every step
     assert len(gps) == 100_000
-    r = hil.EARTH_RADIUS_M
+    r = geodesy.EARTH_RADIUS_M
     north = np.radians(gps[:, hil.GPS_LAT_DEG] - GEO[0]) * r
     east = np.radians(gps[:, hil.GPS_LON_DEG] - GEO[1]) * r * math.cos(math.radians(GEO[0]))
     assert _sigma(north) == pytest.approx(2.5 / 1.1774, rel=0.02) and _sigma(east) == pytest.approx(2.123, rel=0.02)
@@ -262,7 +263,7 @@ def test_gps_latency_is_a_delay_line_of_latency_steps():
     for k in range(1200):
         mu = 0.0 if k < 500 else 0.05
         x = _x(h=350.0 + max(k - 500, 0) * 1e-3, mu=mu)
-        vd_true.append(hil.velocity_ned(V, mu, GEO[2])[2])
+        vd_true.append(geodesy.velocity_ned(V, mu, GEO[2])[2])
         _, g = su.sample(k * 1000, x, FX, FZ, V)
         if g is not None:
             fixes[k] = g

@@ -1,4 +1,4 @@
-"""Serial HIL links (sitl/serial_link.py, sitl/endpoints.py): connection strings, the wire
+"""Serial HIL links (sitl/link/serial_link.py, sitl/link/endpoints.py): connection strings, the wire
 arithmetic, a real pseudo-terminal as the device, refusals with exit status 2, and the two
 processes flying over a pty pair (``fly --link pty``; those are marked e2e)."""
 

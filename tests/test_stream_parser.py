@@ -1,9 +1,9 @@
-"""The byte-stream receive path (:mod:`sitl.stream`): known answers, then the fuzz acceptance
+"""The byte-stream receive path (:mod:`sitl.link.stream`): known answers, then the fuzz acceptance
 of issue 12 on real traffic.
 
 The traffic is recorded from the two cores flying each other in memory in real-time mode
 (HIL_STATE, HIL_ACTUATOR_CONTROLS and the TIMESYNC requests and answers, exactly the bytes
-the cores produce), re-packed by pymavlink as signed MAVLink 2 (with :mod:`sitl.signing`'s
+the cores produce), re-packed by pymavlink as signed MAVLink 2 (with :mod:`sitl.link.signing`'s
 key set-up) and as MAVLink 1. The fuzz oracle is the construction: each stream is built from
 known frames and known mutations, so the frames that must come out, the bytes that must be
 garbage and the number of start bytes that must be judged as drops are known before the

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 from autopilot.controller import ControllerParams
 from sitl.link import hil
 from sitl.parameters import ParameterError
+from sitl.scenario import Geodesy
 
 if TYPE_CHECKING:
     from autopilot.core import Snapshot
@@ -68,7 +69,7 @@ class LoadParams:
 
 #: Altitude targets a ground station may set, by default [m AMSL] (``--gcs-alt-min/max``).
 ALT_MIN_M, ALT_MAX_M = 0.0, 5000.0
-_GEODESY = hil.Geodesy()   # where the track starts: the scenario's default, defined there
+_GEODESY = Geodesy()   # where the track starts: the scenario's default, defined there
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,19 @@ from pymavlink.dialects.v20 import common as mav
 
 from autopilot import signals as sig
 from autopilot.ground_station.missions import mission_current
-from autopilot.ground_station.wire import DEG_PER_RAD, clamp_i32
+from autopilot.ground_station.wire import clamp_i32
+from sitl.aircraft import R2D as DEG_PER_RAD
+from sitl.link.hil import HS_LAT as S_LAT  # HIL_STATE fields of Snapshot.state (wire units)
+from sitl.link.hil import HS_LON as S_LON
+from sitl.link.hil import HS_PITCH as S_PITCH
+from sitl.link.hil import HS_PITCHSPEED as S_PITCHSPEED
+from sitl.link.hil import HS_ROLL as S_ROLL
+from sitl.link.hil import HS_ROLLSPEED as S_ROLLSPEED
+from sitl.link.hil import HS_VX as S_VX
+from sitl.link.hil import HS_VY as S_VY
+from sitl.link.hil import HS_VZ as S_VZ
+from sitl.link.hil import HS_YAW as S_YAW
+from sitl.link.hil import HS_YAWSPEED as S_YAWSPEED
 
 #: Default stream rates [Hz] per link; 0 = only on request.
 STREAM_DEFAULT_HZ: dict[int, float] = {
@@ -38,8 +50,6 @@ NAMED_VALUES = ("H_CMD", "H_D", "HD_DOT", "Z_H", "Z_MU", "Z_TH", "Z_Q", "XMU_R",
 _NV_INDEX = {"H_D": sig.H_D, "HD_DOT": sig.H_D_DOT, "Z_H": sig.Z_H, "Z_MU": sig.Z_MU, "Z_TH": sig.Z_THETA,
              "Z_Q": sig.Z_Q, "XMU_R": sig.X_MU_R, "XTH_R": sig.X_THETA_R, "XQ_R": sig.X_Q_R,
              "DMU_HAT": sig.D_MU_HAT, "DQ_HAT": sig.D_Q_HAT, "DELTA1": sig.DELTA1}
-#: HIL_STATE fields in :attr:`autopilot.core.Snapshot.state` (declaration order, wire units).
-S_ROLL, S_PITCH, S_YAW, S_ROLLSPEED, S_PITCHSPEED, S_YAWSPEED, S_LAT, S_LON, S_ALT, S_VX, S_VY, S_VZ = range(1, 13)
 
 SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mav.MAV_SYS_STATUS_SENSOR_GPS
            | mav.MAV_SYS_STATUS_AHRS | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL

@@ -8,7 +8,6 @@ import struct
 from pymavlink.dialects.v20 import common as mav
 
 REAL32 = mav.MAV_PARAM_TYPE_REAL32
-DEG_PER_RAD = 180.0 / math.pi
 
 
 def f32(v: float) -> float:

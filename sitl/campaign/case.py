@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import math
 import os
 import shutil
 import sys
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sitl.aircraft import R2D
 from sitl.campaign.expansion import build_case, case_document
 from sitl.campaign.spec import Case, Histories, Mode, Status
 from sitl.numba_cache import source_digest
@@ -24,7 +24,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-R2D = 180.0 / math.pi
 
 @dataclass(frozen=True)
 class CaseSpec:
@@ -36,7 +35,7 @@ class CaseSpec:
     bucket_s: float
     histories: str
     history_dir: str | None     # the worker writes kept histories here; None: it returns them
-    protocol: str = "state"     # sitl.hil.Protocol value
+    protocol: str = "state"     # sitl.link.hil.Protocol value
 
 
 _FLIGHT_CODE = ("sitl", "sitl/link", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py",

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from telemetry.labels import format_value
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -27,7 +29,7 @@ else:  # pragma: no cover
 
 # sitl.aircraft.COEFFICIENTS, spelled here so the CLI parser does not import numba kernels;
 # checked against the source of truth in build_case().
-#: sitl.hil.Protocol's values, spelled here for the same reason (checked by a test).
+#: sitl.link.hil.Protocol's values, spelled here for the same reason (checked by a test).
 PROTOCOLS = ("state", "sensors")
 COEFFICIENTS = ("C_L0", "C_Lalpha_per_deg", "C_m0", "C_malpha_per_deg", "C_mq", "C_mdelta_e_per_deg")
 CONTROLLERS = ("eso", "acfb", "pid")
@@ -110,16 +112,6 @@ class Case:
     def label(self, names=None) -> str:
         names = list(self.factors) if names is None else names
         return " ".join(f"{n}={format_value(self.factors[n])}" for n in names if n in self.factors)
-
-
-def format_value(v, digits: int = 6) -> str:
-    """A factor's value as labels and tables show it: signs as ``+-0`` (``[1, -1, 0]`` →
-    ``+-0``), floats to ``digits`` significant digits."""
-    if isinstance(v, list):
-        return "".join("+" if s > 0 else ("-" if s < 0 else "0") for s in v)
-    if isinstance(v, float):
-        return f"{v:.{digits}g}"
-    return str(v)
 
 
 def _is_number(v) -> bool:

@@ -72,7 +72,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     _, t_us, v = hil.decode_state(frame, hil.SIM_SYSID, hil.SIM_COMPID)
     _, _, c = hil.decode_controls(reply, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
     fields = sim_sense(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.geo)
-    m = hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15])
+    m = hil.state_measurement(v)
     row, buf = np.zeros(sim.history.shape[1]), np.empty(hil.FRAME_MAX, np.uint8)
     x, u, s_est, s_ctrl = sim.x.copy(), sim.u.copy(), ap.s_est.copy(), ap.s_ctrl.copy()
 
@@ -83,7 +83,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
            + t(lambda: hil.decode_controls(reply, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)))
     codec = dec + (t(lambda: hil.state_frame_into(buf, fields, 0, 1, 200))
                    + t(lambda: hil.controls_frame_into(buf, t_us, c, 160, 1, 0, 1, 1)))
-    conv = (t(lambda: hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15]))
+    conv = (t(lambda: hil.state_measurement(v))
             + t(lambda: hil.controls_to_actuators(c, sim.cmap)))
     controller = t(lambda: guarded_compute(ap.kind, ap.pc, ap.s_est, ap.s_ctrl, m, 450.0, ap.u_fixed,
                                            ap.cmap, ap.period_s, ap._ring, 0, 0))
@@ -105,7 +105,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
 
 
 def bench_stream(sc, repeat: int, steps: int = 5000) -> dict:
-    """Per-frame cost of the byte-stream receive path (:class:`sitl.stream.StreamParser`, then
+    """Per-frame cost of the byte-stream receive path (:class:`sitl.link.stream.StreamParser`, then
     the core) beside the UDP path (the core's receive alone), in memory, interleaved runs.
 
     The traffic is a lockstep flight's own frames (HIL_STATE 68 bytes, HIL_ACTUATOR_CONTROLS
@@ -212,7 +212,7 @@ def bench_udp(sc, repeat: int, placements) -> dict:
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
     (default placement), interleaved; and per frame [µs], what a side adds for one frame it
-    sends (:meth:`sitl.hil_link.HilLinkGuard.seal`) and one it receives (``accept``: peer,
+    sends (:meth:`sitl.link.hil_link.HilLinkGuard.seal`) and one it receives (``accept``: peer,
     signature, stream, re-framing for the core), against ``accept`` unsigned (peer only)."""
     import json
     import os

@@ -97,7 +97,7 @@ def _run(kind, pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_m
         h_cmd = command_at(cmds, t, x0[0])
         if wire:
             f = sim_sense(t_us, x, u, p, w, pn, geo)
-            m = hil.wire_to_measurement(f[2], f[5], f[9], f[10], f[11], f[12], f[13], f[15])
+            m = hil.state_measurement(f)
             s_est, s_ctrl, out, c = autopilot_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
                                                       cmap, period, ring, 0, 0)
             u = hil.controls_to_actuators(c, cmap)

@@ -5,7 +5,7 @@ loopback ports, waits for the simulator to finish, stops the autopilot, merges b
 histories into one run directory with metrics and the configuration used, and returns the
 exit status (1 when a process failed or the flight diverged).
 
-The HIL link (:mod:`sitl.hil_link`): the launcher chooses both ends, so each child is told
+The HIL link (:mod:`sitl.link.hil_link`): the launcher chooses both ends, so each child is told
 the one peer it may hear (the simulator sends from a port chosen here; with a relay, the
 autopilot hears the relay's upstream port, also chosen here), and signs the link with a
 fresh random 32-byte key per flight. The key reaches each child through its own inherited
@@ -32,7 +32,6 @@ import sys
 import tempfile
 import threading
 import time
-import uuid
 from pathlib import Path
 
 from autopilot.controller import ControllerParams
@@ -310,10 +309,10 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     choice is in the summary (``cpu_pinning``). ``nice``: niceness of every child, ``"auto"``
     (:func:`resolve_nice`) or None; what they got is in the summary (``process_priority``).
 
-    ``child_args`` go to both children, ``autopilot_args`` to the autopilot only (e.g. ``--gcs URL``,
-    ``--signing-key-file PATH``); ``$SAUCER_SITL_SIGNING_KEY`` reaches the autopilot only.
-    With ``--rerun`` in ``child_args`` and no ``--recording-id``, one id is generated for
-    both (one rerun recording). ``progress``: a progress bar from the children's stderr.
+    ``child_args`` go to both children as given, ``autopilot_args`` to the autopilot only (e.g.
+    ``--gcs URL``, ``--signing-key-file PATH``); ``$SAUCER_SITL_SIGNING_KEY`` reaches the
+    autopilot only. One rerun recording for both takes ``--rerun MODE --recording-id ID`` in
+    ``child_args`` (``scripts/fly.py`` generates the id). ``progress``: a progress bar from the children's stderr.
     ``relay``: options of ``saucer-sitl relay`` (e.g. ``{"drop": 0.05, "delay_ms": 5, "seed": 1}``)
     to put a fault-injecting relay between simulator and autopilot (its report joins the summary).
     ``hil_signing``: sign the HIL link with a fresh key (module docstring). SIGINT / SIGTERM
@@ -322,9 +321,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     says what was flown (``summary["interrupted"]`` names the signal) and the status is 128 + it.
     ``link`` "pty": the HIL link is a serial line instead of UDP, two pseudo-terminals joined by
     ``saucer-sitl relay --pty`` with the wire time of ``baud`` (and ``usb_frame_ms``) emulated;
-    each process opens its end as a serial device (:mod:`sitl.serial_link`; one peer, the
+    each process opens its end as a serial device (:mod:`sitl.link.serial_link`; one peer, the
     other end of the line). Real time refuses a rate the line cannot carry
-    (:func:`sitl.serial_link.check_serial_rate`, exit 2). ``stop_grace_s``: how long a stopped
+    (:func:`sitl.link.serial_link.check_serial_rate`, exit 2). ``stop_grace_s``: how long a stopped
     flight's children get to write what they flew before SIGKILL (0: killed at once, for a
     caller that discards a stopped flight's run directory, as a campaign does).
     ``stop_event`` (``is_set()``: a threading or multiprocessing Event): once set, the flight
@@ -344,20 +343,14 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     if scenario_file:
         common += ["--scenario", scenario_file]
     py = [sys.executable, "-m", "scripts.cli"]
-    ap_cmd = py + ["autopilot", "--hil", f"udpin:127.0.0.1:{port}", "--controller",
-                   params.kind.name.lower(), "--out", str(out), "--idle-exit", "30"] + common
-    sim_cmd = py + ["sim", "--hil", f"udpout:127.0.0.1:{port}", "--out", str(out),
-                    "--timeout", repr(timeout_s), "--hil-local-port", str(sim_port)] + common
-    ap_cmd += _param_file_args(params, out)
-    if child_args:
-        if "--rerun" in child_args and "--recording-id" not in child_args:
-            child_args = [*child_args, "--recording-id", str(uuid.uuid4())]
-        ap_cmd += child_args
-        sim_cmd += child_args
-    ap_cmd += autopilot_args or []
+    # The HIL link of each child, decided before either command line is written: UDP (the
+    # autopilot binds the port, the simulator sends to it, or to a relay between them) or a
+    # serial line (two pseudo-terminals joined by a relay).
+    ap_hil, sim_hil = f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"
     relay_cmd = None
     pty_fds: list[int] = []     # the pty pairs' fds: masters to the relay, slaves held till the end
     ap_peer = sim_port
+    relay_opts = [a for k, v in (relay or {}).items() for a in (f"--{k.replace('_', '-')}", str(v))]
     if link == "pty":
         from sitl.flight.relay import open_pty_pair
 
@@ -365,19 +358,22 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         pty_fds = [ma, sa, mb, sb]
         relay_cmd = py + ["relay", "--pty-fds", f"{ma},{mb}", "--baud", str(baud),
                           "--usb-frame-ms", repr(usb_frame_ms), "--jitter-order", "fifo",
-                          "--report", str(out / "relay_report.json")]
-        for k, v in (relay or {}).items():
-            relay_cmd += [f"--{k.replace('_', '-')}", str(v)]
-        ap_cmd[ap_cmd.index(f"udpin:127.0.0.1:{port}")] = f"{pb},{baud}"
-        sim_cmd[sim_cmd.index(f"udpout:127.0.0.1:{port}")] = f"{pa},{baud}"
+                          "--report", str(out / "relay_report.json")] + relay_opts
+        ap_hil, sim_hil = f"{pb},{baud}", f"{pa},{baud}"
         ap_peer = None                    # a serial line has one other end: each side binds it
     elif relay is not None:
         rport, ap_peer = free_udp_port(), free_udp_port()   # the relay's listen and upstream ports
         relay_cmd = py + ["relay", "--listen", f"127.0.0.1:{rport}", "--target", f"127.0.0.1:{port}",
-                          "--upstream-port", str(ap_peer), "--report", str(out / "relay_report.json")]
-        for k, v in relay.items():
-            relay_cmd += [f"--{k.replace('_', '-')}", str(v)]
-        sim_cmd[sim_cmd.index(f"udpout:127.0.0.1:{port}")] = f"udpout:127.0.0.1:{rport}"
+                          "--upstream-port", str(ap_peer), "--report", str(out / "relay_report.json")] + relay_opts
+        sim_hil = f"udpout:127.0.0.1:{rport}"
+    ap_cmd = py + ["autopilot", "--hil", ap_hil, "--controller",
+                   params.kind.name.lower(), "--out", str(out), "--idle-exit", "30"] + common
+    sim_cmd = py + ["sim", "--hil", sim_hil, "--out", str(out),
+                    "--timeout", repr(timeout_s), "--hil-local-port", str(sim_port)] + common
+    ap_cmd += _param_file_args(params, out)
+    ap_cmd += child_args or []
+    sim_cmd += child_args or []
+    ap_cmd += autopilot_args or []
     if ap_peer is not None:
         ap_cmd += ["--hil-peer", f"127.0.0.1:{ap_peer}"]   # the simulator's own peer is its udpout target
     if realtime:

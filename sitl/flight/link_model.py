@@ -42,6 +42,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from sitl.link.framing import FRAME_MAX as FRAME_MAX_BYTES  # a smaller transmit buffer never sends one
+
 UP, DOWN = "up", "down"          # client → target, target → client
 DIRECTIONS = (UP, DOWN)
 _BLOCK = 1024                    # random rows drawn at a time (4 uniforms per datagram)
@@ -60,8 +62,6 @@ EXP_JITTER_MEAN = 0.25 - math.exp(-4.0) / (1.0 - math.exp(-4.0))
 BITS_PER_BYTE = 10
 #: Default transmit buffer [bytes]: Linux's serial core (UART_XMIT_SIZE, one 4 KiB page).
 TX_BUFFER_BYTES = 4096
-#: Largest MAVLink 2 frame [bytes] (a smaller transmit buffer could never send one).
-FRAME_MAX_BYTES = 280
 
 
 @dataclass(frozen=True)

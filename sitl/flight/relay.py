@@ -186,7 +186,7 @@ class PtyRelay(Relay):
 
         simulator ── /dev/pts/A (slave) ══ master A ── relay ── master B ══ /dev/pts/B (slave) ── autopilot
 
-    Each process opens its slave as a serial device (:mod:`sitl.serial_link`); the relay reads
+    Each process opens its slave as a serial device (:mod:`sitl.link.serial_link`); the relay reads
     the byte stream from one master and writes it to the other through :class:`RelayCore`'s
     serial-line model (``baud``: bytes × 10 / baud on the line, FIFO; ``usb_frame_s``;
     transmit buffer), so the wire time, the throughput limit and the queueing are what a cable
@@ -335,7 +335,7 @@ def run_relay(listen: tuple[str, int], target: tuple[str, int], up: LinkFaults,
     """Relay until SIGTERM/SIGINT (or ``duration_s``); returns (and writes) the report.
 
     Both sockets bind the listen host, so it and the target must be on loopback unless
-    ``allow_remote`` (:mod:`sitl.endpoints`; EndpointError otherwise)."""
+    ``allow_remote`` (:mod:`sitl.link.endpoints`; EndpointError otherwise)."""
     from sitl.link import endpoints
 
     endpoints.check_exposure("relay --listen", listen[0], allow_remote)

@@ -38,7 +38,7 @@ from sitl.scenario import Scenario
 from telemetry import rundir
 from telemetry.journal import Kind, Record, f64
 
-#: Names of HIL_ACTUATOR_CONTROLS fields in the order of :func:`sitl.hil.decode`.
+#: Names of HIL_ACTUATOR_CONTROLS fields in the order of :func:`sitl.link.hil.decode`.
 CONTROLS_FIELDS = ("time_usec", "flags", *(f"controls[{i}]" for i in range(16)), "mode")
 #: What the channel map's channels drive (the ChannelMap field order).
 EFFECTORS = ("elevator δ1LR", "taileron δ2LR", "rudder δ3", "throttle")

@@ -5,7 +5,7 @@
     udp:HOST:PORT     same as udpin (pymavlink's meaning)
 
     /dev/ttyACM0,921600 / serial:/dev/ttyUSB0:57600 / COM3,57600
-                      a serial device at a baud rate (:mod:`sitl.serial_link`: a byte
+                      a serial device at a baud rate (:mod:`sitl.link.serial_link`: a byte
                       stream cut into frames, offered to the shells as a socket)
 
 Other schemes are refused with a message that lists these.
@@ -25,9 +25,16 @@ import asyncio
 import ipaddress
 import re
 import socket
+import time
 from dataclasses import dataclass
 
+from sitl.link.hil_link import HilLinkGuard
 from sitl.link.serial_link import DEFAULT_BAUD, SerialEndpoint, SerialLink
+
+#: HIL receive size [bytes]: a MAVLink 2 frame is at most 280 bytes (sitl.link.framing.FRAME_MAX);
+#: anything longer is refused as BAD_LENGTH whether cut here or not. (Stock asyncio's
+#: datagram transport reads 256 KiB per datagram.)
+RECV_SIZE = 2048
 
 
 class EndpointError(ValueError):
@@ -95,7 +102,7 @@ def warning(who: str, what: str, host: str) -> str | None:
 
 def parse(spec: str) -> Endpoint | SerialEndpoint:
     """Parse ``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` / ``udp:HOST:PORT``, or a serial device
-    (``DEVICE,BAUD``, ``DEVICE:BAUD``, ``serial:DEVICE:BAUD``, ``DEVICE``; :mod:`sitl.serial_link`)."""
+    (``DEVICE,BAUD``, ``DEVICE:BAUD``, ``serial:DEVICE:BAUD``, ``DEVICE``; :mod:`sitl.link.serial_link`)."""
     if spec.startswith("serial:") or spec.startswith("/") or re.match(r"(?i)^com\d+", spec):
         return parse_serial(spec)
     try:
@@ -180,3 +187,12 @@ def install_event_loop_policy() -> str:
         return "uvloop"
     except ImportError:  # pragma: no cover
         return "asyncio"
+
+
+def prepare_hil_guard(guard: HilLinkGuard, ep: Endpoint | SerialEndpoint) -> None:
+    """Before the HIL link opens: signing timestamps are Unix time (the offset from the
+    monotonic clock, set once), and a serial device binds its one other end."""
+    if guard.signing is not None:
+        guard.signing.unix_offset_s = time.time() - time.monotonic()
+    if ep.mode == "serial" and guard.peer is None:   # a cable has one other end
+        guard.peer, guard.bound_by = (ep.device, ep.baud), "serial device"

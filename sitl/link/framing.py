@@ -9,11 +9,15 @@ parser, the ground-station filter, signing, the tlog writer)::
 
 pymavlink exports each of them (``PROTOCOL_MARKER_V2``, ``MAVLINK_IFLAG_SIGNED``, ...); they
 are bound here to plain module-level ints, which the compiled codec and parser (numba) read
-as compile-time constants. The dialect is pymavlink's v20 ``common``, the codec's.
+as compile-time constants. The dialect is pymavlink's v20 ``common``, the codec's. The
+X.25 checksum (CRC-16/MCRF4XX) is here too, compiled, for the codec, the stream parser and
+the ground-station filter.
 """
 
 from __future__ import annotations
 
+import numpy as np
+from numba import njit
 from pymavlink.dialects.v20 import common as DIALECT
 
 STX_V1 = DIALECT.PROTOCOL_MARKER_V1            # 0xFE
@@ -58,5 +62,25 @@ def msgid_of(data: bytes) -> int | None:
     return None
 
 
+@njit(cache=True)
+def x25(buf: np.ndarray, start: int, stop: int, extra: int) -> int:
+    """MAVLink's X.25 CRC of ``buf[start:stop]`` followed by the byte ``extra``."""
+    crc = 0xFFFF
+    for i in range(start, stop + 1):
+        b = buf[i] if i < stop else extra
+        tmp = (b ^ crc) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+def x25_crc(data: bytes) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25) of ``data`` (:func:`x25`)."""
+    if not data:
+        return 0xFFFF
+    return x25(np.frombuffer(data, np.uint8), 0, len(data) - 1, data[-1])
+
+
 __all__ = ["DIALECT", "STX_V1", "STX_V2", "IFLAG_SIGNED", "HEADER_V1", "HEADER_V2", "SIGNATURE_LEN",
-           "CRC_LEN", "MIN_FRAME_V1", "MIN_FRAME_V2", "FRAME_MAX", "frame_length", "msgid_of"]
+           "CRC_LEN", "MIN_FRAME_V1", "MIN_FRAME_V2", "FRAME_MAX", "frame_length", "msgid_of",
+           "x25", "x25_crc"]

@@ -13,11 +13,11 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
   answered; the simulator: the first actuator it took, or the heartbeat that told a udpin
   simulator where to send). From then on a datagram from any other (host, port) is dropped
   as ``wrong_peer`` before it reaches the core: it never changes the flight.
-* **Signing.** With a :class:`sitl.signing.Signing` (the ground-station link's signer,
+* **Signing.** With a :class:`sitl.link.signing.Signing` (the ground-station link's signer,
   reused: one implementation of the spec), every incoming frame must be signed with the
   flight's key, newer than the last one of its stream and not more than a minute behind our
   clock (``unsigned``, ``bad_signature``, ``replayed``, ``stale_signature``); it reaches the
-  core as the unsigned frame it carried (:func:`sitl.hil.without_signature`), so a signed
+  core as the unsigned frame it carried (:func:`sitl.link.hil.without_signature`), so a signed
   flight's cores see exactly the bytes of an unsigned one. Every outgoing frame is signed
   as it leaves (a re-sent state gets a new timestamp, so it is not a replay).
 
@@ -35,7 +35,7 @@ from sitl.link.signing import Signing, Verdict
 
 
 class LinkDrop(enum.Enum):
-    """Why the guard refused a datagram (counted per kind beside the core's :class:`sitl.hil.Drop`)."""
+    """Why the guard refused a datagram (counted per kind beside the core's :class:`sitl.link.hil.Drop`)."""
 
     WRONG_PEER = "wrong_peer"              # not from the flight's peer (host, port)
     UNSIGNED = "unsigned"                  # signing on: no signature block

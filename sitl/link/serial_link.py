@@ -3,7 +3,7 @@
 A serial line is a byte stream, not a datagram link: frames arrive split and glued together,
 with line noise between them, at ``baud / 10`` bytes per second (8N1: a start bit, eight data
 bits, a stop bit). :class:`SerialLink` reads what the device holds, cuts it into MAVLink frames
-with the stream parser (:class:`sitl.stream.StreamParser`: partial frames kept, noise skipped
+with the stream parser (:class:`sitl.link.stream.StreamParser`: partial frames kept, noise skipped
 by resynchronising on the next start byte, each kind of drop counted) and offers them one at a
 time through the same three calls the shells make on a UDP socket (``recvfrom``, ``sendto``,
 ``fileno``), so the hot paths of both processes are the same code over UDP and over serial.
@@ -11,7 +11,7 @@ What a read brought beyond the first frame waits in :attr:`SerialLink.pending`; 
 answers one datagram per readable event asks it before returning (the event loop only calls
 again when *new* bytes arrive).
 
-Connection strings (:func:`sitl.endpoints.parse`), as pymavlink and MAVProxy write them::
+Connection strings (:func:`sitl.link.endpoints.parse`), as pymavlink and MAVProxy write them::
 
     /dev/ttyACM0,921600        DEVICE,BAUD (MAVProxy's --master); also DEVICE:BAUD
     serial:/dev/ttyUSB0:57600  serial:DEVICE:BAUD (also serial:DEVICE,BAUD)
@@ -20,7 +20,7 @@ Connection strings (:func:`sitl.endpoints.parse`), as pymavlink and MAVProxy wri
 
 The device is opened with pyserial, exclusively (a second process opening it fails with "busy"),
 raw, non-blocking. A device that does not exist, is busy, may not be opened (not in the
-``dialout`` group) or refuses the baud rate is a :class:`sitl.endpoints.EndpointError` naming
+``dialout`` group) or refuses the baud rate is a :class:`sitl.link.endpoints.EndpointError` naming
 which (exit status 2).
 
 Wire arithmetic (:func:`wire_time_s`, :func:`max_rate_hz`): a frame of n bytes occupies the
@@ -103,8 +103,9 @@ def hil_step_bytes(signed: bool = False) -> dict[str, int]:
     autopilot, HIL_ACTUATOR_CONTROLS up), at their longest."""
     from sitl.link import hil
 
-    return {"state": frame_bytes(hil._ST_LEN, signed), "controls": frame_bytes(hil._AC_LEN, signed),
-            "timesync": frame_bytes(hil._TS_LEN, signed)}
+    return {"state": frame_bytes(hil.HIL_STATE.length, signed),
+            "controls": frame_bytes(hil.HIL_ACTUATOR_CONTROLS.length, signed),
+            "timesync": frame_bytes(hil.TIMESYNC.length, signed)}
 
 
 def rate_limit_hz(baud: float, signed: bool = False, timesync_hz: float = 10.0) -> float:

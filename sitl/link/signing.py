@@ -135,7 +135,7 @@ class Signing:
     def sign_frame(self, frame: bytes, now: float, link_id: int = 0) -> bytes:
         """``frame`` with its signature block appended, for frames not packed by pymavlink (the
         HIL link's compiled codec). ``frame`` must already carry IFLAG_SIGNED in its
-        incompat_flags and the CRC computed with it (:func:`sitl.hil.with_signed_flag`). The
+        incompat_flags and the CRC computed with it (:func:`sitl.link.hil.with_signed_flag`). The
         timestamp is max(last + 1, our clock) per ``link_id``, as :meth:`stamp` gives pymavlink."""
         ts = self._sent.get(link_id, -1) + 1
         clock = self.clock(now)

@@ -11,14 +11,14 @@ judged once, in one place.
         reply = core.receive(frame, now)
 
 What is a frame (MAVLink 1 and 2, pymavlink's constants and the dialect's CRC_EXTRA table,
-``pymavlink.dialects.v20.common`` as in :mod:`sitl.hil` and the ground-station link):
+``pymavlink.dialects.v20.common`` as in :mod:`sitl.link.hil` and the ground-station link):
 
     v2  0xFD len incompat compat seq sys comp msgid[3] payload[len] crc[2] (signature[13] if
         incompat & MAVLINK_IFLAG_SIGNED)
     v1  0xFE len seq sys comp msgid payload[len] crc[2]
 
 A candidate starts at a start byte. It is returned when it is complete and its CRC (X.25
-with the message's CRC_EXTRA, the codec's compiled :func:`sitl.hil._x25`) is right; else its
+with the message's CRC_EXTRA, the compiled :func:`sitl.link.framing.x25`) is right; else its
 start byte is skipped and the search resumes at the next start byte (resynchronisation).
 
 Liveness. A candidate whose length asks for more bytes than have arrived is normally kept
@@ -38,7 +38,7 @@ next frame is lost. Waiting instead would hold every genuine signed frame whose 
 holds a start byte (one in ten) until more bytes came: the lockstep deadlock again.
 
 Drops the parser counts (:meth:`StreamParser.counters`, names as the UDP path's
-:class:`sitl.hil.Drop` values where the kind is the same):
+:class:`sitl.link.contract.Drop` values where the kind is the same):
 
     garbage_bytes  every byte not returned in a frame and no longer held (noise, broken
                    frames, their skipped start bytes)
@@ -59,7 +59,7 @@ what they judge on every frame, as on UDP: a CRC-valid frame that is MAVLink 1
 (not_mavlink2), signed (signed_unexpected) or another message (unknown_msgid) on the HIL
 link, from another system or component (wrong_source), NaN or impossible values
 (not_finite, out_of_range) or old (stale_time). A signature is not checked here (that is
-:mod:`sitl.signing`'s business). too_short and not_mavlink2 do not arise in a stream:
+:mod:`sitl.link.signing`'s business). too_short and not_mavlink2 do not arise in a stream:
 a stream has no datagram boundaries, so short or non-MAVLink bytes are garbage.
 
 Speed: the scan, the header checks and the CRC run in one compiled call per read (measured
@@ -72,6 +72,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from sitl.link.contract import Drop
 from sitl.link.framing import (  # pymavlink's framing constants, one place (and the codec's dialect)
     CRC_LEN,
     DIALECT,
@@ -82,8 +83,8 @@ from sitl.link.framing import (  # pymavlink's framing constants, one place (and
     SIGNATURE_LEN,
     STX_V1,
     STX_V2,
+    x25,
 )
-from sitl.link.hil import Drop, _x25
 
 #: Counter names, in the order of the compiled counter array.
 COUNTERS = ("frames", "mavlink1", "signed", "garbage_bytes", Drop.BAD_CRC.value, Drop.BAD_LENGTH.value,
@@ -134,7 +135,7 @@ def _candidate(buf: np.ndarray, s: int, n: int, crc_extra: np.ndarray, longest: 
     if have < total:
         return _INCOMPLETE, 0
     c = s + head + plen
-    if _x25(buf, s + 1, c, crc_extra[msgid]) != (np.int64(buf[c]) | (np.int64(buf[c + 1]) << 8)):
+    if x25(buf, s + 1, c, crc_extra[msgid]) != (np.int64(buf[c]) | (np.int64(buf[c + 1]) << 8)):
         return _BAD_CRC, 0
     return _FRAMES, total
 
