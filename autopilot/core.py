@@ -389,6 +389,24 @@ class AutopilotCore:
                         f"{margin * 1e3:.0f} ms (1 / (PRED_UNCERT x fastest ESO bandwidth)): the law may not hold")
         self.beyond_delay_margin = self.delay_s >= margin
 
+    def set_altitude_target(self, alt_m: float | None) -> None:
+        """Fly to ``alt_m`` [m] from the next control step on, instead of the scenario's
+        schedule (None: the schedule again); a ground station's altitude target."""
+        self.h_cmd_override = alt_m
+
+    def supersedable_time(self, data: bytes) -> int | None:
+        """The time_usec of ``data`` if it is a sample a newer one of the same wake-up may
+        supersede (a sound HIL_STATE; sensors mode: a HIL_SENSOR without the reset bit), else
+        None: it is to be received in arrival order. A query with the core's own decode: it
+        changes nothing, so a replay need not make it (the real-time shell's drain)."""
+        if self.sensors:
+            code, msgid, t_us, v = hil.decode_sensor_frame(data, self.sim_sysid, self.sim_compid)
+            if code != hil.OK or msgid != hil.HIL_SENSOR.msgid or int(v[hil.IMU_FIELDS]) & hil.UPDATED_RESET:
+                return None
+            return t_us
+        code, t_us, _ = hil.decode_state(data, self.sim_sysid, self.sim_compid)
+        return t_us if code == hil.OK else None
+
     def datagrams_to_send(self) -> list[bytes]:
         """Frames for the simulator other than the replies (TIMESYNC requests); drains."""
         out, self._out = self._out, []

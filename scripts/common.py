@@ -103,8 +103,7 @@ def hil_link_args(p: argparse.ArgumentParser, what: str) -> None:
 
 def hil_key(args) -> bytes | None:
     """The HIL link's key: ``--hil-signing-key-file`` or the launcher's pipe (``--hil-key-fd``)."""
-    from autopilot.process import read_key_fd, read_key_file
-    from sitl.signing import SigningKeyError
+    from sitl.signing import SigningKeyError, read_key_fd, read_key_file
 
     if args.hil_signing_key_file and args.hil_key_fd is not None:
         raise UsageError("--hil-signing-key-file and --hil-key-fd: give one of them")
@@ -171,8 +170,7 @@ def emit(result: dict, as_json: bool, human: str) -> None:
 
 def signing_key(args):
     """(key, source) of ``--signing-key-file`` or the environment, None without; bad ones: UsageError."""
-    from autopilot.process import load_signing_key
-    from sitl.signing import SigningKeyError
+    from sitl.signing import SigningKeyError, load_signing_key
 
     try:
         return load_signing_key(args.signing_key_file, os.environ)

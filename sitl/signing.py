@@ -27,7 +27,12 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import os
 import re
+import stat
+import sys
+from collections.abc import Mapping
+from pathlib import Path
 
 from sitl.framing import IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V2
 
@@ -156,3 +161,67 @@ class Signing:
         """Before packing: the encoder's next timestamp is at least our clock (it adds 1 per frame)."""
         if now is not None:
             encoder.signing.timestamp = max(encoder.signing.timestamp, self.clock(now))
+
+
+# -- key files (the shells' edge: these read a file or a pipe; everything above reads nothing) --
+# Moved from autopilot/process.py (issue 23): the key's sources live with the key's format.
+
+def load_signing_key(path: str | None, environ: Mapping[str, str] = os.environ) -> tuple[bytes, str] | None:
+    """(key, source) from a key file or ``$SAUCER_SITL_SIGNING_KEY`` (one line: 64 hex digits or a
+    passphrase, :func:`parse_key`), None when neither is given. Raises SigningKeyError saying
+    what to fix; never puts the key in a message."""
+    env = environ.get(KEY_ENV)
+    if path is not None and env is not None:
+        raise SigningKeyError(f"both --signing-key-file and ${KEY_ENV} are set: use one of them")
+    if env is not None:
+        return parse_key(env, f"${KEY_ENV}"), f"${KEY_ENV}"
+    if path is None:
+        return None
+    return read_key_file(path, "--signing-key-file"), f"file {path}"
+
+
+def read_key_file(path: str, option: str) -> bytes:
+    """The 32-byte key in the file ``path`` given as ``option`` (the formats of
+    :func:`parse_key`); warns when others may read it. Raises SigningKeyError saying what
+    to fix; never puts the key in a message."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise SigningKeyError(f"signing key file {path} is not a regular file")
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        if looks_like_key(path):   # the key itself given as the path: do not echo it
+            raise SigningKeyError(f"{option} takes the path of a file holding the key, not the key "
+                                  "(never put the key on the command line)") from None
+        raise SigningKeyError(f"signing key file {path}: {exc.strerror}; give a readable file holding "
+                              "64 hex digits or a passphrase") from None
+    except UnicodeDecodeError:
+        raise SigningKeyError(f"signing key file {path} is not UTF-8 text: write the key as 64 hex "
+                              "digits or a passphrase") from None
+    key = parse_key(text, f"signing key file {path}")
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        print(f"warning: signing key file {path} is readable by others (chmod 600 it)", file=sys.stderr)
+    return key
+
+
+def read_key_fd(fd: int) -> bytes:
+    """The HIL link's key from an inherited pipe (the launcher's hand-off: the key is on no
+    command line, in no environment and in no file); reads to end of file and closes ``fd``."""
+    chunks = []
+    try:
+        while chunk := os.read(fd, 4096):
+            chunks.append(chunk)
+    except OSError as exc:
+        raise SigningKeyError(f"--hil-key-fd {fd}: {exc.strerror} (a pipe the launcher passes)") from None
+    finally:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    try:
+        return parse_key(b"".join(chunks).decode("ascii"), f"--hil-key-fd {fd}")
+    except UnicodeDecodeError:
+        raise SigningKeyError(f"--hil-key-fd {fd} did not carry a key in hex") from None
+
+
+__all__ += ["load_signing_key", "read_key_file", "read_key_fd"]

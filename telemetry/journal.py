@@ -25,7 +25,7 @@ The header holds ``format``, ``scenario``, ``params`` and ``core`` (the construc
 * ``TIMER``    ``core.handle_timer(now)`` returned ``output`` (empty: None).
 * ``SENT``     a frame of ``core.datagrams_to_send()`` (TIMESYNC requests), as ``output``.
 * ``PARAMS``   ``core.set_params(p)`` between two steps, ``input`` the parameters as JSON.
-* ``ALTITUDE`` ``core.h_cmd_override = a``, ``input`` a as float64 [m].
+* ``ALTITUDE`` ``core.set_altitude_target(a)``, ``input`` a as float64 [m].
 * ``END``      written by :meth:`JournalWriter.close` (``input``: the record count as JSON);
   a journal without it was cut short (the process was killed, or the disk filled).
 

@@ -314,7 +314,7 @@ def replay(sc, params: ControllerParams, events: list[dict]):
                 params = params.with_parameter(e["name"], e["value"])
                 ap.set_params(params)
             else:
-                ap.h_cmd_override = e["alt_m"]
+                ap.set_altitude_target(e["alt_m"])
         assert sim.receive(ap.receive(sim.state_frame()))
     return sim.flown(), ap.history()
 

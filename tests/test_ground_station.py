@@ -68,7 +68,7 @@ class Rig:
                 self.core.set_params(ev.params)
                 self.applied.append(entry | {"event": "param", "name": ev.name, "value": ev.value})
             elif isinstance(ev, gs.AltitudeTarget):
-                self.core.h_cmd_override = ev.alt_m
+                self.core.set_altitude_target(ev.alt_m)
                 self.applied.append(entry | {"event": "altitude", "alt_m": ev.alt_m})
             else:
                 self.applied.append(entry | {"event": type(ev).__name__, "ev": ev})

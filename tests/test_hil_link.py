@@ -123,9 +123,8 @@ def test_the_launchers_key_pipe_carries_the_key_and_is_closed_after_reading():
 
     import pytest
 
-    from autopilot.process import read_key_fd
     from sitl.flight.launcher import _key_pipe, exit_reason
-    from sitl.signing import SigningKeyError
+    from sitl.signing import SigningKeyError, read_key_fd
 
     fd = _key_pipe(KEY.hex().encode())
     assert read_key_fd(fd) == KEY

@@ -92,7 +92,8 @@ def broken_rule(importer: str, imported: str) -> str | None:
             return "a core imports telemetry"
         if _within(imported, HARNESS):
             return "a core imports the harness"
-        if _within(imported, SHELLS) and not _within(importer, (imported,)):
+        shell = [s for s in SHELLS if _within(imported, (s,))]   # a shell package's modules share it
+        if shell and not _within(importer, shell):
             return "a core imports a shell"
         if top == "sitl" and _within(imported, ("autopilot",)):
             return "a sitl core imports autopilot"
@@ -141,6 +142,10 @@ def _tree(root: Path, files: dict[str, str]) -> Path:
      ("sitl.plant2", "telemetry.history"), "a core imports telemetry"),
     ({"autopilot/law.py": "import sitl.process\n", "sitl/process.py": ""},
      ("autopilot.law", "sitl.process"), "a core imports a shell"),
+    ({"autopilot/law.py": "from autopilot.process import shell\n", "autopilot/process/__init__.py": "",
+      "autopilot/process/shell.py": ""}, ("autopilot.law", "autopilot.process.shell"), "a core imports a shell"),
+    ({"autopilot/process/shell.py": "from autopilot.process import warmup\n", "autopilot/process/__init__.py": "",
+      "autopilot/process/warmup.py": "import telemetry.rundir\n", "telemetry/rundir.py": ""}, None, None),
     ({"sitl/hil2.py": "from autopilot import core\n", "autopilot/core.py": ""},
      ("sitl.hil2", "autopilot.core"), "a sitl core imports autopilot"),
     ({"sitl/hil3.py": "from sitl.flight import launcher\n", "sitl/flight/__init__.py": "",
@@ -154,7 +159,7 @@ def _tree(root: Path, files: dict[str, str]) -> Path:
 ])
 def test_the_check_fails_on_an_upward_import(tmp_path, files, edge, rule):
     found = violations(_tree(tmp_path, files))
-    if edge is None:        # harness modules importing each other, a subcommand the harness: fine
+    if edge is None:        # harness or shell modules importing each other, a subcommand the harness: fine
         assert found == {}
     else:
         assert found == {edge: rule}

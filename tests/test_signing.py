@@ -124,7 +124,7 @@ def test_key_formats_hex_or_passphrase_as_mavproxy_derives_it():
 
 
 def test_load_signing_key_sources_and_errors(tmp_path):
-    from autopilot.process import load_signing_key
+    from sitl.signing import load_signing_key
 
     f = tmp_path / "key"
     f.write_text(KEY.hex() + "\n")

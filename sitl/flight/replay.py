@@ -206,7 +206,7 @@ def replay(header: dict, records: Iterable[Record], overrides: Sequence[Override
             changes += 1
             core.set_params(with_overrides(rundir.from_jsonable(ControllerParams, json.loads(rec.data))))
         elif rec.kind == Kind.ALTITUDE:
-            core.h_cmd_override = f64(rec.data)
+            core.set_altitude_target(f64(rec.data))
     if sent:
         return result(differ(done, "TIMESYNC request", b"", sent[0], len(core.rows) - 1))
     return result(None)

@@ -1,0 +1,224 @@
+"""The HIL reader of the autopilot process: the socket (or serial device) to the simulator,
+read from ``loop.add_reader``, fed to :meth:`autopilot.core.AutopilotCore.receive`, its replies
+sent back (package docstring: lockstep answers each datagram, real time the newest sound
+state of a wake-up).
+
+A mixin of :class:`autopilot.process.shell.AutopilotShell`: its state is set by
+:meth:`HilReader._init_hil_reader`; it calls the shell's ground-station glue only to tell
+the ground stations about drops (:meth:`hil_drop_line`)."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from autopilot import ground_station as gs
+from autopilot import signals as sig
+from autopilot.process.durations import DurationLog
+from sitl import endpoints
+from sitl.hil_link import HilLinkGuard
+from sitl.ratelimit import BurstLog
+from sitl.shell import RECV_SIZE
+
+_clock = time.perf_counter
+
+#: Real time: datagrams read per HIL wake-up at most (a flood cannot hold the loop). More
+#: than a full socket buffer of HIL frames (~200 at Linux's default 208 KiB): at 64, a
+#: backlog after a stall was read 64 a wake-up and every state answered was 64 ms old for
+#: over a second (measured, a real-time flight beside two CPU-bound processes), which the
+#: law did not survive. Reading one costs ~1 µs.
+HIL_DRAIN_MAX = 1024
+
+
+class HilReader:
+    """Reads, answers and times the HIL link (a mixin of the shell)."""
+
+    def _init_hil_reader(self, core, ep: endpoints.Endpoint, newest_only: bool, expected_states: int,
+                         guard: HilLinkGuard | None) -> None:
+        self.core = core
+        self.guard = guard if guard is not None else HilLinkGuard()
+        self.newest_only = newest_only
+        self.superseded = 0      # real time: sound states skipped for a newer one of the same wake-up
+        self.reply_latency = DurationLog(expected_states + 16)   # wake-up -> reply sendto [s]
+        self.burst = BurstLog("autopilot")   # at most one log line per drop kind per second
+        self.tx_burst = BurstLog("autopilot", what="frame not sent")
+        self.hil_peer = None
+        self.journal = None      # telemetry.journal.JournalWriter: every call into the core (replay)
+        self.ep = ep
+        self.errors = 0
+        self.last_state_wall = 0.0
+        self.progress_us = 10_000_000     # a progress line every 10 s of sim time, as the simulator
+        self.next_progress_us = self.progress_us
+        self.hil_sock = None     # the HIL socket (non-blocking; read from loop.add_reader)
+        self.stream = ep.mode == "serial"   # a byte stream: frames come through a parser
+        self.hil_hung_up = False         # the serial device went away
+        self.hil_send_errors = 0
+        self.core_s = 0.0        # wall time spent in core.receive for HIL datagrams [s]
+
+    def progress_line(self) -> None:
+        """``autopilot t=… s  h_d=… m  err=… m``: err is the autopilot's own view of the
+        tracking error, ĥ − h_d (estimate minus reference); the launcher's bar shows it."""
+        core = self.core
+        self.next_progress_us = (core.last_time_usec // self.progress_us + 1) * self.progress_us
+        row = core.rows[-1]
+        print(f"autopilot t={core.last_time_usec * 1e-6:7.1f} s  h_d={row[sig.H_D]:8.3f} m  "
+              f"err={row[sig.H_EST] - row[sig.H_D]:+.4f} m", file=sys.stderr, flush=True)
+
+    def hil_drop_line(self, line: str) -> None:
+        """Log a HIL-link drop line (once per burst) and tell the ground stations."""
+        print(line, file=sys.stderr, flush=True)
+        if self.gcs is not None and self.gcs_ready:
+            self.gcs.notify(gs.mav.MAV_SEVERITY_WARNING, "HIL link: " + line.removeprefix("autopilot: "))
+            self._schedule_gcs()
+
+    # -- HIL link ------------------------------------------------------------------------------
+    def on_hil_readable(self) -> None:
+        """Lockstep: answer one HIL datagram (the loop calls again while more wait). Real
+        time: :meth:`_drain_hil`.
+
+        A plain ``recvfrom`` from ``loop.add_reader`` rather than a DatagramProtocol: the
+        transport machinery around each datagram was a measurable share of a lockstep step
+        (sitl/flight/bench.py). No task switch on the hot path.
+        """
+        if self.newest_only:
+            self._drain_hil()
+            return
+        t_wake = _clock()
+        while True:
+            try:
+                data, addr = self.hil_sock.recvfrom(RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionError as exc:   # a serial device gone (cable pulled, pty closed)
+                self._hang_up(exc)
+                return
+            except OSError:           # e.g. ICMP port unreachable from an earlier send
+                self.hil_send_errors += 1
+                return
+            now = time.monotonic()
+            data = self.guard.accept(data, addr, now)   # peer and signature, before the core
+            if data is None:
+                self._guard_drop(now)
+            else:
+                self._answer(data, addr, now, t_wake)
+            # UDP: one datagram per call (the loop calls again while more wait); a serial
+            # read may have brought several frames, and the loop only calls on new bytes
+            if not (self.stream and self.hil_sock.pending):
+                return
+
+    def _guard_drop(self, now: float) -> None:
+        if line := self.burst.note(self.guard.last_drop.value, now):
+            self.hil_drop_line(line)
+
+    def _hang_up(self, exc: Exception) -> None:
+        """The serial device went away (nothing can reach the plant any more): stop reading
+        it and end the process, with its report."""
+        self._loop.remove_reader(self.hil_sock.fileno())
+        self.hil_hung_up = True
+        print(f"autopilot: {exc}; stopping", file=sys.stderr, flush=True)
+        if self.stop is not None:
+            self.stop.set()
+
+    def _drain_hil(self) -> None:
+        """Read what waits (at most HIL_DRAIN_MAX datagrams) and answer the newest sound state.
+
+        The time is peeked with :meth:`autopilot.core.AutopilotCore.supersedable_time` (the
+        core's own compiled decode; in sensors mode the state is a HIL_SENSOR sample without
+        the reset bit; a query: the replay need not make it); only the newest sound state
+        reaches ``core.receive``
+        (so a superseded state never steps the law and is never answered late: the core steps
+        over the gap to the newest), while every datagram that is not a sound state does, in
+        arrival order, to be counted as a drop (or ignored, a heartbeat; a HIL_GPS fix is
+        fused), as in lockstep."""
+        t_wake = _clock()
+        now = time.monotonic()
+        sock = self.hil_sock
+        core = self.core
+        guard = self.guard
+        best = best_addr = None
+        best_t = 0
+        for _ in range(HIL_DRAIN_MAX):
+            try:
+                data, addr = sock.recvfrom(RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionError as exc:   # a serial device gone
+                self._hang_up(exc)
+                break
+            except OSError:       # e.g. ICMP port unreachable from an earlier send
+                self.hil_send_errors += 1
+                continue
+            data = guard.accept(data, addr, now)
+            if data is None:
+                self._guard_drop(now)
+                continue
+            t_us = core.supersedable_time(data)   # the core's own decode; it changes nothing
+            if t_us is None:
+                self._answer(data, addr, now, t_wake, state=False)
+                continue
+            if best is not None:
+                self.superseded += 1
+                if t_us <= best_t:
+                    continue
+            best, best_addr, best_t = data, addr, t_us
+        if best is not None:
+            self._answer(best, best_addr, now, t_wake)
+
+    def _answer(self, data: bytes, addr, now: float, t_wake: float, state: bool = True) -> None:
+        """``core.receive`` one datagram; send the reply, or log the drop (once per burst).
+        ``state`` False: ``data`` is known not to be a sound HIL_STATE (a reply to it, if the
+        core has one, is sent but is not a control step)."""
+        t0 = _clock()
+        try:
+            reply = self.core.receive(data, now)   # `now` arms the stale-stream timer
+        except Exception as exc:  # never let a bad datagram kill the loop
+            self.errors += 1
+            print(f"autopilot: receive path error (dropped): {exc!r}", file=sys.stderr)
+            if self.journal is not None:   # the replay raises at the same call
+                self.journal.receive(now, data, None)
+            return
+        self.core_s += _clock() - t0
+        journal = self.journal   # written after the reply's sendto: not in reply_latency
+        if reply is None:
+            if journal is not None:
+                journal.receive(now, data, None)
+            kind = self.core.last_drop
+            if kind is not None and (line := self.burst.note(kind.value, now)):
+                self.hil_drop_line(line)
+            return
+        if not state:
+            if reply:
+                self._send_hil(reply, addr)
+            if journal is not None:
+                journal.receive(now, data, reply)
+            return
+        if reply:  # a reply to a new or repeated state
+            self.last_state_wall = now
+            self.hil_peer = addr
+            if self.guard.handshake(addr):   # standalone: the first state answered binds its sender
+                print(f"autopilot: HIL peer {addr[0]}:{addr[1]} bound (first state answered); datagrams "
+                      f"from any other address are dropped as wrong_peer", file=sys.stderr, flush=True)
+            self._send_hil(reply, addr)
+            self.reply_latency.add(_clock() - t_wake)
+            if journal is not None:
+                journal.receive(now, data, reply)
+            if not self.core.lockstep:             # TIMESYNC requests (after the reply)
+                for frame in self.core.datagrams_to_send():
+                    self._send_hil(frame, addr)
+                    if journal is not None:
+                        journal.sent(frame)
+            for tap in self.taps:
+                tap.on_step(self.core)
+            if self.core.last_time_usec >= self.next_progress_us:
+                self.progress_line()
+
+    def _send_hil(self, frame: bytes, addr) -> None:
+        try:
+            self.hil_sock.sendto(self.guard.seal(frame, time.monotonic()), addr)
+        except OSError:           # full send buffer: the simulator re-sends its state
+            self.hil_send_errors += 1
+            if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
+                self.hil_drop_line(line)
+
+
+__all__ = ["HIL_DRAIN_MAX", "HilReader"]

@@ -1,0 +1,175 @@
+"""The warm-up of the autopilot process: before its HIL socket opens it compiles (or loads
+from numba's cache) every compiled function it can reach, on throwaway objects, and freezes
+what was allocated so far out of the garbage collector's reach (``gc.freeze``: a full
+collection of the ~120 000 objects numba, scipy and pymavlink leave behind took 40 ms)."""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import math
+import os
+import time
+
+import numpy as np
+
+from autopilot import ground_station as gs
+from autopilot.controller import ControllerParams
+from autopilot.core import AutopilotCore
+from sitl import hil
+from sitl import signing as sgn
+from sitl.scenario import Scenario
+from sitl.shell import warm_up_exchange
+from sitl.simulator import SimulatorCore
+
+
+def _client_messages(mav) -> list:
+    """What ground stations send a vehicle (MAVSDK, MAVProxy, QGC): every handler once, and a
+    refusal of each kind, for :func:`warm_up`."""
+    cl, rm, si = mav.MAVLink_command_long_message, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_SET_MESSAGE_INTERVAL
+    msgs = [mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3),
+            mav.MAVLink_param_request_list_message(1, 1),
+            mav.MAVLink_param_request_read_message(1, 1, b"BS_K1", -1),
+            mav.MAVLink_param_request_read_message(1, 1, b"", 3),
+            mav.MAVLink_param_set_message(1, 1, b"BS_K3", 8.5, mav.MAV_PARAM_TYPE_REAL32),
+            mav.MAVLink_param_set_message(1, 1, b"BS_K3", 500.0, mav.MAV_PARAM_TYPE_REAL32),
+            mav.MAVLink_param_set_message(1, 1, b"NO_SUCH", 1.0, mav.MAV_PARAM_TYPE_REAL32),
+            cl(1, 1, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_GET_MESSAGE_INTERVAL, 0, mav.MAVLINK_MSG_ID_ATTITUDE, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 355.0, mav.MAV_FRAME_GLOBAL, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_PREFLIGHT_STORAGE, 0, 1, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, mav.MAV_CMD_NAV_LOITER_UNLIM, 0, 0, 0, 0, 0, 0, 0, 0),
+            cl(1, 1, rm, 0, math.nan, 0, 0, 0, 0, 0, 0),
+            mav.MAVLink_command_int_message(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_DO_REPOSITION,
+                                            0, 0, -1, 0, 0, 0, 473977420, 85455940, 360.0),
+            mav.MAVLink_set_position_target_global_int_message(0, 1, 1, mav.MAV_FRAME_GLOBAL_INT, 0xFF8, 0, 0,
+                                                               365.0, 0, 0, 0, 0, 0, 0, 0, 0),
+            mav.MAVLink_mission_count_message(1, 1, 1, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_mission_item_int_message(1, 1, 0, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                                 0, 2, 0, 0, 473977420, 85455940, 360.0, 0),
+            mav.MAVLink_mission_request_list_message(1, 1, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_mission_request_list_message(1, 1, mav.MAV_MISSION_TYPE_FENCE),
+            mav.MAVLink_mission_request_int_message(1, 1, 0, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_mission_request_message(1, 1, 0, mav.MAV_MISSION_TYPE_MISSION),
+            cl(1, 1, mav.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0),
+            mav.MAVLink_mission_set_current_message(1, 1, 0),
+            mav.MAVLink_mission_item_message(1, 1, 0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 2, 1,
+                                             0, 0, 0, 0, 47.4, 8.5, 358.0, 0),
+            mav.MAVLink_mission_clear_all_message(1, 1, mav.MAV_MISSION_TYPE_MISSION),
+            mav.MAVLink_timesync_message(0, 123),
+            mav.MAVLink_file_transfer_protocol_message(0, 1, 1, [0] * 251),
+            mav.MAVLink_setup_signing_message(1, 1, [0] * 32, 0),
+            cl(1, 1, mav.MAV_CMD_PREFLIGHT_STORAGE, 0, 2, 0, 0, 0, 0, 0, 0)]
+    for msgid in gs.STREAM_DEFAULT_HZ:   # every stream on request, and at 50 Hz
+        msgs += [cl(1, 1, rm, 0, msgid, 0, 0, 0, 0, 0, 0), cl(1, 1, si, 0, msgid, 20_000, 0, 0, 0, 0, 0)]
+    msgs.append(cl(1, 1, rm, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+    return msgs
+
+
+def _warm_up_sensors(sc: Scenario, params: ControllerParams) -> None:
+    """The sensors-mode paths of the core (INS step, GPS fusion, the reset bit, a gap) on
+    made-up level-flight readings."""
+    imu = np.zeros(hil.N_IMU)
+    imu[hil.IMU_AZ] = -sc.nominal.g_m_s2
+    imu[hil.IMU_ALT_M] = sc.h0_m
+    imu[hil.IMU_P_ABS_PA] = 1e5
+    gps = np.zeros(hil.N_GPS)
+    gps[hil.GPS_ALT_M] = sc.h0_m
+    gps[hil.GPS_VN] = sc.nominal.V_m_s
+    gps[hil.GPS_FIX] = hil.GPS_FIX_3D
+    ids = (hil.SIM_SYSID, hil.SIM_COMPID)
+    for lockstep in (True, False):
+        core = AutopilotCore(params, sc, lockstep=lockstep, protocol=hil.Protocol.SENSORS)
+        for k in (0, 1, 2, 2 + int(core.reinit_gap_us / core.period_us) + 2):
+            imu[hil.IMU_FIELDS] = hil.UPDATED_ALL | (hil.UPDATED_RESET if k == 2 else 0)
+            t_us = k * core.period_us
+            core.receive(hil.encode_hil_gps(t_us, gps, 0, *ids), 0.0)
+            core.receive(hil.encode_hil_sensor(t_us, imu, 0, *ids), 0.0)
+        core.snapshot(0.0)
+
+
+def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None = None,
+            signing: bool = False) -> None:
+    """Compile or load from the cache every compiled function the process can reach, on
+    throwaway objects, before the HIL socket opens: both cores' step paths
+    (:func:`sitl.shell.warm_up_exchange` with this side's core as the peer), the failsafe
+    (stale-stream trim frame, re-initialisation after a gap and the fade back:
+    ``encode_hil_actuator_controls``), and the ground-station
+    link (snapshots, framing, every handler and stream, refused datagrams, signing if
+    ``signing``). A first call of these in flight took up to 0.6 s (a compile) or 12 ms (a
+    cache load), measured. Then collects and freezes the garbage collector's generations."""
+    warm_up_exchange(sc, AutopilotCore(ControllerParams(), sc).receive,
+                     AutopilotCore(ControllerParams(), sc, lockstep=False).receive)
+    # real time over a delayed link: TIMESYNC both ways, the predictor and the reference lead
+    # (three periods, whatever the rate: a delay under one period predicts nothing, and at
+    # 80 Hz a 3 ms one left the lead to compile in flight, a 0.4 s stall measured at start)
+    delayed = dataclasses.replace(params, link=params.link.replace(delay_ms=min(3.0 * sc.period_us * 1e-3, 400.0)))
+    core, sim = AutopilotCore(delayed, sc, lockstep=False), SimulatorCore(sc, lockstep=False)
+    for i in range(3):
+        sim.receive(core.receive(sim.state_frame(), 0.2 * i))
+        for request in core.datagrams_to_send():
+            sim.receive(request, 1000 * i)
+        for answer in sim.datagrams_to_send():
+            core.receive(answer, 0.2 * i + 1e-3)
+        sim.advance_holding()
+    mav = gs.mav
+    core = AutopilotCore(params, sc, lockstep=False)
+    sim = SimulatorCore(sc, lockstep=False)
+    frame = b""
+    for _ in range(3):
+        frame = sim.state_frame()
+        sim.receive(core.receive(frame, 0.0))
+        sim.advance_holding()
+    core.handle_timer(10.0)                                # stale: trim frame
+    for _ in range(int(core.reinit_gap_us / core.period_us) + 2):
+        sim.advance_holding()                              # a gap: re-initialise, fade back
+    for _ in range(2):
+        frame = sim.state_frame()
+        sim.receive(core.receive(frame, 10.0))
+        sim.advance_holding()
+    core.set_params(params.with_parameter("BS_K3", 8.5))
+    _warm_up_sensors(sc, params)
+    if config is None:
+        return _freeze()
+    sg = sgn.Signing(os.urandom(sgn.KEY_LEN), unix_offset_s=time.time()) if signing else None
+    station = gs.GroundStation(params, config, signing=sg)
+    client = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    if sg is not None:
+        sg.setup_encoder(client, 0)        # a client with the same (throwaway) key
+        sg.stamp(client, 0.0)
+    peer = ("127.0.0.1", 9)
+    station.add_link("warm-up", peer)
+    snap = core.snapshot(10.0)
+    now = 0.0
+    datagrams = [bytes(m.pack(client)) for m in _client_messages(mav)]
+    if sg is not None:
+        datagrams.append(bytes(_client_messages(mav)[0].pack(mav.MAVLink(None, 255, 191))))   # unsigned: rejected
+    datagrams += [datagrams[0][:5], datagrams[0][:-1] + b"\0", b"\xfe\x09" + bytes(15)]   # refused: drops
+    for data in datagrams:
+        now += 0.01
+        station.receive_datagram(0, data, peer, now, snap)
+        while (ev := station.next_event()) is not None:
+            if isinstance(ev, gs.ParamsChanged):
+                core.set_params(ev.params)
+        station.pop_log()
+        station.datagrams_to_send()
+    for _ in range(3):
+        now += 1.0
+        station.handle_timer(now, core.snapshot(10.0))
+        station.datagrams_to_send()
+    station.load_param_text(gs.format_param_file(params.with_parameter("BS_K3", 8.5), params))
+    station.report()
+    _freeze()
+
+
+def _freeze() -> None:
+    """Collect once, then move every object alive into the permanent generation (gc.freeze):
+    later collections only look at what the flight allocates."""
+    gc.collect()
+    gc.freeze()
+
+
+__all__ = ["warm_up"]
