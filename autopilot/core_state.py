@@ -1,0 +1,114 @@
+"""The state of :class:`autopilot.core.AutopilotCore`, in named objects (issue 23): what the
+estimator has learnt, what the law flies with, the predictor's horizon and record, and the
+failsafes' timers, fades and counters (the link monitor is
+:class:`autopilot.link_monitor.LinkMonitor`); and :class:`Snapshot`, the read-only view a
+ground station gets. Plain data: the core's methods change it."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from autopilot.control_step import Fault
+from autopilot.controller import N_CTRL_STATE, ControllerParams
+from autopilot.estimator import N_STATE as N_EST_STATE
+from autopilot.ins import N_STATE as N_INS_STATE
+from autopilot.predictor import RING
+
+
+@dataclass
+class EstimatorState:
+    """What the measurements have taught: the estimator's and (sensors mode) the INS's states."""
+
+    s_est: np.ndarray = field(default_factory=lambda: np.zeros(N_EST_STATE))
+    s_ins: np.ndarray = field(default_factory=lambda: np.zeros(N_INS_STATE))
+    gps_fixes: int = 0                      # HIL_GPS fused
+    gps_time_usec: int = -1                 # time_usec of the last fix fused
+    gps_last: np.ndarray | None = None      # the last fix fused (decoded)
+    v_last: np.ndarray | None = None        # wire fields of the last state answered
+
+
+@dataclass
+class LawState:
+    """What the law flies with: its parameters (flattened), its state, the command."""
+
+    params: ControllerParams
+    kind: int                               # ControllerKind value
+    pc: np.ndarray                          # params.flatten(period)
+    cmds: np.ndarray                        # the scenario's command schedule
+    h0: float                               # the schedule's initial altitude [m]
+    u_fixed: np.ndarray                     # [δ2LR, δ3, throttle]: the scenario's fixed effectors
+    s_ctrl: np.ndarray = field(default_factory=lambda: np.zeros(N_CTRL_STATE))
+    h_cmd_override: float | None = None     # a ground station's altitude target [m] (None: the schedule)
+
+
+@dataclass
+class PredictorState:
+    """The loop delay predicted over and the elevators the simulator holds meanwhile."""
+
+    delay_s: float = 0.0                    # loop delay predicted over [s of sim time]
+    n_pred: int = 0                         # ... in periods
+    lead_pending: int = 0                   # periods the reference filter is still to lead by
+    beyond_delay_margin: bool = False
+    delay_candidate: tuple[int, int] = (0, 0)   # (n, TIMESYNC answers in a row that asked for it)
+    ring: np.ndarray = field(default_factory=lambda: np.zeros(RING))   # elevator sent per state [rad]
+    pos: int = 0                            # states booked in ``ring``
+
+
+@dataclass
+class FailsafeState:
+    """Stale stream, re-initialisation, bumpless fade and the numerical guard's latch."""
+
+    stale_timeout_s: float                  # [s of the shell's clock]
+    reinit_gap_us: int                      # a longer jump in time_usec re-initialises
+    recovery_steps: int                     # fade length after a re-initialisation
+    engage_hold_steps: int                  # trim (or the held output) kept before the fade
+    engage_fade_steps: int                  # fade length at engagement
+    trim_delta_rad: float                   # δ1LR of level flight (:func:`autopilot.control_step.trim_elevator_rad`)
+    last_rx_s: float | None = None          # shell clock at the last state (None: not armed)
+    stale: bool = False
+    stale_events: int = 0
+    reinits: int = 0
+    repeats: int = 0                        # states repeated (answered again, not stepped)
+    gap_steps: int = 0                      # states stepped through (interpolated) over gaps
+    fault: Fault = Fault.NONE               # first fault, latched
+    faults: Counter = field(default_factory=Counter)
+    delta_out_rad: float | None = None      # elevator last sent [rad]
+    events: list[str] = field(default_factory=list)   # event lines for the shell (bounded)
+    trim_sent_s: float | None = None        # shell clock of the last stale-stream trim frame
+    fade_from: float = 0.0                  # elevator held [rad], faded from
+    fade_left: int = 0
+    fade_steps: int = 0
+    hold_left: int = 0
+
+    def held_rad(self) -> float:
+        """The elevator to hold [rad]: the last one sent, trim before any."""
+        return self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
+
+
+class Snapshot(NamedTuple):
+    """What a ground station may see of an :class:`AutopilotCore` between two control steps
+    (read-only, built by :meth:`AutopilotCore.snapshot` from the core's own state)."""
+
+    time_usec: int                 # sim time of the last control step [µs]; -1 before the first
+    steps: int                     # control steps taken
+    state: tuple | None            # the last HIL_STATE answered (sensors mode: the INS estimate as
+                                   # one): its 16 fields in wire units and
+                                   # declaration order (time_usec, roll..yawspeed [rad, rad/s],
+                                   # lat, lon [degE7], alt [mm], vx..vz [cm/s], xacc..zacc [mG])
+    out: tuple | None              # last controller output row (autopilot.signals order)
+    controls: tuple                # the 16 normalised controls of the last reply (float32 values)
+    channels: tuple                # controls[] index of (δ1LR, δ2LR, δ3, throttle)
+    h_cmd_m: float                 # altitude command in force (schedule or ground station) [m]
+    eso_err: tuple | None          # (μ − μ̂ [rad], q − q̂ [rad/s]) of the ESO law, else None
+    hil_silent_s: float            # shell clock since the last HIL_STATE [s] (inf before, or no now)
+    stale: bool                    # the stale-stream failsafe is in force (:meth:`AutopilotCore.handle_timer`)
+    kind: int                      # ControllerKind flying
+    hil_rejected: int              # HIL datagrams refused
+
+
+
+__all__ = ["EstimatorState", "FailsafeState", "LawState", "PredictorState", "Snapshot"]
