@@ -210,6 +210,8 @@ from pymavlink.dialects.v20 import common as mav
 sc = dataclasses.replace(scenario.load(), duration_s=2.0)
 params = ControllerParams()
 process.warm_up(sc, params, gs.GcsConfig(storage=True), signing=True)
+from sitl.process import warm_up as warm_up_simulator   # the simulator below is warmed as its process warms it
+warm_up_simulator(sc)                                    # (the autopilot's warm-up builds none, issue 23)
 ready = process.numba_overloads()
 from sitl.signing import Signing
 key = bytes(range(32))
@@ -275,6 +277,8 @@ from sitl.simulator import SimulatorCore
 sc = dataclasses.replace(scenario.load(), duration_s=1.0).with_rate(80.0)
 params = ControllerParams()
 process.warm_up(sc, params)
+from sitl.process import warm_up as warm_up_simulator   # the simulator below is warmed as its process warms it
+warm_up_simulator(sc)                                    # (the autopilot's warm-up builds none, issue 23)
 ready = process.numba_overloads()
 core = AutopilotCore(dataclasses.replace(params, link=params.link.replace(delay_ms=25.0)), sc, lockstep=False)
 sim = SimulatorCore(sc, lockstep=False)

@@ -19,8 +19,7 @@ from autopilot.core import AutopilotCore
 from sitl import hil
 from sitl import signing as sgn
 from sitl.scenario import Scenario
-from sitl.shell import warm_up_exchange
-from sitl.simulator import SimulatorCore
+from sitl.stream import StreamParser
 
 
 def _client_messages(mav) -> list:
@@ -69,6 +68,19 @@ def _client_messages(mav) -> list:
     return msgs
 
 
+def _state_frames(sc: Scenario):
+    """``state(k)``: the HIL_STATE a simulator sends at step k of level flight at the scenario's
+    initial altitude, speed and α (fixed values: compiling depends on types, not values)."""
+    geo = sc.geodesy
+    v_cm_s = round(sc.nominal.V_m_s * 100.0)
+
+    def state(k: int) -> bytes:
+        fields = (k * sc.period_us, 0.0, sc.alpha0_rad, 0.0, 0.0, 0.0, 0.0, round(geo.lat0_deg * 1e7),
+                  round(geo.lon0_deg * 1e7), round(sc.h0_m * 1000.0), v_cm_s, 0, 0, 0, 0, -1000)
+        return hil.encode_hil_state(fields, k & 0xFF, hil.SIM_SYSID, hil.SIM_COMPID)
+    return state
+
+
 def _warm_up_sensors(sc: Scenario, params: ControllerParams) -> None:
     """The sensors-mode paths of the core (INS step, GPS fusion, the reset bit, a gap) on
     made-up level-flight readings."""
@@ -94,42 +106,41 @@ def _warm_up_sensors(sc: Scenario, params: ControllerParams) -> None:
 def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None = None,
             signing: bool = False) -> None:
     """Compile or load from the cache every compiled function the process can reach, on
-    throwaway objects, before the HIL socket opens: both cores' step paths
-    (:func:`sitl.shell.warm_up_exchange` with this side's core as the peer), the failsafe
+    throwaway objects, before the HIL socket opens, from fixed frames (no simulator is built):
+    the core's step paths in lockstep and real time (engagement, a lost state, TIMESYNC
+    both ways, the predictor and the reference lead; the serial stream parser), the failsafe
     (stale-stream trim frame, re-initialisation after a gap and the fade back:
     ``encode_hil_actuator_controls``), and the ground-station
     link (snapshots, framing, every handler and stream, refused datagrams, signing if
     ``signing``). A first call of these in flight took up to 0.6 s (a compile) or 12 ms (a
     cache load), measured. Then collects and freezes the garbage collector's generations."""
-    warm_up_exchange(sc, AutopilotCore(ControllerParams(), sc).receive,
-                     AutopilotCore(ControllerParams(), sc, lockstep=False).receive)
+    state = _state_frames(sc)
+    # one lockstep step; real time: engagement (hold, fade) and a lost state (the gap path)
+    AutopilotCore(ControllerParams(), sc).receive(state(0))
+    core = AutopilotCore(ControllerParams(), sc, lockstep=False)
+    core.receive(state(0))
+    core.receive(state(2))
+    frame, parser = state(3), StreamParser()   # a serial link's parser: split, glued
+    parser.feed(b"\xfd\x05\x00" + frame[:9])
+    parser.feed(frame[9:] + frame)
     # real time over a delayed link: TIMESYNC both ways, the predictor and the reference lead
     # (three periods, whatever the rate: a delay under one period predicts nothing, and at
     # 80 Hz a 3 ms one left the lead to compile in flight, a 0.4 s stall measured at start)
     delayed = dataclasses.replace(params, link=params.link.replace(delay_ms=min(3.0 * sc.period_us * 1e-3, 400.0)))
-    core, sim = AutopilotCore(delayed, sc, lockstep=False), SimulatorCore(sc, lockstep=False)
+    core = AutopilotCore(delayed, sc, lockstep=False)
     for i in range(3):
-        sim.receive(core.receive(sim.state_frame(), 0.2 * i))
-        for request in core.datagrams_to_send():
-            sim.receive(request, 1000 * i)
-        for answer in sim.datagrams_to_send():
-            core.receive(answer, 0.2 * i + 1e-3)
-        sim.advance_holding()
+        core.receive(state(i), 0.2 * i)
+        for request in core.datagrams_to_send():   # answered as a simulator does (sitl.simulator)
+            ts1 = hil.decode(request).fields[1]
+            core.receive(hil.encode_timesync(1000 * i + 1, ts1, i, hil.SIM_SYSID, hil.SIM_COMPID), 0.2 * i + 1e-3)
     mav = gs.mav
     core = AutopilotCore(params, sc, lockstep=False)
-    sim = SimulatorCore(sc, lockstep=False)
-    frame = b""
-    for _ in range(3):
-        frame = sim.state_frame()
-        sim.receive(core.receive(frame, 0.0))
-        sim.advance_holding()
+    for k in range(3):
+        core.receive(state(k), 0.0)
     core.handle_timer(10.0)                                # stale: trim frame
-    for _ in range(int(core.reinit_gap_us / core.period_us) + 2):
-        sim.advance_holding()                              # a gap: re-initialise, fade back
-    for _ in range(2):
-        frame = sim.state_frame()
-        sim.receive(core.receive(frame, 10.0))
-        sim.advance_holding()
+    k = 3 + int(core.reinit_gap_us / core.period_us) + 2   # a gap: re-initialise, fade back
+    for j in range(2):
+        core.receive(state(k + j), 10.0)
     core.set_params(params.with_parameter("BS_K3", 8.5))
     _warm_up_sensors(sc, params)
     if config is None:
