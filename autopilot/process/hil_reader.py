@@ -124,12 +124,11 @@ class HilReader:
 
         The time is peeked with :meth:`autopilot.core.AutopilotCore.supersedable_time` (the
         core's own compiled decode; in sensors mode the state is a HIL_SENSOR sample without
-        the reset bit; a query: the replay need not make it); only the newest sound state
-        reaches ``core.receive``
-        (so a superseded state never steps the law and is never answered late: the core steps
-        over the gap to the newest), while every datagram that is not a sound state does, in
-        arrival order, to be counted as a drop (or ignored, a heartbeat; a HIL_GPS fix is
-        fused), as in lockstep."""
+        the reset bit; a query that changes nothing, so the replay need not make it). Only the
+        newest sound state reaches ``core.receive`` (so a superseded state never steps the law
+        and is never answered late: the core steps over the gap to the newest), while every
+        datagram that is not a sound state does, in arrival order, to be counted as a drop (or
+        ignored, a heartbeat; a HIL_GPS fix is fused), as in lockstep."""
         t_wake = _clock()
         now = time.monotonic()
         sock = self.hil_sock
