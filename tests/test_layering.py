@@ -52,12 +52,7 @@ DISPATCH = "scripts.cli"
 
 #: Edges that break the rules today (importer, imported), each a debt with its reason; the
 #: test fails once the edge is gone, so the list cannot go stale (and the rule turns strict).
-KNOWN_UPWARD: dict[tuple[str, str], str] = {
-    # the autopilot's warm-up flies a throwaway simulator core (issue 23: warm-up from fixed
-    # frames without building a simulator, the autopilot branch's work)
-    ("autopilot.process", "sitl.simulator"): "warm-up builds a SimulatorCore",
-    ("autopilot.process", "sitl.shell"): "warm-up calls sitl.shell.warm_up_exchange",
-}
+KNOWN_UPWARD: dict[tuple[str, str], str] = {}
 
 
 def module_name(root: Path, path: Path) -> str:
@@ -131,7 +126,8 @@ def broken_rule(importer: str, imported: str) -> str | None:
             return "a shell imports telemetry other than its writers"
         if _within(imported, HARNESS):
             return "a core imports the harness"
-        if _within(imported, SHELLS) and not _within(importer, (imported,)):
+        shell = [s for s in SHELLS if _within(imported, (s,))]   # a shell package's modules share it
+        if shell and not _within(importer, shell):
             return "a shell imports another shell" if kind == "shell" else "a core imports a shell"
         if _within(imported, SHELL_SHARED) and kind != "shell":
             return "a core imports what the shells share"
@@ -238,6 +234,10 @@ AUTOPILOT_RULE = ("the autopilot imports from sitl only the link, the parameter 
      ("sitl.plant2", "telemetry.history"), "a core imports telemetry"),
     ({"autopilot/law.py": "import sitl.process\n", "sitl/process.py": ""},
      ("autopilot.law", "sitl.process"), "a core imports a shell"),
+    ({"autopilot/law.py": "from autopilot.process import shell\n", "autopilot/process/__init__.py": "",
+      "autopilot/process/shell.py": ""}, ("autopilot.law", "autopilot.process.shell"), "a core imports a shell"),
+    ({"autopilot/process/shell.py": "from autopilot.process import warmup\n", "autopilot/process/__init__.py": "",
+      "autopilot/process/warmup.py": "import telemetry.rundir\n", "telemetry/rundir.py": ""}, None, None),
     ({"sitl/hil2.py": "from autopilot import core\n", "autopilot/core.py": ""},
      ("sitl.hil2", "autopilot.core"), "a sitl module imports autopilot"),
     ({"autopilot/warm.py": "from sitl.simulator import SimulatorCore\n", "sitl/simulator.py": ""},
@@ -270,7 +270,7 @@ AUTOPILOT_RULE = ("the autopilot imports from sitl only the link, the parameter 
 ])
 def test_the_check_fails_on_an_upward_import(tmp_path, files, edge, rule):
     found = violations(_tree(tmp_path, files))
-    if edge is None:        # harness modules importing each other, a subcommand the harness: fine
+    if edge is None:        # harness or shell modules importing each other, a subcommand the harness: fine
         assert found == {}
     else:
         assert found == {edge: rule}
