@@ -16,10 +16,14 @@ from scripts.common import (
     telemetry_factory,
 )
 
+DEFAULT_HIL = "udpout:127.0.0.1:14560"
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     scenario_args(p)
-    p.add_argument("--hil", default="udpout:127.0.0.1:14560", help="HIL link (pymavlink connection string)")
+    p.add_argument("--hil", default=DEFAULT_HIL,
+                   help=f"HIL link (pymavlink connection string; default {DEFAULT_HIL}; with --px4-sitl "
+                        f"tcpin:127.0.0.1:4560+instance)")
     p.add_argument("--real-time", action="store_true")
     p.add_argument("--protocol", choices=("state", "sensors"), default="state",
                    help="state: HIL_STATE each step; sensors: HIL_SENSOR each step and HIL_GPS (sitl/sensors.py)")
@@ -42,6 +46,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     allow_remote_arg(p)
     telemetry_args(p)
     board_args(p)
+    px4_sitl_args(p)
+
+
+def px4_sitl_args(p: argparse.ArgumentParser) -> None:
+    """``sim --px4-sitl``: be the simulator a PX4 SITL build flies (sitl/px4/sim_process.py)."""
+    g = p.add_argument_group("PX4 SITL (--px4-sitl)")
+    g.add_argument("--px4-sitl", action="store_true",
+                   help="be PX4 SITL's simulator: listen on --hil tcpin:HOST:PORT (default 127.0.0.1:4560 + "
+                        "--px4-instance) for PX4's simulator_mavlink, HIL_SENSOR each step (--sensor-rate, 250 Hz), "
+                        "HIL_GPS 10 Hz, lockstep on time_usec (--real-time: the wall clock paces the sensors); "
+                        "the plant is held in level flight until PX4 first answers armed, then the scenario starts")
+    g.add_argument("--px4-instance", type=int, default=0, metavar="N",
+                   help="--px4-sitl: PX4's instance (px4 -i N), which connects to port 4560 + N (default 0)")
+    g.add_argument("--px4-dir", metavar="DIR",
+                   help="--px4-sitl: the PX4 package (its etc/ holds the airframe the channel map is read from; "
+                        "default $SAUCER_PX4_DIR, else ../shared/px4-sitl-v1.14.0 beside the repository)")
+    g.add_argument("--px4-autostart", type=int, default=1030, metavar="ID",
+                   help="--px4-sitl: the airframe PX4 runs (PX4_SYS_AUTOSTART; default 1030, Plane SITL)")
+    g.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="--px4-sitl: a PX4 parameter PX4 is given beyond the airframe's defaults (repeatable; "
+                        "PWM_MAIN_FUNCn, PWM_MAIN_REV, CA_SV_CS* change the channel map)")
+    g.add_argument("--stall", type=positive(float), default=1.0, metavar="S",
+                   help="--px4-sitl lockstep: a step goes on without its reply after this long (Gazebo: 1 s)")
+    g.add_argument("--linger", type=positive(float), default=30.0, metavar="S",
+                   help="--px4-sitl: after the flight keep the link open this long for PX4 to close it first")
 
 
 def board_args(p: argparse.ArgumentParser) -> None:
@@ -78,10 +107,51 @@ def board_options(args) -> dict:
             "sensor_rate_hz": args.sensor_rate, "gps_rate_hz": args.gps_rate}
 
 
+def px4_params(items: list[str]) -> dict[str, float]:
+    """``--px4-param NAME=VALUE`` items → {NAME: value} (UsageError naming a bad one)."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise UsageError(f"--px4-param {item!r}: expected NAME=NUMBER") from None
+    return out
+
+
+def run_px4_cli(args, sc) -> int:
+    """``sim --px4-sitl``: the channel map from the PX4 package's airframe, then the shell."""
+    from sitl.px4.airframe import AirframeError, px4_channel_map
+    from sitl.px4.paths import px4_dir
+    from sitl.px4.sim_process import run_px4_sim
+
+    if args.board is not None:
+        raise UsageError("--px4-sitl and --board are two different flight controllers: choose one")
+    if args.rate is not None and args.rate != args.sensor_rate:
+        raise UsageError("--px4-sitl: the plant steps at the sensor rate (one HIL_SENSOR a step): "
+                         "set --sensor-rate, not --rate")
+    if not 0 <= args.px4_instance <= 65535 - 4560:
+        raise UsageError(f"--px4-instance {args.px4_instance}: out of range")
+    hil_spec = f"tcpin:127.0.0.1:{4560 + args.px4_instance}" if args.hil == DEFAULT_HIL else args.hil
+    d = px4_dir(args.px4_dir)
+    try:
+        cmap = px4_channel_map(d, args.px4_autostart, px4_params(args.px4_param))
+    except (AirframeError, OSError) as exc:
+        raise UsageError(f"--px4-sitl: PX4 channel map from {d}: {exc}") from None
+    return run_px4_sim(sc, hil_spec, cmap, realtime=args.real_time, speed=args.speed,
+                       sensor_rate_hz=args.sensor_rate, gps_rate_hz=args.gps_rate, timeout_s=args.timeout,
+                       startup_timeout_s=args.startup_timeout, stall_s=args.stall, linger_s=args.linger,
+                       out_dir=args.out, allow_remote=args.allow_remote, sysid=args.sysid)
+
+
 def run_cli(args) -> int:
     from sitl.process import run_simulator
 
     sc = load_scenario(args)
+    if args.px4_sitl:
+        return run_px4_cli(args, sc)
     if (board := board_options(args)):     # a HITL flight controller: its own shell (sitl/board_process.py)
         from sitl.board_process import run_board
 

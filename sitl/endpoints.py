@@ -3,6 +3,8 @@
     udpin:HOST:PORT   bind HOST:PORT and answer whoever sends (peer learnt from traffic)
     udpout:HOST:PORT  send to HOST:PORT from an ephemeral local port
     udp:HOST:PORT     same as udpin (pymavlink's meaning)
+    tcpin:HOST:PORT   listen on HOST:PORT and accept one TCP client (:mod:`sitl.tcp_link`; PX4
+                      SITL connects to its simulator so, 127.0.0.1:4560 + instance)
 
     /dev/ttyACM0,921600 / serial:/dev/ttyUSB0:57600 / COM3,57600
                       a serial device at a baud rate (:mod:`sitl.serial_link`: a byte
@@ -75,6 +77,9 @@ def check_endpoint(what: str, ep: Endpoint | SerialEndpoint, allow_remote: bool)
     """:func:`check_exposure` for a connection string's socket (a serial device has none)."""
     if ep.mode == "serial":
         return
+    if ep.mode == "tcpin":
+        check_exposure(f"{what} {ep}", ep.host, allow_remote)
+        return
     how = "" if ep.mode == "in" else f" ({ep}: a socket that reaches another host binds every interface)"
     check_exposure(f"{what} {ep}" if ep.mode == "in" else what, ep.bind_host, allow_remote, how)
 
@@ -98,6 +103,13 @@ def parse(spec: str) -> Endpoint | SerialEndpoint:
     (``DEVICE,BAUD``, ``DEVICE:BAUD``, ``serial:DEVICE:BAUD``, ``DEVICE``; :mod:`sitl.serial_link`)."""
     if spec.startswith("serial:") or spec.startswith("/") or re.match(r"(?i)^com\d+", spec):
         return parse_serial(spec)
+    if spec.startswith("tcpin:"):            # a TCP server, PX4 SITL's simulator side (sitl/tcp_link.py)
+        from sitl.tcp_link import parse_tcp
+
+        try:
+            return parse_tcp(spec)
+        except ValueError as exc:
+            raise EndpointError(str(exc)) from None
     try:
         scheme, host, port_s = spec.split(":")
     except ValueError:

@@ -29,7 +29,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("sitl", "autopilot", "telemetry", "scripts")
 HARNESS = ("sitl.flight", "sitl.campaign")
-SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process")
+SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process", "sitl.px4.sim_process")
 SHARED_CLI = ("scripts", "scripts.common")     # the package and the shared module
 DISPATCH = "scripts.cli"
 #: Harness modules telemetry may read: the campaign's file and row format (its report's input).

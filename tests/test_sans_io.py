@@ -30,7 +30,8 @@ CORE = [
     "sitl.scenario", "sitl.simulator", "autopilot.differentiator", "autopilot.eso", "autopilot.backstepping",
     "autopilot.reference", "autopilot.estimator", "autopilot.eso_backstepping", "autopilot.acfb",
     "autopilot.pid", "autopilot.controller", "autopilot.ground_station", "sitl.signing", "sitl.stream",
-    "sitl.hil_link", "sitl.board", "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
+    "sitl.hil_link", "sitl.board", "sitl.px4.sim_link", "sitl.px4.airframe",
+    "autopilot.core", *(f"autopilot.ground_station.{m}" for m in (
         "link", "params", "commands", "targets", "missions", "streams", "statustext", "ftp", "events", "wire")),
 ]
 FORBIDDEN = {"asyncio", "socket", "time", "rerun"}
