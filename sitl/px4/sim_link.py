@@ -236,6 +236,7 @@ class Px4SimLink:
             self.next_hsq_us = max(self.next_hsq_us + self.hsq_interval_us, t)
             out.append(self._state_quaternion(t))
         if self.core is None:
+            self.x_held[TRACK] = self._held_track_m(t)       # level at V: the track advances
             imu, gps = self.held_suite.sample(t, self.x_held, *self.f_held, self.v)
             if gps is not None:
                 out.append(hil.encode_hil_gps(t, gps, self._next_seq(), self.sysid, self.compid))
