@@ -20,10 +20,11 @@ PX4-Autopilot ``src/modules/mavlink/mavlink_receiver.cpp``):
 
 and answers with HIL_ACTUATOR_CONTROLS (PX4 ``streams/HIL_ACTUATOR_CONTROLS.hpp``):
 ``controls[i]`` = output i of ``actuator_outputs_sim`` (the function of output i is parameter
-``HIL_ACT_FUNCi``: 201.. servos in [-1, 1], 101.. motors in [0, 1]); ``mode`` =
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, plus SAFETY_ARMED when armed and HIL_ENABLED when HIL is on;
-``flags`` bit i set when output i is a motor (PX4's "custom use": MAVLink defines bit 0 as
-LOCKSTEP, which a board over serial never is, so the flags are reported, never obeyed).
+``HIL_ACT_FUNCi``: 201.. servos in [-1, 1], 101.. motors in [0, 1]); ``time_usec`` = the
+outputs' timestamp (the board's boot clock); ``mode`` = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, plus
+SAFETY_ARMED when armed, HIL_ENABLED when HIL is on (and AUTO / MANUAL_INPUT / STABILIZE /
+GUIDED from its control mode); ``flags`` = 0 (v1.14 ``HilActuatorControls::send``: ``msg.flags
+= 0``; MAVLink's bit 0 LOCKSTEP is never set over serial): reported, never obeyed.
 
 :class:`BoardLink` applies the controls only when ``mode`` has both SAFETY_ARMED and
 HIL_ENABLED; otherwise the effectors go to their safe values (every control 0: surfaces
@@ -35,8 +36,13 @@ the board whole and unchanged (Gazebo's ``pollFromQgcAndSdk``).
 Default output layout (:data:`PX4_FW_CHANNEL_MAP`): PX4's fixed-wing mixer order, AERT, as
 PX4's one-time fixed-wing HITL airframe ``1000_rc_fw_easystar.hil`` declared it (``@output
 MAIN1 aileron, MAIN2 elevator, MAIN3 rudder, MAIN4 throttle``; HIL_ACT_FUNC1..4 = 201, 202,
-203, 101): controls[0] aileron -> our outboard tailerons δ2LR, [1] elevator -> δ1LR, [2]
-rudder -> the split drag rudders δ3, [3] throttle. ``--channel-map`` changes it.
+203, 101). What is flown follows PX4's control allocation, as for PX4 SITL
+(:mod:`sitl.px4.airframe`, :func:`board_channel_map`): [1] elevator -> δ1LR with PX4's sign
+(a positive elevator output pitches the nose up, ``CA_SV_CSk_TRQ_P`` > 0 in every PX4
+fixed-wing airframe; our δ1 > 0 pitches it down: δ1 = −controls[1] × 25°), [3] throttle; the
+aileron [0] and rudder [2] are PX4's roll and yaw effectors, which the symmetric tailerons
+δ2LR and split drag rudders δ3 of our longitudinal plant are not: those keep the scenario's
+fixed values. ``--channel-map`` changes the indices.
 
 The core takes whole frames (the stream parser's, :mod:`sitl.stream`) and ``now`` [s, the
 shell's monotonic clock], and returns frames; it owns no socket and reads no clock.
@@ -84,6 +90,15 @@ _HEARTBEAT_ID = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 _CONTROLS_ID = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 #: CRC_EXTRA of each message of the dialect (the board link renumbers the frames it sends).
 _CRC_EXTRA = {i: c.crc_extra for i, c in mavlink2.mavlink_map.items()}
+
+
+def board_channel_map(cm: hil.ChannelMap = PX4_FW_CHANNEL_MAP):
+    """What a PX4 board's controls fly, in ``cm``'s layout (the core's): the elevator channel
+    with PX4's sign (−1: + nose up there, + nose down here) and the throttle channel
+    (:class:`sitl.px4.airframe.Px4ChannelMap`, the same conversion PX4 SITL's controls get)."""
+    from sitl.px4.airframe import Px4ChannelMap
+
+    return Px4ChannelMap(elevator=int(cm.ch_elevator), elevator_sign=-1.0, throttle=int(cm.ch_throttle), limits=cm)
 
 
 def parse_channel_map(spec: str, base: hil.ChannelMap = PX4_FW_CHANNEL_MAP) -> hil.ChannelMap:
@@ -185,7 +200,7 @@ class BoardLink:
         self.controls = SAFE_CONTROLS.copy()
         self.fresh = False
         self.armed = False
-        self.motor_flags: int | None = None      # the board's last ``flags``: outputs that are motors
+        self.motor_flags: int | None = None      # the board's last ``flags`` (PX4 v1.14 sends 0)
         self.last_mode: int | None = None
         self.sent = Counter()                    # frames for the board (own and the plant's), by name
         self.from_board = Counter()              # whole frames from the board, by message name

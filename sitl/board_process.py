@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 from sitl import endpoints, hil
-from sitl.board import Board, BoardLink, BoardRates, Schedule
+from sitl.board import Board, BoardLink, BoardRates, Schedule, board_channel_map
 from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
@@ -47,10 +47,12 @@ class BoardShell:
     """Serial line, ground-station socket and clock around a :class:`BoardLink` and the plant."""
 
     def __init__(self, core: SimulatorCore, link: BoardLink, serial, gcs_ep=None, *,
-                 timeout_s: float = 10.0, startup_timeout_s: float = 120.0) -> None:
-        """``core``: real time, sensors mode (``core.frames()``: the current step's HIL_GPS when
+                 timeout_s: float = 10.0, startup_timeout_s: float = 120.0, board_map=None) -> None:
+        """``board_map``: :func:`sitl.board.board_channel_map` of the core's channel map.
+        ``core``: real time, sensors mode (``core.frames()``: the current step's HIL_GPS when
         due, then its HIL_SENSOR, from the sensor models of :mod:`sitl.sensors`)."""
         self.core, self.link, self.serial = core, link, serial
+        self.board_map = board_map or board_channel_map()   # the board's controls → the core's layout
         self.held_sensor: Schedule | None = None   # before the flight: the held step's readings
         self.held_gps: Schedule | None = None
         self.steps_not_sent = 0       # steps flown back to back whose frames were not sent
@@ -103,8 +105,8 @@ class BoardShell:
                 if math.isnan(self.started_s) and self.link.armed:
                     self.started_s = now
                     self._wake()             # the plant's clock starts now
-                if not math.isnan(self.started_s):
-                    self.core.apply_controls(self.link.controls)
+                if not math.isnan(self.started_s):   # through PX4's allocation (sitl/board.py)
+                    self.core.apply_controls(self.board_map.to_ours(self.link.controls, self.core.scenario))
             if not self.serial.pending:
                 break
         if self.link.streaming != streaming:
@@ -280,11 +282,13 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
     sc = sc.with_rate(sensor_rate_hz)      # one HIL_SENSOR per plant step (the sensors mode)
     serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
-    core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map or PX4_FW_CHANNEL_MAP, lockstep=False,
+    channel_map = channel_map or PX4_FW_CHANNEL_MAP
+    core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map, lockstep=False,
                          protocol=hil.Protocol.SENSORS, sensors=sensors)
     warm_up(sc, sensors)
     link = BoardLink(rates, sysid=sysid)
-    shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s)
+    shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s,
+                       board_map=board_channel_map(channel_map))
     status = 0
     try:
         asyncio.run(shell.run())

@@ -138,11 +138,16 @@ def test_armed_controls_are_applied_and_disarmed_ones_go_to_the_safe_values():
     assert rep["controls_applied"] == 1 and rep["controls_disarmed"] == 3
     assert rep["motor_outputs"] == [3]                        # flags = 8: output 4 is a motor
     assert "HIL_ACTUATOR_CONTROLS" not in rep["forwarded_to_gcs"]   # consumed, not forwarded
-    # through the default channel map (PX4's AERT order) onto our effectors
-    u = hil.controls_to_actuators(np.float32(c).astype(np.float64), board.PX4_FW_CHANNEL_MAP.to_array())
+    # through the default channel map (PX4's AERT order) and PX4's allocation onto our effectors:
+    # the elevator with PX4's sign (+ nose up there, δ1 + nose down here), the throttle; the
+    # aileron and rudder (roll, yaw) fly nothing: δ2, δ3 keep the scenario's values
+    from sitl import scenario
+
+    sc = scenario.load()
     cm = board.PX4_FW_CHANNEL_MAP
-    assert u == pytest.approx([-0.4 * cm.elevator_limit_rad, 0.1 * cm.taileron_limit_rad, 0.2 * cm.rudder_limit_rad,
-                               0.7], rel=1e-6)
+    ours = board.board_channel_map(cm).to_ours(np.float32(c).astype(np.float64), sc)
+    u = hil.controls_to_actuators(ours, cm.to_array())
+    assert u == pytest.approx([0.4 * cm.elevator_limit_rad, sc.delta2_rad, sc.delta3_rad, 0.7], rel=1e-6)
 
 
 def test_bad_controls_are_refused_and_counted():
@@ -212,10 +217,10 @@ def test_board_controls_in_sensors_mode_keep_the_step_readings_and_gps_comes_at_
     dec = mavlink2.MAVLink(None)
     assert [dec.decode(bytearray(f)).get_type() for f in frames] == ["HIL_GPS", "HIL_SENSOR"]
     c = np.zeros(16)
-    c[1] = 0.5                                              # PX4's elevator output
-    core.apply_controls(c)
+    c[1] = 0.5                                              # PX4's elevator output: + nose up
+    core.apply_controls(board.board_channel_map().to_ours(c, core.scenario))
     assert core.frames() == frames and core.fresh
-    assert core.u[0] == pytest.approx(0.5 * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad)
+    assert core.u[0] == pytest.approx(-0.5 * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad)
     gps_steps = []
     for k in range(1, 60):
         core.advance_holding()
@@ -245,7 +250,7 @@ def test_standin_is_silent_until_a_heartbeat_and_answers_sensors_at_200_hz():
     controls = [m for m in sent if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
     assert len(controls) == 200
     m = controls[0]
-    assert m.mode == board.MODE_REQUIRED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and m.flags == 8
+    assert m.mode == board.MODE_REQUIRED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and m.flags == 0
     assert m.controls[1] == pytest.approx(-0.05)            # elevator = −0.5 × 0.1 rad/s
     hbs = [m for m in sent if m.get_type() == "HEARTBEAT"]
     assert len(hbs) == 1 and (hbs[0].type, hbs[0].autopilot) == (mavlink2.MAV_TYPE_FIXED_WING,
@@ -330,13 +335,14 @@ def test_the_simulator_drives_a_standin_px4_board_over_a_pty(tmp_path, env, proc
     assert fc["received"]["HIL_SENSOR"] > 500 and fc["received"]["HIL_GPS"] > 20
     assert 0.7 * 250 <= fc["rates_hz"]["HIL_SENSOR"] <= 1.3 * 250
     assert 0.7 * 10 <= fc["rates_hz"]["HIL_GPS"] <= 1.3 * 10
-    # the board's controls were flown through the channel map: elevator = 0.2 of its limit
-    assert link["controls_applied"] > 100 and link["motor_outputs"] == [3]
+    # the board's controls were flown through the channel map: elevator = 0.2 of its limit, in
+    # PX4's sign (+ nose up: δ1 = −0.2 × 25°); flags 0, as PX4 v1.14's HIL_ACTUATOR_CONTROLS stream
+    assert link["controls_applied"] > 100 and link["motor_outputs"] == []
     # disarmed for its first 0.5 s: counted, and the plant waited for the armed board
     assert link["controls_disarmed"] > 10 and rep["started_after_s"] >= link["board_heartbeat"]["at_s"] + 0.25
     assert rep["steps"] == 1500 and rep["rate_hz"] == 250.0   # 6 s, one HIL_SENSOR a step
     _, sim_rows = rundir.read_sim(tmp_path / "run")
-    want = float(np.float32(elevator)) * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad
+    want = -float(np.float32(elevator)) * board.PX4_FW_CHANNEL_MAP.elevator_limit_rad
     assert np.all(sim_rows[:, hc.C_D1] == pytest.approx(want, rel=1e-9))   # the plant starts with them
     # the ground station saw the board's heartbeat, asked it for SYS_HITL, got the answer back
     hbs = [m for m in seen["HEARTBEAT"] if m.get_srcSystem() == 1 and m.get_srcComponent() == 1]

@@ -467,3 +467,49 @@ def test_real_px4_flies_our_sim_in_lockstep_and_ekf2_aligns(tmp_path):
     assert lk["reply_stalls"] <= 1
     assert "PX4 connected" in said + err
 
+
+
+# ------------------------------------------------------------------ board mode = PX4 SITL
+
+@needs_px4
+def test_board_mode_and_px4_sitl_fly_the_same_controls_onto_the_same_surfaces(sc):
+    """A PX4 board in HITL with airframe 1030's outputs (HIL_ACT_FUNCn = its PWM_MAIN_FUNCn)
+    and PX4 SITL send the same HIL_ACTUATOR_CONTROLS for the same outputs: both paths (sitl/
+    board.py + board_process's conversion; sitl/px4/sim_link.py) fly the same δ1 and throttle."""
+    from sitl import board
+    from sitl.board import BoardLink, board_channel_map, parse_channel_map
+    from sitl.simulator import SimulatorCore
+
+    params = airframe.airframe_params(PX4 / "etc", 1030)
+    sitl_map = channel_map(params)
+    hitl = {k.replace("PWM_MAIN_", "HIL_ACT_"): v for k, v in params.items()}
+    hitl_map = channel_map(hitl, prefix="HIL_ACT")
+    assert (hitl_map.elevator, hitl_map.elevator_sign, hitl_map.throttle) == (7, -1.0, 4)
+    cm = parse_channel_map(f"ch_elevator={hitl_map.elevator},ch_throttle={hitl_map.throttle},"
+                           "ch_taileron=5,ch_rudder=2")
+    bmap = board_channel_map(cm)
+    assert (bmap.elevator, bmap.elevator_sign, bmap.throttle) == (7, -1.0, 4)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        c = np.float32(np.concatenate([rng.uniform(-1, 1, 16)])).astype(np.float64)
+        c[4] = abs(c[4])                                      # a motor: [0, 1]
+        # PX4 SITL (SimulatorMavlink: mode 129, flags 1)
+        link = Px4SimLink(sc, sitl_map)
+        link.frames()
+        link.receive(reply(link.wire_us, armed=True))
+        link.step()                                          # armed: the flight starts
+        link.frames()
+        assert link.receive(reply(link.wire_us, c, armed=True))
+        link.step()
+        # HITL board (HilActuatorControls::send: mode custom | armed | HIL, flags 0)
+        bl = BoardLink()
+        bl.receive_board(px4_frame(mavlink2.MAVLink_heartbeat_message(1, 12, 0, 0, 3, 3), 1, 1), 0.0)
+        mode = 1 | MODE_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+        bl.receive_board(px4_frame(mavlink2.MAVLink_hil_actuator_controls_message(99, list(c), mode, 0), 1, 1), 0.1)
+        assert bl.armed and bl.fresh
+        core = SimulatorCore(sc, channel_map=cm, lockstep=False, protocol=hil.Protocol.SENSORS)
+        core.apply_controls(bmap.to_ours(bl.controls, sc))
+        assert core.u == pytest.approx(link.core.u, abs=0, rel=1e-12)
+        assert core.u[0] == pytest.approx(-c[7] * cm.elevator_limit_rad)   # PX4 + nose up = our −δ1
+        assert core.u[3] == pytest.approx(c[4])
+    assert board.PX4_FW_CHANNEL_MAP.ch_elevator == 1                   # the AERT default, for a board

@@ -17,10 +17,11 @@ codec, so the simulator's codec meets an independent one):
 * each HIL_SENSOR answered with HIL_ACTUATOR_CONTROLS at most every 5 ms (deadlines 5 ms apart:
   ~200 Hz from a 250 Hz stream): time_usec = its own boot clock, mode = CUSTOM_MODE_ENABLED |
   HIL_ENABLED | SAFETY_ARMED (not armed during ``--armed-after`` seconds: then every control is
-  0), flags bit i set where HIL_ACT_FUNCi is a motor (101..112, PX4's OutputFunction Motor1..
-  MotorMax), controls in the AERT order of HIL_ACT_FUNC1..4: aileron 0, elevator
-  SI_ELEV_TRIM − SI_PITCH_DAMP × gyro_y (clamped to ±1: pitch damping; its quality does not
-  matter here, its protocol does), rudder 0, throttle SI_THR_TRIM.
+  0), flags 0 (PX4 v1.14 ``src/modules/mavlink/streams/HIL_ACTUATOR_CONTROLS.hpp``,
+  ``HilActuatorControls::send``: ``msg.flags = 0``), controls in the AERT order of
+  HIL_ACT_FUNC1..4: aileron 0, elevator SI_ELEV_TRIM − SI_PITCH_DAMP × gyro_y in PX4's sign
+  (+ pitches the nose up, as ``CA_SV_CSk_TRQ_P`` > 0; clamped to ±1: pitch damping; its
+  quality does not matter here, its protocol does), rudder 0, throttle SI_THR_TRIM.
 
 On SIGTERM/SIGINT it prints a JSON report (counts and measured rates per message type) to
 stdout, and to ``--report FILE``.
@@ -42,7 +43,6 @@ from collections import Counter
 from pymavlink.dialects.v20 import common as mavlink2
 
 #: PX4's OutputFunction range of motors (Motor1 .. Motor12)
-MOTOR_FUNCTIONS = range(101, 113)
 ARMED_MODE = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
               | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
 DISARMED_MODE = ARMED_MODE & ~mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
@@ -133,8 +133,7 @@ class StandinCore:
 
     def _send_controls(self, gyro_y: float, now: float) -> None:
         p = {k: v for k, (v, _) in self.params.items()}
-        funcs = [int(p.get(f"HIL_ACT_FUNC{i + 1}", 0)) for i in range(16)]
-        flags = sum(1 << i for i, f in enumerate(funcs) if f in MOTOR_FUNCTIONS)
+        flags = 0                                            # HilActuatorControls::send
         controls = [0.0] * 16
         armed = self.armed(now)
         if armed:
