@@ -231,6 +231,8 @@ class Px4SimShell:
         except _Stop:
             pass
         finally:
+            if math.isnan(self.t_done):
+                self.t_done = _clock()
             for s, h in old.items():
                 signal.signal(s, h)
             if self.tcp is not None:
@@ -245,6 +247,8 @@ class Px4SimShell:
              "stopped_by": self.stop_reason, "steps": link.core.k if link.core else 0,
              "started_after_s": link.started_after_s, "flight_wall_seconds": wall,
              "real_time_factor": flown_s / wall if wall and wall > 0 else None,
+             "wire_real_time_factor": (link.wire_us * 1e-6 / (self.t_done - self.t_connect)
+                                       if self.t_done > self.t_connect else None),
              "px4_link": link.report(), "tcp": None if self.tcp is None else self.tcp.report()}
         if lat.size:
             r["reply_latency_us"] = {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
