@@ -214,6 +214,7 @@ def test_flight_starts_after_the_first_armed_reply_and_flies_the_elevator(sc):
     link.step()
     assert link.flying and link.started_us == t_armed + 4000
     assert link.started_after_s == pytest.approx((t_armed + 4000 - 4000) * 1e-6)
+    assert link.report()["started_px4_time_us"] == t_armed + 4000      # PX4's clock at t = 0
     msgs = decode(link.frames())
     sens = next(m for m in msgs if m.get_type() == "HIL_SENSOR")
     assert sens.time_usec == t_armed + 4000 and sens.fields_updated == 0x1FFF   # no RESET: PX4 goes on
@@ -330,6 +331,68 @@ def test_channel_map_from_a_parameter_dict():
     assert (m.elevator, m.elevator_sign, m.throttle) == (0, 1.0, 2)       # reversed: + is nose down
     with pytest.raises(airframe.AirframeError):                        # HITL's prefix: none set
         channel_map(params, prefix="HIL_ACT")
+
+
+# ------------------------------------------------------------------ the shell, with a fake PX4
+
+@needs_px4                                  # the channel map comes from the package's airframe
+@pytest.mark.e2e
+def test_sim_shell_flies_a_fake_px4_over_tcp_and_waits_for_it_to_close(tmp_path):
+    """``sim --px4-sitl`` against a TCP client that behaves as SimulatorMavlink: connects,
+    asks for HIL_STATE_QUATERNION, answers nothing for its first steps, then one reply per
+    HIL_SENSOR (disarmed, then armed); the flight runs in lockstep to the end, the sim keeps
+    the link until the client closes and exits 0."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "scripts.cli", "sim", "--px4-sitl", "--hil", f"tcpin:127.0.0.1:{port}",
+         "--px4-dir", str(PX4), "--duration", "1", "--startup-timeout", "300", "--linger", "20",
+         "--out", str(tmp_path / "sim")],
+        cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)
+    try:
+        said = ""
+        deadline = time.time() + 300
+        while time.time() < deadline and sim.poll() is None and "listening" not in said:
+            r, _, _ = select.select([sim.stderr], [], [], 1.0)
+            if r:
+                said += sim.stderr.readline()
+        cli = socket.create_connection(("127.0.0.1", port))
+        cli.sendall(interval_request() + px4_frame(mavlink2.MAVLink_heartbeat_message(0, 12, 0, 0, 0, 3)))
+        mav = mavlink2.MAVLink(None)
+        n_sensor, answered, times = 0, 0, []
+        cli.settimeout(3.0)
+        while True:
+            try:
+                data = cli.recv(65536)
+            except TimeoutError:                             # silent: the flight is over
+                break
+            for m in mav.parse_buffer(data) or []:
+                if m.get_type() != "HIL_SENSOR":
+                    continue
+                n_sensor += 1
+                times.append(m.time_usec)
+                if n_sensor > 10:                           # PX4's outputs start late
+                    cli.sendall(reply(m.time_usec, [0.0] * 16, armed=answered >= 50))
+                    answered += 1
+            if sim.poll() is not None or not data:
+                break
+        assert sim.poll() is None                            # lingering: the link is PX4's to close
+        cli.close()
+        _, err = sim.communicate(timeout=30)
+    finally:
+        if sim.poll() is None:
+            os.killpg(sim.pid, signal.SIGKILL)
+            sim.communicate(timeout=5)
+    assert sim.returncode == 0, err[-2000:]
+    rep = json.loads((tmp_path / "sim" / "sim_report.json").read_text())
+    lk = rep["px4_link"]
+    assert rep["steps"] == 250 and lk["flight_steps"] == 250           # 1 s at 250 Hz, from the arming
+    assert lk["reply_stalls"] == 0 and lk["replies_armed"] >= 250
+    assert lk["hil_state_quaternion_interval_us"] == 5000 and lk["px4"] == {"sysid": PX4_SYSID, "compid": 1}
+    assert np.all(np.diff(times) == 4000) and times[0] == 4000        # one HIL_SENSOR a step, in order
+    assert "flight flown" in err
 
 
 # ------------------------------------------------------------------ e2e: the real PX4 on our sim

@@ -206,7 +206,9 @@ class Px4SimLink:
 
     @property
     def started_after_s(self) -> float | None:
-        """Simulated time from the first HIL_SENSOR to the flight's step 0 [s]."""
+        """Simulated time from the first HIL_SENSOR to the flight's step 0 [s]. PX4's clock
+        (hrt, ``time_boot_ms`` of its MAVLink streams) reads ``started_us`` at the flight's
+        step 0, so flight time t = PX4 time − ``started_us`` (report: ``started_px4_time_us``)."""
         return None if self.started_us is None else (self.started_us - self.period_us) * 1e-6
 
     def flight_time_s(self) -> float:
@@ -390,7 +392,8 @@ class Px4SimLink:
                 "px4_heartbeat": self.px4_heartbeat, "commands": self.commands,
                 "hil_state_quaternion_interval_us": self.hsq_interval_us,
                 "first_reply_s": None if self.first_reply_us is None else self.first_reply_us * 1e-6,
-                "started_after_s": self.started_after_s, "flight_steps": None if c is None else c.k,
+                "started_after_s": self.started_after_s, "started_px4_time_us": self.started_us,
+                "flight_steps": None if c is None else c.k,
                 "replies": self.replies, "replies_armed": self.replies_armed, "reply_stalls": self.reply_stalls,
                 "replies_refused": dict(self.stale), "last_mode": self.last_mode, "last_flags": self.last_flags,
                 "sent": dict(self.sent), "from_px4": dict(self.from_px4),
