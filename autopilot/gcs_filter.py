@@ -25,9 +25,9 @@ import enum
 
 from pymavlink.dialects.v20 import common as mav
 
-from sitl.framing import HEADER_V1, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V1, STX_V2
-from sitl.framing import MIN_FRAME_V1 as MIN_FRAME  # the smallest frame: MAVLink 1, empty payload
-from sitl.hil import x25_crc
+from sitl.link.framing import HEADER_V1, HEADER_V2, IFLAG_SIGNED, MIN_FRAME_V2, SIGNATURE_LEN, STX_V1, STX_V2
+from sitl.link.framing import MIN_FRAME_V1 as MIN_FRAME  # the smallest frame: MAVLink 1, empty payload
+from sitl.link.hil import x25_crc
 
 #: msgid -> (CRC_EXTRA, longest payload: every field, extensions included) [bytes]
 _MSGS: dict[int, tuple[int, int]] = {i: (c.crc_extra, c.unpacker.size) for i, c in mav.mavlink_map.items()}
@@ -42,7 +42,7 @@ class GcsDrop(enum.Enum):
     UNKNOWN_MSG = "unknown_msgid"
     BAD_CRC = "bad_crc"
     WRONG_SOURCE = "wrong_source"
-    #: parsed, but every frame in it failed the signature check (:mod:`sitl.signing`,
+    #: parsed, but every frame in it failed the signature check (:mod:`sitl.link.signing`,
     #: counted there per verdict); returned by ``GroundStation.receive_datagram`` only
     SIGNING_REJECTED = "signing_rejected"
 

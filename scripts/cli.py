@@ -1,4 +1,4 @@
-"""``saucer-sitl``: the one console entry point (command-line contract of DEVELOPERS.md).
+"""``saucer-sitl``: the one console entry point (command-line contract: docs/command-line.md).
 
 Exit status: 0 success, 1 a flight diverged or a check failed (or one of ``fly``'s processes
 ended early), 2 bad usage or bad input, 130 / 143 ``fly`` or ``campaign`` stopped by SIGINT / SIGTERM.
@@ -20,7 +20,7 @@ SUBCOMMANDS = (
     ("compare", compare, "tables: proposed vs comparators, 64 uncertainty corners, smoothness"),
     ("sim", sim, "the plant-simulator process on its own"),
     ("autopilot", autopilot, "the autopilot process on its own"),
-    ("report", report, "PNG figures like the paper's Figures 3-9 and a metrics summary"),
+    ("report", report, "PNG figures like the paper's Figures 3-10 and a metrics summary"),
     ("campaign", campaign, "Monte Carlo / sweep campaign of many flights (see sitl/campaign/)"),
     ("bench", bench, "benchmarks: real-time factors measured side by side in one run"),
     ("faults", faults, "table: tracking error vs link loss and delay (real time through a fault relay)"),
@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from autopilot.core import AutopilotCore  # noqa: F401  (import errors surface as crashes, not usage)
-    from sitl.endpoints import EndpointError
+    from sitl.link.endpoints import EndpointError
     from sitl.parameters import ParameterError
     from sitl.scenario import ScenarioError
 

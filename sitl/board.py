@@ -44,7 +44,7 @@ aileron [0] and rudder [2] are PX4's roll and yaw effectors, which the symmetric
 δ2LR and split drag rudders δ3 of our longitudinal plant are not: those keep the scenario's
 fixed values. ``--channel-map`` changes the indices.
 
-The core takes whole frames (the stream parser's, :mod:`sitl.stream`) and ``now`` [s, the
+The core takes whole frames (the stream parser's, :mod:`sitl.link.stream`) and ``now`` [s, the
 shell's monotonic clock], and returns frames; it owns no socket and reads no clock.
 """
 
@@ -58,8 +58,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl import hil
-from sitl.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, STX_V2, msgid_of
+from sitl.link import hil
+from sitl.link.framing import CRC_LEN, HEADER_V2, IFLAG_SIGNED, STX_V2, msgid_of
 from sitl.parameters import ParamBlock, ParameterError, param
 
 
@@ -285,7 +285,7 @@ class BoardLink:
                                     m.custom_mode, m.system_status, m.mavlink_version, now)
 
     def _controls(self, frame: bytes) -> None:
-        """HIL_ACTUATOR_CONTROLS (the codec of :mod:`sitl.hil`): applied when armed in HIL."""
+        """HIL_ACTUATOR_CONTROLS (the codec of :mod:`sitl.link.hil`): applied when armed in HIL."""
         got = hil.decode(frame)
         if isinstance(got, hil.Drop):
             self.refused[got.value] += 1

@@ -1,4 +1,4 @@
-"""Our simulator as PX4 v1.14 SITL's simulator (sitl/px4/sim_link.py, sitl/tcp_link.py,
+"""Our simulator as PX4 v1.14 SITL's simulator (sitl/px4/sim_link.py, sitl/link/tcp_link.py,
 sitl/px4/airframe.py, sitl/px4/sim_process.py): the link core with literal frames, the channel
 map read from the real airframe files, and (e2e) the real PX4 binary flying our ``sim``.
 
@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl import endpoints, hil, scenario
+from sitl import geodesy, scenario
+from sitl.link import endpoints, hil
 from sitl.px4 import airframe
 from sitl.px4.airframe import Px4ChannelMap, channel_map, px4_channel_map
 from sitl.px4.paths import bin_dir, gcs_port, px4_dir, sim_port
@@ -192,7 +193,7 @@ def test_held_phase_is_steady_level_flight_with_noise(sc):
     vn = np.array([m.vn for m in gps]) / 100
     assert vn.mean() == pytest.approx(v, abs=0.05) and abs(np.mean([m.ve for m in gps])) < 5
     lat = np.array([m.lat for m in gps]) * 1e-7
-    north = (lat - sc.geodesy.lat0_deg) * math.pi / 180 * hil.EARTH_RADIUS_M
+    north = (lat - sc.geodesy.lat0_deg) * math.pi / 180 * geodesy.EARTH_RADIUS_M
     t = np.array([m.time_usec for m in gps]) * 1e-6
     slope = np.polyfit(t, north, 1)[0]
     assert slope == pytest.approx(v, rel=0.01)              # position advances at V
@@ -263,7 +264,7 @@ def test_tcpin_endpoint_parses_and_is_loopback_by_default():
 
 
 def test_tcp_link_cuts_the_stream_into_frames():
-    from sitl.tcp_link import TcpLink, listen, parse_tcp
+    from sitl.link.tcp_link import TcpLink, listen, parse_tcp
 
     srv = listen(parse_tcp("tcpin:127.0.0.1:0"))
     cli = socket.create_connection(srv.getsockname())

@@ -1,9 +1,9 @@
-"""The byte-stream receive path (:mod:`sitl.stream`): known answers, then the fuzz acceptance
+"""The byte-stream receive path (:mod:`sitl.link.stream`): known answers, then the fuzz acceptance
 of issue 12 on real traffic.
 
 The traffic is recorded from the two cores flying each other in memory in real-time mode
 (HIL_STATE, HIL_ACTUATOR_CONTROLS and the TIMESYNC requests and answers, exactly the bytes
-the cores produce), re-packed by pymavlink as signed MAVLink 2 (with :mod:`sitl.signing`'s
+the cores produce), re-packed by pymavlink as signed MAVLink 2 (with :mod:`sitl.link.signing`'s
 key set-up) and as MAVLink 1. The fuzz oracle is the construction: each stream is built from
 known frames and known mutations, so the frames that must come out, the bytes that must be
 garbage and the number of start bytes that must be judged as drops are known before the
@@ -26,11 +26,12 @@ from pymavlink.dialects.v20 import common as m2
 
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
-from sitl import hil, scenario
+from sitl import scenario
 from sitl.flight import in_process
-from sitl.signing import Signing
+from sitl.link import hil
+from sitl.link.signing import Signing
+from sitl.link.stream import COUNTERS, FRAME_MAX, StreamParser
 from sitl.simulator import SimulatorCore
-from sitl.stream import COUNTERS, FRAME_MAX, StreamParser
 
 STARTS = (m2.PROTOCOL_MARKER_V1, m2.PROTOCOL_MARKER_V2)
 DROPS = ("bad_crc", "bad_length", "unknown_msgid", "truncated")

@@ -60,7 +60,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     cores around them (whole core step minus those four calls)."""
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore, autopilot_step, guarded_compute
-    from sitl import hil
+    from sitl.link import hil
     from sitl.simulator import SimulatorCore, sim_advance, sim_sense, sim_take_and_fly
 
     sim = SimulatorCore(sc)
@@ -72,7 +72,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     _, t_us, v = hil.decode_state(frame, hil.SIM_SYSID, hil.SIM_COMPID)
     _, _, c = hil.decode_controls(reply, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
     fields = sim_sense(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.geo)
-    m = hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15])
+    m = hil.state_measurement(v)
     row, buf = np.zeros(sim.history.shape[1]), np.empty(hil.FRAME_MAX, np.uint8)
     x, u, s_est, s_ctrl = sim.x.copy(), sim.u.copy(), ap.s_est.copy(), ap.s_ctrl.copy()
 
@@ -83,7 +83,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
            + t(lambda: hil.decode_controls(reply, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)))
     codec = dec + (t(lambda: hil.state_frame_into(buf, fields, 0, 1, 200))
                    + t(lambda: hil.controls_frame_into(buf, t_us, c, 160, 1, 0, 1, 1)))
-    conv = (t(lambda: hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15]))
+    conv = (t(lambda: hil.state_measurement(v))
             + t(lambda: hil.controls_to_actuators(c, sim.cmap)))
     controller = t(lambda: guarded_compute(ap.kind, ap.pc, ap.s_est, ap.s_ctrl, m, 450.0, ap.u_fixed,
                                            ap.cmap, ap.period_s, ap._ring, 0, 0))
@@ -105,7 +105,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
 
 
 def bench_stream(sc, repeat: int, steps: int = 5000) -> dict:
-    """Per-frame cost of the byte-stream receive path (:class:`sitl.stream.StreamParser`, then
+    """Per-frame cost of the byte-stream receive path (:class:`sitl.link.stream.StreamParser`, then
     the core) beside the UDP path (the core's receive alone), in memory, interleaved runs.
 
     The traffic is a lockstep flight's own frames (HIL_STATE 68 bytes, HIL_ACTUATOR_CONTROLS
@@ -116,8 +116,8 @@ def bench_stream(sc, repeat: int, steps: int = 5000) -> dict:
     parser per direction; the difference is the stream path's cost of the step's two frames."""
     from autopilot.controller import ControllerParams
     from autopilot.core import AutopilotCore
+    from sitl.link.stream import StreamParser
     from sitl.simulator import SimulatorCore
-    from sitl.stream import StreamParser
 
     sc = dataclasses.replace(sc, duration_s=steps * sc.period_us * 1e-6)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
@@ -212,15 +212,15 @@ def bench_udp(sc, repeat: int, placements) -> dict:
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
     (default placement), interleaved; and per frame [µs], what a side adds for one frame it
-    sends (:meth:`sitl.hil_link.HilLinkGuard.seal`) and one it receives (``accept``: peer,
+    sends (:meth:`sitl.link.hil_link.HilLinkGuard.seal`) and one it receives (``accept``: peer,
     signature, stream, re-framing for the core), against ``accept`` unsigned (peer only)."""
     import json
     import os
 
     from autopilot.controller import ControllerParams
     from sitl.flight.launcher import fly_two_process
-    from sitl.hil_link import HilLinkGuard
-    from sitl.signing import Signing
+    from sitl.link.hil_link import HilLinkGuard
+    from sitl.link.signing import Signing
 
     state, _ = _wire_frames()
     peer = ("127.0.0.1", 9)
@@ -256,29 +256,27 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
 
 # ------------------------------------------------------------- transport alone (ping-pong)
 
-class _EchoSimCore:
-    """Stands in for SimulatorCore in the real SimulatorShell: same-size frames, no work."""
+def _echo_sim_core(frame: bytes, steps: int):
+    """A SimulatorCore for the real SimulatorShell that does no work: it sends ``frame`` each
+    step and takes any datagram as the reply. A subclass, so every attribute the shell reads
+    (counters, reports, protocol) is the real core's and cannot drift from it."""
+    from sitl.scenario import load
+    from sitl.simulator import SimulatorCore
 
-    def __init__(self, frame: bytes, steps: int) -> None:
-        from collections import Counter
+    class EchoSimCore(SimulatorCore):
+        def state_frame(self) -> bytes:
+            return frame
 
-        from sitl.simulator import Rejected
+        def frames(self) -> list[bytes]:
+            return [frame]
 
-        self.frame, self.steps, self.k, self.period_us = frame, steps, 0, 1000
-        self.rejected, self.replies, self.held, self.late, self.duplicates = Rejected(Counter()), 0, 0, 0, 0
-        self.last_drop, self.diverged, self.fresh = None, False, False
-        self.history = np.zeros((1, 13))
+        def receive(self, data: bytes) -> bool:
+            self.k += 1
+            self.replies += 1
+            return True
 
-    t_us = property(lambda self: self.k * self.period_us)
-    done = property(lambda self: self.k >= self.steps)
-
-    def state_frame(self) -> bytes:
-        return self.frame
-
-    def receive(self, data: bytes) -> bool:
-        self.k += 1
-        self.replies += 1
-        return True
+    sc = load()
+    return EchoSimCore(dataclasses.replace(sc, duration_s=steps * sc.period_us * 1e-6))
 
 
 class _EchoAutopilotCore:
@@ -302,7 +300,7 @@ class _EchoAutopilotCore:
 
 def _wire_frames() -> tuple[bytes, bytes]:
     """A HIL_STATE and a HIL_ACTUATOR_CONTROLS of the sizes a flight sends (68 and 93 bytes)."""
-    from sitl import hil
+    from sitl.link import hil
 
     state = (5_000_000, 0.0, 0.03, 0.0, 0.0, 0.01, 0.0, 473977420, 85455940, 400_000, 3000, 0, -10,
              -20, 0, -1000)
@@ -316,14 +314,14 @@ def pingpong_child(role: str, port: int, steps: int) -> None:
     """One side of the transport ping-pong: the real process shell around an echo core."""
     import asyncio
 
-    from sitl import endpoints
+    from sitl.link import endpoints
 
     endpoints.install_event_loop_policy()
     state, reply = _wire_frames()
     if role == "sim":
         from sitl.process import SimulatorShell
 
-        shell = SimulatorShell(_EchoSimCore(state, steps), endpoints.parse(f"udpout:127.0.0.1:{port}"),
+        shell = SimulatorShell(_echo_sim_core(state, steps), endpoints.parse(f"udpout:127.0.0.1:{port}"),
                                timeout_s=10.0, progress_s=1e9)
         asyncio.run(shell.run())
         print(f"{shell.wall_s!r}", flush=True)

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl import hil
+from sitl.link import hil
 
 MOTOR1, MOTOR_MAX = 101, 112
 SERVO1, SERVO_MAX = 201, 208

@@ -1,7 +1,7 @@
 """The simulator's side of PX4 SITL's lockstep link (sans-IO core): what Gazebo does for PX4.
 
 PX4 v1.14's ``simulator_mavlink`` (``src/modules/simulation/simulator_mavlink/
-SimulatorMavlink.cpp``) connects to its simulator over TCP (:mod:`sitl.tcp_link`) and reads:
+SimulatorMavlink.cpp``) connects to its simulator over TCP (:mod:`sitl.link.tcp_link`) and reads:
 
     HIL_SENSOR   ``handle_message_hil_sensor``: with ``id`` 0 it sets PX4's clock to
                  ``time_usec`` (``px4_clock_settime``) and lets the lockstep scheduler run one
@@ -77,9 +77,10 @@ from collections import Counter
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl import hil
+from sitl import geodesy
 from sitl.aircraft import MU, P_G, P_V, THETA, TRACK, H, Q
-from sitl.framing import HEADER_V2, STX_V2, msgid_of
+from sitl.link import hil
+from sitl.link.framing import HEADER_V2, STX_V2, msgid_of
 from sitl.plant import TRUTH_FX, TRUTH_FZ, initial_state, truth
 from sitl.px4.airframe import Px4ChannelMap
 from sitl.scenario import Scenario
@@ -280,8 +281,8 @@ class Px4SimLink:
         tr = self.truth(t)
         psi = float(self.geo[2])
         q = euler_to_quaternion(0.0, tr["theta_rad"], psi)
-        lat, lon = hil.lat_lon_deg(tr["track_m"] * math.cos(psi), tr["track_m"] * math.sin(psi), self.geo)
-        vn, ve, vd = hil.velocity_ned(self.v, tr["mu_rad"], psi)
+        lat, lon = geodesy.lat_lon_deg(tr["track_m"] * math.cos(psi), tr["track_m"] * math.sin(psi), self.geo)
+        vn, ve, vd = geodesy.velocity_ned(self.v, tr["mu_rad"], psi)
         mg = 1000.0 / hil.G0_M_S2
         m = mavlink2.MAVLink_hil_state_quaternion_message(
             t, [float(v) for v in q], 0.0, tr["q_rad_s"], 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)),
@@ -378,7 +379,7 @@ class Px4SimLink:
         t0 = self.wire_us + self.period_us
         d = self._held_track_m(t0)
         psi = float(self.geo[2])
-        lat, lon = hil.lat_lon_deg(d * math.cos(psi), d * math.sin(psi), self.geo)
+        lat, lon = geodesy.lat_lon_deg(d * math.cos(psi), d * math.sin(psi), self.geo)
         self._track_at_start_m = d
         sc = dataclasses.replace(self.sc, geodesy=self.sc.geodesy.replace(lat0_deg=lat, lon0_deg=lon))
         self.core = SimulatorCore(sc, sysid=self.sysid, compid=self.compid, lockstep=False,

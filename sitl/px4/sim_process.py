@@ -2,7 +2,7 @@
 
 It listens on ``tcpin:HOST:PORT`` (PX4 instance N connects to 127.0.0.1:4560 + N), accepts
 PX4, and feeds :class:`sitl.px4.sim_link.Px4SimLink`: each step's frames go out, PX4's frames
-come in through the stream parser (:mod:`sitl.tcp_link`), and the link says when to step.
+come in through the stream parser (:mod:`sitl.link.tcp_link`), and the link says when to step.
 
     lockstep (default)  before PX4's first HIL_ACTUATOR_CONTROLS the steps go at the sensor
                         rate on the wall clock (PX4 is still starting its modules; Gazebo's
@@ -31,12 +31,12 @@ import time
 
 import numpy as np
 
-from sitl import endpoints, hil
 from sitl import history as hc
+from sitl.link import endpoints, hil
+from sitl.link.tcp_link import TcpEndpoint, TcpLink, listen
 from sitl.px4.airframe import Px4ChannelMap
 from sitl.px4.sim_link import Px4SimLink
 from sitl.scenario import Scenario
-from sitl.tcp_link import TcpEndpoint, TcpLink, listen
 from telemetry import rundir
 
 _clock = time.perf_counter

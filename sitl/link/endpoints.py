@@ -3,11 +3,11 @@
     udpin:HOST:PORT   bind HOST:PORT and answer whoever sends (peer learnt from traffic)
     udpout:HOST:PORT  send to HOST:PORT from an ephemeral local port
     udp:HOST:PORT     same as udpin (pymavlink's meaning)
-    tcpin:HOST:PORT   listen on HOST:PORT and accept one TCP client (:mod:`sitl.tcp_link`; PX4
+    tcpin:HOST:PORT   listen on HOST:PORT and accept one TCP client (:mod:`sitl.link.tcp_link`; PX4
                       SITL connects to its simulator so, 127.0.0.1:4560 + instance)
 
     /dev/ttyACM0,921600 / serial:/dev/ttyUSB0:57600 / COM3,57600
-                      a serial device at a baud rate (:mod:`sitl.serial_link`: a byte
+                      a serial device at a baud rate (:mod:`sitl.link.serial_link`: a byte
                       stream cut into frames, offered to the shells as a socket)
 
 Other schemes are refused with a message that lists these.
@@ -27,9 +27,16 @@ import asyncio
 import ipaddress
 import re
 import socket
+import time
 from dataclasses import dataclass
 
-from sitl.serial_link import DEFAULT_BAUD, SerialEndpoint, SerialLink
+from sitl.link.hil_link import HilLinkGuard
+from sitl.link.serial_link import DEFAULT_BAUD, SerialEndpoint, SerialLink
+
+#: HIL receive size [bytes]: a MAVLink 2 frame is at most 280 bytes (sitl.link.framing.FRAME_MAX);
+#: anything longer is refused as BAD_LENGTH whether cut here or not. (Stock asyncio's
+#: datagram transport reads 256 KiB per datagram.)
+RECV_SIZE = 2048
 
 
 class EndpointError(ValueError):
@@ -100,11 +107,11 @@ def warning(who: str, what: str, host: str) -> str | None:
 
 def parse(spec: str) -> Endpoint | SerialEndpoint:
     """Parse ``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` / ``udp:HOST:PORT``, or a serial device
-    (``DEVICE,BAUD``, ``DEVICE:BAUD``, ``serial:DEVICE:BAUD``, ``DEVICE``; :mod:`sitl.serial_link`)."""
+    (``DEVICE,BAUD``, ``DEVICE:BAUD``, ``serial:DEVICE:BAUD``, ``DEVICE``; :mod:`sitl.link.serial_link`)."""
     if spec.startswith("serial:") or spec.startswith("/") or re.match(r"(?i)^com\d+", spec):
         return parse_serial(spec)
-    if spec.startswith("tcpin:"):            # a TCP server, PX4 SITL's simulator side (sitl/tcp_link.py)
-        from sitl.tcp_link import parse_tcp
+    if spec.startswith("tcpin:"):            # a TCP server, PX4 SITL's simulator side (sitl/link/tcp_link.py)
+        from sitl.link.tcp_link import parse_tcp
 
         try:
             return parse_tcp(spec)
@@ -192,3 +199,12 @@ def install_event_loop_policy() -> str:
         return "uvloop"
     except ImportError:  # pragma: no cover
         return "asyncio"
+
+
+def prepare_hil_guard(guard: HilLinkGuard, ep: Endpoint | SerialEndpoint) -> None:
+    """Before the HIL link opens: signing timestamps are Unix time (the offset from the
+    monotonic clock, set once), and a serial device binds its one other end."""
+    if guard.signing is not None:
+        guard.signing.unix_offset_s = time.time() - time.monotonic()
+    if ep.mode == "serial" and guard.peer is None:   # a cable has one other end
+        guard.peer, guard.bound_by = (ep.device, ep.baud), "serial device"

@@ -3,7 +3,7 @@
 A serial line is a byte stream, not a datagram link: frames arrive split and glued together,
 with line noise between them, at ``baud / 10`` bytes per second (8N1: a start bit, eight data
 bits, a stop bit). :class:`SerialLink` reads what the device holds, cuts it into MAVLink frames
-with the stream parser (:class:`sitl.stream.StreamParser`: partial frames kept, noise skipped
+with the stream parser (:class:`sitl.link.stream.StreamParser`: partial frames kept, noise skipped
 by resynchronising on the next start byte, each kind of drop counted) and offers them one at a
 time through the same three calls the shells make on a UDP socket (``recvfrom``, ``sendto``,
 ``fileno``), so the hot paths of both processes are the same code over UDP and over serial.
@@ -11,7 +11,7 @@ What a read brought beyond the first frame waits in :attr:`SerialLink.pending`; 
 answers one datagram per readable event asks it before returning (the event loop only calls
 again when *new* bytes arrive).
 
-Connection strings (:func:`sitl.endpoints.parse`), as pymavlink and MAVProxy write them::
+Connection strings (:func:`sitl.link.endpoints.parse`), as pymavlink and MAVProxy write them::
 
     /dev/ttyACM0,921600        DEVICE,BAUD (MAVProxy's --master); also DEVICE:BAUD
     serial:/dev/ttyUSB0:57600  serial:DEVICE:BAUD (also serial:DEVICE,BAUD)
@@ -20,7 +20,7 @@ Connection strings (:func:`sitl.endpoints.parse`), as pymavlink and MAVProxy wri
 
 The device is opened with pyserial, exclusively (a second process opening it fails with "busy"),
 raw, non-blocking. A device that does not exist, is busy, may not be opened (not in the
-``dialout`` group) or refuses the baud rate is a :class:`sitl.endpoints.EndpointError` naming
+``dialout`` group) or refuses the baud rate is a :class:`sitl.link.endpoints.EndpointError` naming
 which (exit status 2).
 
 Wire arithmetic (:func:`wire_time_s`, :func:`max_rate_hz`): a frame of n bytes occupies the
@@ -39,7 +39,7 @@ import os
 from collections import deque
 from dataclasses import dataclass
 
-from sitl.framing import MIN_FRAME_V2, SIGNATURE_LEN
+from sitl.link.framing import MIN_FRAME_V2, SIGNATURE_LEN
 
 #: pymavlink's default baud rate for a device named without one (mavutil.mavlink_connection)
 DEFAULT_BAUD = 115200
@@ -101,10 +101,11 @@ def frame_bytes(payload_len: int, signed: bool = False) -> int:
 def hil_step_bytes(signed: bool = False) -> dict[str, int]:
     """Bytes each control step puts on each direction of the HIL line (HIL_STATE down to the
     autopilot, HIL_ACTUATOR_CONTROLS up), at their longest."""
-    from sitl import hil
+    from sitl.link import hil
 
-    return {"state": frame_bytes(hil._ST_LEN, signed), "controls": frame_bytes(hil._AC_LEN, signed),
-            "timesync": frame_bytes(hil._TS_LEN, signed)}
+    return {"state": frame_bytes(hil.HIL_STATE.length, signed),
+            "controls": frame_bytes(hil.HIL_ACTUATOR_CONTROLS.length, signed),
+            "timesync": frame_bytes(hil.TIMESYNC.length, signed)}
 
 
 def rate_limit_hz(baud: float, signed: bool = False, timesync_hz: float = 10.0) -> float:
@@ -117,7 +118,7 @@ def rate_limit_hz(baud: float, signed: bool = False, timesync_hz: float = 10.0) 
 def check_serial_rate(baud: float, rate_hz: float, speed: float = 1.0, signed: bool = False) -> None:
     """Refuse (EndpointError, exit 2) a real-time rate the line cannot carry, naming the highest
     one that fits. ``speed``: the real-time factor (at 2x, twice the frames per wall second)."""
-    from sitl.endpoints import EndpointError
+    from sitl.link.endpoints import EndpointError
 
     limit = rate_limit_hz(baud, signed) / speed
     if rate_hz <= limit:
@@ -150,7 +151,7 @@ class SerialLink:
     """
 
     def __init__(self, ep: SerialEndpoint, parser=None, port=None) -> None:
-        from sitl.stream import StreamParser
+        from sitl.link.stream import StreamParser
 
         self.ep = ep
         self.port = port if port is not None else open_serial(ep)
@@ -245,7 +246,7 @@ def open_serial(ep: SerialEndpoint):
     """Open ``ep`` with pyserial: exclusive, raw, non-blocking; EndpointError naming what is wrong."""
     import serial
 
-    from sitl.endpoints import EndpointError
+    from sitl.link.endpoints import EndpointError
 
     if not os.path.exists(ep.device) and not ep.device.upper().startswith("COM"):
         hint = " (is the board plugged in? see ls /dev/serial/by-id)" if ep.device.startswith("/dev/tty") else ""
