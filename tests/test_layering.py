@@ -6,9 +6,10 @@ and ``__import__`` / ``importlib.import_module`` of a literal name), nothing is 
 The rules:
 
 * a core module (``sitl/*`` but the harness ``sitl/flight/``, ``sitl/campaign/``,
-  ``sitl/px4/``; ``autopilot/*``; not a shell) imports neither ``scripts``, ``telemetry``, the
-  harness, a shell, what the shells share (``sitl.shell``), nor the link's I/O (its
-  endpoints: sockets and serial devices); a ``sitl`` module imports no ``autopilot`` module;
+  ``sitl/px4/`` (but its link core, :data:`PX4_CORES`); ``autopilot/*``; not a shell)
+  imports neither ``scripts``, ``telemetry``, the harness, a shell, what the shells share
+  (``sitl.shell``), nor the link's I/O (its endpoints: sockets and serial devices); a
+  ``sitl`` module imports no ``autopilot`` module;
 * the autopilot imports from ``sitl`` only the link (``sitl.link``), the parameter blocks
   (``sitl.parameters``), the aircraft's nominal model (``sitl.aircraft``) and the scenario's
   schedule (``sitl.scenario``), and ``sitl.numba_cache``, which every package runs first;
@@ -38,11 +39,14 @@ PACKAGES = ("sitl", "autopilot", "telemetry", "scripts")
 HARNESS = ("sitl.flight", "sitl.campaign", "sitl.px4")
 #: The processes' I/O wrappers: the simulator, the simulator driving a board, the autopilot,
 #: and the stand-in board (a process of its own on a serial line).
-SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process", "sitl.boards.px4_standin")
+SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process", "sitl.boards.px4_standin",
+          "sitl.px4.sim_process")
+#: The PX4 SITL link's sans-IO core inside the PX4 harness package (its shell is in SHELLS).
+PX4_CORES = ("sitl.px4.sim_link", "sitl.px4.airframe")
 #: What the simulator shells share (ending a run, the warm-up): shells import it, cores not.
 SHELL_SHARED = ("sitl.shell",)
 #: The link's I/O: UDP endpoints and serial devices (imported by shells and the harness).
-LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link")
+LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link", "sitl.link.tcp_link")
 #: What the autopilot may import from sitl (the module docstring).
 AUTOPILOT_FROM_SITL = ("sitl.link", "sitl.parameters", "sitl.aircraft", "sitl.scenario", "sitl.numba_cache")
 #: The telemetry a shell may import: its writers.
@@ -102,10 +106,12 @@ def layer(name: str) -> str:
     top = name.split(".")[0]
     if top in ("scripts", "telemetry"):
         return "cli" if top == "scripts" else "telemetry"
-    if _within(name, HARNESS):
-        return "harness"
+    if _within(name, PX4_CORES):
+        return "core"
     if _within(name, SHELLS + SHELL_SHARED):
         return "shell"
+    if _within(name, HARNESS):
+        return "harness"
     if _within(name, LINK_IO):
         return "link-io"
     return "core"
@@ -124,7 +130,7 @@ def broken_rule(importer: str, imported: str) -> str | None:
             return "a core imports telemetry"
         if _within(imported, ("telemetry",)) and not _within(imported, TELEMETRY_WRITERS):
             return "a shell imports telemetry other than its writers"
-        if _within(imported, HARNESS):
+        if layer(imported) == "harness":
             return "a core imports the harness"
         shell = [s for s in SHELLS if _within(imported, (s,))]   # a shell package's modules share it
         if shell and not _within(importer, shell):
@@ -137,7 +143,7 @@ def broken_rule(importer: str, imported: str) -> str | None:
             and not _within(imported, AUTOPILOT_FROM_SITL)):
         return ("the autopilot imports from sitl only the link, the parameter blocks, the aircraft's "
                 "nominal model and the scenario's schedule")
-    if top == "telemetry" and _within(imported, HARNESS):
+    if top == "telemetry" and layer(imported) == "harness":
         return "telemetry imports the harness"
     if (top == "scripts" and importer not in (*SHARED_CLI, DISPATCH) and _within(imported, ("scripts",))
             and imported not in SHARED_CLI and imported != importer):
