@@ -27,6 +27,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     scenario_args(p)
     controller_args(p)
     p.add_argument("--in-process", action="store_true", help="fly the same closed loop in one process")
+    p.add_argument("--autopilot", choices=("ours", "px4"), default="ours",
+                   help="flight controller: ours (default: the --controller law in our autopilot process) or px4: "
+                        "a PX4 SITL build (--px4) flies our plant as its simulator (see docs/px4.md)")
+    p.add_argument("--px4", metavar="DIR",
+                   help="--autopilot px4: PX4 SITL directory with bin/px4 and etc/ (a build/px4_sitl_default "
+                        "or a package; default $SAUCER_PX4_DIR, else ../shared/px4-sitl-v1.14.0 beside the repo)")
+    p.add_argument("--px4-instance", type=int, metavar="N",
+                   help="--autopilot px4: PX4 instance number (default: the first free one of 40-199)")
     p.add_argument("--real-time", action="store_true", help="step the simulator on the wall clock")
     p.add_argument("--protocol", choices=("state", "sensors"), default="state",
                    help="HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS) flown through the autopilot's INS")
@@ -148,10 +156,59 @@ def metrics_table(m: dict) -> str:
     return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
 
 
+def px4_lines(s: dict) -> str:
+    """The PX4 flight's own lines: instance, alignment, arming, mode, EKF2 against the truth."""
+    px = s.get("px4", {})
+    ekf = px.get("ekf2", {})
+
+    def fig(key, unit):
+        v = ekf.get(key) or {}
+        return f"{v['max_abs']:.3f} / {v['rms']:.3f} {unit}" if v.get("n") else "—"
+    rows = [("PX4 instance / mode", f"{px.get('instance')} / {px.get('mode')}"),
+            ("aligned / armed (PX4 time)", f"{px.get('aligned_after_s')} s / {px.get('armed_after_s')} s"),
+            ("EKF2 altitude err max / rms", fig("altitude_m", "m")),
+            ("EKF2 pitch err max / rms", fig("pitch_deg", "deg")),
+            ("EKF2 v_down err max / rms", fig("vertical_speed_m_s", "m/s")),
+            ("EKF2 airspeed err max / rms", fig("airspeed_m_s", "m/s")),
+            ("ULog", str(px.get("ulog")))]
+    return "\n".join(f"  {a:<36}  {b}" for a, b in rows)
+
+
+def run_px4(args, sc) -> int:
+    """``fly --autopilot px4`` (:mod:`sitl.flight.px4_flight`)."""
+    from sitl.flight import px4_flight
+    from sitl.px4 import instance as px4i
+
+    for flag, bad in (("--in-process", args.in_process), ("--link pty", args.link != "udp"),
+                      ("--rerun", getattr(args, "rerun", "off") != "off")):
+        if bad:
+            raise UsageError(f"--autopilot px4: {flag} is not supported (PX4 is its own process)")
+    try:
+        px4i.resolve_px4_dir(args.px4)
+    except px4i.Px4Error as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        summary, out, status = px4_flight.fly_px4(sc, args.scenario, args.out, px4_dir=args.px4,
+                                                  instance=args.px4_instance, realtime=args.real_time,
+                                                  speed=args.speed, timeout_s=args.timeout)
+    except px4i.Px4Error as exc:
+        emit({"stopped": str(exc), "diverged": True}, args.json, f"saucer-sitl fly: {exc}")
+        return EXIT_FAILED
+    if "stopped" in summary:
+        emit(summary, args.json, f"saucer-sitl fly --autopilot px4: {summary['stopped']}; run dir {out}")
+        return status
+    human = (f"saucer-sitl fly: {sc.name}, PX4 SITL ({summary['mode']}), run dir {out}\n"
+             + metrics_table(summary) + "\n" + px4_lines(summary))
+    emit(summary, args.json, human)
+    return status
+
+
 def run_cli(args) -> int:
     from sitl.flight import in_process
 
     sc = load_scenario(args)
+    if args.autopilot == "px4":
+        return run_px4(args, sc)
     params = controller_params(args)
     if args.in_process:
         if args.real_time:
