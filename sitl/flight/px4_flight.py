@@ -328,3 +328,40 @@ def _merge(sc: Scenario, scenario_file: str | None, out: Path, px4_facts: dict, 
     rundir.write(out, simh, ap, summary, {"scenario": sc, "controller": "px4", "scenario_file": scenario_file})
     status = 1 if summary["diverged"] else 0
     return summary, out, status
+
+
+def pulse_response(t: np.ndarray, err: np.ndarray, pulse_start_s: float, window_s: float = 10.0) -> dict:
+    """How a flight took the pitch-moment pulse: ``before_max_abs_m`` (max |e| over the
+    ``window_s`` before it), ``after_max_abs_m`` (max |e| from it on), and ``settle_s``: time from
+    the pulse until |e| stays within the larger of the pre-pulse band and 5 cm for good (NaN if
+    it never does before the end)."""
+    pre = (t >= pulse_start_s - window_s) & (t < pulse_start_s)
+    post = t >= pulse_start_s
+    if not np.any(pre) or not np.any(post):
+        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan}
+    band = max(float(np.max(np.abs(err[pre]))), 0.05)
+    tp, ep = t[post], np.abs(err[post])
+    outside = np.nonzero(ep > band)[0]
+    if outside.size == 0:
+        settle = 0.0
+    elif outside[-1] == ep.size - 1:
+        settle = math.nan
+    else:
+        settle = float(tp[outside[-1] + 1] - pulse_start_s)
+    return {"before_max_abs_m": float(np.max(np.abs(err[pre]))), "after_max_abs_m": float(np.max(ep)),
+            "band_m": band, "settle_s": settle}
+
+
+def comparison_row(run_dir: str | Path) -> dict:
+    """One row of the paper-law-vs-PX4 table from a run directory (either autopilot): the fly
+    metrics and :func:`pulse_response` of the tracking error h − h_d."""
+    r = rundir.read(run_dir)
+    m, cfg = r["metrics"], r["config"]
+    t, err = r["sim"][:, hc.C_T], r["sim"][:, hc.C_H] - r["ap"][:, sig.H_D]
+    pulse = (cfg.get("scenario") or {}).get("disturbances", {}).get("pulse", {}).get("start_s", 60.0)
+    row = {k: m.get(k) for k in ("max_abs_error_m", "max_abs_error_after_20s_m", "rms_error_m",
+                                  "max_abs_elevator_deg", "elevator_total_variation_deg",
+                                  "peak_abs_q_after_2s_deg_s", "diverged")}
+    row["controller"] = m.get("controller")
+    row.update({f"pulse_{k}": v for k, v in pulse_response(t, err, float(pulse)).items()})
+    return row
