@@ -63,9 +63,15 @@ def test_overlays_link_the_package_and_add_ours(tmp_path):
     assert not ours.is_symlink() and px4i.GCS_PORT_ENV in ours.read_text()
     assert (posix / "airframes" / f"{px4i.SAUCER_AIRFRAME}_saucer_sitl").read_text().count("param set-default") > 20
     assert (posix / "airframes" / px4i.BASE_AIRFRAME_FILE).is_symlink()
-    b = px4i.make_bin(d, tmp_path / "bin")
-    assert os.readlink(b / "px4-param") == "px4" and os.readlink(b / "px4-shutdown") == "px4"
-    assert (b / "px4").resolve() == (d / "bin" / "px4").resolve()
+    wd = px4i.prepare(d, tmp_path / "wd")
+    assert (wd.etc / "init.d-posix" / "px4-rc.mavlink").read_text() == ours.read_text()
+    b = wd.bindir
+    assert os.path.realpath(b / "px4-param") == os.path.realpath(d / "bin" / "px4")
+    assert os.path.realpath(b / "px4-shutdown") == os.path.realpath(d / "bin" / "px4")
+    # the simulator reads the same airframe for its channel map (one source)
+    from sitl.px4.airframe import px4_channel_map
+    cm = px4_channel_map(wd.romfs, px4i.SAUCER_AIRFRAME)
+    assert cm == px4_channel_map(d, 1030) and cm.elevator == 7
 
 
 def test_every_airframe_value_is_explained():

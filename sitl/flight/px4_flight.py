@@ -188,16 +188,36 @@ def _listening(port: int) -> bool:
     return False
 
 
-def sim_command(sc: Scenario, scenario_file: str | None, out: Path, port: int, *, realtime: bool,
-                speed: float, timeout_s: float, extra: list[str] | None = None) -> list[str]:
-    """The simulator child's command line: PX4's simulator on ``tcpin:127.0.0.1:port``."""
-    cmd = [sys.executable, "-m", "scripts.cli", "sim", "--hil", f"tcpin:127.0.0.1:{port}", "--protocol", "sensors",
-           "--board", "px4-sitl", "--duration", repr(sc.duration_s), "--out", str(out), "--timeout", repr(timeout_s)]
+#: PX4's simulators send HIL_SENSOR at 250 Hz (``px4-rc.simulator``: ``IMU_INTEG_RATE 250``);
+#: our plant steps once per HIL_SENSOR (``sim --px4-sitl --sensor-rate``).
+SENSOR_RATE_HZ = 250.0
+#: The simulator's line when the scenario has been flown and it waits for PX4 to close the link
+#: (:mod:`sitl.px4.sim_process`): the launcher then stops PX4 first.
+FLOWN_MARK = b"flight flown ("
+
+
+def sim_command(sc: Scenario, scenario_file: str | None, out: Path, instance: int, romfs: Path, *,
+                realtime: bool, speed: float, timeout_s: float, startup_timeout_s: float,
+                extra: list[str] | None = None) -> list[str]:
+    """The simulator child's command line: PX4's simulator (``sim --px4-sitl``) for instance
+    ``instance``, its channel map read from our airframe in the run's overlay (``romfs/etc``: the
+    file PX4 itself runs, so both read one source)."""
+    cmd = [sys.executable, "-m", "scripts.cli", "sim", "--px4-sitl", "--px4-instance", str(instance),
+           "--px4-dir", str(romfs), "--px4-autostart", str(px4i.SAUCER_AIRFRAME),
+           "--sensor-rate", repr(SENSOR_RATE_HZ), "--duration", repr(sc.duration_s), "--out", str(out),
+           "--timeout", repr(timeout_s), "--startup-timeout", repr(startup_timeout_s), "--linger", "30"]
     if scenario_file:
         cmd += ["--scenario", scenario_file]
     if realtime:
         cmd += ["--real-time", "--speed", repr(speed)]
     return cmd + (extra or [])
+
+
+def _flown(log: Path) -> bool:
+    try:
+        return FLOWN_MARK in log.read_bytes()
+    except OSError:
+        return False
 
 
 def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4_dir=None,
@@ -219,6 +239,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     if (out / "px4").exists():
         raise LaunchFailed(f"{out / 'px4'} exists: a PX4 flight needs a fresh run directory")
     claim = px4i.claim_instance(instance)
+    sc = sc.with_rate(SENSOR_RATE_HZ)
     gs = GroundStation(tuple((c.t_s, c.altitude_m) for c in sc.commands), sc.geodesy.heading_rad,
                        claim.number + 1)
     sim: subprocess.Popen | None = None
@@ -229,10 +250,11 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     t0 = time.perf_counter()
     handlers = _catch_stop_signals()
     try:
+        wd = px4i.prepare(d, out / "px4")
         gport = free_udp_port()
         gcs = GcsThread(gs, gport, out / "gcs.tlog")
-        sim_cmd = sim_command(sc, scenario_file, out, px4i.SIM_TCP_BASE + claim.number, realtime=realtime,
-                              speed=speed, timeout_s=timeout_s, extra=sim_args)
+        sim_cmd = sim_command(sc, scenario_file, out, claim.number, wd.romfs, realtime=realtime, speed=speed,
+                              timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, extra=sim_args)
         with open(out / "sim_console.log", "wb") as log:
             sim = subprocess.Popen(sim_cmd, preexec_fn=_die_with_parent, process_group=0, stdout=log,
                                    stderr=subprocess.STDOUT)
@@ -248,9 +270,9 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                 raise Interrupted(signal.SIGTERM)
             time.sleep(0.02)
         gcs.start()
-        px4 = px4i.start(d, out / "px4", claim, gport, speed_factor=speed if realtime else None)
+        px4 = px4i.start(d, wd, claim, gport, speed_factor=speed if realtime else None)
         started = time.monotonic()
-        while sim.poll() is None:
+        while sim.poll() is None and not _flown(out / "sim_console.log"):
             if stop_event is not None and stop_event.is_set():
                 raise Interrupted(signal.SIGTERM)
             if px4.proc.poll() is not None:
@@ -264,7 +286,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                            f"messages: {[s for _, s in gs.statustext[-3:]]})")
                 break
             time.sleep(0.02)
-        if failure is None and sim.returncode not in (0, None):
+        if failure is None and sim.poll() not in (0, None):
             failure = f"simulator ended ({exit_reason(sim.returncode)}); see {out / 'sim_console.log'}"
         if failure:
             status = 1
@@ -283,7 +305,10 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                 claim.release()
             if gcs is not None:
                 gcs.close()
-            if sim is not None:
+            if sim is not None:       # after PX4 closed the link the simulator writes its run and ends
+                if status == 0:
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        sim.wait(timeout=60)
                 stop_children([sim], stop_grace_s if status else 30.0)
         finally:
             _restore_signals(handlers)
@@ -313,12 +338,16 @@ def _merge(sc: Scenario, scenario_file: str | None, out: Path, px4_facts: dict, 
     except OSError as exc:
         raise LaunchFailed(f"the simulator wrote no history in {out}: {exc}") from None
     rep = json.loads((out / "sim_report.json").read_text()) if (out / "sim_report.json").exists() else {}
-    t0_us = rep.get("scenario_start_time_usec")
+    link = rep.get("px4_link") or {}
+    # flight step 0 went out at time_usec = started_after_s + one period (sitl/px4/sim_link.py:
+    # wire time (n + 1) T), PX4's clock at that step
+    t0_us = (None if link.get("started_after_s") is None
+             else int(round(link["started_after_s"] * 1e6)) + int(link["period_us"]))
     ulog = Path(px4_facts["ulog"]) if px4_facts["ulog"] else None
     ap, ekf = px4_side_history(sc, simh, t0_us, ulog)
     metrics = tm.compute(simh, ap, False, sc.duration_s, sc.disturbances.pulse_start_s)
     metrics["diverged"] = bool(metrics["diverged"] or len(simh) < sc.steps)
-    flight_wall = rep.get("wall_seconds", wall)
+    flight_wall = rep.get("flight_wall_seconds") or wall
     summary = dict(metrics, autopilot="px4", controller="px4", scenario=sc.name, rate_hz=sc.rate_hz,
                    mode="realtime" if realtime else "lockstep", processes=2, wall_seconds=flight_wall,
                    launcher_wall_seconds=wall,

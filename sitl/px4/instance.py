@@ -5,7 +5,10 @@ as ``make px4_sitl_default`` leaves them in ``build/px4_sitl_default``), in a fr
 directory inside the run directory (``DIR/px4``: PX4's parameters, dataman, ``log/`` with the
 ULog, and ``console.log``), on an instance number no other flight or PX4 on the machine uses.
 
-The bin and etc overlays (:func:`make_bin`, :func:`make_overlay`): PX4 links ``./etc`` to its data directory and runs
+The bin directory (:func:`sitl.px4.paths.bin_dir`: the package's own, or one of symlinks when a
+copy lost them) and the etc overlay (:func:`make_overlay`, made by :func:`prepare` in
+``WORKDIR/romfs/etc``, where the simulator's ``--px4-dir WORKDIR/romfs`` reads the same airframe
+for its channel map): PX4 links ``./etc`` to its data directory and runs
 ``etc/init.d-posix/rcS`` (PX4 ``platforms/posix/src/px4/common/main.cpp``). Ours is a directory
 of symlinks to the package's ``etc`` entries with two files of our own (``sitl/px4/romfs``):
 ``init.d-posix/px4-rc.mavlink`` (one ground-station link to the run's own UDP port instead of
@@ -31,7 +34,6 @@ import ctypes
 import errno
 import fcntl
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -40,6 +42,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from sitl.px4 import paths
+
 #: Airframe of ours (``romfs/init.d-posix/airframes/22030_saucer_sitl``): PX4_SYS_AUTOSTART.
 SAUCER_AIRFRAME = 22030
 #: The PX4 airframe it builds on, whose output functions our simulator's channel map reads.
@@ -47,14 +51,15 @@ BASE_AIRFRAME_FILE = "1030_gazebo-classic_plane"
 #: Instance numbers chosen automatically (PX4's own examples use 0-9; tests and other helpers
 #: use lower numbers by hand).
 AUTO_INSTANCES = range(40, 200)
-#: Environment variable naming the PX4 directory when ``--px4`` is not given.
+#: Environment variable naming the PX4 directory when ``--px4`` is not given (read by
+#: :func:`sitl.px4.paths.px4_dir`).
 PX4_DIR_ENV = "SAUCER_PX4_DIR"
 #: The environment variable our px4-rc.mavlink reads the ground station's UDP port from.
 GCS_PORT_ENV = "SAUCER_PX4_GCS_PORT"
 #: Simulator TCP port and ground-station local port of instance N (PX4 ``px4-rc.simulator``,
-#: ``px4-rc.mavlink``).
-SIM_TCP_BASE = 4560
-GCS_UDP_LOCAL_BASE = 18570
+#: ``px4-rc.mavlink``): :mod:`sitl.px4.paths`, the one place.
+SIM_TCP_BASE = paths.SIM_TCP_BASE
+GCS_UDP_LOCAL_BASE = paths.GCS_UDP_BASE
 _PR_SET_PDEATHSIG = 1
 
 
@@ -62,16 +67,10 @@ class Px4Error(RuntimeError):
     """PX4 could not be found, started or stopped (the message says what to fix)."""
 
 
-def repo_root() -> Path:
-    return Path(__file__).resolve().parents[2]
-
-
 def default_px4_dir() -> Path:
-    """``$SAUCER_PX4_DIR``, else ``<repo root>/../shared/px4-sitl-v1.14.0`` (absolute)."""
-    env = os.environ.get(PX4_DIR_ENV)
-    if env:
-        return Path(env).expanduser().resolve()
-    return (repo_root().parent / "shared" / "px4-sitl-v1.14.0").resolve()
+    """``$SAUCER_PX4_DIR``, else ``<repo root>/../shared/px4-sitl-v1.14.0`` (absolute;
+    :func:`sitl.px4.paths.px4_dir`)."""
+    return paths.px4_dir(None).resolve()
 
 
 def resolve_px4_dir(px4_dir: str | os.PathLike | None) -> Path:
@@ -117,27 +116,6 @@ def make_overlay(px4_dir: Path, dest: Path) -> Path:
     fill(etc, dest, "")
     for r in sorted(ours):
         (dest / r).write_text(romfs_file(r))
-    return dest
-
-
-def make_bin(px4_dir: Path, dest: Path) -> Path:
-    """A ``bin`` directory of our own at ``dest``: ``px4`` (a symlink to the package's binary),
-    ``px4-alias.sh``, and every ``px4-<module>`` client as a symlink to ``px4`` beside it.
-
-    PX4's clients must be symlinks to ``px4`` in the same folder (the binary dispatches on the
-    name it was called by); a copy of the package made without symlinks holds 3-byte text files
-    ``px4`` instead (as ``../shared/px4-sitl-v1.14.0/bin`` does), which the shell cannot run
-    ("px4-param: Permission denied" for every rcS line). Made per run, so any package works and
-    stays read-only. Returns ``dest``."""
-    src = px4_dir / "bin"
-    dest.mkdir(parents=True)
-    (dest / "px4").symlink_to(src / "px4")
-    (dest / "px4-alias.sh").symlink_to(src / "px4-alias.sh")
-    names = {e.name for e in src.iterdir() if e.name.startswith("px4-") and e.name != "px4-alias.sh"}
-    alias = (src / "px4-alias.sh").read_text()
-    names |= {f"px4-{m}" for m in re.findall(r"^alias ([a-z0-9_]+)=.?px4-", alias, flags=re.M)}
-    for name in sorted(names):
-        (dest / name).symlink_to("px4")
     return dest
 
 
@@ -257,6 +235,7 @@ class Px4Process:
     claim: InstanceClaim
     gcs_port: int
     started_at: float
+    bindir: Path
 
     @property
     def sim_port(self) -> int:
@@ -286,7 +265,7 @@ class Px4Process:
             if self.proc.poll() is None:
                 how = "shutdown"
                 with contextlib.suppress(subprocess.TimeoutExpired, OSError):
-                    subprocess.run([str(self.workdir / "bin" / "px4-shutdown"), "--instance", str(self.instance)],
+                    subprocess.run([str(self.bindir / "px4-shutdown"), "--instance", str(self.instance)],
                                    cwd=self.workdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                    timeout=min(timeout_s, 5.0))
                 for sig, wait in ((None, timeout_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
@@ -311,20 +290,41 @@ class Px4Process:
         return how
 
 
-def start(px4_dir: Path, workdir: Path, claim: InstanceClaim, gcs_port: int, *,
+@dataclass(frozen=True)
+class Workdir:
+    """A prepared PX4 working directory (:func:`prepare`)."""
+
+    path: Path
+    romfs: Path        # holds ``etc`` (the overlay): the simulator's ``--px4-dir``
+    bindir: Path       # where ``px4`` and its clients run from
+
+    @property
+    def etc(self) -> Path:
+        return self.romfs / "etc"
+
+
+def prepare(px4_dir: Path, workdir: Path) -> Workdir:
+    """Make the fresh working directory ``workdir`` (must not exist): the etc overlay in
+    ``workdir/romfs/etc`` and, when the package's clients are not symlinks, a bin directory
+    (:func:`sitl.px4.paths.bin_dir`)."""
+    workdir = Path(workdir).resolve()
+    workdir.mkdir(parents=True)
+    romfs = workdir / "romfs"
+    make_overlay(px4_dir, romfs / "etc")
+    return Workdir(workdir, romfs, paths.bin_dir(px4_dir, workdir).resolve())
+
+
+def start(px4_dir: Path, wd: Workdir, claim: InstanceClaim, gcs_port: int, *,
           airframe: int = SAUCER_AIRFRAME, speed_factor: float | None = None,
           extra_env: dict | None = None, cpu: int | None = None) -> Px4Process:
-    """Start PX4 SITL instance ``claim.number`` in the fresh ``workdir`` (created; must not exist).
+    """Start PX4 SITL instance ``claim.number`` in the prepared working directory ``wd``.
 
-    ``px4 -w WORKDIR -d -i N WORKDIR/etc-overlay`` with ``PX4_SYS_AUTOSTART=airframe``,
+    ``px4 -w WORKDIR -d -i N WORKDIR/romfs/etc`` with ``PX4_SYS_AUTOSTART=airframe``,
     ``PX4_SIM_SPEED_FACTOR`` only in real time (rcS then stretches the link-loss timeouts),
-    stdout and stderr to ``workdir/console.log``. PX4 connects to its simulator on TCP
-    4560+N: start the simulator first. ``cpu``: pin PX4 to that CPU (lockstep pairs).
+    stdout and stderr to ``WORKDIR/console.log``. PX4 connects to its simulator on TCP
+    4560+N: start the simulator first. ``cpu``: pin PX4 to that CPU.
     """
-    workdir = workdir.resolve()
-    workdir.mkdir(parents=True)
-    overlay = make_overlay(px4_dir, workdir / "etc-overlay")
-    bindir = make_bin(px4_dir, workdir / "bin")
+    workdir, bindir = wd.path, wd.bindir
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("PX4_", "SAUCER_PX4_")) and k not in ("ROS_DOMAIN_ID",)}
     env.update({"PX4_SYS_AUTOSTART": str(airframe), GCS_PORT_ENV: str(gcs_port),
@@ -333,7 +333,7 @@ def start(px4_dir: Path, workdir: Path, claim: InstanceClaim, gcs_port: int, *,
         env["PX4_SIM_SPEED_FACTOR"] = repr(speed_factor)
     env.update(extra_env or {})
     console = workdir / "console.log"
-    cmd = [str(bindir / "px4"), "-w", str(workdir), "-d", "-i", str(claim.number), str(overlay)]
+    cmd = [str(bindir / "px4"), "-w", str(workdir), "-d", "-i", str(claim.number), str(wd.etc)]
 
     def pre() -> None:
         _child_setup()
@@ -345,4 +345,4 @@ def start(px4_dir: Path, workdir: Path, claim: InstanceClaim, gcs_port: int, *,
     (workdir / "command.txt").write_text(
         " ".join(f"{k}={env[k]}" for k in ("PX4_SYS_AUTOSTART", GCS_PORT_ENV, "PX4_SIM_SPEED_FACTOR") if k in env)
         + " " + " ".join(cmd) + "\n")
-    return Px4Process(px4_dir, claim.number, workdir, console, proc, claim, gcs_port, time.monotonic())
+    return Px4Process(px4_dir, claim.number, workdir, console, proc, claim, gcs_port, time.monotonic(), bindir)
