@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "or a package; default $SAUCER_PX4_DIR, else ../shared/px4-sitl-v1.14.0 beside the repo)")
     p.add_argument("--px4-instance", type=int, metavar="N",
                    help="--autopilot px4: PX4 instance number (default: the first free one of 40-199)")
+    p.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="--autopilot px4: a PX4 parameter set after our airframe's (repeatable; e.g. "
+                        "FW_T_ALT_TC=2; PWM_MAIN_FUNCn / CA_* reach the simulator's channel map too)")
     p.add_argument("--real-time", action="store_true", help="step the simulator on the wall clock")
     p.add_argument("--protocol", choices=("state", "sensors"), default="state",
                    help="HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS) flown through the autopilot's INS")
@@ -187,10 +190,17 @@ def run_px4(args, sc) -> int:
         px4i.resolve_px4_dir(args.px4)
     except px4i.Px4Error as exc:
         raise UsageError(str(exc)) from None
+    from scripts.sim import px4_params
+
+    params = px4_params(args.px4_param)
+    try:
+        px4i.params_script(params)
+    except px4i.Px4Error as exc:
+        raise UsageError(str(exc)) from None
     try:
         summary, out, status = px4_flight.fly_px4(sc, args.scenario, args.out, px4_dir=args.px4,
                                                   instance=args.px4_instance, realtime=args.real_time,
-                                                  speed=args.speed, timeout_s=args.timeout)
+                                                  speed=args.speed, timeout_s=args.timeout, px4_params=params)
     except px4i.Px4Error as exc:
         emit({"stopped": str(exc), "diverged": True}, args.json, f"saucer-sitl fly: {exc}")
         return EXIT_FAILED

@@ -126,3 +126,14 @@ def test_ground_station_sequence():
 def test_ahead_is_along_the_heading():
     lat, lon = gcs.ahead(47.0, 8.0, math.pi / 2, 10_000.0)
     assert abs(lat - 47.0) < 1e-3 and lon > 8.1
+
+
+@pytest.mark.skipif(not HAVE_PX4, reason=f"PX4 SITL not found at {PX4_DIR}")
+def test_px4_params_go_after_the_airframe(tmp_path):
+    wd = px4i.prepare(px4i.resolve_px4_dir(None), tmp_path / "wd", {"FW_T_ALT_TC": 2.0})
+    rc = wd.etc / "init.d-posix" / "px4-rc.params"
+    assert not rc.is_symlink() and "param set FW_T_ALT_TC 2.0" in rc.read_text()
+    rcs = (wd.etc / "init.d-posix" / "rcS").read_text()
+    assert rcs.index(". px4-rc.params") > rcs.index('. "$autostart_file"')   # after the airframe
+    with pytest.raises(px4i.Px4Error):
+        px4i.params_script({"rm -rf": 1.0})

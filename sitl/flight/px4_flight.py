@@ -198,7 +198,7 @@ FLOWN_MARK = b"flight flown ("
 
 def sim_command(sc: Scenario, scenario_file: str | None, out: Path, instance: int, romfs: Path, *,
                 realtime: bool, speed: float, timeout_s: float, startup_timeout_s: float,
-                extra: list[str] | None = None) -> list[str]:
+                px4_params: dict[str, float] | None = None, extra: list[str] | None = None) -> list[str]:
     """The simulator child's command line: PX4's simulator (``sim --px4-sitl``) for instance
     ``instance``, its channel map read from our airframe in the run's overlay (``romfs/etc``: the
     file PX4 itself runs, so both read one source)."""
@@ -210,6 +210,8 @@ def sim_command(sc: Scenario, scenario_file: str | None, out: Path, instance: in
         cmd += ["--scenario", scenario_file]
     if realtime:
         cmd += ["--real-time", "--speed", repr(speed)]
+    for name, value in (px4_params or {}).items():     # the channel map sees what PX4 is given
+        cmd += ["--px4-param", f"{name}={float(value)!r}"]
     return cmd + (extra or [])
 
 
@@ -224,14 +226,17 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
             instance: int | None = None, realtime: bool = False, speed: float = 1.0,
             timeout_s: float = 10.0, startup_timeout_s: float = STARTUP_TIMEOUT_S,
             stop_grace_s: float = STOP_GRACE_S, sim_args: list[str] | None = None,
-            stop_event=None, reraise: bool = False) -> tuple[dict, Path, int]:
+            px4_params: dict[str, float] | None = None, stop_event=None,
+            reraise: bool = False) -> tuple[dict, Path, int]:
     """Fly ``sc`` with PX4 (module docstring); returns (summary, run dir, exit status).
 
     ``px4_dir``: the PX4 directory (default :func:`sitl.px4.instance.default_px4_dir`);
     ``instance``: its instance number (default: the first free of
-    :data:`sitl.px4.instance.AUTO_INSTANCES`). Raises :class:`sitl.px4.instance.Px4Error` when
-    PX4 is absent or no instance is free (before anything starts). SIGINT / SIGTERM stop the
-    flight (PX4 first), status 128 + the signal; a party that fails: status 1.
+    :data:`sitl.px4.instance.AUTO_INSTANCES`). ``px4_params``: PX4 parameters set after our
+    airframe's (``fly --px4-param``; the simulator's channel map gets them too). Raises
+    :class:`sitl.px4.instance.Px4Error` when PX4 is absent or no instance is free (before
+    anything starts). SIGINT / SIGTERM stop the flight (PX4 first), status 128 + the signal; a
+    party that fails: status 1.
     """
     d = px4i.resolve_px4_dir(px4_dir)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="saucer-px4-run-"))
@@ -250,11 +255,12 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     t0 = time.perf_counter()
     handlers = _catch_stop_signals()
     try:
-        wd = px4i.prepare(d, out / "px4")
+        wd = px4i.prepare(d, out / "px4", px4_params)
         gport = free_udp_port()
         gcs = GcsThread(gs, gport, out / "gcs.tlog")
         sim_cmd = sim_command(sc, scenario_file, out, claim.number, wd.romfs, realtime=realtime, speed=speed,
-                              timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, extra=sim_args)
+                              timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, px4_params=px4_params,
+                              extra=sim_args)
         with open(out / "sim_console.log", "wb") as log:
             sim = subprocess.Popen(sim_cmd, preexec_fn=_die_with_parent, process_group=0, stdout=log,
                                    stderr=subprocess.STDOUT)
@@ -316,6 +322,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     (out / "gcs_events.json").write_text(json.dumps({"events": gs.events, "statustext": gs.statustext},
                                                      indent=1, default=str) + "\n")
     px4_facts = {"instance": claim.number, "px4_dir": str(d), "px4_stopped_by": stop_how,
+                 "airframe": px4i.SAUCER_AIRFRAME, "px4_params": dict(px4_params or {}),
                  "aligned_after_s": (gs.first("aligned") or {}).get("px4_time_s"),
                  "position_valid_after_s": (gs.first("position_valid") or {}).get("px4_time_s"),
                  "armed_after_s": gs.armed_time_s, "mode": gs.mode,

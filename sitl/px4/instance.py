@@ -34,6 +34,7 @@ import ctypes
 import errno
 import fcntl
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -303,14 +304,33 @@ class Workdir:
         return self.romfs / "etc"
 
 
-def prepare(px4_dir: Path, workdir: Path) -> Workdir:
+_PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
+
+
+def params_script(params: dict[str, float]) -> str:
+    """``px4-rc.params`` setting ``params`` (rcS sources it right after the airframe, before any
+    module starts: PX4's own hook for "user defined params for instances")."""
+    lines = ["#!/bin/sh", "# written by saucer-sitl (fly --px4-param): after the airframe's defaults"]
+    for name, value in params.items():
+        if not _PARAM_NAME.match(name):
+            raise Px4Error(f"--px4-param {name!r}: not a PX4 parameter name")
+        lines.append(f"param set {name} {float(value)!r}")
+    return "\n".join(lines) + "\n"
+
+
+def prepare(px4_dir: Path, workdir: Path, params: dict[str, float] | None = None) -> Workdir:
     """Make the fresh working directory ``workdir`` (must not exist): the etc overlay in
     ``workdir/romfs/etc`` and, when the package's clients are not symlinks, a bin directory
-    (:func:`sitl.px4.paths.bin_dir`)."""
+    (:func:`sitl.px4.paths.bin_dir`). ``params``: parameters set after the airframe's
+    (:func:`params_script`, in the overlay's ``init.d-posix/px4-rc.params``)."""
     workdir = Path(workdir).resolve()
     workdir.mkdir(parents=True)
     romfs = workdir / "romfs"
     make_overlay(px4_dir, romfs / "etc")
+    if params:
+        rc = romfs / "etc" / "init.d-posix" / "px4-rc.params"
+        rc.unlink()
+        rc.write_text(params_script(params))
     return Workdir(workdir, romfs, paths.bin_dir(px4_dir, workdir).resolve())
 
 
