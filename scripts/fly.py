@@ -170,6 +170,7 @@ def px4_lines(s: dict) -> str:
     rows = [("PX4 instance / mode", f"{px.get('instance')} / {px.get('mode')}"),
             ("aligned / armed (PX4 time)", f"{px.get('aligned_after_s')} s / {px.get('armed_after_s')} s"),
             ("EKF2 altitude err max / rms", fig("altitude_m", "m")),
+            ("EKF2 altitude err about its mean", fig("altitude_about_mean_m", "m")),
             ("EKF2 pitch err max / rms", fig("pitch_deg", "deg")),
             ("EKF2 v_down err max / rms", fig("vertical_speed_m_s", "m/s")),
             ("EKF2 airspeed err max / rms", fig("airspeed_m_s", "m/s")),

@@ -160,7 +160,12 @@ def ekf2_agreement(truth: dict, est: dict, v_true: float) -> dict:
     is constant). Each: n, max_abs, rms, mean, std."""
     out: dict = {}
     if "alt_m" in est:
-        out["altitude_m"] = _stats(est["alt_m"] - truth["alt_m"])
+        e = est["alt_m"] - truth["alt_m"]
+        out["altitude_m"] = _stats(e)
+        # EKF2's AMSL altitude is its origin's (one GPS fix at initialisation, with the GPS's
+        # vertical noise) plus its baro-referenced height: the offset is the first, the rest the second
+        ok = np.isfinite(e)
+        out["altitude_about_mean_m"] = _stats(e - (np.mean(e[ok]) if np.any(ok) else 0.0))
     if "theta_rad" in est:
         out["pitch_deg"] = _stats(np.degrees(est["theta_rad"] - truth["theta_rad"]))
     if "mu_rad" in est:
@@ -366,15 +371,19 @@ def _merge(sc: Scenario, scenario_file: str | None, out: Path, px4_facts: dict, 
     return summary, out, status
 
 
-def pulse_response(t: np.ndarray, err: np.ndarray, pulse_start_s: float, window_s: float = 10.0) -> dict:
-    """How a flight took the pitch-moment pulse: ``before_max_abs_m`` (max |e| over the
-    ``window_s`` before it), ``after_max_abs_m`` (max |e| from it on), and ``settle_s``: time from
-    the pulse until |e| stays within the larger of the pre-pulse band and 5 cm for good (NaN if
-    it never does before the end)."""
+def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s: float,
+                   window_s: float = 10.0) -> dict:
+    """How a flight took the pitch-moment pulse, over ``window_s`` either side of it (the slow
+    d_mu sine, period 21 s, keeps moving the error, so a longer window measures it, not the
+    pulse): ``before_max_abs_m`` / ``after_max_abs_m`` max |e| in the windows before and after;
+    ``settle_s``: from the pulse until |e| stays within the larger of the before-band and 5 cm
+    for the rest of the after-window (NaN: not within it); ``q_peak_deg_s``: max |q| in the
+    after-window."""
     pre = (t >= pulse_start_s - window_s) & (t < pulse_start_s)
-    post = t >= pulse_start_s
+    post = (t >= pulse_start_s) & (t < pulse_start_s + window_s)
     if not np.any(pre) or not np.any(post):
-        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan}
+        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan,
+                "q_peak_deg_s": math.nan}
     band = max(float(np.max(np.abs(err[pre]))), 0.05)
     tp, ep = t[post], np.abs(err[post])
     outside = np.nonzero(ep > band)[0]
@@ -385,7 +394,7 @@ def pulse_response(t: np.ndarray, err: np.ndarray, pulse_start_s: float, window_
     else:
         settle = float(tp[outside[-1] + 1] - pulse_start_s)
     return {"before_max_abs_m": float(np.max(np.abs(err[pre]))), "after_max_abs_m": float(np.max(ep)),
-            "band_m": band, "settle_s": settle}
+            "settle_s": settle, "q_peak_deg_s": float(np.degrees(np.max(np.abs(q[post]))))}
 
 
 def comparison_row(run_dir: str | Path) -> dict:
@@ -399,5 +408,5 @@ def comparison_row(run_dir: str | Path) -> dict:
                                   "max_abs_elevator_deg", "elevator_total_variation_deg",
                                   "peak_abs_q_after_2s_deg_s", "diverged")}
     row["controller"] = m.get("controller")
-    row.update({f"pulse_{k}": v for k, v in pulse_response(t, err, float(pulse)).items()})
+    row.update({f"pulse_{k}": v for k, v in pulse_response(t, err, r["sim"][:, hc.C_Q], float(pulse)).items()})
     return row
