@@ -191,11 +191,8 @@ def run_px4(args, sc) -> int:
         px4i.resolve_px4_dir(args.px4)
     except px4i.Px4Error as exc:
         raise UsageError(str(exc)) from None
-    from scripts.sim import px4_params
-
-    params = px4_params(args.px4_param)
     try:
-        px4i.params_script(params)
+        params = px4i.parse_params(args.px4_param)
     except px4i.Px4Error as exc:
         raise UsageError(str(exc)) from None
     try:

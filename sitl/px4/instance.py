@@ -307,6 +307,18 @@ class Workdir:
 _PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
 
 
+def parse_params(items: list[str]) -> dict[str, float]:
+    """``NAME=VALUE`` items (``fly --px4-param``) → {NAME: value}; :class:`Px4Error` naming a bad one."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value) if sep and _PARAM_NAME.match(name.strip()) else float("x")
+        except ValueError:
+            raise Px4Error(f"--px4-param {item!r}: expected NAME=NUMBER with a PX4 parameter name") from None
+    return out
+
+
 def params_script(params: dict[str, float]) -> str:
     """``px4-rc.params`` setting ``params`` (rcS sources it right after the airframe, before any
     module starts: PX4's own hook for "user defined params for instances")."""
