@@ -105,4 +105,5 @@ def test_signal_to_fly_mid_flight_leaves_nothing(tmp_path, sig_):
     assert not _px4_processes(out)
     assert not any(q.exists() for q in px4i.instance_paths(n))
     assert not Path(f"/tmp/saucer-px4-{n}.lock").exists()
-    assert subprocess.run(["pgrep", "-f", f"tcpin:127.0.0.1:{px4i.SIM_TCP_BASE + n}"]).returncode == 1
+    sims = subprocess.run(["pgrep", "-af", "--", f"--px4-sitl --px4-instance {n} "], capture_output=True, text=True)
+    assert not [ln for ln in sims.stdout.splitlines() if str(out) in ln], sims.stdout     # the simulator too
