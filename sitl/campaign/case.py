@@ -38,8 +38,8 @@ class CaseSpec:
     protocol: str = "state"     # sitl.link.hil.Protocol value
 
 
-_FLIGHT_CODE = ("sitl", "sitl/link", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py",
-                "telemetry/metrics.py", "sitl/history.py")
+_FLIGHT_CODE = ("sitl", "sitl/link", "autopilot", "autopilot/process", "sitl/flight/in_process.py",
+                "sitl/flight/launcher.py", "telemetry/metrics.py", "sitl/history.py")
 
 
 @functools.cache
