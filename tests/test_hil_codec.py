@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import math
 import struct
+from decimal import ROUND_HALF_UP, Decimal
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v10 import common as m1
 from pymavlink.dialects.v20 import common as m
 from pymavlink.generator.mavcrc import x25crc_slow
@@ -630,3 +633,44 @@ def test_signed_sensor_frames_are_what_pymavlink_signs():
         msg = parser.parse_char(sealed)
         assert msg is not None and msg.get_signed() and parser.signing.goodsig_count == 1
         assert hil.without_signature(sealed) == frame
+
+
+# ---------------------------------------------------------------- the one SI -> wire conversion
+
+def _half_away(v: float, lo: int, hi: int) -> int:
+    """Reference rounding of the wire's integers: exact half away from zero (Decimal), clamped;
+    NaN -> 0, ±inf -> the range's end."""
+    if math.isnan(v):
+        return 0
+    if math.isinf(v):
+        return hi if v > 0 else lo
+    return min(max(int(Decimal(v).to_integral_value(rounding=ROUND_HALF_UP)), lo), hi)
+
+
+_ANY = st.floats(allow_nan=True, allow_infinity=True)
+_ATTITUDE = st.floats(-4.0, 4.0)          # float32 fields: within the receive path's table
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 2**53), st.lists(_ATTITUDE, min_size=6, max_size=6), st.lists(_ANY, min_size=9, max_size=9))
+def test_state_fields_round_half_away_clamp_and_pack_as_pymavlink(t_us, att, si):
+    """Both sides' SI -> wire conversion (the simulator's HIL_STATE, the autopilot's INS
+    snapshot): integers exactly half away from zero and clamped, so pymavlink's struct packs
+    every SI value, and the frame is byte-identical to pymavlink's of the reference fields."""
+    f = hil.state_fields(t_us, *att, *si)
+    lat, lon, alt, vn, ve, vd, fx, fy, fz = si
+    mg = 1000.0 / hil.G0_M_S2
+    ints = (_half_away(lat * 1e7, -I32, I32), _half_away(lon * 1e7, -I32, I32), _half_away(alt * 1000.0, -I32, I32),
+            *(_half_away(v * 100.0, -I16, I16) for v in (vn, ve, vd)),
+            *(_half_away(a * mg, -I16, I16) for a in (fx, fy, fz)))
+    ref = (t_us, *(float(np.float32(a)) for a in att), *ints)
+    assert f == ref
+    assert encode_hil_state(f, 3, 1, 200) == _mav(1, 200, 3).hil_state_encode(*ref).pack(_mav(1, 200, 3))
+
+
+def test_state_fields_rounding_at_the_half():
+    one_below_half = math.nextafter(0.5, 0.0)     # floor(v + 0.5) would give 1 here
+    assert hil.round_wire(one_below_half, -I16, I16) == 0
+    assert [hil.round_wire(v, -I16, I16) for v in (0.5, 1.5, 2.5, -0.5, -1.5, -2.5)] == [1, 2, 3, -1, -2, -3]
+    f = hil.state_fields(0, *([0.0] * 6), 1e-7 * 2.5, 0.0, 0.0025, 0.025, -0.025, 0.0, 0.0, 0.0, 0.0)
+    assert f[hil.HS_LAT] == 3 and f[hil.HS_ALT] == 3 and f[hil.HS_VX] == 3 and f[hil.HS_VY] == -3

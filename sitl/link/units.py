@@ -1,7 +1,8 @@
 """SI ↔ wire units of the HIL link, compiled (numba): the one conversion both processes use.
 
 Integers are rounded half away from zero (exactly: no ``floor(v + 0.5)`` double rounding
-below 0.5) and clamped to their field's range, NaN → 0 and ±inf → the range's end, so every
+just below 0.5) and clamped to their field's range (before rounding: the old kernel's
+``floor`` of a value beyond 2⁶³ wrapped to the other end), NaN → 0 and ±inf → the range's end, so every
 SI value packs (pymavlink's ``struct`` would refuse an out-of-range one; tested against
 pymavlink's packing). Floats go out as float32. Units: :mod:`sitl.link.hil`.
 """
@@ -65,13 +66,12 @@ def round_wire(v: float, lo: float, hi: float) -> int:
     """``v`` rounded half away from zero and clamped to [lo, hi]; NaN → 0, ±inf → hi / lo."""
     if not math.isfinite(v):
         v = 0.0 if math.isnan(v) else (hi if v > 0 else lo)
+    v = min(max(v, lo), hi)   # first: the bounds are integers, and floor of a huge v overflows int64
     a = abs(v)
     r = math.floor(a)
-    if a - r >= 0.5:        # exact (a − floor(a) is), unlike floor(a + 0.5) just below 0.5
-        r += 1.0
-    if v < 0.0:
-        r = -r
-    return int(min(max(r, lo), hi))
+    if a - r >= 0.5:          # exact (a − floor(a) is), unlike floor(a + 0.5) just below 0.5
+        r += 1
+    return int(-r if v < 0.0 else r)
 
 
 @njit(cache=True)
