@@ -241,7 +241,7 @@ class SimulatorShell:
 
     def rejected(self) -> dict[str, int]:
         """Refused datagrams per kind: the core's and the link guard's (wrong_peer, signatures)."""
-        return {k.value: v for k, v in self.core.rejected.counts.items()} | self.guard.counts()
+        return {k.value: v for k, v in self.core.rejected.items()} | self.guard.counts()
 
     def _finish(self, exc: Exception | None = None) -> None:
         settle(self.finished, exc)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -187,16 +186,6 @@ def diverged(x: np.ndarray, h_d: float) -> bool:
 
 
 
-@dataclass
-class Rejected:
-    """Counters of datagrams the core did not accept, per :class:`sitl.link.hil.Drop` kind."""
-
-    counts: Counter
-
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-
 class SimulatorCore:
     """Plant + clock + HIL_STATE (or HIL_SENSOR/HIL_GPS)/HIL_ACTUATOR_CONTROLS exchange, no I/O.
 
@@ -249,7 +238,7 @@ class SimulatorCore:
         self.seq = 0
         self.u = np.array([0.0, sc.delta2_rad, sc.delta3_rad, sc.throttle])
         self.history = np.zeros((self.steps, hc.N_SIM))
-        self.rejected = Rejected(Counter())
+        self.rejected: Counter = Counter()   # refused datagrams per Drop kind (the autopilot core's shape)
         self.replies = 0
         self.held = 0            # real time: periods flown on a held (late/missing) actuator
         self.late = 0            # real time: replies taken after their own step had passed
@@ -404,7 +393,7 @@ class SimulatorCore:
         return out
 
     def _refuse(self, kind: hil.Drop) -> bool:
-        self.rejected.counts[kind] += 1
+        self.rejected[kind] += 1
         self.last_drop = kind
         return False
 

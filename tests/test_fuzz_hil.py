@@ -239,7 +239,7 @@ def test_cores_refuse_and_count_every_hostile_datagram(batch):
     if "pair" not in _CORES:
         _CORES["pair"] = _primed_cores()
     sim, ap = _CORES["pair"]
-    before_sim = (sim.k, sim.replies, sim.u.copy(), Counter(sim.rejected.counts))
+    before_sim = (sim.k, sim.replies, sim.u.copy(), Counter(sim.rejected))
     before_ap = (ap.last_time_usec, len(ap.rows), ap.s_est.copy(), ap.s_ctrl.copy(), Counter(ap.rejected),
                  ap.last_reply, ap.last_rx_s)
     expected = {AP: Counter(), SIM: Counter()}
@@ -252,7 +252,7 @@ def test_cores_refuse_and_count_every_hostile_datagram(batch):
             assert sim.receive(data) is False
             assert sim.last_drop is EXPECT[kind], kind
         expected[target][EXPECT[kind]] += 1
-    assert sim.rejected.counts - before_sim[3] == expected[SIM]
+    assert sim.rejected - before_sim[3] == expected[SIM]
     assert Counter(ap.rejected) - before_ap[4] == expected[AP]
     # nothing else moved: no step, no actuator, no estimator or controller state, no timer re-arm
     assert (sim.k, sim.replies) == before_sim[:2] and np.array_equal(sim.u, before_sim[2])

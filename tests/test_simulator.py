@@ -44,7 +44,7 @@ def test_timesync_request_is_answered_with_the_simulation_clock_and_ts1_echoed_e
         assert sim.receive(ap.receive(sim.state_frame()))
     ts1 = 2**62 + 12345                                  # past 2^53: a float64 would round it
     assert not sim.receive(_request(ts1, seq=9))
-    assert sim.last_drop is None and sim.rejected.total() == 0 and sim.k == 3
+    assert sim.last_drop is None and sum(sim.rejected.values()) == 0 and sim.k == 3
     (answer,) = sim.datagrams_to_send()
     m = _parse(answer)
     assert m.get_type() == "TIMESYNC" and m.tc1 == 3 * sc.period_us * 1000 and m.ts1 == ts1
@@ -70,9 +70,9 @@ def test_timesync_at_time_zero_answers_1_ns_since_tc1_0_marks_a_request():
 def test_timesync_answers_and_strangers_are_not_answered():
     sim = SimulatorCore(_sc(1.0))
     assert not sim.receive(hil.encode_timesync(5_000, 77, 0, *AP))     # an answer (tc1 != 0): ignored
-    assert sim.last_drop is None and sim.rejected.total() == 0
+    assert sim.last_drop is None and sum(sim.rejected.values()) == 0
     assert not sim.receive(hil.encode_timesync(0, 77, 0, 42, 1))       # a request from another system
-    assert sim.last_drop is Drop.WRONG_SOURCE and sim.rejected.counts[Drop.WRONG_SOURCE] == 1
+    assert sim.last_drop is Drop.WRONG_SOURCE and sim.rejected[Drop.WRONG_SOURCE] == 1
     assert sim.datagrams_to_send() == [] and sim.timesync_answered == 0
 
 

@@ -262,10 +262,9 @@ class _EchoSimCore:
     def __init__(self, frame: bytes, steps: int) -> None:
         from collections import Counter
 
-        from sitl.simulator import Rejected
 
         self.frame, self.steps, self.k, self.period_us = frame, steps, 0, 1000
-        self.rejected, self.replies, self.held, self.late, self.duplicates = Rejected(Counter()), 0, 0, 0, 0
+        self.rejected, self.replies, self.held, self.late, self.duplicates = Counter(), 0, 0, 0, 0
         self.last_drop, self.diverged, self.fresh = None, False, False
         self.history = np.zeros((1, 13))
 

@@ -90,7 +90,7 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
                 sim_report={"steps": sim.k, "held_periods": sim.held, "late_replies": sim.late,
                             "duplicate_replies": sim.duplicates, "startup_wait_seconds": t0,
                             "timesync_answered": sim.timesync_answered,
-                            "rejected": {k.value: v for k, v in sim.rejected.counts.items()}}
+                            "rejected": {k.value: v for k, v in sim.rejected.items()}}
                 | sim.control_age_report(),
                 autopilot_failsafe=ap.failsafe_report(), autopilot_link=ap.link_report(),
                 relay_report=relay.report())
