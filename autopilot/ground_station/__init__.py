@@ -26,13 +26,17 @@ Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILO
 
 * HEARTBEAT 1 Hz: MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_GENERIC, base_mode CUSTOM_MODE_ENABLED |
   HIL_ENABLED | GUIDED_ENABLED (| SAFETY_ARMED while the controller flies, | AUTO_ENABLED
-  while a mission flies), custom_mode = :class:`autopilot.controller.ControllerKind`
-  (0 ESO backstepping, 1 ACFB, 2 PID), system_status STANDBY / ACTIVE / CRITICAL (failsafe).
+  while a mission flies), custom_mode bits 0-15 = :class:`autopilot.controller.ControllerKind`
+  (0 ESO backstepping, 1 ACFB, 2 PID) and, once the controller flies, PX4's main / sub mode in
+  bits 16-31 (:mod:`.modes`: POSCTL the scenario's schedule, AUTO.LOITER "Hold" a ground-station
+  target, AUTO.MISSION the mission), system_status STANDBY / ACTIVE / CRITICAL (failsafe).
 * Streams (default rate [Hz], per link, MAV_CMD_SET_MESSAGE_INTERVAL / REQUEST_MESSAGE):
   SYS_STATUS 1, EXTENDED_SYS_STATE 1, MISSION_CURRENT 1, HOME_POSITION 0.2, ATTITUDE 10,
-  GLOBAL_POSITION_INT 5, VFR_HUD 4, NAV_CONTROLLER_OUTPUT 4, SERVO_OUTPUT_RAW 4,
-  NAMED_VALUE_FLOAT 2 (the whole set below each time), and on request only:
-  ATTITUDE_QUATERNION, ALTITUDE, DEBUG_FLOAT_ARRAY.
+  GLOBAL_POSITION_INT 5, GPS_RAW_INT 1, ALTITUDE 1, VFR_HUD 4, NAV_CONTROLLER_OUTPUT 4,
+  SERVO_OUTPUT_RAW 4, NAMED_VALUE_FLOAT 2 (the whole set below each time), and on request only:
+  ATTITUDE_QUATERNION, DEBUG_FLOAT_ARRAY, FLIGHT_INFORMATION (sim time, UTC times 0).
+  GPS_RAW_INT: the position flown on, a 3D fix once there is one, satellites 255 and eph/epv
+  UINT16_MAX (unknown: the receiver's quality is not on our wire).
   Sources: altitude and climb rate are the estimator's ĥ and V sin μ̂; attitude, rates,
   position and velocity the HIL_STATE received; airspeed |v| of HIL_STATE (no wind); home is
   the start point at 0 m AMSL, so relative altitude = altitude.
@@ -56,6 +60,9 @@ Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILO
   MAV_CMD_PREFLIGHT_STORAGE param1 = 1 writes the changed parameters (a StoreParams event),
   0 reads them back, 2 restores the defaults. MAVLink FTP is NAKed (MAVProxy falls back to
   the parameter protocol at once).
+* Modes (MAV_CMD_DO_SET_MODE, param2/param3 = PX4 main/sub mode as MAVSDK sends them,
+  :mod:`.modes`): Hold (4.3) holds ĥ and pauses a mission, Mission (4.4) starts or resumes it;
+  param2 0/1/2 with sub mode 0 selects the controller kind (CTRL_KIND, not in flight).
 * Commands: every COMMAND_LONG / COMMAND_INT is answered with COMMAND_ACK to its sender
   (UNSUPPORTED for unknown ones). Altitude targets: MAV_CMD_DO_CHANGE_ALTITUDE,
   MAV_CMD_DO_REPOSITION (altitude part; the straight track has no lateral guidance),
@@ -88,7 +95,7 @@ Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILO
 Layout: one module per service, dispatched from :data:`.link.HANDLERS` (message id → handler):
 :mod:`.link` the :class:`GroundStation` shell (links, receive path, timers, framing, signing),
 :mod:`.params` parameters and ``.parm`` files, :mod:`.commands` COMMAND_LONG/INT,
-:mod:`.targets` altitude targets, :mod:`.missions` the mission protocol, :mod:`.streams`
+:mod:`.targets` altitude targets, :mod:`.modes` flight modes, :mod:`.missions` the mission protocol, :mod:`.streams`
 telemetry streams and requested messages, :mod:`.statustext` STATUSTEXT chunks and rate
 limit, :mod:`.ftp` the FTP NAK, :mod:`.events` the core's requests and :class:`GcsConfig`,
 :mod:`.wire` MAVLink field helpers.

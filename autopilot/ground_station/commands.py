@@ -7,7 +7,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mav
 
-from autopilot.ground_station import missions, params, streams
+from autopilot.ground_station import missions, modes, params, streams
 from autopilot.ground_station.events import Rx
 from autopilot.ground_station.targets import target_in_frame
 
@@ -15,7 +15,7 @@ from autopilot.ground_station.targets import target_in_frame
 INT_PARAMS: dict[int, tuple[int, ...]] = {
     mav.MAV_CMD_REQUEST_MESSAGE: (0,), mav.MAV_CMD_SET_MESSAGE_INTERVAL: (0,),
     mav.MAV_CMD_GET_MESSAGE_INTERVAL: (0,), mav.MAV_CMD_DO_CHANGE_ALTITUDE: (1,),
-    mav.MAV_CMD_DO_SET_MODE: (1,), mav.MAV_CMD_PREFLIGHT_STORAGE: (0,), mav.MAV_CMD_DO_SET_MISSION_CURRENT: (0,)}
+    mav.MAV_CMD_DO_SET_MODE: (1, 2), mav.MAV_CMD_PREFLIGHT_STORAGE: (0,), mav.MAV_CMD_DO_SET_MISSION_CURRENT: (0,)}
 
 
 def whole(v: float) -> float | None:
@@ -69,7 +69,7 @@ def command(rx: Rx, cmd: int, p: tuple, frame: int | None) -> None:
         else:
             result = target_in_frame(gcs, alt, frame if frame is not None else mav.MAV_FRAME_GLOBAL, "DO_REPOSITION")
     elif cmd == mav.MAV_CMD_DO_SET_MODE:
-        result = params.set_mode(gcs, p[1])
+        result = modes.set_mode(gcs, p, snap)
     elif cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
         if p[0] >= 0.5 or not gcs.flying:
             result = mav.MAV_RESULT_ACCEPTED

@@ -22,6 +22,7 @@ from autopilot.gcs_filter import GcsDrop, classify
 from autopilot.ground_station import commands, ftp, missions, params, streams, targets
 from autopilot.ground_station.events import GcsConfig, Rx
 from autopilot.ground_station.statustext import TextLimiter
+from autopilot.ground_station.targets import NavMode
 from sitl.ratelimit import BurstLog
 from sitl.signing import Signing, Verdict
 
@@ -76,6 +77,7 @@ class GroundStation:
         self.mission_active = False
         self.reach_since: int | None = None
         self.target_alt_m: float | None = None
+        self.nav_mode = NavMode.SCHEDULE      # what the altitude command follows (:mod:`.modes`)
         self.last_now: float | None = None
         self.stats: Counter = Counter()
         self.dropped: Counter = Counter()     # datagrams dropped unparsed, per GcsDrop kind (all links)

@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from autopilot import signals as sig
 from autopilot.ground_station.events import Rx
-from autopilot.ground_station.targets import target, target_in_frame
+from autopilot.ground_station.targets import NavMode, target, target_in_frame
 from autopilot.ground_station.wire import clamp_i32
 
 # MISSION_STATE (not in pymavlink's common yet)
@@ -192,5 +192,6 @@ def progress(gcs, snap) -> None:
         target(gcs, gcs.mission[gcs.mission_seq].alt_m, f"mission item {gcs.mission_seq}", from_mission=True)
     else:
         gcs.mission_active = False
+        gcs.nav_mode = NavMode.HOLD      # PX4 loiters at the last item (navigator/mission.cpp)
         gcs.text(mav.MAV_SEVERITY_INFO, f"mission complete at t={snap.time_usec * 1e-6:.1f} s")
     gcs.broadcast(mission_current(gcs))

@@ -10,6 +10,7 @@ import math
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot import signals as sig
+from autopilot.ground_station import modes
 from autopilot.ground_station.missions import mission_current
 from autopilot.ground_station.wire import DEG_PER_RAD, clamp_i32
 
@@ -21,16 +22,19 @@ STREAM_DEFAULT_HZ: dict[int, float] = {
     mav.MAVLINK_MSG_ID_HOME_POSITION: 0.2,
     mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,
     mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+    mav.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
     mav.MAVLINK_MSG_ID_VFR_HUD: 4.0,
     mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: 4.0,
     mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 4.0,
     mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 2.0,
     mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0.0,
-    mav.MAVLINK_MSG_ID_ALTITUDE: 0.0,
+    mav.MAVLINK_MSG_ID_ALTITUDE: 1.0,
     mav.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY: 0.0,
+    mav.MAVLINK_MSG_ID_FLIGHT_INFORMATION: 0.0,
 }
 NEEDS_STATE = frozenset(STREAM_DEFAULT_HZ) - {mav.MAVLINK_MSG_ID_SYS_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-                                                 mav.MAVLINK_MSG_ID_MISSION_CURRENT, mav.MAVLINK_MSG_ID_HOME_POSITION}
+                                                 mav.MAVLINK_MSG_ID_MISSION_CURRENT, mav.MAVLINK_MSG_ID_HOME_POSITION,
+                                                 mav.MAVLINK_MSG_ID_FLIGHT_INFORMATION}
 MIN_INTERVAL_S = 0.005   # 200 Hz per stream at most
 MAX_INTERVAL_US = 2**31 - 1   # longest interval accepted [µs] (MESSAGE_INTERVAL's int32)
 NAMED_VALUES = ("H_CMD", "H_D", "HD_DOT", "Z_H", "Z_MU", "Z_TH", "Z_Q", "XMU_R", "XTH_R", "XQ_R",
@@ -111,7 +115,6 @@ def requested(gcs, msgid: int, snap):
 # ---------------------------------------------------------------------------- messages
 
 def heartbeat(gcs):
-    snap = gcs.last_snap
     base = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_HIL_ENABLED
             | mav.MAV_MODE_FLAG_GUIDED_ENABLED)
     if gcs.flying:
@@ -120,8 +123,8 @@ def heartbeat(gcs):
         base |= mav.MAV_MODE_FLAG_AUTO_ENABLED
     status = (mav.MAV_STATE_CRITICAL if gcs.failsafe else
               mav.MAV_STATE_ACTIVE if gcs.flying else mav.MAV_STATE_STANDBY)
-    kind = snap.kind if snap is not None else int(gcs.params.kind)
-    return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_GENERIC, base, kind, status, 3)
+    return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_GENERIC, base,
+                                         modes.custom_mode(gcs), status, 3)
 
 
 def autopilot_version(gcs):
@@ -151,6 +154,19 @@ def sys_status(gcs, snap):
                                           min(errors, 65535), min(snap.hil_rejected, 65535), 0, 0, 0)
 
 
+def gps_raw_int(snap, ground_speed: float, course_deg: float):
+    """GPS_RAW_INT of the position the autopilot flies on (state mode: the HIL_STATE's; sensors
+    mode: the INS's, at the last fix): a 3D fix once there is a position (lat/lon not both 0),
+    else NO_FIX. The receiver's quality is not on our wire, so satellites_visible is 255 and
+    eph / epv UINT16_MAX, MAVLink's "unknown" (common.xml GPS_RAW_INT)."""
+    s = snap.state
+    fix = mav.GPS_FIX_TYPE_NO_FIX if s[S_LAT] == 0 and s[S_LON] == 0 else mav.GPS_FIX_TYPE_3D_FIX
+    vel = min(int(round(ground_speed * 100)), 65534)
+    cog = int(round(course_deg * 100)) % 36000
+    return mav.MAVLink_gps_raw_int_message(max(snap.time_usec, 0), fix, s[S_LAT], s[S_LON], clamp_i32(s[S_ALT]),
+                                           65535, 65535, vel, cog, 255)
+
+
 def servo_pwm(snap) -> list[int]:
     """SERVO_OUTPUT_RAW's 16 PWM values [µs] of the snapshot's controls: 1500 + 500 c on the
     bipolar channels, 1000 + 1000 c on the throttle's, 0 on unmapped ones."""
@@ -174,6 +190,10 @@ def telemetry(gcs, msgid: int, snap) -> list:
         return [mission_current(gcs)]
     if msgid == mav.MAVLINK_MSG_ID_HOME_POSITION:
         return [home(gcs)]
+    if msgid == mav.MAVLINK_MSG_ID_FLIGHT_INFORMATION:
+        # sim time since boot; the UTC arming / take-off times are unknown (0): the vehicle
+        # has no wall clock of its own and is airborne from its first state
+        return [mav.MAVLink_flight_information_message(max(snap.time_usec, 0) // 1000 & 0xFFFFFFFF, 0, 0, 0)]
     s, out = snap.state, snap.out
     t_ms = max(snap.time_usec, 0) // 1000 & 0xFFFFFFFF
     h = out[sig.H_EST]
@@ -191,6 +211,8 @@ def telemetry(gcs, msgid: int, snap) -> list:
         rel_mm = clamp_i32((h - gcs.config.home_alt_m) * 1000.0)
         return [mav.MAVLink_global_position_int_message(t_ms, s[S_LAT], s[S_LON], alt_mm, rel_mm,
                                                         s[S_VX], s[S_VY], s[S_VZ], int(round(hdg_deg * 100)) % 36000)]
+    if msgid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
+        return [gps_raw_int(snap, math.hypot(v_n, v_e), hdg_deg)]
     if msgid == mav.MAVLINK_MSG_ID_VFR_HUD:
         throttle = snap.controls[snap.channels[3]]
         return [mav.MAVLink_vfr_hud_message(airspeed, math.hypot(v_n, v_e), int(round(hdg_deg)) % 360,

@@ -6,10 +6,24 @@ guided MISSION_ITEMs (:mod:`.missions`) and the mission itself."""
 from __future__ import annotations
 
 import math
+from enum import Enum
 
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot.ground_station.events import AltitudeTarget, Rx
+
+# PX4's custom modes (``src/modules/commander/px4_custom_mode.h``: PX4_CUSTOM_MAIN_MODE_*,
+# PX4_CUSTOM_SUB_MODE_AUTO_*), reported and set by :mod:`.modes`
+MAIN_POSCTL, MAIN_AUTO = 3, 4
+SUB_AUTO_LOITER, SUB_AUTO_MISSION = 3, 4
+
+
+class NavMode(Enum):
+    """What the altitude command follows, as (PX4 main mode, sub mode)."""
+
+    SCHEDULE = (MAIN_POSCTL, 0)              # the scenario's schedule: POSCTL
+    HOLD = (MAIN_AUTO, SUB_AUTO_LOITER)      # a ground-station target: AUTO.LOITER ("Hold")
+    MISSION = (MAIN_AUTO, SUB_AUTO_MISSION)  # the mission: AUTO.MISSION
 
 
 def target_in_frame(gcs, alt: float, frame: int, source: str) -> int:
@@ -32,6 +46,8 @@ def target(gcs, alt_m: float, source: str, from_mission: bool = False) -> bool:
         gcs.text(mav.MAV_SEVERITY_WARNING, f"{source}: {alt_m:g} m outside [{c.alt_min_m:g}, {c.alt_max_m:g}]")
         gcs.stats["target_rejected"] += 1
         return False
+    if not from_mission:
+        gcs.nav_mode = NavMode.HOLD
     if gcs.mission_active and not from_mission:
         gcs.mission_active = False
         gcs.text(mav.MAV_SEVERITY_INFO, "mission paused by a guided altitude target")
