@@ -92,6 +92,10 @@ async def step(res, name, coro, timeout=None):
         res[name] = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
     return res[name]
 
+async def counted(coro):
+    v = await coro
+    return {"n_int": len(v.int_params), "n_float": len(v.float_params), "n_custom": len(v.custom_params)}
+
 async def first(gen):
     async for v in gen:
         return v
@@ -144,11 +148,7 @@ async def main():
         await step(inf, "speed_factor", info.get_speed_factor())
         await step(inf, "flight_information", first(info.subscribe_flight_information()))
         pr = out["param"] = {}
-        allp = await step(pr, "get_all", par.get_all_params(), timeout=OPT.get("param_timeout_s", 60.0))
-        if allp["ok"]:
-            v = allp["value"]
-            allp["value"] = {"n_int": len(v.get("int_params", [])), "n_float": len(v.get("float_params", [])),
-                             "n_custom": len(v.get("custom_params", []))}
+        await step(pr, "get_all", counted(par.get_all_params()), timeout=OPT.get("param_timeout_s", 60.0))
         name, new = OPT["param"], OPT["param_value"]
         got = await step(pr, "get", par.get_param_float(name))
         await step(pr, "set", par.set_param_float(name, new))
