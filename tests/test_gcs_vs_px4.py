@@ -5,7 +5,7 @@ param, mode, changealt and requests, each a real client in a child process
 
 * Ours alone: the gaps closed are answered as PX4 answers them (flight modes, hold, mission
   start / pause, GPS info, altitude, flight information) and the rest still works.
-* PX4 and ours side by side (both flights at once, ~2 min): PX4 answers every probe we assert
+* PX4 beside ours (probed one after the other, ~70 s for PX4's part): PX4 answers every probe we assert
   for ours, and the differences the table keeps (with a reason) are still what they are —
   if one disappears, the table is out of date and this test says so.
 
@@ -16,8 +16,8 @@ stopped with px4-shutdown first. The PX4 test skips only when the PX4 directory 
 
 from __future__ import annotations
 
+import json
 import os
-import threading
 from pathlib import Path
 
 import pytest
@@ -65,7 +65,7 @@ def assert_answers_like_px4(r: dict) -> None:
     assert tel(r, "gps_info")["last"]["fix_type"] == "FIX_3D"
     assert {"HOLD", "MISSION"} <= set(tel(r, "flight_mode")["seen"])
     p = r["mavproxy"]
-    assert p["param_show"] is not None and p["param_set_then_fetch"] == pytest.approx(r["vehicle"]["param_value"])
+    assert p["param_fetch"] is not None and p["param_set_then_fetch"] == pytest.approx(r["vehicle"]["param_value"])
     assert p["changealt_acks"] == ["DO_CHANGE_ALTITUDE: ACCEPTED"]
     assert p["request_AUTOPILOT_VERSION"] == "ACCEPTED"
     t = p["tlog"]
@@ -76,10 +76,21 @@ def assert_answers_like_px4(r: dict) -> None:
     assert t["GPS_RAW_INT"]["fix_type"] == 3 and t["HEARTBEAT"]["type"] == 1
 
 
-def test_our_autopilot_answers_the_probes_px4_answers(tmp_path, env):
-    """Real time, our autopilot with two ground-station links: MAVSDK and MAVProxy at once."""
-    with gcs_probe.our_vehicle(tmp_path / "ours", duration_s=120.0, env=env) as v:
-        r = gcs_probe.probe_vehicle(v, tmp_path / "probe", env=env)
+@pytest.fixture(scope="module")
+def ours(tmp_path_factory):
+    """Our autopilot probed once for the module: real time, MAVSDK and MAVProxy at once, each on
+    its own ground-station link (the vehicles are probed one after the other, never together:
+    four real-time processes and four clients on two cores starve the clients)."""
+    tmp = tmp_path_factory.mktemp("ours")
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with gcs_probe.our_vehicle(tmp / "vehicle", duration_s=120.0, env=env) as v:
+        r = gcs_probe.probe_vehicle(v, tmp / "probe", env=env)
+    (tmp / "ours.json").write_text(json.dumps(r, indent=1))
+    return r
+
+
+def test_our_autopilot_answers_the_probes_px4_answers(ours):
+    r = ours
     assert_answers_like_px4(r)
     # ours in particular: the modes as PX4 encodes them, the kind kept in the low bits
     assert tel(r, "flight_mode")["seen"][0] == "POSCTL"                   # the scenario's schedule
@@ -90,31 +101,17 @@ def test_our_autopilot_answers_the_probes_px4_answers(tmp_path, env):
     assert r["mavproxy"]["params_received"] == n["n_float"] == N_PARAMS and n["n_int"] == 0   # all REAL32
 
 
-def test_px4_and_ours_side_by_side(tmp_path, env):
+def test_px4_and_ours_side_by_side(ours, tmp_path, env):
+    """PX4 probed (~70 s: start, EKF2 ready, the probes), then compared with ``ours``."""
     if not (PX4_DIR / "bin" / "px4").exists():
         pytest.skip(f"PX4 SITL not found at {PX4_DIR} (set SAUCER_PX4_DIR)")
-    results: dict[str, dict] = {}
-    errors: list[BaseException] = []
-
-    def run(name: str) -> None:
-        try:
-            ctx = (gcs_probe.our_vehicle(tmp_path / "ours", duration_s=150.0, env=env) if name == "ours"
-                   else gcs_probe.px4_vehicle(tmp_path / "px4", PX4_DIR, env=env))
-            with ctx as v:
-                results[name] = gcs_probe.probe_vehicle(v, tmp_path / name / "probe", env=env)
-        except BaseException as exc:           # reported below, in the test's thread
-            errors.append(exc)
-
-    threads = [threading.Thread(target=run, args=(n,)) for n in ("px4", "ours")]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=400)
-    assert not errors, errors
-    px4, ours = results["px4"], results["ours"]
+    with gcs_probe.px4_vehicle(tmp_path / "px4", PX4_DIR, env=env) as v:
+        px4 = gcs_probe.probe_vehicle(v, tmp_path / "probe", env=env)
+    (tmp_path / "px4.json").write_text(json.dumps(px4, indent=1))
     (tmp_path / "table.md").write_text(gcs_probe.table_markdown(gcs_probe.compare(px4, ours)))
     assert_answers_like_px4(px4)                 # the probes are right: PX4 answers them all
-    assert_answers_like_px4(ours)
+    n = px4["mavsdk"]["param"]["get_all"]["value"]
+    assert n["n_int"] > 100 and n["n_float"] > 300                     # PX4's own table, both types
     # the differences the table keeps, each with its reason there
     assert px4["mavproxy"]["tlog"]["HEARTBEAT"]["autopilot"] == 12 and \
         ours["mavproxy"]["tlog"]["HEARTBEAT"]["autopilot"] == 0        # MAV_AUTOPILOT_PX4 vs GENERIC

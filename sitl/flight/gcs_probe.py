@@ -317,17 +317,20 @@ def probe_mavproxy(url: str, workdir: Path, *, param: str, param_value: float, m
         res["status_types"] = sorted(set(re.findall(r"^([A-Z_0-9]+) \{", text, re.M)))
         hb = re.search(r"HEARTBEAT \{([^}]*)\}", text)
         res["status_heartbeat"] = hb.group(1) if hb else None
+        mark = mp.send(f"param fetch {param}")           # one value, whether or not the list is complete
+        m = mp.expect(rf"{param} = (-?[0-9.e+-]+)", 10, mark)
+        res["param_fetch"] = float(m.group(1)) if m else None
         mark = mp.send(f"param show {param}")
         m = mp.expect(rf"{param}\s+(-?[0-9.e+-]+)", 5, mark)
         res["param_show"] = float(m.group(1)) if m else None
         mark = mp.send(f"param set {param} {param_value!r}")
         time.sleep(1.5)
         mark2 = mp.send(f"param fetch {param}")
-        m = mp.expect(rf"{param} = (-?[0-9.e+-]+)", 5, mark2)
+        m = mp.expect(rf"{param} = (-?[0-9.e+-]+)", 10, mark2)
         res["param_set_then_fetch"] = float(m.group(1)) if m else None
         res["param_set_output"] = mp.since(mark)[-400:]
-        if res["param_show"] is not None:
-            mp.send(f"param set {param} {res['param_show']!r}")
+        if res["param_fetch"] is not None:
+            mp.send(f"param set {param} {res['param_fetch']!r}")
             time.sleep(0.5)
         mark = mp.send("mode")
         m = mp.expect(r"Available modes: *(.*)", 5, mark)
@@ -542,7 +545,8 @@ def compare(px4: dict, ours: dict) -> list[tuple[str, str, str]]:
     for key in ("flight_mode_after_hold", "flight_mode_after_goto", "flight_mode_after_mission_start"):
         rows.append((f"MAVSDK {key}", str(_get(px4, "mavsdk", "action", key)),
                      str(_get(ours, "mavsdk", "action", key))))
-    for key in ("params_received", "status_heartbeat", "param_show", "param_set_then_fetch", "modes", "mode_before",
+    for key in ("params_received", "params_s", "status_heartbeat", "param_fetch", "param_show", "param_set_then_fetch",
+                "modes", "mode_before",
                 "mode_set", "mode_after", "changealt_acks", *[f"request_{n}" for n in REQUESTS]):
         rows.append((f"MAVProxy {key}", json.dumps(_get(px4, "mavproxy", key))[:160],
                      json.dumps(_get(ours, "mavproxy", key))[:160]))
@@ -615,7 +619,7 @@ def our_vehicle(workdir: Path, duration_s: float = 120.0, env: dict | None = Non
                 raise RuntimeError(f"our flight did not start: {err.read_text()[-1500:]}")
             time.sleep(0.2)
         yield {"vehicle": "ours", "mavsdk": f"udpout:127.0.0.1:{p_sdk}", "mavproxy": f"udpout:127.0.0.1:{p_mp}",
-               "param": "BS_K3", "param_value": 8.5, "mode": "LOITER", "alt_m": 360.0,
+               "param": "BS_K3", "param_value": 8.5, "mode": "LOITER", "alt_m": 360.0, "params_timeout_s": 60.0,
                "startup_s": round(time.monotonic() - t0, 1)}
     finally:
         if fly.poll() is None:
@@ -686,7 +690,7 @@ def px4_vehicle(workdir: Path, px4_dir: str | os.PathLike | None = None, env: di
         mavlink("boot_complete")
         yield {"vehicle": "px4", "instance": n, "mavsdk": f"udpin:127.0.0.1:{r_api}",
                "mavproxy": f"udpin:127.0.0.1:{r_gcs}", "param": "FW_AIRSPD_TRIM", "param_value": 22.0,
-               "mode": "LOITER", "alt_m": 360.0, "startup_s": round(time.monotonic() - t0, 1)}
+               "params_timeout_s": 20.0, "mode": "LOITER", "alt_m": 360.0, "startup_s": round(time.monotonic() - t0, 1)}
     finally:
         try:
             if px4 is not None:
@@ -703,8 +707,9 @@ def px4_vehicle(workdir: Path, px4_dir: str | os.PathLike | None = None, env: di
                 sim.wait(timeout=10)
 
 
-def probe_vehicle(v: dict, workdir: Path, env: dict | None = None, params_timeout_s: float = 40.0) -> dict:
-    """:func:`probe` with the endpoints and choices a vehicle context yields."""
+def probe_vehicle(v: dict, workdir: Path, env: dict | None = None) -> dict:
+    """:func:`probe` with the endpoints and choices a vehicle context yields (PX4's 1000-odd
+    parameters are not waited for: 20 s, then the probe goes on and fetches its one)."""
     res: dict[str, Any] = {"vehicle": {k: v[k] for k in v if k not in ("mavsdk", "mavproxy")}}
 
     def run_mavsdk():
@@ -716,7 +721,7 @@ def probe_vehicle(v: dict, workdir: Path, env: dict | None = None, params_timeou
     try:
         res["mavproxy"] = probe_mavproxy(v["mavproxy"], workdir / "mavproxy", param=v["param"],
                                          param_value=v["param_value"], mode=v["mode"], alt_m=v["alt_m"], env=env,
-                                         params_timeout_s=params_timeout_s)
+                                         params_timeout_s=v["params_timeout_s"])
     finally:
         th.join()
     return res
