@@ -65,7 +65,7 @@ def assert_answers_like_px4(r: dict) -> None:
     assert tel(r, "gps_info")["last"]["fix_type"] == "FIX_3D"
     assert {"HOLD", "MISSION"} <= set(tel(r, "flight_mode")["seen"])
     p = r["mavproxy"]
-    assert p["param_fetch"] is not None and p["param_set_then_fetch"] == pytest.approx(r["vehicle"]["param_value"])
+    assert p["param_read"] is not None and p["param_set_then_fetch"] == pytest.approx(r["vehicle"]["param_value"])
     assert p["changealt_acks"] == ["DO_CHANGE_ALTITUDE: ACCEPTED"]
     assert p["request_AUTOPILOT_VERSION"] == "ACCEPTED"
     t = p["tlog"]

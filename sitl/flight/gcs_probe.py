@@ -32,7 +32,6 @@ vehicle sending to P (our default ``--gcs udpout``). Nothing here listens on 145
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -323,14 +322,16 @@ def probe_mavproxy(url: str, workdir: Path, *, param: str, param_value: float, m
         mark = mp.send(f"param show {param}")
         m = mp.expect(rf"{param}\s+(-?[0-9.e+-]+)", 5, mark)
         res["param_show"] = float(m.group(1)) if m else None
+        # MAVProxy prints a fetched value only when it changes what it holds: read = either
+        res["param_read"] = res["param_fetch"] if res["param_fetch"] is not None else res["param_show"]
         mark = mp.send(f"param set {param} {param_value!r}")
         time.sleep(1.5)
         mark2 = mp.send(f"param fetch {param}")
         m = mp.expect(rf"{param} = (-?[0-9.e+-]+)", 10, mark2)
         res["param_set_then_fetch"] = float(m.group(1)) if m else None
         res["param_set_output"] = mp.since(mark)[-400:]
-        if res["param_fetch"] is not None:
-            mp.send(f"param set {param} {res['param_fetch']!r}")
+        if res["param_read"] is not None:
+            mp.send(f"param set {param} {res['param_read']!r}")
             time.sleep(0.5)
         mark = mp.send("mode")
         m = mp.expect(r"Available modes: *(.*)", 5, mark)
@@ -545,7 +546,7 @@ def compare(px4: dict, ours: dict) -> list[tuple[str, str, str]]:
     for key in ("flight_mode_after_hold", "flight_mode_after_goto", "flight_mode_after_mission_start"):
         rows.append((f"MAVSDK {key}", str(_get(px4, "mavsdk", "action", key)),
                      str(_get(ours, "mavsdk", "action", key))))
-    for key in ("params_received", "params_s", "status_heartbeat", "param_fetch", "param_show", "param_set_then_fetch",
+    for key in ("params_received", "params_s", "status_heartbeat", "param_read", "param_set_then_fetch",
                 "modes", "mode_before",
                 "mode_set", "mode_after", "changealt_acks", *[f"request_{n}" for n in REQUESTS]):
         rows.append((f"MAVProxy {key}", json.dumps(_get(px4, "mavproxy", key))[:160],
@@ -725,37 +726,3 @@ def probe_vehicle(v: dict, workdir: Path, env: dict | None = None) -> dict:
     finally:
         th.join()
     return res
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m sitl.flight.gcs_probe --out DIR [--px4-dir DIR] [--only ours|px4]``: both
-    vehicles probed at once; ``DIR/ours.json``, ``DIR/px4.json`` and ``DIR/table.md``."""
-    ap = argparse.ArgumentParser(prog="python -m sitl.flight.gcs_probe", description=main.__doc__)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--px4-dir", default=None)
-    ap.add_argument("--only", choices=("ours", "px4"), default=None)
-    a = ap.parse_args(argv)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict] = {}
-
-    def run(name: str) -> None:
-        ctx = our_vehicle(out / "ours") if name == "ours" else px4_vehicle(out / "px4", a.px4_dir)
-        with ctx as v:
-            results[name] = probe_vehicle(v, out / name / "probe")
-        (out / f"{name}.json").write_text(json.dumps(results[name], indent=1) + "\n")
-
-    names = [a.only] if a.only else ["px4", "ours"]
-    threads = [threading.Thread(target=run, args=(n,)) for n in names]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if len(results) == 2:
-        (out / "table.md").write_text(table_markdown(compare(results["px4"], results["ours"])))
-        print(out / "table.md")
-    return 0 if len(results) == len(names) else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
