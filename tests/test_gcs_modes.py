@@ -96,7 +96,7 @@ def test_unsupported_modes_are_refused_with_a_reason_and_position_only_as_it_is(
     for main, sub in ((4, 2), (4, 5), (4, 6), (6, 0)):                       # takeoff, RTL, land, offboard
         rig.send(set_mode(main, sub))
         assert acks(rig) == [(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_DENIED)], (main, sub)
-    assert "mode 4.2 not supported" in " ".join(rig.texts())
+    assert "mode main 4 sub 2 not supported" in " ".join(rig.texts())
     rig.send(cmd_long(mav.MAV_CMD_DO_CHANGE_ALTITUDE, 355.0, mav.MAV_FRAME_GLOBAL))
     rig.take()
     rig.send(set_mode(3))                                                     # POSCTL after a target

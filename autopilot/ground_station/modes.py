@@ -68,7 +68,8 @@ def set_mode(gcs, p: list, snap) -> int:
         gcs.text(mav.MAV_SEVERITY_WARNING, "mode POSCTL: the scenario's altitude schedule is not resumed once a "
                                            "ground station set a target (use a target or hold)")
         return mav.MAV_RESULT_DENIED
-    gcs.text(mav.MAV_SEVERITY_WARNING, f"mode {main}.{sub} not supported (Hold 4.3, Mission 4.4, Position 3)")
+    gcs.text(mav.MAV_SEVERITY_WARNING, f"mode main {main} sub {sub} not supported (PX4 modes: Hold 4/3, "
+                                       "Mission 4/4, Position 3/0)")
     return mav.MAV_RESULT_DENIED
 
 
