@@ -74,6 +74,8 @@ def plain(v, depth=0):
         return v.name if hasattr(v, "name") and not isinstance(v, bool) and type(v).__name__ != "int" else v
     if isinstance(v, (list, tuple)):
         return [plain(x, depth + 1) for x in v[:20]]
+    if isinstance(v, dict):
+        return {str(k): plain(x, depth + 1) for k, x in v.items()}
     if depth > 3:
         return repr(v)
     if not hasattr(v, "__dict__"):
