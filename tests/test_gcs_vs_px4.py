@@ -78,12 +78,12 @@ def assert_answers_like_px4(r: dict) -> None:
 
 @pytest.fixture(scope="module")
 def ours(tmp_path_factory):
-    """Our autopilot probed once for the module: real time, MAVSDK and MAVProxy at once, each on
+    """Our autopilot probed once for the module: real time at 0.25x, MAVSDK and MAVProxy at once, each on
     its own ground-station link (the vehicles are probed one after the other, never together:
     four real-time processes and four clients on two cores starve the clients)."""
     tmp = tmp_path_factory.mktemp("ours")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    with gcs_probe.our_vehicle(tmp / "vehicle", duration_s=120.0, env=env) as v:
+    with gcs_probe.our_vehicle(tmp / "vehicle", env=env) as v:
         r = gcs_probe.probe_vehicle(v, tmp / "probe", env=env)
     (tmp / "ours.json").write_text(json.dumps(r, indent=1))
     return r

@@ -603,16 +603,23 @@ def _cli(*args: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def our_vehicle(workdir: Path, duration_s: float = 120.0, env: dict | None = None,
+def our_vehicle(workdir: Path, duration_s: float = 100.0, speed: float = 0.25, env: dict | None = None,
                 startup_timeout_s: float = 300.0) -> Iterator[dict]:
-    """Our autopilot in flight: ``saucer-sitl fly --real-time`` of the paper scenario with two
-    ground-station links ``--gcs udpin:127.0.0.1:P`` (clients send to P, as to PX4's ports);
-    yields the probe's endpoints once simulated time has passed 0.5 s. Stopped with SIGTERM."""
+    """Our autopilot in flight: ``saucer-sitl fly --real-time --speed 0.25`` of the paper
+    scenario with two ground-station links ``--gcs udpin:127.0.0.1:P`` (clients send to P, as
+    to PX4's ports); yields the probe's endpoints once simulated time has passed 0.5 s.
+    Stopped with SIGTERM.
+
+    A quarter of real time: the ground-station link runs on the wall clock as always, and a
+    scheduling stall of the loaded machine costs the law a quarter of it in simulated time (at
+    1x, with a load average of 17-38 on two cores, one probe flight diverged at t = 15.7 s with
+    a control age p99 of 18 ms, and its ground station went with it)."""
     workdir.mkdir(parents=True, exist_ok=True)
     p_sdk, p_mp = _free_udp_port(), _free_udp_port()
     err = workdir / "fly.err"
     with open(err, "w") as e, open(workdir / "fly.out", "w") as o:
-        fly = subprocess.Popen(_cli("fly", "--real-time", "--duration", repr(duration_s), "--out", str(workdir / "run"),
+        fly = subprocess.Popen(_cli("fly", "--real-time", "--speed", repr(speed), "--duration", repr(duration_s),
+                                    "--out", str(workdir / "run"),
                                     "--gcs", f"udpin:127.0.0.1:{p_sdk}", "--gcs", f"udpin:127.0.0.1:{p_mp}"),
                                stdout=o, stderr=e, env=env, cwd=workdir)
     try:
