@@ -349,23 +349,25 @@ def probe_mavproxy(url: str, workdir: Path, *, param: str, param_value: float, m
             res["mode_after"] = _mode_line(mp.since(mark))
         if alt_m is not None:
             mark = mp.send(f"changealt {alt_m!r}")
-            time.sleep(2.0)
-            out = mp.since(mark)
-            res["changealt_output"] = out[-400:]
-            acks = re.findall(r"Got COMMAND_ACK: (\w+): (\w+)", out)
-            res["changealt_acks"] = [f"{c}: {r}" for c, r in acks]
+            mp.expect(r"Got COMMAND_ACK: DO_CHANGE_ALTITUDE", 15, mark)
+            time.sleep(1.0)                              # its MISSION_ITEM's MISSION_ACK
+            res["changealt_output"] = mp.since(mark)[-400:]
         for msgid in REQUESTS.values():
             mp.send(f"long REQUEST_MESSAGE {msgid}")
             time.sleep(1.0)
-        time.sleep(1.0)
+        time.sleep(4.0)                                  # the last answers, on a loaded machine
         res["texts"] = re.findall(r"(?:AP|APM|PX4): (.*)", mp.since(0))[-40:]
         res["session_s"] = round(time.monotonic() - t0, 3)
     finally:
         mp.close()
         (workdir / "mavproxy.out").write_text(mp.since(0))
     res["tlog"] = tlog_summary(mp.tlog, source_system)
-    # MAVProxy does not print the ACKs of REQUEST_MESSAGE: the tlog has them, in order
-    acks = [r for c, r in res["tlog"].get("acks", []) if c == "REQUEST_MESSAGE"][-len(REQUESTS):]
+    # the ACKs from the tlog (MAVProxy prints some late, REQUEST_MESSAGE's not at all), in order
+    all_acks = res["tlog"].get("acks", [])
+    res["mode_acks"] = [r for c, r in all_acks if c == "DO_SET_MODE"]
+    if alt_m is not None:
+        res["changealt_acks"] = [f"{c}: {r}" for c, r in all_acks if c == "DO_CHANGE_ALTITUDE"]
+    acks = [r for c, r in all_acks if c == "REQUEST_MESSAGE"][-len(REQUESTS):]
     for (name, _), ack in zip(REQUESTS.items(), acks + ["no ACK"] * (len(REQUESTS) - len(acks)), strict=True):
         res[f"request_{name}"] = ack
     return res
@@ -550,7 +552,7 @@ def compare(px4: dict, ours: dict) -> list[tuple[str, str, str]]:
                      str(_get(ours, "mavsdk", "action", key))))
     for key in ("params_received", "params_s", "status_heartbeat", "param_read", "param_set_then_fetch",
                 "modes", "mode_before",
-                "mode_set", "mode_after", "changealt_acks", *[f"request_{n}" for n in REQUESTS]):
+                "mode_set", "mode_acks", "mode_after", "changealt_acks", *[f"request_{n}" for n in REQUESTS]):
         rows.append((f"MAVProxy {key}", json.dumps(_get(px4, "mavproxy", key))[:160],
                      json.dumps(_get(ours, "mavproxy", key))[:160]))
     for key in ("HEARTBEAT", "SYS_STATUS", "AUTOPILOT_VERSION", "EXTENDED_SYS_STATE", "HOME_POSITION", "GPS_RAW_INT",
