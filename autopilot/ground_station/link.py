@@ -23,8 +23,8 @@ from autopilot.ground_station import commands, ftp, missions, params, streams, t
 from autopilot.ground_station.events import GcsConfig, Rx
 from autopilot.ground_station.statustext import TextLimiter
 from autopilot.ground_station.targets import NavMode
-from sitl.ratelimit import BurstLog
-from sitl.signing import Signing, Verdict
+from sitl.link.ratelimit import BurstLog
+from sitl.link.signing import Signing, Verdict
 
 DROP_LOG_S = 1.0         # a dropped-datagram kind is logged (and told) at most once per this [s wall]
 HEARTBEAT_S = 1.0

@@ -1,7 +1,7 @@
 """The simulator's side of PX4 SITL's lockstep link (sans-IO core): what Gazebo does for PX4.
 
 PX4 v1.14's ``simulator_mavlink`` (``src/modules/simulation/simulator_mavlink/
-SimulatorMavlink.cpp``) connects to its simulator over TCP (:mod:`sitl.tcp_link`) and reads:
+SimulatorMavlink.cpp``) connects to its simulator over TCP (:mod:`sitl.link.tcp_link`) and reads:
 
     HIL_SENSOR   ``handle_message_hil_sensor``: with ``id`` 0 it sets PX4's clock to
                  ``time_usec`` (``px4_clock_settime``) and lets the lockstep scheduler run one
@@ -77,9 +77,10 @@ from collections import Counter
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl import hil
+from sitl import geodesy
 from sitl.aircraft import MU, P_G, P_V, THETA, TRACK, H, Q
-from sitl.framing import HEADER_V2, STX_V2, msgid_of
+from sitl.link import hil
+from sitl.link.framing import HEADER_V2, STX_V2, msgid_of
 from sitl.plant import TRUTH_FX, TRUTH_FZ, initial_state, truth
 from sitl.px4.airframe import Px4ChannelMap
 from sitl.scenario import Scenario
@@ -206,7 +207,9 @@ class Px4SimLink:
 
     @property
     def started_after_s(self) -> float | None:
-        """Simulated time from the first HIL_SENSOR to the flight's step 0 [s]."""
+        """Simulated time from the first HIL_SENSOR to the flight's step 0 [s]. PX4's clock
+        (hrt, ``time_boot_ms`` of its MAVLink streams) reads ``started_us`` at the flight's
+        step 0, so flight time t = PX4 time − ``started_us`` (report: ``started_px4_time_us``)."""
         return None if self.started_us is None else (self.started_us - self.period_us) * 1e-6
 
     def flight_time_s(self) -> float:
@@ -236,6 +239,7 @@ class Px4SimLink:
             self.next_hsq_us = max(self.next_hsq_us + self.hsq_interval_us, t)
             out.append(self._state_quaternion(t))
         if self.core is None:
+            self.x_held[TRACK] = self._held_track_m(t)       # level at V: the track advances
             imu, gps = self.held_suite.sample(t, self.x_held, *self.f_held, self.v)
             if gps is not None:
                 out.append(hil.encode_hil_gps(t, gps, self._next_seq(), self.sysid, self.compid))
@@ -277,8 +281,8 @@ class Px4SimLink:
         tr = self.truth(t)
         psi = float(self.geo[2])
         q = euler_to_quaternion(0.0, tr["theta_rad"], psi)
-        lat, lon = hil.lat_lon_deg(tr["track_m"] * math.cos(psi), tr["track_m"] * math.sin(psi), self.geo)
-        vn, ve, vd = hil.velocity_ned(self.v, tr["mu_rad"], psi)
+        lat, lon = geodesy.lat_lon_deg(tr["track_m"] * math.cos(psi), tr["track_m"] * math.sin(psi), self.geo)
+        vn, ve, vd = geodesy.velocity_ned(self.v, tr["mu_rad"], psi)
         mg = 1000.0 / hil.G0_M_S2
         m = mavlink2.MAVLink_hil_state_quaternion_message(
             t, [float(v) for v in q], 0.0, tr["q_rad_s"], 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)),
@@ -375,7 +379,7 @@ class Px4SimLink:
         t0 = self.wire_us + self.period_us
         d = self._held_track_m(t0)
         psi = float(self.geo[2])
-        lat, lon = hil.lat_lon_deg(d * math.cos(psi), d * math.sin(psi), self.geo)
+        lat, lon = geodesy.lat_lon_deg(d * math.cos(psi), d * math.sin(psi), self.geo)
         self._track_at_start_m = d
         sc = dataclasses.replace(self.sc, geodesy=self.sc.geodesy.replace(lat0_deg=lat, lon0_deg=lon))
         self.core = SimulatorCore(sc, sysid=self.sysid, compid=self.compid, lockstep=False,
@@ -389,7 +393,8 @@ class Px4SimLink:
                 "px4_heartbeat": self.px4_heartbeat, "commands": self.commands,
                 "hil_state_quaternion_interval_us": self.hsq_interval_us,
                 "first_reply_s": None if self.first_reply_us is None else self.first_reply_us * 1e-6,
-                "started_after_s": self.started_after_s, "flight_steps": None if c is None else c.k,
+                "started_after_s": self.started_after_s, "started_px4_time_us": self.started_us,
+                "flight_steps": None if c is None else c.k,
                 "replies": self.replies, "replies_armed": self.replies_armed, "reply_stalls": self.reply_stalls,
                 "replies_refused": dict(self.stale), "last_mode": self.last_mode, "last_flags": self.last_flags,
                 "sent": dict(self.sent), "from_px4": dict(self.from_px4),

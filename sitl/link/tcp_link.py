@@ -7,11 +7,11 @@ retried every 500 µs until a simulator listens), so the simulator listens and a
 connection, as Gazebo-classic's ``mavlink_interface.cpp`` (``MavlinkInterface::Load``: bind,
 ``listen``; ``acceptConnections``: the latest connection replaces the listening role).
 
-A TCP connection is a byte stream: the reads go through :class:`sitl.stream.StreamParser`, and
-:class:`TcpLink` offers the shells the same "socket" calls as :class:`sitl.serial_link.
+A TCP connection is a byte stream: the reads go through :class:`sitl.link.stream.StreamParser`, and
+:class:`TcpLink` offers the shells the same "socket" calls as :class:`sitl.link.serial_link.
 SerialLink` (``recvfrom`` one whole frame, ``sendto`` one frame, ``fileno``, ``pending``,
 ``report``). One peer: once a client is accepted the listening socket is closed, so nothing
-else can connect during the flight. Loopback by default (:func:`sitl.endpoints.check_exposure`).
+else can connect during the flight. Loopback by default (:func:`sitl.link.endpoints.check_exposure`).
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ class TcpLink:
     """
 
     def __init__(self, conn: socket.socket, peer: tuple, parser=None) -> None:
-        from sitl.stream import StreamParser
+        from sitl.link.stream import StreamParser
 
         conn.setblocking(False)
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)   # PX4's side sets it too
