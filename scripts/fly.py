@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "or a package; default $SAUCER_PX4_DIR, else ../shared/px4-sitl-v1.14.0 beside the repo)")
     p.add_argument("--px4-instance", type=int, metavar="N",
                    help="--autopilot px4: PX4 instance number (default: the first free one of 40-199)")
+    p.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="--autopilot px4: a PX4 parameter set after our airframe's (repeatable; e.g. "
+                        "FW_T_ALT_TC=2; PWM_MAIN_FUNCn / CA_* reach the simulator's channel map too)")
     p.add_argument("--real-time", action="store_true", help="step the simulator on the wall clock")
     p.add_argument("--protocol", choices=("state", "sensors"), default="state",
                    help="HIL_STATE, or raw sensors (HIL_SENSOR + HIL_GPS) flown through the autopilot's INS")
@@ -167,6 +170,7 @@ def px4_lines(s: dict) -> str:
     rows = [("PX4 instance / mode", f"{px.get('instance')} / {px.get('mode')}"),
             ("aligned / armed (PX4 time)", f"{px.get('aligned_after_s')} s / {px.get('armed_after_s')} s"),
             ("EKF2 altitude err max / rms", fig("altitude_m", "m")),
+            ("EKF2 altitude err about its mean", fig("altitude_about_mean_m", "m")),
             ("EKF2 pitch err max / rms", fig("pitch_deg", "deg")),
             ("EKF2 v_down err max / rms", fig("vertical_speed_m_s", "m/s")),
             ("EKF2 airspeed err max / rms", fig("airspeed_m_s", "m/s")),
@@ -188,9 +192,13 @@ def run_px4(args, sc) -> int:
     except px4i.Px4Error as exc:
         raise UsageError(str(exc)) from None
     try:
+        params = px4i.parse_params(args.px4_param)
+    except px4i.Px4Error as exc:
+        raise UsageError(str(exc)) from None
+    try:
         summary, out, status = px4_flight.fly_px4(sc, args.scenario, args.out, px4_dir=args.px4,
                                                   instance=args.px4_instance, realtime=args.real_time,
-                                                  speed=args.speed, timeout_s=args.timeout)
+                                                  speed=args.speed, timeout_s=args.timeout, px4_params=params)
     except px4i.Px4Error as exc:
         emit({"stopped": str(exc), "diverged": True}, args.json, f"saucer-sitl fly: {exc}")
         return EXIT_FAILED

@@ -63,9 +63,15 @@ def test_overlays_link_the_package_and_add_ours(tmp_path):
     assert not ours.is_symlink() and px4i.GCS_PORT_ENV in ours.read_text()
     assert (posix / "airframes" / f"{px4i.SAUCER_AIRFRAME}_saucer_sitl").read_text().count("param set-default") > 20
     assert (posix / "airframes" / px4i.BASE_AIRFRAME_FILE).is_symlink()
-    b = px4i.make_bin(d, tmp_path / "bin")
-    assert os.readlink(b / "px4-param") == "px4" and os.readlink(b / "px4-shutdown") == "px4"
-    assert (b / "px4").resolve() == (d / "bin" / "px4").resolve()
+    wd = px4i.prepare(d, tmp_path / "wd")
+    assert (wd.etc / "init.d-posix" / "px4-rc.mavlink").read_text() == ours.read_text()
+    b = wd.bindir
+    assert os.path.realpath(b / "px4-param") == os.path.realpath(d / "bin" / "px4")
+    assert os.path.realpath(b / "px4-shutdown") == os.path.realpath(d / "bin" / "px4")
+    # the simulator reads the same airframe for its channel map (one source)
+    from sitl.px4.airframe import px4_channel_map
+    cm = px4_channel_map(wd.romfs, px4i.SAUCER_AIRFRAME)
+    assert cm == px4_channel_map(d, 1030) and cm.elevator == 7
 
 
 def test_every_airframe_value_is_explained():
@@ -120,3 +126,14 @@ def test_ground_station_sequence():
 def test_ahead_is_along_the_heading():
     lat, lon = gcs.ahead(47.0, 8.0, math.pi / 2, 10_000.0)
     assert abs(lat - 47.0) < 1e-3 and lon > 8.1
+
+
+@pytest.mark.skipif(not HAVE_PX4, reason=f"PX4 SITL not found at {PX4_DIR}")
+def test_px4_params_go_after_the_airframe(tmp_path):
+    wd = px4i.prepare(px4i.resolve_px4_dir(None), tmp_path / "wd", {"FW_T_ALT_TC": 2.0})
+    rc = wd.etc / "init.d-posix" / "px4-rc.params"
+    assert not rc.is_symlink() and "param set FW_T_ALT_TC 2.0" in rc.read_text()
+    rcs = (wd.etc / "init.d-posix" / "rcS").read_text()
+    assert rcs.index(". px4-rc.params") > rcs.index('. "$autostart_file"')   # after the airframe
+    with pytest.raises(px4i.Px4Error):
+        px4i.params_script({"rm -rf": 1.0})

@@ -160,7 +160,12 @@ def ekf2_agreement(truth: dict, est: dict, v_true: float) -> dict:
     is constant). Each: n, max_abs, rms, mean, std."""
     out: dict = {}
     if "alt_m" in est:
-        out["altitude_m"] = _stats(est["alt_m"] - truth["alt_m"])
+        e = est["alt_m"] - truth["alt_m"]
+        out["altitude_m"] = _stats(e)
+        # EKF2's AMSL altitude is its origin's (one GPS fix at initialisation, with the GPS's
+        # vertical noise) plus its baro-referenced height: the offset is the first, the rest the second
+        ok = np.isfinite(e)
+        out["altitude_about_mean_m"] = _stats(e - (np.mean(e[ok]) if np.any(ok) else 0.0))
     if "theta_rad" in est:
         out["pitch_deg"] = _stats(np.degrees(est["theta_rad"] - truth["theta_rad"]))
     if "mu_rad" in est:
@@ -188,30 +193,55 @@ def _listening(port: int) -> bool:
     return False
 
 
-def sim_command(sc: Scenario, scenario_file: str | None, out: Path, port: int, *, realtime: bool,
-                speed: float, timeout_s: float, extra: list[str] | None = None) -> list[str]:
-    """The simulator child's command line: PX4's simulator on ``tcpin:127.0.0.1:port``."""
-    cmd = [sys.executable, "-m", "scripts.cli", "sim", "--hil", f"tcpin:127.0.0.1:{port}", "--protocol", "sensors",
-           "--board", "px4-sitl", "--duration", repr(sc.duration_s), "--out", str(out), "--timeout", repr(timeout_s)]
+#: PX4's simulators send HIL_SENSOR at 250 Hz (``px4-rc.simulator``: ``IMU_INTEG_RATE 250``);
+#: our plant steps once per HIL_SENSOR (``sim --px4-sitl --sensor-rate``).
+SENSOR_RATE_HZ = 250.0
+#: The simulator's line when the scenario has been flown and it waits for PX4 to close the link
+#: (:mod:`sitl.px4.sim_process`): the launcher then stops PX4 first.
+FLOWN_MARK = b"flight flown ("
+
+
+def sim_command(sc: Scenario, scenario_file: str | None, out: Path, instance: int, romfs: Path, *,
+                realtime: bool, speed: float, timeout_s: float, startup_timeout_s: float,
+                px4_params: dict[str, float] | None = None, extra: list[str] | None = None) -> list[str]:
+    """The simulator child's command line: PX4's simulator (``sim --px4-sitl``) for instance
+    ``instance``, its channel map read from our airframe in the run's overlay (``romfs/etc``: the
+    file PX4 itself runs, so both read one source)."""
+    cmd = [sys.executable, "-m", "scripts.cli", "sim", "--px4-sitl", "--px4-instance", str(instance),
+           "--px4-dir", str(romfs), "--px4-autostart", str(px4i.SAUCER_AIRFRAME),
+           "--sensor-rate", repr(SENSOR_RATE_HZ), "--duration", repr(sc.duration_s), "--out", str(out),
+           "--timeout", repr(timeout_s), "--startup-timeout", repr(startup_timeout_s), "--linger", "30"]
     if scenario_file:
         cmd += ["--scenario", scenario_file]
     if realtime:
         cmd += ["--real-time", "--speed", repr(speed)]
+    for name, value in (px4_params or {}).items():     # the channel map sees what PX4 is given
+        cmd += ["--px4-param", f"{name}={float(value)!r}"]
     return cmd + (extra or [])
+
+
+def _flown(log: Path) -> bool:
+    try:
+        return FLOWN_MARK in log.read_bytes()
+    except OSError:
+        return False
 
 
 def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4_dir=None,
             instance: int | None = None, realtime: bool = False, speed: float = 1.0,
             timeout_s: float = 10.0, startup_timeout_s: float = STARTUP_TIMEOUT_S,
             stop_grace_s: float = STOP_GRACE_S, sim_args: list[str] | None = None,
-            stop_event=None, reraise: bool = False) -> tuple[dict, Path, int]:
+            px4_params: dict[str, float] | None = None, stop_event=None,
+            reraise: bool = False) -> tuple[dict, Path, int]:
     """Fly ``sc`` with PX4 (module docstring); returns (summary, run dir, exit status).
 
     ``px4_dir``: the PX4 directory (default :func:`sitl.px4.instance.default_px4_dir`);
     ``instance``: its instance number (default: the first free of
-    :data:`sitl.px4.instance.AUTO_INSTANCES`). Raises :class:`sitl.px4.instance.Px4Error` when
-    PX4 is absent or no instance is free (before anything starts). SIGINT / SIGTERM stop the
-    flight (PX4 first), status 128 + the signal; a party that fails: status 1.
+    :data:`sitl.px4.instance.AUTO_INSTANCES`). ``px4_params``: PX4 parameters set after our
+    airframe's (``fly --px4-param``; the simulator's channel map gets them too). Raises
+    :class:`sitl.px4.instance.Px4Error` when PX4 is absent or no instance is free (before
+    anything starts). SIGINT / SIGTERM stop the flight (PX4 first), status 128 + the signal; a
+    party that fails: status 1.
     """
     d = px4i.resolve_px4_dir(px4_dir)
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="saucer-px4-run-"))
@@ -219,6 +249,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     if (out / "px4").exists():
         raise LaunchFailed(f"{out / 'px4'} exists: a PX4 flight needs a fresh run directory")
     claim = px4i.claim_instance(instance)
+    sc = sc.with_rate(SENSOR_RATE_HZ)
     gs = GroundStation(tuple((c.t_s, c.altitude_m) for c in sc.commands), sc.geodesy.heading_rad,
                        claim.number + 1)
     sim: subprocess.Popen | None = None
@@ -229,10 +260,12 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     t0 = time.perf_counter()
     handlers = _catch_stop_signals()
     try:
+        wd = px4i.prepare(d, out / "px4", px4_params)
         gport = free_udp_port()
         gcs = GcsThread(gs, gport, out / "gcs.tlog")
-        sim_cmd = sim_command(sc, scenario_file, out, px4i.SIM_TCP_BASE + claim.number, realtime=realtime,
-                              speed=speed, timeout_s=timeout_s, extra=sim_args)
+        sim_cmd = sim_command(sc, scenario_file, out, claim.number, wd.romfs, realtime=realtime, speed=speed,
+                              timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, px4_params=px4_params,
+                              extra=sim_args)
         with open(out / "sim_console.log", "wb") as log:
             sim = subprocess.Popen(sim_cmd, preexec_fn=_die_with_parent, process_group=0, stdout=log,
                                    stderr=subprocess.STDOUT)
@@ -248,9 +281,9 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                 raise Interrupted(signal.SIGTERM)
             time.sleep(0.02)
         gcs.start()
-        px4 = px4i.start(d, out / "px4", claim, gport, speed_factor=speed if realtime else None)
+        px4 = px4i.start(d, wd, claim, gport, speed_factor=speed if realtime else None)
         started = time.monotonic()
-        while sim.poll() is None:
+        while sim.poll() is None and not _flown(out / "sim_console.log"):
             if stop_event is not None and stop_event.is_set():
                 raise Interrupted(signal.SIGTERM)
             if px4.proc.poll() is not None:
@@ -264,7 +297,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                            f"messages: {[s for _, s in gs.statustext[-3:]]})")
                 break
             time.sleep(0.02)
-        if failure is None and sim.returncode not in (0, None):
+        if failure is None and sim.poll() not in (0, None):
             failure = f"simulator ended ({exit_reason(sim.returncode)}); see {out / 'sim_console.log'}"
         if failure:
             status = 1
@@ -283,7 +316,10 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                 claim.release()
             if gcs is not None:
                 gcs.close()
-            if sim is not None:
+            if sim is not None:       # after PX4 closed the link the simulator writes its run and ends
+                if status == 0:
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        sim.wait(timeout=60)
                 stop_children([sim], stop_grace_s if status else 30.0)
         finally:
             _restore_signals(handlers)
@@ -291,6 +327,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     (out / "gcs_events.json").write_text(json.dumps({"events": gs.events, "statustext": gs.statustext},
                                                      indent=1, default=str) + "\n")
     px4_facts = {"instance": claim.number, "px4_dir": str(d), "px4_stopped_by": stop_how,
+                 "airframe": px4i.SAUCER_AIRFRAME, "px4_params": dict(px4_params or {}),
                  "aligned_after_s": (gs.first("aligned") or {}).get("px4_time_s"),
                  "position_valid_after_s": (gs.first("position_valid") or {}).get("px4_time_s"),
                  "armed_after_s": gs.armed_time_s, "mode": gs.mode,
@@ -313,12 +350,16 @@ def _merge(sc: Scenario, scenario_file: str | None, out: Path, px4_facts: dict, 
     except OSError as exc:
         raise LaunchFailed(f"the simulator wrote no history in {out}: {exc}") from None
     rep = json.loads((out / "sim_report.json").read_text()) if (out / "sim_report.json").exists() else {}
-    t0_us = rep.get("scenario_start_time_usec")
+    link = rep.get("px4_link") or {}
+    # flight step 0 went out at time_usec = started_after_s + one period (sitl/px4/sim_link.py:
+    # wire time (n + 1) T), PX4's clock at that step
+    t0_us = (None if link.get("started_after_s") is None
+             else int(round(link["started_after_s"] * 1e6)) + int(link["period_us"]))
     ulog = Path(px4_facts["ulog"]) if px4_facts["ulog"] else None
     ap, ekf = px4_side_history(sc, simh, t0_us, ulog)
     metrics = tm.compute(simh, ap, False, sc.duration_s, sc.disturbances.pulse_start_s)
     metrics["diverged"] = bool(metrics["diverged"] or len(simh) < sc.steps)
-    flight_wall = rep.get("wall_seconds", wall)
+    flight_wall = rep.get("flight_wall_seconds") or wall
     summary = dict(metrics, autopilot="px4", controller="px4", scenario=sc.name, rate_hz=sc.rate_hz,
                    mode="realtime" if realtime else "lockstep", processes=2, wall_seconds=flight_wall,
                    launcher_wall_seconds=wall,
@@ -330,15 +371,19 @@ def _merge(sc: Scenario, scenario_file: str | None, out: Path, px4_facts: dict, 
     return summary, out, status
 
 
-def pulse_response(t: np.ndarray, err: np.ndarray, pulse_start_s: float, window_s: float = 10.0) -> dict:
-    """How a flight took the pitch-moment pulse: ``before_max_abs_m`` (max |e| over the
-    ``window_s`` before it), ``after_max_abs_m`` (max |e| from it on), and ``settle_s``: time from
-    the pulse until |e| stays within the larger of the pre-pulse band and 5 cm for good (NaN if
-    it never does before the end)."""
+def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s: float,
+                   window_s: float = 10.0) -> dict:
+    """How a flight took the pitch-moment pulse, over ``window_s`` either side of it (the slow
+    d_mu sine, period 21 s, keeps moving the error, so a longer window measures it, not the
+    pulse): ``before_max_abs_m`` / ``after_max_abs_m`` max |e| in the windows before and after;
+    ``settle_s``: from the pulse until |e| stays within the larger of the before-band and 5 cm
+    for the rest of the after-window (NaN: not within it); ``q_peak_deg_s``: max |q| in the
+    after-window."""
     pre = (t >= pulse_start_s - window_s) & (t < pulse_start_s)
-    post = t >= pulse_start_s
+    post = (t >= pulse_start_s) & (t < pulse_start_s + window_s)
     if not np.any(pre) or not np.any(post):
-        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan}
+        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan,
+                "q_peak_deg_s": math.nan}
     band = max(float(np.max(np.abs(err[pre]))), 0.05)
     tp, ep = t[post], np.abs(err[post])
     outside = np.nonzero(ep > band)[0]
@@ -349,7 +394,7 @@ def pulse_response(t: np.ndarray, err: np.ndarray, pulse_start_s: float, window_
     else:
         settle = float(tp[outside[-1] + 1] - pulse_start_s)
     return {"before_max_abs_m": float(np.max(np.abs(err[pre]))), "after_max_abs_m": float(np.max(ep)),
-            "band_m": band, "settle_s": settle}
+            "settle_s": settle, "q_peak_deg_s": float(np.degrees(np.max(np.abs(q[post]))))}
 
 
 def comparison_row(run_dir: str | Path) -> dict:
@@ -363,5 +408,5 @@ def comparison_row(run_dir: str | Path) -> dict:
                                   "max_abs_elevator_deg", "elevator_total_variation_deg",
                                   "peak_abs_q_after_2s_deg_s", "diverged")}
     row["controller"] = m.get("controller")
-    row.update({f"pulse_{k}": v for k, v in pulse_response(t, err, float(pulse)).items()})
+    row.update({f"pulse_{k}": v for k, v in pulse_response(t, err, r["sim"][:, hc.C_Q], float(pulse)).items()})
     return row
