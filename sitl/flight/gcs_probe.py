@@ -652,11 +652,12 @@ def px4_vehicle(workdir: Path, px4_dir: str | os.PathLike | None = None, env: di
     Our plant is PX4's simulator (``saucer-sitl sim --px4-sitl``, real time, HIL_SENSOR +
     HIL_GPS: the plant is held in level trim flight at the scenario's start until PX4 arms);
     PX4 runs in a fresh working directory on a free instance of :data:`PX4_INSTANCES` with the
-    saucer's airframe (:func:`sitl.px4.instance.start`). Once EKF2 reports "Ready for takeoff",
+    saucer's airframe (:func:`sitl.px4.instance.prepare` and :func:`~sitl.px4.instance.start`). Once EKF2 reports "Ready for takeoff",
     PX4's stock GCS link (normal mode, :data:`PX4_GCS_STREAMS`) and API link (onboard mode)
     are started with ``px4-mavlink --instance N start … -o PORT`` (then ``boot_complete``, which a
     link started after rcS needs before it sends anything), sending to ports of ours instead of
     14550/14540+N. PX4 is stopped first (``px4-shutdown``), then the simulator."""
+    from sitl.flight.px4_flight import SENSOR_RATE_HZ
     from sitl.px4 import instance as px4i
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -671,10 +672,18 @@ def px4_vehicle(workdir: Path, px4_dir: str | os.PathLike | None = None, env: di
     n = claim.number
     sim_err = workdir / "sim.err"
     px4 = None
+    try:
+        wd = px4i.prepare(d, workdir / "px4")
+    except BaseException:
+        claim.release()
+        raise
+    # the simulator's command line as fly --autopilot px4 builds it (sitl/flight/px4_flight.py),
+    # in real time and with time to spare: the probe, not the scenario, decides when it ends
     with open(sim_err, "w") as e, open(workdir / "sim.out", "w") as o:
-        sim = subprocess.Popen(_cli("sim", "--px4-sitl", "--px4-instance", str(n), "--real-time",
-                                    "--protocol", "sensors", "--duration", "600", "--startup-timeout", "600",
-                                    "--out", str(workdir / "run")),
+        sim = subprocess.Popen(_cli("sim", "--px4-sitl", "--px4-instance", str(n), "--px4-dir", str(wd.romfs),
+                                    "--px4-autostart", str(px4i.SAUCER_AIRFRAME), "--sensor-rate",
+                                    repr(SENSOR_RATE_HZ), "--real-time", "--duration", "600",
+                                    "--startup-timeout", "600", "--out", str(workdir / "run")),
                                stdout=o, stderr=e, env=env, cwd=workdir)
     try:
         t0 = time.monotonic()
@@ -682,13 +691,13 @@ def px4_vehicle(workdir: Path, px4_dir: str | os.PathLike | None = None, env: di
             if sim.poll() is not None or time.monotonic() - t0 > startup_timeout_s:
                 raise RuntimeError(f"our simulator did not listen: {sim_err.read_text()[-1500:]}")
             time.sleep(0.1)
-        px4 = px4i.start(d, workdir / "px4", claim, _free_udp_port(), speed_factor=1.0)
+        px4 = px4i.start(d, wd, claim, _free_udp_port(), speed_factor=1.0)
         while "Ready for takeoff" not in px4.console_path.read_text(errors="replace"):
             if px4.proc.poll() is not None or time.monotonic() - t0 > startup_timeout_s:
                 raise RuntimeError(f"PX4 not ready: {px4.console_path.read_text(errors='replace')[-1500:]}")
             time.sleep(0.2)
         l_gcs, r_gcs, l_api, r_api = (_free_udp_port() for _ in range(4))
-        client = workdir / "px4" / "bin" / "px4-mavlink"
+        client = wd.bindir / "px4-mavlink"
 
         def mavlink(*args: str) -> None:
             r = subprocess.run([str(client), "--instance", str(n), *args], capture_output=True, text=True,
