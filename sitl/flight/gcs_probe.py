@@ -652,11 +652,12 @@ def px4_vehicle(workdir: Path, px4_dir: str | os.PathLike | None = None, env: di
     Our plant is PX4's simulator (``saucer-sitl sim --px4-sitl``, real time, HIL_SENSOR +
     HIL_GPS: the plant is held in level trim flight at the scenario's start until PX4 arms);
     PX4 runs in a fresh working directory on a free instance of :data:`PX4_INSTANCES` with the
-    saucer's airframe (:func:`sitl.px4.instance.prepare` and :func:`~sitl.px4.instance.start`). Once EKF2 reports "Ready for takeoff",
-    PX4's stock GCS link (normal mode, :data:`PX4_GCS_STREAMS`) and API link (onboard mode)
-    are started with ``px4-mavlink --instance N start … -o PORT`` (then ``boot_complete``, which a
-    link started after rcS needs before it sends anything), sending to ports of ours instead of
-    14550/14540+N. PX4 is stopped first (``px4-shutdown``), then the simulator."""
+    saucer's airframe (:func:`sitl.px4.instance.prepare`, :func:`~sitl.px4.instance.start`).
+    Once EKF2 reports "Ready for takeoff", PX4's stock GCS link (normal mode,
+    :data:`PX4_GCS_STREAMS`) and API link (onboard mode) are started with
+    ``px4-mavlink --instance N start … -o PORT`` (then ``boot_complete``, which a link started
+    after rcS needs before it sends anything), sending to ports of ours instead of 14550/14540+N.
+    PX4 is stopped first (``px4-shutdown``), then the simulator."""
     from sitl.flight.px4_flight import SENSOR_RATE_HZ
     from sitl.px4 import instance as px4i
 
