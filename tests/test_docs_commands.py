@@ -55,7 +55,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 #: Pages written on other branches (px4fly, px4sim, gcs) and linked before they are merged:
 #: a link to one of these may dangle until then. Delete an entry once its page is on main.
-PENDING_PAGES = {"docs/ground-stations-vs-px4.md"}
+PENDING_PAGES: set[str] = set()
 
 RUN, CHECK = "run", "check"
 
