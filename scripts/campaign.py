@@ -7,7 +7,17 @@ import dataclasses
 from pathlib import Path
 
 from scripts.common import EXIT_FAILED, EXIT_OK, UsageError, emit
-from sitl.campaign import CampaignError, Case, Histories, Mode, bench, load_campaign, plan, run_campaign
+from sitl.campaign import (
+    CampaignError,
+    Case,
+    Histories,
+    Mode,
+    bench,
+    load_campaign,
+    plan,
+    run_campaign,
+    with_duration,
+)
 
 
 def _int_at_least(low: int):
@@ -37,6 +47,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=[m.value for m in Mode], help="override the campaign's mode")
     p.add_argument("--histories", choices=[h.value for h in Histories],
                    help="keep per-case time histories (run directories) for none, failed or all cases")
+    p.add_argument("--px4", metavar="DIR",
+                   help="PX4 SITL directory for the autopilot = \"px4\" cases (default $SAUCER_PX4_DIR, else "
+                        "../shared/px4-sitl-v1.14.0 beside the repo; see docs/px4.md)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="every case flies S seconds (a duration_s factor replacing the file's: the cases get ids "
+                        "of their own, never taken for the full-length ones)")
     p.add_argument("--max-cases", type=_count, metavar="N", help="fly at most N unfinished cases, then stop")
     p.add_argument("--fresh", action="store_true", help="discard the results already in the directory")
     p.add_argument("--list", action="store_true", help="print the expanded cases and exit")
@@ -77,6 +93,8 @@ def run_cli(args) -> int:
         c = load_campaign(args.file)
         if args.mode:
             c = dataclasses.replace(c, mode=Mode(args.mode))
+        if args.duration is not None:
+            c = with_duration(c, args.duration)
         if args.list:
             cases = plan(c)
             names = list(dict.fromkeys(n for k in cases for n in k.factors))
@@ -88,7 +106,7 @@ def run_cli(args) -> int:
         r = run_campaign(c, args.out, workers=args.workers, scheduler=args.scheduler,
                          histories=Histories(args.histories) if args.histories else None,
                          max_cases=args.max_cases, fresh=args.fresh, progress=not args.quiet,
-                         report=not args.no_report)
+                         report=not args.no_report, px4_dir=args.px4)
     except CampaignError as exc:
         raise UsageError(str(exc)) from None
     human = [f"saucer-sitl campaign {c.name}: {r['finished']}/{r['cases']} cases finished in {r['out_dir']} "

@@ -80,3 +80,44 @@ def estimation_error(sim: np.ndarray, ap: np.ndarray) -> dict:
         out[f"est_{name}_max_abs_error_after_2s_{unit}"] = mx
         out[f"est_{name}_rms_error_after_2s_{unit}"] = rms
     return out
+
+
+#: Either side of the pitch-moment pulse, the windows :func:`pulse_response` compares [s] (the
+#: paper's slow d_mu sine has a period of 21 s and keeps moving the error: a longer window
+#: measures it, not the pulse).
+PULSE_WINDOW_S = 10.0
+#: The smallest band the error must settle in after the pulse [m].
+PULSE_SETTLE_FLOOR_M = 0.05
+
+
+def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s: float,
+                   window_s: float = PULSE_WINDOW_S) -> dict:
+    """How a flight took the pitch-moment pulse starting at ``pulse_start_s`` [s].
+
+    ``before_max_abs_m`` / ``after_max_abs_m``: max |e| over [t_p − W, t_p) and [t_p, t_p + W)
+    (W = ``window_s``); the settling band B = max(``before_max_abs_m``, 5 cm), the error the
+    flight already had before the pulse; ``settle_s``: the time from t_p to the first row after
+    which |e| stays ≤ B up to t_p + W (0: it never left B; NaN: still outside B at the end of
+    the window, or no rows there); ``q_peak_deg_s``: max |q| over [t_p, t_p + W)."""
+    pre = (t >= pulse_start_s - window_s) & (t < pulse_start_s)
+    post = (t >= pulse_start_s) & (t < pulse_start_s + window_s)
+    if not np.any(pre) or not np.any(post):
+        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan,
+                "q_peak_deg_s": math.nan}
+    band = max(float(np.max(np.abs(err[pre]))), PULSE_SETTLE_FLOOR_M)
+    tp, ep = t[post], np.abs(err[post])
+    outside = np.nonzero(ep > band)[0]
+    if outside.size == 0:
+        settle = 0.0
+    elif outside[-1] == ep.size - 1:
+        settle = math.nan
+    else:
+        settle = float(tp[outside[-1] + 1] - pulse_start_s)
+    return {"before_max_abs_m": float(np.max(np.abs(err[pre]))), "after_max_abs_m": float(np.max(ep)),
+            "settle_s": settle, "q_peak_deg_s": float(np.degrees(np.max(np.abs(q[post]))))}
+
+
+def pulse_metrics(sim: np.ndarray, ap: np.ndarray, pulse_start_s: float) -> dict:
+    """:func:`pulse_response` of the tracking error h − h_d, keys prefixed ``pulse_``."""
+    t, err = sim[:, hc.C_T], sim[:, hc.C_H] - ap[:, sig.H_D]
+    return {f"pulse_{k}": v for k, v in pulse_response(t, err, sim[:, hc.C_Q], float(pulse_start_s)).items()}

@@ -29,10 +29,17 @@ Campaign file (TOML; shipped ones in ``sitl/campaign/files/``, named without ``.
     [random.initial]                   # draws each of the six coefficients on its own
     alpha_deg = { normal = [3.41, 0.3] }   # also: { choice = [...] }; signs = "corners"
 
-Factors a case may set. All but ``controller``, ``coef.*`` and ``param.*`` edit the
-scenario document, which :func:`sitl.scenario.from_dict` then validates, so units are the
+Factors a case may set. All but ``autopilot``, ``controller``, ``coef.*``, ``param.*`` and
+``px4.*`` edit the scenario document, which :func:`sitl.scenario.from_dict` then validates, so units are the
 scenario file's:
 
+    autopilot                       ours (default) | px4: who flies the case. "px4" is a real PX4
+                                    SITL on our plant (fly --autopilot px4, docs/px4.md): raw sensors
+                                    at 250 Hz in lockstep whatever the mode, protocol and rate_hz, its
+                                    own PX4 instance per case (two workers: two PX4s at once). A px4
+                                    case has no controller (the controller axis does not multiply
+                                    px4 cases) and takes no coef.* or param.*; an "ours" case has
+                                    the id it had before the factor existed
     controller                      eso | acfb | pid
     rate_hz, duration_s             control rate [Hz], flight length [s]
     uncertainty                     magnitude of the sign corners (0.15 = ±15 %)
@@ -45,6 +52,7 @@ scenario file's:
     disturbance.<mu|q>.scale        every amplitude of that loop multiplied [-]
     param.<NAME>                    controller parameter by MAVLink name (two-process too: the
                                     launcher hands the resolved parameters to the autopilot child)
+    px4.<NAME>                      PX4 parameter after our airframe's (fly --px4-param NAME=VALUE)
 
 A case is a pure function of its definition; its id is a hash of the base scenario
 document, its factors, the mode and the envelope bucket. Campaign directory (``--out``,
@@ -78,6 +86,7 @@ from sitl.campaign.expansion import build_case, case_document, case_id, expand, 
 from sitl.campaign.interrupt import InterruptGuard
 from sitl.campaign.runner import CampaignProgress, default_out, run_campaign
 from sitl.campaign.spec import (
+    AUTOPILOTS,
     COEFFICIENTS,
     CONTROLLERS,
     TIMING_FIELDS,
@@ -92,13 +101,15 @@ from sitl.campaign.spec import (
     format_value,
     from_dict,
     load_campaign,
+    with_duration,
 )
 from sitl.campaign.store import Store, table_row
 
 __all__ = [
     "bench", "CaseSpec", "code_digest", "envelope", "fly_case", "write_history", "DaskExecutor",
     "PoolExecutor", "SerialExecutor", "build_case", "case_document", "case_id", "expand", "plan",
-    "InterruptGuard", "CampaignProgress", "default_out", "run_campaign", "COEFFICIENTS", "CONTROLLERS", "Campaign",
+    "InterruptGuard", "CampaignProgress", "default_out", "run_campaign", "AUTOPILOTS",
+    "COEFFICIENTS", "CONTROLLERS", "Campaign",
     "CampaignError", "Case", "Draw", "Histories", "Mode", "Status", "TIMING_FIELDS", "check_factor",
-    "format_value", "from_dict", "load_campaign", "Store", "table_row",
+    "format_value", "from_dict", "load_campaign", "with_duration", "Store", "table_row",
 ]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.campaign.expansion import build_case, case_document
+from sitl.campaign.expansion import build_case, case_document, is_px4, px4_params
 from sitl.campaign.spec import Case, Histories, Mode, Status
 from sitl.numba_cache import source_digest
 
@@ -37,10 +37,11 @@ class CaseSpec:
     histories: str
     history_dir: str | None     # the worker writes kept histories here; None: it returns them
     protocol: str = "state"     # sitl.hil.Protocol value
+    px4_dir: str | None = None  # autopilot = "px4": the PX4 SITL directory (None: the default)
 
 
 _FLIGHT_CODE = ("sitl", "autopilot", "sitl/flight/in_process.py", "sitl/flight/launcher.py", "telemetry/metrics.py",
-                "sitl/history.py")
+                "sitl/history.py", "sitl/flight/px4_flight.py", "sitl/px4")
 
 
 @functools.cache
@@ -72,17 +73,53 @@ def envelope(sim: np.ndarray, ap: np.ndarray, bucket_s: float) -> dict[str, np.n
     return out
 
 
-def _fly_two_process(spec: CaseSpec, sc, params):
+def _scenario_text(spec: CaseSpec) -> str:
+    """The case's scenario as a TOML file's text (what the child processes load)."""
     import tomli_w
-
-    from sitl.campaign import executors
-    from sitl.flight import launcher
-    from telemetry import rundir
 
     doc = case_document(spec.scenario_doc, spec.case.factors)
     text = tomli_w.dumps(doc)
     if tomllib.loads(text) != doc:      # the child processes must load exactly this scenario
         raise RuntimeError("case scenario does not round-trip through TOML")
+    return text
+
+
+def _fly_px4(spec: CaseSpec, sc) -> tuple[np.ndarray, np.ndarray, bool, dict]:
+    """A PX4 case (:func:`sitl.flight.px4_flight.fly_px4`): its own PX4 instance (the first free
+    one, claimed with a lock: two workers never take the same), its own run directory in a
+    temporary directory (PX4's working directory and ULog go with it), the campaign's stop event
+    watched (PX4 stopped first). Returns the histories, diverged, and PX4's facts for the row."""
+    from sitl.campaign import executors
+    from sitl.flight import px4_flight
+    from telemetry import rundir
+
+    with tempfile.TemporaryDirectory(prefix=f"saucer-case-{spec.case.case_id}-") as tmp:
+        path = Path(tmp) / "scenario.toml"
+        path.write_text(_scenario_text(spec))
+        summary, out, status = px4_flight.fly_px4(sc, str(path), str(Path(tmp) / "run"), px4_dir=spec.px4_dir,
+                                                  px4_params=px4_params(spec.case.factors) or None,
+                                                  stop_grace_s=0.0, stop_event=executors.worker_stop_event(),
+                                                  reraise=True)
+        px = summary.get("px4", {})
+        if rundir.missing_histories(out):   # PX4 or the simulator failed before a flight (an error row)
+            raise RuntimeError(f"PX4 flight failed (exit {status}): {summary.get('stopped')}")
+        _, sim = rundir.read_sim(out)
+        _, ap, _ = rundir.read_autopilot(out)
+    ekf = px.get("ekf2") or {}
+    facts = {"px4_armed_after_s": px.get("armed_after_s"), "px4_aligned_after_s": px.get("aligned_after_s"),
+             "px4_mode": px.get("mode"), "px4_stopped_by": px.get("px4_stopped_by"),
+             "px4_exit_status": status,
+             "ekf2_altitude_about_mean_rms_m": (ekf.get("altitude_about_mean_m") or {}).get("rms"),
+             "ekf2_pitch_max_abs_deg": (ekf.get("pitch_deg") or {}).get("max_abs")}
+    return sim, ap, bool(summary["diverged"]), facts
+
+
+def _fly_two_process(spec: CaseSpec, sc, params):
+    from sitl.campaign import executors
+    from sitl.flight import launcher
+    from telemetry import rundir
+
+    text = _scenario_text(spec)
     with tempfile.TemporaryDirectory(prefix=f"saucer-case-{spec.case.case_id}-") as tmp:
         path = Path(tmp) / "scenario.toml"
         path.write_text(text)
@@ -108,9 +145,12 @@ def fly_case(spec: CaseSpec) -> dict:
     res: dict = {"case_id": spec.case.case_id, "index": spec.case.index, "metrics": {}, "envelope": None,
                  "error": None, "histories": None, "code_digest": code_digest()}
     sim = ap = None
+    extra: dict = {}
     try:
         sc, params = build_case(spec.scenario_doc, spec.case.factors, f"<case {spec.case.case_id}>")
-        if spec.mode == Mode.TWO_PROCESS.value:
+        if is_px4(spec.case.factors):
+            sim, ap, div, extra = _fly_px4(spec, sc)
+        elif spec.mode == Mode.TWO_PROCESS.value:
             sim, ap, div = _fly_two_process(spec, sc, params)
         elif spec.protocol != "state":     # from sensors: the cores' byte path (no compiled loop)
             from sitl.flight.in_process import fly
@@ -125,6 +165,8 @@ def fly_case(spec: CaseSpec) -> dict:
         n = min(len(sim), len(ap))
         sim, ap = sim[:n], ap[:n]
         res["metrics"] = tm.compute(sim, ap, div, sc.duration_s, sc.disturbances.pulse_start_s)
+        res["metrics"].update(tm.pulse_metrics(sim, ap, sc.disturbances.pulse_start_s))
+        res["metrics"].update(extra)
         res["envelope"] = envelope(sim, ap, spec.bucket_s)
         res["status"] = Status.DIVERGED.value if div else Status.OK.value
     except Exception as exc:  # noqa: BLE001 - a failing case is a result of the campaign, not its end

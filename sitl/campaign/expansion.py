@@ -14,9 +14,18 @@ import numpy as np
 from sitl.campaign.spec import COEFFICIENTS, Campaign, CampaignError, Case, Mode
 
 
+def is_px4(factors: dict) -> bool:
+    """The case is flown by PX4 (factor ``autopilot = "px4"``), not by our autopilot."""
+    return factors.get("autopilot") == "px4"
+
+
 def case_id(scenario_doc: dict, factors: dict, mode: Mode, bucket_s: float, protocol: str = "state") -> str:
     """Stable id: SHA-256 of the canonical JSON of everything that determines the result (the
-    protocol only when it is not HIL_STATE, so the ids of state campaigns stay what they were)."""
+    protocol only when it is not HIL_STATE, so the ids of state campaigns stay what they were;
+    ``autopilot = "ours"`` is left out for the same reason, while ``"px4"`` is in the factors,
+    so a PX4 case never has an "ours" case's id)."""
+    if factors.get("autopilot") == "ours":
+        factors = {k: v for k, v in factors.items() if k != "autopilot"}
     doc = {"scenario": scenario_doc, "factors": factors, "mode": Mode(mode).value, "envelope_bucket_s": bucket_s}
     if protocol != "state":
         doc["protocol"] = protocol
@@ -28,7 +37,9 @@ def expand(c: Campaign) -> list[Case]:
     """Every case: the grid's product (first axis outermost) × draws 0..draws-1 (innermost).
 
     Draw d of factor f comes from ``numpy.random.default_rng([seed, d, crc32(f)])``: the same
-    for every grid point and independent of the other factors listed.
+    for every grid point and independent of the other factors listed. A PX4 case drops the
+    ``controller`` factor (PX4 is the controller), so the controller axis flies it once: the
+    repeats are left out, not errors.
     """
     names = [n for n, _ in c.grid]
     cases: list[Case] = []
@@ -40,7 +51,11 @@ def expand(c: Campaign) -> list[Case]:
                 f["draw"] = d
                 for name, draw in c.random:
                     f[name] = draw.sample(np.random.default_rng([c.seed, d, zlib.crc32(name.encode())]))
+            if is_px4(f):
+                f.pop("controller", None)
             cid = case_id(c.scenario_doc, f, c.mode, c.bucket_s, c.protocol)
+            if cid in seen and is_px4(f):
+                continue
             if cid in seen:
                 raise CampaignError(f"{c.source}: cases {seen[cid]} and {len(cases)} are the same flight "
                                     f"({Case(0, cid, f).label()})")
@@ -57,7 +72,7 @@ def case_document(base: dict, factors: dict) -> dict:
     scales = []
     for name, v in factors.items():
         head, _, rest = name.partition(".")
-        if name in ("controller", "draw") or head in ("coef", "param"):
+        if name in ("autopilot", "controller", "draw") or head in ("coef", "param", "px4"):
             continue
         if name in ("rate_hz", "duration_s"):
             doc.setdefault("scenario", {})[name] = v
@@ -83,6 +98,11 @@ def case_document(base: dict, factors: dict) -> dict:
         for term in doc.get("disturbance", {}).get(loop, []):
             term["amplitude"] = term.get("amplitude", 0.0) * s
     return doc
+
+
+def px4_params(factors: dict) -> dict[str, float]:
+    """A PX4 case's ``px4.<NAME>`` factors as ``fly --px4-param`` takes them."""
+    return {k[4:]: float(v) for k, v in factors.items() if k.startswith("px4.")}
 
 
 def build_case(base: dict, factors: dict, source: str = "<campaign case>"):
@@ -111,6 +131,14 @@ def plan(c: Campaign) -> list[Case]:
 
     cases = expand(c)
     for case in cases:
+        if is_px4(case.factors):
+            bad = [n for n in case.factors if n.startswith(("coef.", "param."))]
+            if bad:
+                raise CampaignError(f"case {case.index}: factor(s) {bad} do not apply to autopilot = \"px4\" "
+                                    "(PX4 flies the scenario file, which has only sign corners, with its own "
+                                    "parameters: px4.<NAME>)")
+        elif [n for n in case.factors if n.startswith("px4.")]:
+            raise CampaignError(f"case {case.index}: px4.* factors need autopilot = \"px4\"")
         if c.mode is Mode.TWO_PROCESS:
             bad = [n for n in case.factors if n.startswith("coef.")]
             if bad:

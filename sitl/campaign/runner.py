@@ -10,9 +10,9 @@ from pathlib import Path
 
 from sitl.campaign.case import CaseSpec, code_digest, fly_case, write_history
 from sitl.campaign.executors import DaskExecutor, PoolExecutor, SerialExecutor
-from sitl.campaign.expansion import plan
+from sitl.campaign.expansion import is_px4, plan
 from sitl.campaign.interrupt import InterruptGuard
-from sitl.campaign.spec import Campaign, Case, Histories, Status
+from sitl.campaign.spec import Campaign, CampaignError, Case, Histories, Status
 from sitl.campaign.store import Store
 from telemetry.progress import Progress, bar
 
@@ -53,8 +53,14 @@ def default_out(c: Campaign) -> Path:
     return Path(f"campaign-{c.name}")
 
 
-def _manifest(c: Campaign, cases: list[Case]) -> dict:
-    return {"name": c.name, "description": c.description, "source": c.source,
+def _autopilots(cases: list[Case]) -> list[str]:
+    """Who flies the cases, in order of first appearance ("ours", "px4")."""
+    return list(dict.fromkeys("px4" if is_px4(k.factors) else "ours" for k in cases))
+
+
+def _manifest(c: Campaign, cases: list[Case], px4_dir: str | None = None) -> dict:
+    return {"name": c.name, "autopilots": _autopilots(cases), "px4_dir": px4_dir, "description": c.description,
+            "source": c.source,
             "scenario_source": c.scenario_source, "seed": c.seed, "mode": c.mode.value,
             "protocol": c.protocol, "histories": c.histories.value, "envelope_bucket_s": c.bucket_s, "draws": c.draws,
             "grid": [[n, list(v)] for n, v in c.grid],
@@ -78,7 +84,7 @@ def _pulse(doc: dict, cases: list[Case]):
 def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int | None = None,
                  scheduler: str | None = None, histories: Histories | None = None,
                  max_cases: int | None = None, fresh: bool = False, progress: bool = False,
-                 report: bool = True, cases: list[Case] | None = None) -> dict:
+                 report: bool = True, cases: list[Case] | None = None, px4_dir: str | None = None) -> dict:
     """Fly every unfinished case of ``c`` and write the table (and the report).
 
     Resumable: finished cases (in ``out_dir/results.jsonl``) are never flown again. An
@@ -87,16 +93,25 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
     flight's launcher ends both children's process groups within 1 s) and flown again on
     resume, every case finished before is kept, and the table is written; the result has
     ``interrupted``, ``stopped_by`` (the signal), ``stopped_mid_flight`` and ``exit_status``
-    (128 + the signal). ``cases`` restricts the run to some of the cases.
+    (128 + the signal). ``cases`` restricts the run to some of the cases. ``px4_dir``: the PX4
+    SITL directory the ``autopilot = "px4"`` cases fly (None: ``$SAUCER_PX4_DIR``, else
+    ``../shared/px4-sitl-v1.14.0``; checked before anything flies).
     """
     all_cases = plan(c)
     cases = all_cases if cases is None else cases
     out = Path(out_dir) if out_dir is not None else default_out(c)
     hist = histories or c.histories
+    if any(is_px4(k.factors) for k in cases):
+        from sitl.px4 import instance as px4i
+
+        try:
+            px4_dir = str(px4i.resolve_px4_dir(px4_dir))
+        except px4i.Px4Error as exc:
+            raise CampaignError(f"autopilot = \"px4\" cases: {exc}") from None
     with Store(out) as store, InterruptGuard() as guard:
         if fresh:
             store.clear()
-        store.write_json("campaign.json", _manifest(c, all_cases))
+        store.write_json("campaign.json", _manifest(c, all_cases, px4_dir))
         ids = {k.case_id for k in cases}
         done = store.finished(ids)
         resumed = len(done)
@@ -121,8 +136,12 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                 store.write_envelope(case.case_id, res["envelope"])
             if res.get("histories") is not None:
                 write_history(out / "histories", case, *res["histories"], res["metrics"])
+            px4 = is_px4(case.factors)
             row = {"case_id": case.case_id, "index": case.index, "campaign": c.name, "mode": c.mode.value,
-                   "protocol": c.protocol, "status": res["status"], "factors": case.factors, "metrics": res["metrics"],
+                   "autopilot": "px4" if px4 else "ours",
+                   # a PX4 case flies raw sensors whatever the campaign's protocol (docs/px4.md)
+                   "protocol": "sensors" if px4 else c.protocol, "status": res["status"], "factors": case.factors,
+                   "metrics": res["metrics"],
                    "error": res["error"], "wall_seconds": res["wall_seconds"], "code_digest": res["code_digest"]}
             store.append(row)
             if row["status"] != Status.ERROR.value:
@@ -147,7 +166,8 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                 (out / "histories").mkdir(exist_ok=True)
                 local = not scheduler
                 specs = {k.case_id: CaseSpec(k, c.scenario_doc, c.mode.value, c.bucket_s, hist.value,
-                                             str(out / "histories") if local else None, c.protocol) for k in todo}
+                                             str(out / "histories") if local else None, c.protocol,
+                                             px4_dir) for k in todo}
                 t0 = time.perf_counter()
                 futs = {executor.submit(fly_case, s): by_id[cid] for cid, s in specs.items()}
                 try:
@@ -184,6 +204,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
         errors = [cid for cid in flown if cid not in done]
         counts[Status.ERROR.value] = len(errors)
         result = {"campaign": c.name, "out_dir": str(out), "mode": c.mode.value, "protocol": c.protocol,
+                  "autopilots": _autopilots(cases), "px4_dir": px4_dir,
                   "executor": executor.description if executor else "none (nothing to fly)",
                   "cases": len(all_cases), "selected": len(cases), "finished": len(rows),
                   "resumed": resumed, "flown": len(flown), "flown_ids": flown,

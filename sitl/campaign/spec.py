@@ -31,6 +31,10 @@ else:  # pragma: no cover
 PROTOCOLS = ("state", "sensors")
 COEFFICIENTS = ("C_L0", "C_Lalpha_per_deg", "C_m0", "C_malpha_per_deg", "C_mq", "C_mdelta_e_per_deg")
 CONTROLLERS = ("eso", "acfb", "pid")
+#: Who flies a case (factor ``autopilot``): "ours" (the ``controller`` law in our autopilot, the
+#: campaign's mode and protocol) or "px4" (a PX4 SITL build on our plant,
+#: :func:`sitl.flight.px4_flight.fly_px4`: raw sensors at 250 Hz, lockstep, its own instance).
+AUTOPILOTS = ("ours", "px4")
 SHIPPED = "sitl.campaign.files"
 
 _INITIAL = ("h_m", "mu_deg", "alpha_deg", "q_deg_s")
@@ -141,6 +145,10 @@ def check_factor(name: str, value, where: str):
         return [int(s) for s in value]
     if name == "draw":
         return int(value)
+    if name == "autopilot":
+        if not isinstance(value, str) or value.lower() not in AUTOPILOTS:
+            raise CampaignError(f"{where}: autopilot must be one of {', '.join(AUTOPILOTS)}, got {value!r}")
+        return value.lower()
     parts = rest.split(".")
     known = (name in ("rate_hz", "duration_s", "uncertainty")
              or (head == "coef" and rest in COEFFICIENTS)
@@ -149,13 +157,14 @@ def check_factor(name: str, value, where: str):
              or (head == "disturbance" and len(parts) == 2 and parts[0] in _LOOPS and parts[1] == "scale")
              or (head == "disturbance" and len(parts) == 3 and parts[0] in _LOOPS and parts[1].isdigit()
                  and parts[2] in _SINE)
-             or (head == "param" and len(parts) == 1 and rest != ""))
+             or (head == "param" and len(parts) == 1 and rest != "")
+             or (head == "px4" and len(parts) == 1 and rest != ""))
     if not known:
         raise CampaignError(
-            f"{where}: unknown factor {name!r}; factors are controller, rate_hz, duration_s, uncertainty, "
+            f"{where}: unknown factor {name!r}; factors are autopilot, controller, rate_hz, duration_s, uncertainty, "
             f"signs, coef.<{'|'.join(COEFFICIENTS)}>, initial.<{'|'.join(_INITIAL)}>, "
             f"pulse.<{'|'.join(_PULSE)}>, disturbance.<mu|q>.<i>.<{'|'.join(_SINE)}>, "
-            "disturbance.<mu|q>.scale, param.<MAVLink name>")
+            "disturbance.<mu|q>.scale, param.<MAVLink name>, px4.<PX4 parameter name>")
     if not _is_number(value) or not math.isfinite(value):
         raise CampaignError(f"{where}: {name} must be a finite number, got {value!r}")
     return float(value)
@@ -333,3 +342,15 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
                     scenario_doc=scenario_doc, scenario_source=scenario_source, seed=seed, mode=mode,
                     protocol=protocol, histories=histories, bucket_s=bucket_s, grid=grid, draws=draws,
                     random=tuple(random))
+
+
+def with_duration(c: Campaign, duration_s: float) -> Campaign:
+    """``c`` with every case flying ``duration_s`` [s] (``campaign --duration``): a grid axis
+    ``duration_s`` of one value in place of the file's (a factor: the cases get ids of their own)."""
+    import dataclasses
+
+    value = check_factor("duration_s", duration_s, "--duration")
+    if not value > 0:
+        raise CampaignError(f"--duration must be > 0 s, got {duration_s!r}")
+    grid = tuple((n, v) for n, v in c.grid if n != "duration_s") + (("duration_s", (value,)),)
+    return dataclasses.replace(c, grid=grid)

@@ -371,35 +371,9 @@ def _merge(sc: Scenario, scenario_file: str | None, out: Path, px4_facts: dict, 
     return summary, out, status
 
 
-def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s: float,
-                   window_s: float = 10.0) -> dict:
-    """How a flight took the pitch-moment pulse, over ``window_s`` either side of it (the slow
-    d_mu sine, period 21 s, keeps moving the error, so a longer window measures it, not the
-    pulse): ``before_max_abs_m`` / ``after_max_abs_m`` max |e| in the windows before and after;
-    ``settle_s``: from the pulse until |e| stays within the larger of the before-band and 5 cm
-    for the rest of the after-window (NaN: not within it); ``q_peak_deg_s``: max |q| in the
-    after-window."""
-    pre = (t >= pulse_start_s - window_s) & (t < pulse_start_s)
-    post = (t >= pulse_start_s) & (t < pulse_start_s + window_s)
-    if not np.any(pre) or not np.any(post):
-        return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan,
-                "q_peak_deg_s": math.nan}
-    band = max(float(np.max(np.abs(err[pre]))), 0.05)
-    tp, ep = t[post], np.abs(err[post])
-    outside = np.nonzero(ep > band)[0]
-    if outside.size == 0:
-        settle = 0.0
-    elif outside[-1] == ep.size - 1:
-        settle = math.nan
-    else:
-        settle = float(tp[outside[-1] + 1] - pulse_start_s)
-    return {"before_max_abs_m": float(np.max(np.abs(err[pre]))), "after_max_abs_m": float(np.max(ep)),
-            "settle_s": settle, "q_peak_deg_s": float(np.degrees(np.max(np.abs(q[post]))))}
-
-
 def comparison_row(run_dir: str | Path) -> dict:
     """One row of the paper-law-vs-PX4 table from a run directory (either autopilot): the fly
-    metrics and :func:`pulse_response` of the tracking error h − h_d."""
+    metrics and :func:`telemetry.metrics.pulse_response` of the tracking error h − h_d."""
     r = rundir.read(run_dir)
     m, cfg = r["metrics"], r["config"]
     t, err = r["sim"][:, hc.C_T], r["sim"][:, hc.C_H] - r["ap"][:, sig.H_D]
@@ -408,5 +382,5 @@ def comparison_row(run_dir: str | Path) -> dict:
                                   "max_abs_elevator_deg", "elevator_total_variation_deg",
                                   "peak_abs_q_after_2s_deg_s", "diverged")}
     row["controller"] = m.get("controller")
-    row.update({f"pulse_{k}": v for k, v in pulse_response(t, err, r["sim"][:, hc.C_Q], float(pulse)).items()})
+    row.update({f"pulse_{k}": v for k, v in tm.pulse_response(t, err, r["sim"][:, hc.C_Q], float(pulse)).items()})
     return row
