@@ -1,5 +1,9 @@
 """Campaign report: per controller, the worst case, percentiles and envelopes (issue 7).
 
+Cases flown by PX4 (factor ``autopilot = "px4"``, issue 19) are a group of their own, ``px4``,
+beside the controllers of our autopilot: a campaign with both (``corners64-px4``) is the
+paper law vs PX4 table, one line per metric and group.
+
 :func:`make_report` takes the finished rows of a campaign (``sitl.campaign``: one dict
 per case with ``factors``, ``status``, ``metrics``) and a function giving each case's
 stored envelope (per time bucket, min/max of h − h_d [m] and δ1 [deg]), and writes::
@@ -36,18 +40,24 @@ from telemetry.rundir import jsonable
 METRICS = (("max_abs_error_m", "max \\|h − h_d\\|", "m"),
            ("max_abs_error_after_20s_m", "max \\|h − h_d\\|, t > 20 s", "m"),
            ("max_abs_elevator_deg", "max \\|δ1\\|", "deg"),
-           ("elevator_total_variation_deg", "TV(δ1), t ≥ 2 s", "deg"))
+           ("elevator_total_variation_deg", "TV(δ1), t ≥ 2 s", "deg"),
+           ("rms_error_m", "RMS h − h_d", "m"),
+           ("pulse_settle_s", "settling after the pulse", "s"))
 PERCENTILES = (50, 90, 99)
-ORDER = ("eso", "acfb", "pid")
+ORDER = ("eso", "acfb", "pid", "px4")
 NAMES = {"eso": "ESO backstepping (proposed)", "acfb": "adaptive command-filtered backstepping",
-         "pid": "cascaded PID"}
-COLORS = {"eso": "tab:blue", "acfb": "tab:red", "pid": "tab:green"}
+         "pid": "cascaded PID", "px4": "PX4 v1.14 SITL (TECS + fixed-wing rate loop)"}
+COLORS = {"eso": "tab:blue", "acfb": "tab:red", "pid": "tab:green", "px4": "tab:orange"}
 FIGURES = ("envelope_error.png", "envelope_elevator.png")
 _DPI = 120
 
 
 def controller_of(row: dict) -> str:
-    return str(row.get("factors", {}).get("controller", "eso"))
+    """The group a case is reported in: "px4" for a PX4 case, else its controller."""
+    f = row.get("factors", {})
+    if row.get("autopilot") == "px4" or f.get("autopilot") == "px4":
+        return "px4"
+    return str(f.get("controller", "eso"))
 
 
 def varying(rows: list[dict]) -> list[str]:
@@ -55,7 +65,7 @@ def varying(rows: list[dict]) -> list[str]:
     names = list(dict.fromkeys(n for r in rows for n in r.get("factors", {})))
     out = []
     for n in names:
-        if n == "controller":
+        if n in ("controller", "autopilot"):
             continue
         vals = {json.dumps(r.get("factors", {}).get(n), sort_keys=True) for r in rows}
         if len(vals) > 1:
@@ -129,6 +139,17 @@ def table_md(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _settling_note() -> str:
+    from telemetry import metrics as tm
+
+    w, floor = tm.PULSE_WINDOW_S, tm.PULSE_SETTLE_FLOOR_M
+    return (f"Settling after the pulse (start t_p): the time from t_p until |h − h_d| stays within "
+            f"B = max(max |h − h_d| over [t_p − {w:g} s, t_p), {floor:g} m) up to t_p + {w:g} s "
+            "(0: it never left B; cases still outside B then, or too short to reach the pulse, "
+            "are left out of its percentiles). Group px4: PX4 SITL on our plant (raw sensors, 250 Hz, "
+            "lockstep; docs/px4.md); the others our autopilot at the scenario's rate.")
+
+
 def _report_md(summary: dict, title: str, description: str, figures: list[Path], out: Path) -> Path:
     ctrl = summary["controllers"]
     lines = [f"# {title}", ""]
@@ -136,7 +157,7 @@ def _report_md(summary: dict, title: str, description: str, figures: list[Path],
         lines += [description, ""]
     lines += [f"{summary['cases']} cases; varying: {', '.join(summary['varying_factors']) or 'nothing'}. "
               "Percentiles over the completed cases of each controller; the worst case is the one "
-              "with the largest max |h − h_d|.", "", table_md(summary), "",
+              "with the largest max |h − h_d|.", "", table_md(summary), "", _settling_note(), "",
               "## Against the paper's Section 5 bounds", "",
               "| controller | completed | max \\|e\\| ≥ 0.5 m | max \\|e\\| > 0.2 m for t > 20 s | failed |",
               "|---|---|---|---|---|"]

@@ -12,6 +12,9 @@ them and writes to ``out_dir``::
     fig9_disturbance_estimates.png     true compound disturbances vs ESO estimates
     fig10_estimation_error.png         estimate − truth of h, μ, θ, q the law flew on (the INS
                                        and estimator in sensors mode; the estimator in state mode)
+    fig11_error_comparison.png         h − h_d of every run against time: (a) linear, (b) |e| on a
+                                       log axis (the paper law's centimetres beside PX4's metres),
+                                       (c) |e| around the pulse with each run's settling band
     summary.md                         key metrics per run, checked against the paper's claims
     summary.json                       the same, machine-readable (NaN -> null)
 
@@ -33,6 +36,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
+from telemetry import metrics as tm
 from telemetry import rundir
 
 R2D = 180.0 / math.pi
@@ -50,7 +54,8 @@ MAX_POINTS = 4000
 
 FIGURES = ("fig3_altitude.png", "fig4_flight_path_angle.png", "fig5_angle_of_attack.png",
            "fig6_pitch_rate.png", "fig7_elevator.png", "fig8_differentiator_outputs.png",
-           "fig9_disturbance_estimates.png", "fig10_estimation_error.png")
+           "fig9_disturbance_estimates.png", "fig10_estimation_error.png",
+           "fig11_error_comparison.png")
 
 _COLORS = ("tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown",
            "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
@@ -600,6 +605,63 @@ def _fig10(runs, out: Path, t_max: float, pulse) -> Path:
     return _save(fig, out)
 
 
+def _error(r: _Run) -> np.ndarray:
+    return r.sim["h_m"] - r.ap["h_d_m"]
+
+
+def _fig11(runs, out: Path, t_max: float, pulse) -> Path:
+    """h − h_d of every run (paper law and PX4 on one page): linear, |e| on a log axis, and |e|
+    over the :func:`telemetry.metrics.pulse_response` windows with each run's settling band."""
+    fig = _new_figure(12.0, 11.0)
+    fig.suptitle("Altitude tracking error h − h_d, run against run (e.g. paper law vs PX4)", fontsize=13)
+    a, b, c = fig.subplots(3, 1)
+    full = (0.0, t_max)
+    floor = 1e-4
+    for r in runs:
+        e = _error(r)
+        _plot_run(a, r, e, r.legend(f"max |e| = {_fmt_num(_max_abs(e), ' m')}, "
+                                    f"RMS = {_fmt_num(float(np.sqrt(np.nanmean(e ** 2))), ' m')}"))
+        _plot_run(b, r, np.maximum(np.abs(e), floor))
+    a.axhline(0.0, color="k", lw=0.6)
+    _mark_pulse(a, pulse, t_max, label=True)
+    _style(a, "h − h_d (m)", full, xlabel=False, title="(a) tracking error")
+    _legend(a, loc="upper right")
+    b.set_yscale("log")
+    b.axhline(PAPER_MAX_ERROR_M, color="0.3", ls=":", lw=1.0, label=f"{PAPER_MAX_ERROR_M} m (paper: max |e|)")
+    b.axhline(PAPER_BAND_AFTER_20S_M, color="tab:green", ls="--", lw=1.0,
+              label=f"{PAPER_BAND_AFTER_20S_M} m (paper: t > {PAPER_BAND_START_S:g} s)")
+    _mark_pulse(b, pulse, t_max)
+    _style(b, "|h − h_d| (m, log)", full, xlabel=False, title=f"(b) |error| on a log axis (floored at {floor:g} m)")
+    _legend(b, loc="lower right")
+    if pulse and pulse[0] < t_max:
+        w = tm.PULSE_WINDOW_S
+        win = (max(0.0, pulse[0] - w), min(t_max, pulse[0] + w))
+        c.set_yscale("log")
+        for r in runs:
+            e = _error(r)
+            pr = tm.pulse_response(r.t, e, r.sim.get("q_rad_s", np.zeros_like(e)), pulse[0])
+            band = max(as_float(pr["before_max_abs_m"]), tm.PULSE_SETTLE_FLOOR_M)
+            settle = as_float(pr["settle_s"])
+            _plot_run(c, r, np.maximum(np.abs(e), floor), r.legend(
+                f"band {_fmt_num(band, ' m')}, settled after {_fmt_num(settle, ' s')}"
+                if math.isfinite(settle) else f"band {_fmt_num(band, ' m')}, not settled in {w:g} s"),
+                window=win)
+            if math.isfinite(band):
+                c.hlines(band, pulse[0], win[1], color=r.color, ls="--", lw=1.0)
+            if math.isfinite(settle):
+                c.axvline(pulse[0] + settle, color=r.color, ls=":", lw=1.0)
+        _mark_pulse(c, pulse, t_max)
+        _style(c, "|h − h_d| (m, log)", win,
+               title=f"(c) the pulse: settling band = max(max |e| in the {w:g} s before, "
+                     f"{tm.PULSE_SETTLE_FLOOR_M:g} m) (dashed); settled (dotted) = |e| within it to "
+                     f"t = {pulse[0] + w:g} s")
+        _legend(c, loc="lower right")
+    else:
+        _no_data(c, "no pitch-moment pulse within the flight")
+        _style(c, None, full)
+    return _save(fig, out)
+
+
 # ----------------------------------------------------------------------------- summary
 
 _ROWS = (  # (metric key, row title, paper value for the proposed controller)
@@ -674,7 +736,49 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def _summary_md(runs: list[_Run], figures: list[Path], out: Path) -> Path:
+#: The comparison table's columns: (key of :func:`comparison`, title).
+COMPARISON = (("max_abs_error_m", "max \\|e\\| (m)"), ("max_abs_error_after_20s_m", "max \\|e\\|, t > 20 s (m)"),
+              ("rms_error_m", "RMS e (m)"), ("max_abs_elevator_deg", "max \\|δ1\\| (deg)"),
+              ("elevator_total_variation_deg", "TV(δ1), t ≥ 2 s (deg)"),
+              ("pulse_before_max_abs_m", "pulse: max \\|e\\| 10 s before (m)"),
+              ("pulse_after_max_abs_m", "pulse: max \\|e\\| 10 s after (m)"),
+              ("pulse_settle_s", "pulse: settling (s)"), ("pulse_q_peak_deg_s", "pulse: peak \\|q\\| after (deg/s)"))
+
+
+def comparison(r: _Run, pulse) -> dict:
+    """One run's row of the comparison table (paper law vs PX4): tracking error e = h − h_d
+    (max, t > 20 s, RMS), elevator max and travel (metrics.json), and
+    :func:`telemetry.metrics.pulse_response` of e around the pulse (NaN without one)."""
+    row = {k: as_float(r.metrics.get(k)) for k, _ in COMPARISON[:5]}
+    e = _error(r)
+    if pulse and pulse[0] < r.t_end:
+        pr = tm.pulse_response(r.t, e, r.sim.get("q_rad_s", np.zeros_like(e)), pulse[0])
+    else:
+        pr = dict.fromkeys(("before_max_abs_m", "after_max_abs_m", "settle_s", "q_peak_deg_s"), math.nan)
+    row.update({f"pulse_{k}": v for k, v in pr.items()})
+    row["autopilot"] = str(r.metrics.get("autopilot") or "ours")
+    row["rate_hz"] = as_float(r.metrics.get("rate_hz"))
+    return row
+
+
+def _comparison_md(runs: list[_Run], pulse) -> list[str]:
+    lines = ["## Comparison (e.g. paper law vs PX4, same plant and scenario)", "",
+             "| run | autopilot | rate (Hz) | " + " | ".join(t for _, t in COMPARISON) + " |",
+             "|" + "---|" * (3 + len(COMPARISON))]
+    for r in runs:
+        c = comparison(r, pulse)
+        lines.append(f"| {r.label.replace('|', chr(92) + '|')} | {c['autopilot']} | {_cell(c['rate_hz'])} | "
+                     + " | ".join(_cell(c[k]) for k, _ in COMPARISON) + " |")
+    w, floor = tm.PULSE_WINDOW_S, tm.PULSE_SETTLE_FLOOR_M
+    lines += ["", f"e = h − h_d against each run's own h_d (the paper's reference filter for both). Pulse "
+              f"columns over {w:g} s windows either side of the pulse start t_p: settling = the time from "
+              f"t_p until |e| stays within B = max(max |e| over [t_p − {w:g}, t_p), {floor:g} m) up to "
+              f"t_p + {w:g} s (0: never left B; —: still outside B at t_p + {w:g} s, or no pulse in the "
+              "flight). Figure 11 draws it.", ""]
+    return lines
+
+
+def _summary_md(runs: list[_Run], figures: list[Path], out: Path, pulse=None) -> Path:
     checks = [_checks(r) for r in runs]
     head = ["Metric"] + [r.label.replace("|", "\\|") for r in runs] + ["Paper (proposed)"]
     lines = ["# Flight report", "",
@@ -698,17 +802,19 @@ def _summary_md(runs: list[_Run], figures: list[Path], out: Path) -> Path:
             cells.append("n/a (too short)" if v is None else ("**yes**" if v else "no"))
         lines.append("| " + " | ".join([title] + cells + [paper]) + " |")
     lines += ["", "“—”: not available (e.g. the run ended before the window). Errors are true "
-              "altitude minus the autopilot's filtered reference h_d at the same step.", "",
-              "## Figures", ""]
+              "altitude minus the autopilot's filtered reference h_d at the same step.", ""]
+    lines += _comparison_md(runs, pulse)
+    lines += ["## Figures", ""]
     for f in figures:
         lines.append(f"- [{f.name}]({f.name})")
     out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return out
 
 
-def _summary_json(runs: list[_Run], out: Path) -> Path:
+def _summary_json(runs: list[_Run], out: Path, pulse=None) -> Path:
     data = [{"label": r.label, "run_dir": str(r.path), "metrics": rundir.jsonable(r.metrics, nonfinite=None),
-             "checks": _checks(r)} for r in runs]
+             "checks": _checks(r), "comparison": rundir.jsonable(comparison(r, pulse), nonfinite=None)}
+            for r in runs]
     out.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=False) + "\n",
                    encoding="utf-8")
     return out
@@ -718,7 +824,7 @@ def _summary_json(runs: list[_Run], out: Path) -> Path:
 
 def make_report(run_dirs: list[str | Path], out_dir: str | Path,
                 labels: list[str] | None = None) -> dict:
-    """Write Figures 3-9 (PNG), summary.md and summary.json for the runs into ``out_dir``.
+    """Write Figures 3-11 (PNG), summary.md and summary.json for the runs into ``out_dir``.
 
     Runs are overlaid in the given order (put the proposed controller first: its reference
     h_d is the one drawn). Labels default to config['label'], then metrics['controller'],
@@ -753,7 +859,8 @@ def make_report(run_dirs: list[str | Path], out_dir: str | Path,
         _fig8(runs, out / FIGURES[5], t_max, pulse),
         _fig9(runs, out / FIGURES[6], t_max, pulse),
         _fig10(runs, out / FIGURES[7], t_max, pulse),
+        _fig11(runs, out / FIGURES[8], t_max, pulse),
     ]
-    md = _summary_md(runs, figs, out / "summary.md")
-    js = _summary_json(runs, out / "summary.json")
+    md = _summary_md(runs, figs, out / "summary.md", pulse)
+    js = _summary_json(runs, out / "summary.json", pulse)
     return {"figures": figs, "summary_md": md, "summary_json": js}

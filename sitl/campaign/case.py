@@ -107,7 +107,7 @@ def _fly_px4(spec: CaseSpec, sc) -> tuple[np.ndarray, np.ndarray, bool, dict]:
         _, ap, _ = rundir.read_autopilot(out)
     ekf = px.get("ekf2") or {}
     facts = {"px4_armed_after_s": px.get("armed_after_s"), "px4_aligned_after_s": px.get("aligned_after_s"),
-             "px4_mode": px.get("mode"), "px4_stopped_by": px.get("px4_stopped_by"),
+             "px4_mode": px.get("mode"), "px4_instance": px.get("instance"), "px4_stopped_by": px.get("px4_stopped_by"),
              "px4_exit_status": status,
              "ekf2_altitude_about_mean_rms_m": (ekf.get("altitude_about_mean_m") or {}).get("rms"),
              "ekf2_pitch_max_abs_deg": (ekf.get("pitch_deg") or {}).get("max_abs")}
