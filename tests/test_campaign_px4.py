@@ -100,12 +100,16 @@ def test_two_workers_fly_two_px4_at_once_and_leave_nothing(tmp_path):
            "grid": {"autopilot": "px4", "signs": [[1] * 6, [-1] * 6], "duration_s": 4.0}}
     c = cp.from_dict(doc, "<test>")
     ids = [k.case_id for k in cp.plan(c)]
-    seen, stop = [0], threading.Event()
+    seen, samples, errors, stop = [0], [0], [], threading.Event()
 
     def watch() -> None:        # the most PX4s of these cases alive at once
-        while not stop.is_set():
-            seen[0] = max(seen[0], sum(_px4_count(f"saucer-case-{i}") for i in ids))
-            time.sleep(0.2)
+        try:
+            while not stop.is_set():
+                seen[0] = max(seen[0], sum(_px4_count(f"saucer-case-{i}") for i in ids))
+                samples[0] += 1
+                time.sleep(0.2)
+        except BaseException as exc:     # noqa: BLE001 - reported by the test
+            errors.append(repr(exc))
 
     w = threading.Thread(target=watch, daemon=True)
     w.start()
@@ -121,7 +125,7 @@ def test_two_workers_fly_two_px4_at_once_and_leave_nothing(tmp_path):
     m = [x["metrics"] for x in rows]
     assert all(x["px4_mode"] == "AUTO.LOITER" and x["sim_seconds"] == pytest.approx(4.0, abs=0.01) for x in m)
     instances = {x["px4_instance"] for x in m}
-    assert seen[0] == 2 and len(instances) == 2, (seen, instances)     # two PX4s at once, two instances
+    assert seen[0] == 2 and len(instances) == 2, (seen, samples, errors, instances)   # two PX4s at once
     # nothing left: no PX4 or simulator of these cases, no socket, lock or instance lock, no case dir
     for i in ids:
         assert not subprocess.run(["pgrep", "-f", f"saucer-case-{i}"], capture_output=True).stdout
