@@ -144,7 +144,8 @@ def _settling_note() -> str:
 
     w, floor = tm.PULSE_WINDOW_S, tm.PULSE_SETTLE_FLOOR_M
     return (f"Settling after the pulse (start t_p): the time from t_p until |h − h_d| stays within "
-            f"B = max(max |h − h_d| over [t_p − {w:g} s, t_p), {floor:g} m) up to t_p + {w:g} s "
+            f"B = max({tm.PULSE_SETTLE_FACTOR:g} × max |h − h_d| over [t_p − {w:g} s, t_p), {floor:g} m) "
+            f"up to t_p + {w:g} s "
             "(0: it never left B; cases still outside B then, or too short to reach the pulse, "
             "are left out of its percentiles). Group px4: PX4 SITL on our plant (raw sensors, 250 Hz, "
             "lockstep; docs/px4.md); the others our autopilot at the scenario's rate.")

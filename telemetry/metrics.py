@@ -86,8 +86,12 @@ def estimation_error(sim: np.ndarray, ap: np.ndarray) -> dict:
 #: paper's slow d_mu sine has a period of 21 s and keeps moving the error: a longer window
 #: measures it, not the pulse).
 PULSE_WINDOW_S = 10.0
-#: The smallest band the error must settle in after the pulse [m].
-PULSE_SETTLE_FLOOR_M = 0.05
+#: The settling band is this multiple of the largest |e| in the window before the pulse: the
+#: disturbances keep moving the error, so "back to what it was" needs a margin [-].
+PULSE_SETTLE_FACTOR = 2.0
+#: The smallest settling band [m]: 1 mm, below the paper law's own pre-pulse error (0.9 mm at
+#: 1 kHz from HIL_STATE), so its settling is measured against that error, not a coarser floor.
+PULSE_SETTLE_FLOOR_M = 0.001
 
 
 def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s: float,
@@ -95,8 +99,9 @@ def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s:
     """How a flight took the pitch-moment pulse starting at ``pulse_start_s`` [s].
 
     ``before_max_abs_m`` / ``after_max_abs_m``: max |e| over [t_p − W, t_p) and [t_p, t_p + W)
-    (W = ``window_s``); the settling band B = max(``before_max_abs_m``, 5 cm), the error the
-    flight already had before the pulse; ``settle_s``: the time from t_p to the first row after
+    (W = ``window_s``); the settling band B = max(2 · ``before_max_abs_m``, 1 mm)
+    (:data:`PULSE_SETTLE_FACTOR`, :data:`PULSE_SETTLE_FLOOR_M`: twice the error the flight
+    already had before the pulse); ``settle_s``: the time from t_p to the first row after
     which |e| stays ≤ B up to t_p + W (0: it never left B; NaN: still outside B at the end of
     the window, or no rows there); ``q_peak_deg_s``: max |q| over [t_p, t_p + W)."""
     pre = (t >= pulse_start_s - window_s) & (t < pulse_start_s)
@@ -104,7 +109,7 @@ def pulse_response(t: np.ndarray, err: np.ndarray, q: np.ndarray, pulse_start_s:
     if not np.any(pre) or not np.any(post):
         return {"before_max_abs_m": math.nan, "after_max_abs_m": math.nan, "settle_s": math.nan,
                 "q_peak_deg_s": math.nan}
-    band = max(float(np.max(np.abs(err[pre]))), PULSE_SETTLE_FLOOR_M)
+    band = max(PULSE_SETTLE_FACTOR * float(np.max(np.abs(err[pre]))), PULSE_SETTLE_FLOOR_M)
     tp, ep = t[post], np.abs(err[post])
     outside = np.nonzero(ep > band)[0]
     if outside.size == 0:

@@ -640,7 +640,7 @@ def _fig11(runs, out: Path, t_max: float, pulse) -> Path:
         for r in runs:
             e = _error(r)
             pr = tm.pulse_response(r.t, e, r.sim.get("q_rad_s", np.zeros_like(e)), pulse[0])
-            band = max(as_float(pr["before_max_abs_m"]), tm.PULSE_SETTLE_FLOOR_M)
+            band = max(tm.PULSE_SETTLE_FACTOR * as_float(pr["before_max_abs_m"]), tm.PULSE_SETTLE_FLOOR_M)
             settle = as_float(pr["settle_s"])
             _plot_run(c, r, np.maximum(np.abs(e), floor), r.legend(
                 f"band {_fmt_num(band, ' m')}, settled after {_fmt_num(settle, ' s')}"
@@ -652,7 +652,7 @@ def _fig11(runs, out: Path, t_max: float, pulse) -> Path:
                 c.axvline(pulse[0] + settle, color=r.color, ls=":", lw=1.0)
         _mark_pulse(c, pulse, t_max)
         _style(c, "|h − h_d| (m, log)", win,
-               title=f"(c) the pulse: settling band = max(max |e| in the {w:g} s before, "
+               title=f"(c) the pulse: settling band = max({tm.PULSE_SETTLE_FACTOR:g} × max |e| in the {w:g} s before, "
                      f"{tm.PULSE_SETTLE_FLOOR_M:g} m) (dashed); settled (dotted) = |e| within it to "
                      f"t = {pulse[0] + w:g} s")
         _legend(c, loc="lower right")
@@ -772,7 +772,8 @@ def _comparison_md(runs: list[_Run], pulse) -> list[str]:
     w, floor = tm.PULSE_WINDOW_S, tm.PULSE_SETTLE_FLOOR_M
     lines += ["", f"e = h − h_d against each run's own h_d (the paper's reference filter for both). Pulse "
               f"columns over {w:g} s windows either side of the pulse start t_p: settling = the time from "
-              f"t_p until |e| stays within B = max(max |e| over [t_p − {w:g}, t_p), {floor:g} m) up to "
+              f"t_p until |e| stays within B = max({tm.PULSE_SETTLE_FACTOR:g} × max |e| over [t_p − {w:g}, t_p), "
+              f"{floor:g} m) up to "
               f"t_p + {w:g} s (0: never left B; —: still outside B at t_p + {w:g} s, or no pulse in the "
               "flight). Figure 11 draws it.", ""]
     return lines

@@ -137,3 +137,29 @@ def test_invalid_run_dirs_raise_value_error(run_dirs, tmp_path):
         report.make_report([broken], tmp_path / "out")
     with pytest.raises(ValueError):
         report.make_report([], tmp_path / "out")
+
+
+def test_comparison_table_and_figure11_on_two_runs(built):
+    out, res = built
+    md = res["summary_md"].read_text(encoding="utf-8")
+    table = md.split("## Comparison", 1)[1].split("## Figures", 1)[0]
+    rows = [ln for ln in table.splitlines() if ln.startswith("| eso") or ln.startswith("| pid")]
+    assert len(rows) == 2 and all(" ours | 1000 |" in r for r in rows)
+    data = json.loads(res["summary_json"].read_text(encoding="utf-8"))
+    c = data[0]["comparison"]
+    assert c["max_abs_error_m"] == pytest.approx(data[0]["metrics"]["max_abs_error_m"])
+    assert c["pulse_settle_s"] is None          # 10 s flights: no pulse (at 60 s) to settle from
+    assert (out / "fig11_error_comparison.png").is_file()
+
+
+def test_pulse_settling_is_the_time_until_the_error_stays_within_twice_its_pre_pulse_band():
+    from telemetry.metrics import pulse_response
+
+    t = np.arange(0.0, 80.0, 0.01)
+    e = np.where(t < 60.0, 0.01 * np.sin(t), 0.01 * np.sin(t) + 0.5 * np.exp(-(t - 60.0)))
+    r = pulse_response(t, e, np.zeros_like(t), 60.0)
+    assert r["before_max_abs_m"] == pytest.approx(0.01, rel=1e-3)
+    # |e| <= 2 * 0.01 from t_p + ln(0.5 / (0.02 - 0.01 |sin|)) at the latest: between 3.2 and 3.9 s
+    assert 3.2 < r["settle_s"] < 3.95
+    assert pulse_response(t, np.where(t < 60, 0.01, 0.001), np.zeros_like(t), 60.0)["settle_s"] == 0.0
+    assert np.isnan(pulse_response(t, np.where(t < 60, 0.01, 0.05), np.zeros_like(t), 60.0)["settle_s"])
