@@ -56,4 +56,11 @@ def configure() -> None:
         numba.core.config.CACHE_DIR = str(path)
 
 
+def is_cold(path: str | None = None) -> bool:
+    """True when the kernel cache (``path``, default the configured one) holds no compiled
+    kernel yet: the first run of this code compiles them (a minute or more on 2 cores)."""
+    path = path or os.environ.get("NUMBA_CACHE_DIR")
+    return bool(path) and not any(Path(path).rglob("*.nbi"))
+
+
 configure()

@@ -64,6 +64,10 @@ log = logging.getLogger("saucer-sitl.sim")
 _clock = time.perf_counter
 
 
+#: Before the first reply, how often the simulator says it is still waiting [s].
+STARTUP_NOTE_S = 10.0
+
+
 class SimulationFailed(RuntimeError):
     """The flight could not be completed (peer silent, …); exit status 1."""
 
@@ -101,6 +105,7 @@ class SimulatorShell:
         self.lateness_s: list[float] = []
         self.last_progress_wall = 0.0
         self.waiting_logged = False
+        self.next_startup_note_s = 0.0   # before the first reply: when to say it is still waiting
         self.drift_s = float("nan")
         self.wall_s = float("nan")
         self.burst = BurstLog("sim")
@@ -265,10 +270,16 @@ class SimulatorShell:
             for line in self.burst.flush(time.monotonic()) + self.tx_burst.flush(time.monotonic()):
                 print(line, file=sys.stderr, flush=True)
             if idle >= self.resend_s and not self.realtime:
-                if not self.waiting_logged or self.core.k == 0:
+                # once per stall; before the first reply every STARTUP_NOTE_S (an autopilot's
+                # first run compiles its kernels for a minute or more: one line, not one a resend)
+                due = self.core.k == 0 and idle >= self.next_startup_note_s
+                if not self.waiting_logged or due:
+                    first = " (an autopilot starting for the first time compiles its kernels first)" if due else ""
                     print(f"sim: waiting for HIL_ACTUATOR_CONTROLS time_usec={self.core.t_us} from "
-                          f"{self.peer or self.ep} ({idle:.1f} s)", file=sys.stderr, flush=True)
+                          f"{self.peer or self.ep} ({idle:.1f} s){first}", file=sys.stderr, flush=True)
                     self.waiting_logged = True
+                    if due:
+                        self.next_startup_note_s = idle + STARTUP_NOTE_S
                 self.resends += 1
                 self.send_state()
 

@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 from autopilot.controller import ControllerParams
+from sitl import numba_cache
 from sitl.link.signing import KEY_ENV
 from sitl.scenario import Scenario
 from telemetry import history as hc
@@ -419,6 +420,10 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         procs.append(p)
         names[p.pid] = name
         return p
+    if numba_cache.is_cold():
+        print(f"launcher: first run of this code: the numba kernels compile once (a minute or two on 2 cores) "
+              f"and are cached in {os.environ['NUMBA_CACHE_DIR']}; later flights start in seconds",
+              file=sys.stderr, flush=True)
     try:
         start("autopilot", ap_cmd, env)
         if relay_cmd:
