@@ -180,19 +180,6 @@ def ekf2_agreement(truth: dict, est: dict, v_true: float) -> dict:
     return out
 
 
-def _listening(port: int) -> bool:
-    """A TCP listener is on 127.0.0.1:``port`` (bind with SO_REUSEADDR fails only then)."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return True
-    return False
-
-
 #: PX4's simulators send HIL_SENSOR at 250 Hz (``px4-rc.simulator``: ``IMU_INTEG_RATE 250``);
 #: our plant steps once per HIL_SENSOR (``sim --px4-sitl --sensor-rate``).
 SENSOR_RATE_HZ = 250.0
@@ -270,7 +257,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
             sim = subprocess.Popen(sim_cmd, preexec_fn=_die_with_parent, process_group=0, stdout=log,
                                    stderr=subprocess.STDOUT)
         deadline = time.monotonic() + LISTEN_TIMEOUT_S
-        while not _listening(px4i.SIM_TCP_BASE + claim.number):
+        while px4i.tcp_free(px4i.SIM_TCP_BASE + claim.number):
             if sim.poll() is not None:
                 raise LaunchFailed(f"simulator ended before listening ({exit_reason(sim.returncode)}); "
                                    f"see {out / 'sim_console.log'}")

@@ -122,7 +122,8 @@ def make_overlay(px4_dir: Path, dest: Path) -> Path:
 
 # --- instance numbers -------------------------------------------------------------------------
 
-def _tcp_free(port: int) -> bool:
+def tcp_free(port: int) -> bool:
+    """No TCP listener is on 127.0.0.1:``port`` (a bind with SO_REUSEADDR fails only then)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         # SO_REUSEADDR: a port in TIME-WAIT after the last flight is free (the simulator's server
         # socket sets it too); a listener still refuses the bind
@@ -153,7 +154,7 @@ def instance_in_use(n: int) -> str | None:
     for p in instance_paths(n):
         if p.exists():
             return f"{p} exists"
-    if not _tcp_free(SIM_TCP_BASE + n):
+    if not tcp_free(SIM_TCP_BASE + n):
         return f"TCP {SIM_TCP_BASE + n} in use"
     if not _udp_free(GCS_UDP_LOCAL_BASE + n):
         return f"UDP {GCS_UDP_LOCAL_BASE + n} in use"
