@@ -2,16 +2,27 @@
 
 from __future__ import annotations
 
+import hashlib
+
 from sitl import numba_cache
 
 
-def test_a_cache_without_compiled_kernels_is_cold_and_one_with_an_index_is_not(tmp_path):
-    assert numba_cache.is_cold(str(tmp_path))
-    (tmp_path / "autopilot_x").mkdir()
-    (tmp_path / "autopilot_x" / "note.txt").write_text("not a kernel")
-    assert numba_cache.is_cold(str(tmp_path))
-    (tmp_path / "autopilot_x" / "core.step-12.py311.nbi").write_bytes(b"\0")
-    assert not numba_cache.is_cold(str(tmp_path))
+def test_a_cache_without_this_checkouts_kernels_is_cold(tmp_path):
+    src = tmp_path / "repo" / "autopilot"
+    src.mkdir(parents=True)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    assert numba_cache.is_cold(str(cache), src)
+    other = cache / "autopilot_0123456789abcdef0123456789abcdef01234567"   # another checkout's
+    other.mkdir()
+    (other / "core.step-12.py311.nbi").write_bytes(b"\0")
+    assert numba_cache.is_cold(str(cache), src)
+    ours = cache / f"autopilot_{hashlib.sha1(str(src.resolve()).encode()).hexdigest()}"
+    ours.mkdir()
+    (ours / "notes.txt").write_text("not a kernel")
+    assert numba_cache.is_cold(str(cache), src)
+    (ours / "core.step-12.py311.nbi").write_bytes(b"\0")
+    assert not numba_cache.is_cold(str(cache), src)
 
 
 def test_the_digest_covers_subpackages(tmp_path):
