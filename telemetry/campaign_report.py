@@ -33,7 +33,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from telemetry.labels import format_value
-from telemetry.report import PAPER_BAND_AFTER_20S_M, PAPER_BAND_START_S, PAPER_MAX_ERROR_M, as_float
+from telemetry.report_runs import PAPER_BAND_AFTER_20S_M, PAPER_BAND_START_S, PAPER_MAX_ERROR_M, as_float
 from telemetry.rundir import jsonable
 
 #: (metric key, title, unit) summarised per controller.

@@ -13,7 +13,7 @@ from matplotlib import image as mpimg
 from autopilot.controller import ControllerKind, ControllerParams
 from sitl import scenario
 from sitl.flight.in_process import fly_compiled
-from telemetry import report, rundir
+from telemetry import report, report_plot, report_runs, rundir
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -73,7 +73,7 @@ def test_custom_labels_and_duplicates(run_dirs, tmp_path):
     data = json.loads(res["summary_json"].read_text())
     assert [d["label"] for d in data] == ["proposed", "comparator"]
     # the same run twice still gets two distinct labels (checked without drawing figures)
-    labels = [r.label for r in report._runs([run_dirs[0], run_dirs[0]], None)]
+    labels = [r.label for r in report_runs._runs([run_dirs[0], run_dirs[0]], None)]
     assert len(set(labels)) == 2 and all(lb.startswith("eso") for lb in labels)
     with pytest.raises(ValueError, match="labels"):
         report.make_report(run_dirs, tmp_path / "c", labels=["only-one"])
@@ -107,7 +107,7 @@ def test_histories_are_parquet_and_an_older_csv_run_reports_the_same(run_dirs, t
     rundir.export_csv(run_dirs[0], old)
     for name in ("metrics.json", "config.json"):
         shutil.copy(run_dirs[0] / name, old / name)
-    new_runs, old_runs = report._runs([run_dirs[0]], None), report._runs([old], None)
+    new_runs, old_runs = report_runs._runs([run_dirs[0]], None), report_runs._runs([old], None)
     assert all(np.array_equal(new_runs[0].col(c), old_runs[0].col(c)) for c in ("t_s", "h_m", "h_d_m", "delta1_rad"))
     a = json.loads(report.make_report([run_dirs[0]], tmp_path / "a")["summary_json"].read_text())
     b = json.loads(report.make_report([old], tmp_path / "b")["summary_json"].read_text())
@@ -118,7 +118,7 @@ def test_plot_decimation_keeps_extremes():
     t = np.linspace(0.0, 100.0, 100_001)
     y = np.sin(t)
     y[12_345] = 50.0
-    tt, yy = report.decimate_min_max(t, y, 1000)
+    tt, yy = report_plot.decimate_min_max(t, y, 1000)
     assert yy.size <= 1100 and yy.max() == 50.0 and yy.min() == pytest.approx(-1.0, abs=1e-3)
     assert np.all(np.diff(tt) > 0)
 
