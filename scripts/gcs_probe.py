@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from scripts.common import EXIT_FAILED, EXIT_OK, UsageError
-from sitl.flight import gcs_probe
+from sitl.flight import gcs_probe, gcs_table, gcs_vehicles
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,13 +48,14 @@ def run_cli(args) -> int:
             raise UsageError("--vehicle starts its own vehicle: --mavsdk / --mavproxy are for a running one")
         res = {}
         for name in (("px4", "ours") if args.vehicle == "both" else (args.vehicle,)):
-            ctx = gcs_probe.our_vehicle(out / name) if name == "ours" else gcs_probe.px4_vehicle(out / name, args.px4)
+            ctx = (gcs_vehicles.our_vehicle(out / name) if name == "ours"
+                   else gcs_vehicles.px4_vehicle(out / name, args.px4))
             with ctx as v:
-                res[name] = gcs_probe.probe_vehicle(v, out / name / "probe")
+                res[name] = gcs_vehicles.probe_vehicle(v, out / name / "probe")
             (out / f"{name}.json").write_text(json.dumps(res[name], indent=1) + "\n")
             print(f"saucer-sitl gcs-probe: {name}: {out / f'{name}.json'}", file=sys.stderr)
         if len(res) == 2:
-            (out / "table.md").write_text(gcs_probe.table_markdown(gcs_probe.compare(res["px4"], res["ours"])))
+            (out / "table.md").write_text(gcs_table.table_markdown(gcs_table.compare(res["px4"], res["ours"])))
             print(f"saucer-sitl gcs-probe: table {out / 'table.md'}", file=sys.stderr)
     if args.json:
         print(json.dumps(res))

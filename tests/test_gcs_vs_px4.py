@@ -1,7 +1,7 @@
 """The same ground-station probes against PX4 v1.14 SITL and against our autopilot (issue 19,
 4(b)): MAVSDK's telemetry, info, param, action and mission plugins and MAVProxy's status,
 param, mode, changealt and requests, each a real client in a child process
-(:mod:`sitl.flight.gcs_probe`). The table is docs/ground-stations-vs-px4.md.
+(:mod:`sitl.flight.gcs_vehicles`, :mod:`sitl.flight.gcs_table`). The table is docs/ground-stations-vs-px4.md.
 
 * Ours alone: the gaps closed are answered as PX4 answers them (flight modes, hold, mission
   start / pause, GPS info, altitude, flight information) and the rest still works.
@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from autopilot.controller import ControllerParams
-from sitl.flight import gcs_probe
+from sitl.flight import gcs_table, gcs_vehicles
 
 N_PARAMS = len(ControllerParams().parameter_table())
 
@@ -83,8 +83,8 @@ def ours(tmp_path_factory):
     four real-time processes and four clients on two cores starve the clients)."""
     tmp = tmp_path_factory.mktemp("ours")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    with gcs_probe.our_vehicle(tmp / "vehicle", env=env) as v:
-        r = gcs_probe.probe_vehicle(v, tmp / "probe", env=env)
+    with gcs_vehicles.our_vehicle(tmp / "vehicle", env=env) as v:
+        r = gcs_vehicles.probe_vehicle(v, tmp / "probe", env=env)
     (tmp / "ours.json").write_text(json.dumps(r, indent=1))
     return r
 
@@ -105,10 +105,10 @@ def test_px4_and_ours_side_by_side(ours, tmp_path, env):
     """PX4 probed (~70 s: start, EKF2 ready, the probes), then compared with ``ours``."""
     if not (PX4_DIR / "bin" / "px4").exists():
         pytest.skip(f"PX4 SITL not found at {PX4_DIR} (set SAUCER_PX4_DIR)")
-    with gcs_probe.px4_vehicle(tmp_path / "px4", PX4_DIR, env=env) as v:
-        px4 = gcs_probe.probe_vehicle(v, tmp_path / "probe", env=env)
+    with gcs_vehicles.px4_vehicle(tmp_path / "px4", PX4_DIR, env=env) as v:
+        px4 = gcs_vehicles.probe_vehicle(v, tmp_path / "probe", env=env)
     (tmp_path / "px4.json").write_text(json.dumps(px4, indent=1))
-    (tmp_path / "table.md").write_text(gcs_probe.table_markdown(gcs_probe.compare(px4, ours)))
+    (tmp_path / "table.md").write_text(gcs_table.table_markdown(gcs_table.compare(px4, ours)))
     assert_answers_like_px4(px4)                 # the probes are right: PX4 answers them all
     n = px4["mavsdk"]["param"]["get_all"]["value"]
     assert n["n_int"] > 100 and n["n_float"] > 300                     # PX4's own table, both types
