@@ -1,6 +1,6 @@
-"""telemetry.rerun_stream: an .rrd read back with rerun's own reader holds every documented
-entity, one sample per control step, equal bit for bit to the run's time histories; the
-blueprint mirrors Figures 3-9; telemetry never changes the flight (Drake rule)."""
+"""telemetry.rerun_stream (and rerun_layout, rerun_read): an .rrd read back with rerun's own reader
+holds every documented entity, one sample per control step, equal bit for bit to the run's time
+histories; the blueprint mirrors Figures 3-9; telemetry never changes the flight (Drake rule)."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ from sitl import scenario
 from sitl.flight import in_process, launcher
 from sitl.simulator import SimulatorCore
 from telemetry import history as hc
+from telemetry import rerun_layout as layout
+from telemetry import rerun_read, rundir
 from telemetry import rerun_stream as rs
-from telemetry import rundir
 
 COLUMNS = {"sim": hc.SIM_COLUMNS, "autopilot": sig.NAMES}
 
@@ -60,7 +61,7 @@ def same_metrics(a: dict, b: dict) -> bool:
 
 def check_entities(data: dict, side: str, hist: np.ndarray, t_ns: np.ndarray) -> None:
     """Every entity of ``side``: one sample per row, sim_time exact, values bit-identical."""
-    for e in rs.entities(side):
+    for e in layout.entities(side):
         assert e.path in data, f"{e.path} missing"
         got = data[e.path]
         assert got["value"].shape == (len(hist),), e.path
@@ -76,21 +77,21 @@ def sim_time_ns(sim: np.ndarray, period_us: int) -> np.ndarray:
 
 
 def test_entity_table_covers_the_issue_and_the_blueprint_covers_figures_3_to_9():
-    paths = [e.path for e in rs.ENTITIES]
+    paths = [e.path for e in layout.ENTITIES]
     assert len(paths) == len(set(paths))
-    sim_cols = {e.column for e in rs.entities("sim")}
+    sim_cols = {e.column for e in layout.entities("sim")}
     assert sim_cols == set(hc.SIM_COLUMNS) - {"t_s"}           # all ground truth
-    ap_cols = {e.column for e in rs.entities("autopilot")}
+    ap_cols = {e.column for e in layout.entities("autopilot")}
     for c in ("h_d_m", "h_d_dot_m_s", "mu_r_rad", "theta_r_rad", "q_r_rad_s", "x_mu_r_rad_s",
               "x_theta_r_rad_s", "x_q_r_rad_s2", "d_mu_hat_rad_s", "d_q_hat_rad_s2", "z_h_m",
               "z_mu_rad", "z_theta_rad", "z_q_rad_s", "delta1_rad", "h_est_m", "mu_est_rad"):
         assert c in ap_cols
-    origins = {v[2] for v in rs.VIEWS}
+    origins = {v[2] for v in layout.VIEWS}
     assert {p.rsplit("/", 1)[0] for p in paths} == origins     # every entity is in a view
-    figs = [v[1].split()[1] for v in rs.VIEWS if v[1].startswith("Fig.")]
+    figs = [v[1].split()[1] for v in layout.VIEWS if v[1].startswith("Fig.")]
     assert figs == ["3a", "3b", "4", "5", "6", "7", "8", "9a", "9b"]
-    for e in rs.ENTITIES:                                       # the docstring documents each
-        assert e.path in rs.__doc__ and e.column in rs.__doc__
+    for e in layout.ENTITIES:                                       # the docstring documents each
+        assert e.path in layout.__doc__ and e.column in layout.__doc__
 
 
 def test_rrd_read_back_equals_the_histories_and_telemetry_changes_nothing(tmp_path):
@@ -117,15 +118,15 @@ def test_rrd_read_back_equals_the_histories_and_telemetry_changes_nothing(tmp_pa
         assert st["rows"] == sc.steps
         assert 1 <= st["batches"] <= sc.steps // tap.every + 1
 
-    info, data = rs.read_rrd(tmp_path / "flight.rrd")
+    info, data = rerun_read.read_rrd(tmp_path / "flight.rrd")
     assert info["recording_id"] == "test-rrd" and info["application_id"] == rs.APP_ID
-    assert set(data) == {e.path for e in rs.ENTITIES}          # one file holds both sides
+    assert set(data) == {e.path for e in layout.ENTITIES}          # one file holds both sides
     t_ns = sim_time_ns(on.sim, sc.period_us)
     check_entities(data, "sim", on.sim, t_ns)
     check_entities(data, "autopilot", on.ap, t_ns)
     for v in data.values():                                     # wall clock of the flight
         assert t_start <= v["wall_time_ns"][0] and v["wall_time_ns"][-1] <= t_end
-    assert info["views"] == {name: origin for _, name, origin in rs.VIEWS}
+    assert info["views"] == {name: origin for _, name, origin in layout.VIEWS}
 
 
 def test_default_paths_and_one_recording_id_per_process(tmp_path):
@@ -139,11 +140,11 @@ def test_default_paths_and_one_recording_id_per_process(tmp_path):
 
     sc = short(0.5)
     res = in_process.fly(sc, sim_taps=rs.taps_factory("sim", o), ap_taps=rs.taps_factory("autopilot", o))
-    sim_info, sim_data = rs.read_rrd(tmp_path / "sim.rrd")
-    ap_info, ap_data = rs.read_rrd(tmp_path / "autopilot.rrd")
+    sim_info, sim_data = rerun_read.read_rrd(tmp_path / "sim.rrd")
+    ap_info, ap_data = rerun_read.read_rrd(tmp_path / "autopilot.rrd")
     assert sim_info["recording_id"] == ap_info["recording_id"] == rs.recording_id(o)
-    assert set(sim_data) == {e.path for e in rs.entities("sim")}
-    assert set(ap_data) == {e.path for e in rs.entities("autopilot")}
+    assert set(sim_data) == {e.path for e in layout.entities("sim")}
+    assert set(ap_data) == {e.path for e in layout.entities("autopilot")}
     t_ns = sim_time_ns(res.sim, sc.period_us)
     check_entities(sim_data, "sim", res.sim, t_ns)
     check_entities(ap_data, "autopilot", res.ap, t_ns)
@@ -165,7 +166,7 @@ def test_autopilot_tap_ignores_repeated_states_and_sim_tap_reads_the_history(tmp
     stap.close()
     atap.close()
     atap.close()                           # idempotent
-    _, data = rs.read_rrd(tmp_path / "repeat.rrd")
+    _, data = rerun_read.read_rrd(tmp_path / "repeat.rrd")
     t_ns = sim_time_ns(sim.flown(), sc.period_us)
     check_entities(data, "sim", sim.flown(), t_ns)
     check_entities(data, "autopilot", ap.history(), t_ns)
@@ -179,15 +180,15 @@ def test_two_processes_write_one_recording_in_two_files(tmp_path):
         child_args=["--rerun", "save", "--recording-id", "X"])
     assert status == 0
     run = rundir.read(out)
-    sim_info, sim_data = rs.read_rrd(out / "sim.rrd")
-    ap_info, ap_data = rs.read_rrd(out / "autopilot.rrd")
+    sim_info, sim_data = rerun_read.read_rrd(out / "sim.rrd")
+    ap_info, ap_data = rerun_read.read_rrd(out / "autopilot.rrd")
     assert sim_info["recording_id"] == ap_info["recording_id"] == "X"
-    assert set(sim_data) == {e.path for e in rs.entities("sim")}
-    assert set(ap_data) == {e.path for e in rs.entities("autopilot")}
+    assert set(sim_data) == {e.path for e in layout.entities("sim")}
+    assert set(ap_data) == {e.path for e in layout.entities("autopilot")}
     t_ns = sim_time_ns(run["sim"], sc.period_us)
     check_entities(sim_data, "sim", run["sim"], t_ns)             # equal to the run directory
     check_entities(ap_data, "autopilot", run["ap"], t_ns)
-    assert sim_info["views"] == ap_info["views"] == {name: origin for _, name, origin in rs.VIEWS}
+    assert sim_info["views"] == ap_info["views"] == {name: origin for _, name, origin in layout.VIEWS}
 
 
 # ----------------------------------------------------------------------------- progress bar
