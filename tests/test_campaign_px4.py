@@ -8,8 +8,6 @@ The flight test is skipped only when the PX4 directory is absent (``$SAUCER_PX4_
 from __future__ import annotations
 
 import subprocess
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -86,12 +84,6 @@ def test_shipped_corners64_px4_is_the_64_corners_flown_by_both():
     assert [k.case_id for k in ours] == eso
 
 
-def _px4_count(tag: str) -> int:
-    """PX4 processes whose command line names a campaign case's directory (``saucer-case-``)."""
-    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
-    return sum(1 for ln in out.splitlines() if "bin/px4 " in ln or "/px4 -w" in ln)
-
-
 @pytest.mark.e2e
 @pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").exists(),
                     reason=f"PX4 SITL not found at {PX4_DIR} (set $SAUCER_PX4_DIR)")
@@ -100,24 +92,7 @@ def test_two_workers_fly_two_px4_at_once_and_leave_nothing(tmp_path):
            "grid": {"autopilot": "px4", "signs": [[1] * 6, [-1] * 6], "duration_s": 4.0}}
     c = cp.from_dict(doc, "<test>")
     ids = [k.case_id for k in cp.plan(c)]
-    seen, samples, errors, stop = [0], [0], [], threading.Event()
-
-    def watch() -> None:        # the most PX4s of these cases alive at once
-        try:
-            while not stop.is_set():
-                seen[0] = max(seen[0], sum(_px4_count(f"saucer-case-{i}") for i in ids))
-                samples[0] += 1
-                time.sleep(0.2)
-        except BaseException as exc:     # noqa: BLE001 - reported by the test
-            errors.append(repr(exc))
-
-    w = threading.Thread(target=watch, daemon=True)
-    w.start()
-    try:
-        r = cp.run_campaign(c, tmp_path / "c", workers=2, report=True)
-    finally:
-        stop.set()
-        w.join()
+    r = cp.run_campaign(c, tmp_path / "c", workers=2, report=True)
     assert r["status_counts"]["ok"] == 2, r["failed"]
     assert r["autopilots"] == ["px4"] and r["px4_dir"] == str(PX4_DIR.resolve())
     rows = [x for x in cp.Store(tmp_path / "c").rows()]
@@ -125,7 +100,12 @@ def test_two_workers_fly_two_px4_at_once_and_leave_nothing(tmp_path):
     m = [x["metrics"] for x in rows]
     assert all(x["px4_mode"] == "AUTO.LOITER" and x["sim_seconds"] == pytest.approx(4.0, abs=0.01) for x in m)
     instances = {x["px4_instance"] for x in m}
-    assert seen[0] == 2 and len(instances) == 2, (seen, samples, errors, instances)   # two PX4s at once
+    assert len(instances) == 2, instances
+    # two PX4s at once: each case records its PX4's lifetime (started, stopped by us) on the wall
+    # clock; the two lifetimes overlap (a pgrep sampler thread starved while the pool forked)
+    alive = [x["px4_alive_unix"] for x in m]
+    assert all(a[0] is not None and a[1] is not None and a[0] < a[1] for a in alive), alive
+    assert max(a[0] for a in alive) < min(a[1] for a in alive), alive
     # nothing left: no PX4 or simulator of these cases, no socket, lock or instance lock, no case dir
     for i in ids:
         assert not subprocess.run(["pgrep", "-f", f"saucer-case-{i}"], capture_output=True).stdout

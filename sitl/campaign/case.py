@@ -108,7 +108,7 @@ def _fly_px4(spec: CaseSpec, sc) -> tuple[np.ndarray, np.ndarray, bool, dict]:
     ekf = px.get("ekf2") or {}
     facts = {"px4_armed_after_s": px.get("armed_after_s"), "px4_aligned_after_s": px.get("aligned_after_s"),
              "px4_mode": px.get("mode"), "px4_instance": px.get("instance"), "px4_stopped_by": px.get("px4_stopped_by"),
-             "px4_exit_status": status,
+             "px4_exit_status": status, "px4_alive_unix": px.get("alive_unix"),
              "ekf2_altitude_about_mean_rms_m": (ekf.get("altitude_about_mean_m") or {}).get("rms"),
              "ekf2_pitch_max_abs_deg": (ekf.get("pitch_deg") or {}).get("max_abs")}
     return sim, ap, bool(summary["diverged"]), facts

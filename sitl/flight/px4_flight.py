@@ -241,6 +241,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                        claim.number + 1)
     sim: subprocess.Popen | None = None
     px4: px4i.Px4Process | None = None
+    px4_alive_unix: list[float | None] = [None, None]   # [started, stopped] on the wall clock
     gcs: GcsThread | None = None
     status, interrupted, failure = 0, None, None
     stop_how = None
@@ -269,6 +270,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
             time.sleep(0.02)
         gcs.start()
         px4 = px4i.start(d, wd, claim, gport, speed_factor=speed if realtime else None)
+        px4_alive_unix[0] = time.time()
         started = time.monotonic()
         while sim.poll() is None and not _flown(out / "sim_console.log"):
             if stop_event is not None and stop_event.is_set():
@@ -299,6 +301,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
         try:
             if px4 is not None:
                 stop_how = px4.stop()           # PX4 first, always
+                px4_alive_unix[1] = time.time()
             else:
                 claim.release()
             if gcs is not None:
@@ -319,7 +322,9 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                  "position_valid_after_s": (gs.first("position_valid") or {}).get("px4_time_s"),
                  "armed_after_s": gs.armed_time_s, "mode": gs.mode,
                  "ulog": str(px4.ulogs()[-1]) if px4 is not None and px4.ulogs() else None,
-                 "gcs_events": str(out / "gcs_events.json")}
+                 "gcs_events": str(out / "gcs_events.json"),
+                 # PX4's process lifetime on the wall clock [Unix s]: started, and stopped by us
+                 "alive_unix": px4_alive_unix}
     if interrupted or failure:
         summary = {"interrupted": interrupted, "stopped": interrupted or failure, "diverged": True,
                    "wall_seconds": wall, "run_dir": str(out), "autopilot": "px4", "px4": px4_facts,
