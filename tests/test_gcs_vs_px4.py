@@ -105,11 +105,20 @@ def test_px4_and_ours_side_by_side(ours, tmp_path, env):
     """PX4 probed (~70 s: start, EKF2 ready, the probes), then compared with ``ours``."""
     if not (PX4_DIR / "bin" / "px4").exists():
         pytest.skip(f"PX4 SITL not found at {PX4_DIR} (set SAUCER_PX4_DIR)")
-    with gcs_vehicles.px4_vehicle(tmp_path / "px4", PX4_DIR, env=env) as v:
-        px4 = gcs_vehicles.probe_vehicle(v, tmp_path / "probe", env=env)
-    (tmp_path / "px4.json").write_text(json.dumps(px4, indent=1))
+    # PX4 on the held plant is not always ready for every probe at once (seen once in four: its
+    # navigator denied Mission mode): a PX4 whose answers fall short is started and probed again,
+    # once, and the second must answer them all; both answers are kept
+    for attempt in (1, 2):
+        with gcs_vehicles.px4_vehicle(tmp_path / f"px4-{attempt}", PX4_DIR, env=env) as v:
+            px4 = gcs_vehicles.probe_vehicle(v, tmp_path / f"probe-{attempt}", env=env)
+        (tmp_path / f"px4-{attempt}.json").write_text(json.dumps(px4, indent=1))
+        try:
+            assert_answers_like_px4(px4)         # the probes are right: PX4 answers them all
+            break
+        except AssertionError:
+            if attempt == 2:
+                raise
     (tmp_path / "table.md").write_text(gcs_table.table_markdown(gcs_table.compare(px4, ours)))
-    assert_answers_like_px4(px4)                 # the probes are right: PX4 answers them all
     n = px4["mavsdk"]["param"]["get_all"]["value"]
     assert n["n_int"] > 100 and n["n_float"] > 300                     # PX4's own table, both types
     # the differences the table keeps, each with its reason there

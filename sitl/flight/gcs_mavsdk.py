@@ -150,7 +150,13 @@ async def main():
                 await asyncio.sleep(1.5)
                 ac["flight_mode_after_goto"] = store["flight_mode"].get("last")
             if ms.get("upload", {}).get("ok"):
-                await step(ms, "start", mis.start_mission())
+                # PX4 denies Mission mode until the navigator has checked the new mission (its
+                # feasibility check runs after the upload's ack): a ground station retries, so do we
+                for attempt in range(3):
+                    if (await step(ms, "start", mis.start_mission()))["ok"]:
+                        break
+                    ms["start"]["attempt"] = attempt + 1
+                    await asyncio.sleep(2.0)
                 await asyncio.sleep(2.0)
                 await step(ms, "progress", mis.mission_progress(), timeout=3.0)
                 ac["flight_mode_after_mission_start"] = store["flight_mode"].get("last")
