@@ -69,6 +69,10 @@ def px4_sitl_args(p: argparse.ArgumentParser) -> None:
                         "PWM_MAIN_FUNCn, PWM_MAIN_REV, CA_SV_CS* change the channel map)")
     g.add_argument("--stall", type=positive(float), default=1.0, metavar="S",
                    help="--px4-sitl lockstep: a step goes on without its reply after this long (Gazebo: 1 s)")
+    g.add_argument("--px4-gcs", type=int, default=None, metavar="PORT",
+                   help="--px4-sitl: also be PX4's ground station on UDP 127.0.0.1:PORT (where PX4's GCS link "
+                        "sends): heartbeats, Position mode, arming and the scenario's altitude commands, in turns "
+                        "on the lockstep clock so reruns are bit-identical (what fly --autopilot px4 does)")
     g.add_argument("--linger", type=positive(float), default=30.0, metavar="S",
                    help="--px4-sitl: after the flight keep the link open this long for PX4 to close it first")
 
@@ -134,6 +138,8 @@ def run_px4_cli(args, sc) -> int:
                          "set --sensor-rate, not --rate")
     if not 0 <= args.px4_instance <= 65535 - 4560:
         raise UsageError(f"--px4-instance {args.px4_instance}: out of range")
+    if args.px4_gcs is not None and not 1 <= args.px4_gcs <= 65535:
+        raise UsageError(f"--px4-gcs {args.px4_gcs}: not a UDP port (1-65535)")
     hil_spec = f"tcpin:127.0.0.1:{4560 + args.px4_instance}" if args.hil == DEFAULT_HIL else args.hil
     d = px4_dir(args.px4_dir)
     try:
@@ -143,7 +149,8 @@ def run_px4_cli(args, sc) -> int:
     return run_px4_sim(sc, hil_spec, cmap, realtime=args.real_time, speed=args.speed,
                        sensor_rate_hz=args.sensor_rate, gps_rate_hz=args.gps_rate, timeout_s=args.timeout,
                        startup_timeout_s=args.startup_timeout, stall_s=args.stall, linger_s=args.linger,
-                       out_dir=args.out, allow_remote=args.allow_remote, sysid=args.sysid)
+                       out_dir=args.out, allow_remote=args.allow_remote, sysid=args.sysid,
+                       gcs_port=args.px4_gcs, px4_instance=args.px4_instance)
 
 
 def run_cli(args) -> int:

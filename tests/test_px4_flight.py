@@ -56,6 +56,14 @@ def test_px4_flies_60s_armed_in_mode_with_ekf2_agreeing(tmp_path):
     events = json.loads((out / "gcs_events.json").read_text())["events"]
     sent = [e for e in events if e["event"] == "sent" and e["what"] == "DO_REPOSITION"]
     assert sent and sent[0]["altitude_m"] == 450.0
+    turns = json.loads((out / "sim_report.json").read_text())["gcs"]    # the simulator ran the GCS
+    assert turns["lockstep_turns"] and turns["turns"] > 500 and turns["pings"] > 0, turns
+    from pymavlink import mavutil
+
+    tlog, senders = mavutil.mavlink_connection(str(out / "gcs.tlog")), set()
+    while (m := tlog.recv_match()) is not None:
+        senders.add(m.get_srcSystem())
+    assert {255, summary["px4"]["instance"] + 1} <= senders        # a tlog both ways
     assert Path(px["ulog"]).stat().st_size > 100_000 and (out / "px4" / "console.log").exists()
     ekf = px["ekf2"]
     assert ekf["altitude_about_mean_m"]["max_abs"] < EKF_ALT_ABOUT_MEAN_MAX_M, ekf

@@ -4,8 +4,11 @@ Three parties: our simulator process (``saucer-sitl sim``, PX4's simulator: a TC
 4560+N that PX4 connects to, sensors at 250 Hz, lockstep on ``time_usec``; it holds the plant in
 steady trim flight until PX4's first armed controls and starts the scenario clock there), PX4
 itself (:mod:`sitl.px4.instance`: its own instance, working directory ``RUN/px4`` and ports),
-and the ground station (:class:`sitl.px4.gcs.GroundStation`, run here in a thread on the run's
-own UDP port): heartbeats, EKF2 alignment, Position mode, arming, the altitude schedule.
+and the ground station (:class:`sitl.px4.gcs.GroundStation` on the run's own UDP port:
+heartbeats, EKF2 alignment, Position mode, arming, the altitude schedule), which the simulator
+runs in turns on the lockstep clock (:mod:`sitl.px4.gcs_turns`: ``sim --px4-gcs PORT``) so that
+a rerun is bit-identical: a ground station on the wall clock lands its commands at whatever PX4
+time PX4 has reached.
 
 Child handling is the two-process launcher's (:mod:`sitl.flight.launcher`: process groups, death
 signal, SIGINT / SIGTERM caught, ``stop_children``), with one order added: **PX4 stops first**
@@ -17,7 +20,7 @@ ULog in the estimate columns), so ``metrics.json`` has the usual figures and ``r
 
 Run directory, besides the usual files: ``px4/`` (PX4's working directory: ``console.log``,
 ``log/…/*.ulg``, ``command.txt``), ``gcs_events.json`` (what the ground station saw and sent,
-with PX4's and the scenario's time), ``gcs.tlog`` (every message PX4 sent it), ``ekf2.json``
+with PX4's and the scenario's time), ``gcs.tlog`` (every frame both ways), ``ekf2.json``
 (EKF2 against the truth).
 """
 
@@ -30,7 +33,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -50,7 +52,6 @@ from sitl.flight.launcher import (
     stop_children,
 )
 from sitl.px4 import instance as px4i
-from sitl.px4.gcs import GroundStation
 from sitl.scenario import Scenario
 from telemetry import history as hc
 from telemetry import metrics as tm
@@ -61,42 +62,9 @@ from telemetry import rundir
 STARTUP_TIMEOUT_S = 120.0
 #: Wall-clock limit for the simulator to listen (first run compiles the numba kernels) [s].
 LISTEN_TIMEOUT_S = 240.0
-
-
-class GcsThread(threading.Thread):
-    """The ground station's shell: a pymavlink UDP endpoint on ``port`` (PX4 sends there from
-    its instance's port; we answer to it), every message to the sans-IO core, its replies sent;
-    everything received logged to ``tlog``."""
-
-    def __init__(self, gs: GroundStation, port: int, tlog: Path) -> None:
-        super().__init__(name="px4-gcs", daemon=True)
-        from pymavlink import mavutil
-
-        self.gs = gs
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
-        self.conn.setup_logfile(str(tlog), mode="wb")
-        self.stop_flag = threading.Event()
-        self.error: BaseException | None = None
-        self.lock = threading.Lock()
-
-    def run(self) -> None:
-        try:
-            while not self.stop_flag.is_set():
-                m = self.conn.recv_match(blocking=True, timeout=0.05)
-                if m is None or m.get_type() == "BAD_DATA":
-                    continue
-                with self.lock:
-                    out = self.gs.receive(m)
-                for o in out:
-                    self.conn.mav.send(o)
-        except BaseException as exc:     # reported by the launcher
-            self.error = exc
-
-    def close(self) -> None:
-        self.stop_flag.set()
-        self.join(timeout=2)
-        with contextlib.suppress(Exception):
-            self.conn.close()
+#: PX4's simulators send HIL_SENSOR at 250 Hz (``px4-rc.simulator``: ``IMU_INTEG_RATE 250``);
+#: our plant steps once per HIL_SENSOR (``sim --px4-sitl --sensor-rate``).
+SENSOR_RATE_HZ = 250.0
 
 
 def reference_history(sc: Scenario, t: np.ndarray, h0: float) -> np.ndarray:
@@ -182,7 +150,25 @@ def ekf2_agreement(truth: dict, est: dict, v_true: float) -> dict:
 
 #: PX4's simulators send HIL_SENSOR at 250 Hz (``px4-rc.simulator``: ``IMU_INTEG_RATE 250``);
 #: our plant steps once per HIL_SENSOR (``sim --px4-sitl --sensor-rate``).
-SENSOR_RATE_HZ = 250.0
+
+
+def _gcs_record(out: Path) -> dict:
+    """The ground station's record the simulator wrote (``gcs_events.json``; empty if none)."""
+    try:
+        return json.loads((out / "gcs_events.json").read_text())
+    except (OSError, ValueError):
+        return {"events": [], "statustext": []}
+
+
+def _first(gs: dict, name: str) -> float | None:
+    """PX4's time of the ground station's first event ``name`` [s]."""
+    return next((e["px4_time_s"] for e in gs["events"] if e["event"] == name), None)
+
+
+def _last_mode(gs: dict) -> str:
+    return next((e["mode"] for e in reversed(gs["events"]) if e["event"] == "mode"), "")
+
+
 #: The simulator's line when the scenario has been flown and it waits for PX4 to close the link
 #: (:mod:`sitl.px4.sim_process`): the launcher then stops PX4 first.
 FLOWN_MARK = b"flight flown ("
@@ -237,12 +223,9 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
         raise LaunchFailed(f"{out / 'px4'} exists: a PX4 flight needs a fresh run directory")
     claim = px4i.claim_instance(instance)
     sc = sc.with_rate(SENSOR_RATE_HZ)
-    gs = GroundStation(tuple((c.t_s, c.altitude_m) for c in sc.commands), sc.geodesy.heading_rad,
-                       claim.number + 1)
     sim: subprocess.Popen | None = None
     px4: px4i.Px4Process | None = None
     px4_alive_unix: list[float | None] = [None, None]   # [started, stopped] on the wall clock
-    gcs: GcsThread | None = None
     status, interrupted, failure = 0, None, None
     stop_how = None
     t0 = time.perf_counter()
@@ -250,10 +233,9 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
     try:
         wd = px4i.prepare(d, out / "px4", px4_params)
         gport = free_udp_port()
-        gcs = GcsThread(gs, gport, out / "gcs.tlog")
         sim_cmd = sim_command(sc, scenario_file, out, claim.number, wd.romfs, realtime=realtime, speed=speed,
                               timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, px4_params=px4_params,
-                              extra=sim_args)
+                              extra=["--px4-gcs", str(gport), *(sim_args or [])])
         with open(out / "sim_console.log", "wb") as log:
             sim = subprocess.Popen(sim_cmd, preexec_fn=_die_with_parent, process_group=0, stdout=log,
                                    stderr=subprocess.STDOUT)
@@ -268,22 +250,13 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
             if stop_event is not None and stop_event.is_set():
                 raise Interrupted(signal.SIGTERM)
             time.sleep(0.02)
-        gcs.start()
         px4 = px4i.start(d, wd, claim, gport, speed_factor=speed if realtime else None)
         px4_alive_unix[0] = time.time()
-        started = time.monotonic()
         while sim.poll() is None and not _flown(out / "sim_console.log"):
             if stop_event is not None and stop_event.is_set():
                 raise Interrupted(signal.SIGTERM)
             if px4.proc.poll() is not None:
                 failure = f"PX4 ended early ({exit_reason(px4.proc.returncode)}); see {px4.console_path}"
-                break
-            if gcs.error is not None:
-                failure = f"ground station failed: {gcs.error!r}"
-                break
-            if not gs.armed and time.monotonic() - started > startup_timeout_s:
-                failure = (f"PX4 not armed {startup_timeout_s:g} s after start (phase {gs.phase}; last "
-                           f"messages: {[s for _, s in gs.statustext[-3:]]})")
                 break
             time.sleep(0.02)
         if failure is None and sim.poll() not in (0, None):
@@ -304,8 +277,6 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                 px4_alive_unix[1] = time.time()
             else:
                 claim.release()
-            if gcs is not None:
-                gcs.close()
             if sim is not None:       # after PX4 closed the link the simulator writes its run and ends
                 if status == 0:
                     with contextlib.suppress(subprocess.TimeoutExpired):
@@ -314,13 +285,11 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
         finally:
             _restore_signals(handlers)
     wall = time.perf_counter() - t0
-    (out / "gcs_events.json").write_text(json.dumps({"events": gs.events, "statustext": gs.statustext},
-                                                     indent=1, default=str) + "\n")
+    gs = _gcs_record(out)
     px4_facts = {"instance": claim.number, "px4_dir": str(d), "px4_stopped_by": stop_how,
                  "airframe": px4i.SAUCER_AIRFRAME, "px4_params": dict(px4_params or {}),
-                 "aligned_after_s": (gs.first("aligned") or {}).get("px4_time_s"),
-                 "position_valid_after_s": (gs.first("position_valid") or {}).get("px4_time_s"),
-                 "armed_after_s": gs.armed_time_s, "mode": gs.mode,
+                 "aligned_after_s": _first(gs, "aligned"), "position_valid_after_s": _first(gs, "position_valid"),
+                 "armed_after_s": _first(gs, "armed"), "mode": _last_mode(gs),
                  "ulog": str(px4.ulogs()[-1]) if px4 is not None and px4.ulogs() else None,
                  "gcs_events": str(out / "gcs_events.json"),
                  # PX4's process lifetime on the wall clock [Unix s]: started, and stopped by us

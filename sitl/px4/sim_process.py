@@ -23,11 +23,14 @@ flown, the run directory is written and the connection is kept open until PX4 cl
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import select
 import signal
+import socket
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -35,9 +38,12 @@ from sitl import history as hc
 from sitl.link import endpoints, hil
 from sitl.link.tcp_link import TcpEndpoint, TcpLink, listen
 from sitl.px4.airframe import Px4ChannelMap
+from sitl.px4.gcs import GroundStation
+from sitl.px4.gcs_turns import GcsTurns
 from sitl.px4.sim_link import Px4SimLink
 from sitl.scenario import Scenario
 from telemetry import rundir
+from telemetry.tlog import TlogWriter
 
 _clock = time.perf_counter
 
@@ -65,13 +71,101 @@ def warm_up(sc: Scenario, sensors, channel_map: Px4ChannelMap) -> None:
     link.frames()
 
 
+#: Longest a ground-station turn holds PX4's clock waiting for PX4's stream or its barrier
+#: answer [s of wall time]; past it the turn goes on (counted: that rerun may differ).
+GCS_WAIT_S = 2.0
+
+
+class GcsPort:
+    """The socket of PX4's ground station (:class:`sitl.px4.gcs_turns.GcsTurns` is its core):
+    UDP on 127.0.0.1:``port``, answering PX4's address, every frame both ways in ``tlog``."""
+
+    def __init__(self, turns: GcsTurns, port: int, tlog: Path | None) -> None:
+        self.turns = turns
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.setblocking(False)
+        self.peer: tuple | None = None
+        self.tlog = TlogWriter(tlog) if tlog is not None else None
+        self.timeouts = 0
+        self.held_s: list[float] = []     # wall time each turn held PX4's clock
+
+    def drain(self) -> None:
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            self.peer = addr
+            if self.tlog is not None:
+                self.tlog.write_datagram(data)
+            self.turns.datagram(data)
+
+    def send(self, frames: list[bytes]) -> None:
+        for f in frames:
+            if self.peer is not None:
+                self.sock.sendto(f, self.peer)
+                if self.tlog is not None:
+                    self.tlog.write(f)
+
+    def wait(self, done, timeout_s: float) -> bool:
+        """Read until ``done()`` or ``timeout_s`` [wall s]; whether it came."""
+        deadline = _clock() + timeout_s
+        while not done():
+            left = deadline - _clock()
+            if left <= 0:
+                return False
+            select.select([self.sock], [], [], left)
+            self.drain()
+        return True
+
+    def turn(self, px4_time_s: float, log) -> None:
+        """One step's share: read PX4's stream; in lockstep, a due turn holds PX4's clock at
+        ``px4_time_s`` until the ground station is informed and PX4 has taken its answers."""
+        t = self.turns
+        self.drain()
+        if not t.lockstep:
+            self.send(t.turn())
+            return
+        if not t.turn_due(px4_time_s):
+            return
+        t0 = _clock()
+        ok = self.wait(t.informed, GCS_WAIT_S)
+        frames = t.turn()
+        if frames and self.peer is not None:
+            self.send(frames)
+            ok = self.wait(lambda: not t.awaiting_ping, GCS_WAIT_S) and ok
+        t.awaiting_ping = False
+        if not ok:
+            self.timeouts += 1
+            if self.timeouts <= 3:
+                print(f"sim: ground-station turn at t = {px4_time_s:.3f} s waited {GCS_WAIT_S:g} s for PX4 "
+                      f"(counted; this run may not rerun bit for bit)", file=log, flush=True)
+        self.held_s.append(_clock() - t0)
+
+    def close(self) -> None:
+        self.sock.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    def report(self) -> dict:
+        held = np.array(self.held_s) * 1e3
+        r = {**self.turns.report(), "wait_timeouts": self.timeouts,
+             "tlog_frames": None if self.tlog is None else self.tlog.frames}
+        if held.size:
+            r["turn_hold_ms"] = {"p50": float(np.percentile(held, 50)), "p99": float(np.percentile(held, 99)),
+                                 "max": float(held.max()), "total_s": float(held.sum() * 1e-3)}
+        return r
+
+
 class Px4SimShell:
     """Socket and clock around a :class:`Px4SimLink` (blocking ``select`` loop, one peer)."""
 
     def __init__(self, link: Px4SimLink, ep: TcpEndpoint, *, realtime: bool = False, speed: float = 1.0,
                  timeout_s: float = 10.0, startup_timeout_s: float = 120.0, stall_s: float = 1.0,
-                 linger_s: float = 30.0, log=sys.stderr) -> None:
+                 linger_s: float = 30.0, gcs: GcsPort | None = None, log=sys.stderr) -> None:
         self.link, self.ep = link, ep
+        self.gcs = gcs
         self.realtime, self.speed = realtime, speed
         self.timeout_s, self.startup_timeout_s = timeout_s, startup_timeout_s
         self.stall_s, self.linger_s = stall_s, linger_s
@@ -178,6 +272,8 @@ class Px4SimShell:
                 last_reply = _clock()
             if not link.flying and _clock() - t0 > self.startup_timeout_s:
                 raise Px4Failed(self._not_started())
+            if self.gcs is not None and link.lockstep_ready:
+                self.gcs.turn(link.wire_us * 1e-6, self.log)
             link.step()
             if link.flying and not was_flying:
                 self.t_start = _clock()
@@ -191,7 +287,13 @@ class Px4SimShell:
             return f"PX4 sent no HIL_ACTUATOR_CONTROLS in {self.startup_timeout_s:g} s"
         return (f"PX4 did not arm in {self.startup_timeout_s:g} s of wall time ({link.wire_us * 1e-6:.1f} s "
                 f"simulated, {link.replies} replies): the harness arms it (a GCS heartbeat, then "
-                f"MAV_CMD_COMPONENT_ARM_DISARM on its MAVLink port)")
+                f"MAV_CMD_COMPONENT_ARM_DISARM on its MAVLink port)" + self._gcs_state())
+
+    def _gcs_state(self) -> str:
+        if self.gcs is None:
+            return ""
+        gs = self.gcs.turns.gs
+        return f"; ground station: phase {gs.phase}, PX4 said {[s for _, s in gs.statustext[-3:]]}"
 
     def _linger(self) -> None:
         """After the flight: keep the connection (PX4 must not find it closed) until PX4 closes
@@ -256,6 +358,8 @@ class Px4SimShell:
                                      "mean": float(lat.mean()), "n": int(lat.size)}
         if link.core is not None:
             r.update(link.core.control_age_report())
+        if self.gcs is not None:
+            r["gcs"] = self.gcs.report()
         return r
 
 
@@ -263,7 +367,7 @@ def run_px4_sim(sc: Scenario, hil_spec: str, channel_map: Px4ChannelMap, *, real
                 speed: float = 1.0, sensor_rate_hz: float = 250.0, gps_rate_hz: float | None = None,
                 timeout_s: float = 10.0, startup_timeout_s: float = 120.0, stall_s: float = 1.0,
                 linger_s: float = 30.0, out_dir: str | None = None, allow_remote: bool = False,
-                sysid: int = hil.SIM_SYSID) -> int:
+                sysid: int = hil.SIM_SYSID, gcs_port: int | None = None, px4_instance: int = 0) -> int:
     """Be PX4 SITL's simulator on ``hil_spec`` (``tcpin:HOST:PORT``) to the end of the
     scenario; the exit status (0 flown, 1 PX4 failed or the flight diverged)."""
     ep = endpoints.parse(hil_spec)
@@ -276,15 +380,27 @@ def run_px4_sim(sc: Scenario, hil_spec: str, channel_map: Px4ChannelMap, *, real
     sc = sc.with_rate(sensor_rate_hz)
     warm_up(sc, sensors, channel_map)
     link = Px4SimLink(sc, channel_map, sensors=sensors, sysid=sysid)
+    gs = gcs = None
+    if gcs_port is not None:
+        gs = GroundStation(tuple((c.t_s, c.altitude_m) for c in sc.commands), sc.geodesy.heading_rad,
+                           px4_instance + 1)
+        gcs = GcsPort(GcsTurns(gs, lockstep=not realtime), gcs_port,
+                      Path(out_dir) / "gcs.tlog" if out_dir else None)
     shell = Px4SimShell(link, ep, realtime=realtime, speed=speed, timeout_s=timeout_s,
-                        startup_timeout_s=startup_timeout_s, stall_s=stall_s, linger_s=linger_s)
+                        startup_timeout_s=startup_timeout_s, stall_s=stall_s, linger_s=linger_s, gcs=gcs)
     status = 0
     try:
         shell.run()
     except Px4Failed as exc:
         shell.say(f"ERROR: {exc}")
         status = 1
+    finally:
+        if gcs is not None:
+            gcs.close()
     report = shell.report()
+    if out_dir and gs is not None:
+        Path(out_dir, "gcs_events.json").write_text(json.dumps(
+            {"events": gs.events, "statustext": gs.statustext}, indent=1, default=str) + "\n")
     if out_dir:
         hist = link.core.flown() if link.core is not None else np.zeros((0, hc.N_SIM))
         rundir.write_simulator_run(out_dir, hist, report)
