@@ -208,10 +208,16 @@ def test_flight_starts_after_the_first_armed_reply_and_flies_the_elevator(sc):
     link.step()
     run_steps(link, 99)                                      # disarmed: held
     assert not link.flying
+    link.frames()
+    assert link.receive(reply(link.wire_us, armed=True))     # armed, but the elevator still 0
+    link.step()
+    assert not link.flying and link.report()["armed_dead_steps"] == 1   # held: no dead outputs flown
     fr = link.frames()
     t_armed = link.wire_us
     last_hsq = [m for m in decode(fr) if m.get_type() == "HIL_STATE_QUATERNION"]
-    assert link.receive(reply(t_armed, armed=True))
+    live = np.zeros(16)
+    live[7] = 0.05
+    assert link.receive(reply(t_armed, live, armed=True))
     link.step()
     assert link.flying and link.started_us == t_armed + 4000
     assert link.started_after_s == pytest.approx((t_armed + 4000 - 4000) * 1e-6)
@@ -560,8 +566,8 @@ def test_board_mode_and_px4_sitl_fly_the_same_controls_onto_the_same_surfaces(sc
         # PX4 SITL (SimulatorMavlink: mode 129, flags 1)
         link = Px4SimLink(sc, sitl_map)
         link.frames()
-        link.receive(reply(link.wire_us, armed=True))
-        link.step()                                          # armed: the flight starts
+        link.receive(reply(link.wire_us, c, armed=True))
+        link.step()                                          # armed, elevator live: the flight starts
         link.frames()
         assert link.receive(reply(link.wire_us, c, armed=True))
         link.step()
@@ -577,3 +583,18 @@ def test_board_mode_and_px4_sitl_fly_the_same_controls_onto_the_same_surfaces(sc
         assert core.u[0] == pytest.approx(-c[7] * cm.elevator_limit_rad)   # PX4 + nose up = our −δ1
         assert core.u[3] == pytest.approx(c[4])
     assert board.PX4_FW_CHANNEL_MAP.ch_elevator == 1                   # the AERT default, for a board
+
+
+def test_armed_replies_with_a_dead_elevator_hold_the_plant_only_so_long(sc):
+    from sitl.px4.sim_link import LIVE_WAIT_STEPS
+
+    link = Px4SimLink(sc, fixed_map())
+    for _ in range(LIVE_WAIT_STEPS):
+        link.frames()
+        link.receive(reply(link.wire_us, armed=True))
+        link.step()
+        assert not link.flying
+    link.frames()
+    link.receive(reply(link.wire_us, armed=True))
+    link.step()
+    assert link.flying and link.report()["armed_dead_steps"] == LIVE_WAIT_STEPS   # PX4 that never moves it

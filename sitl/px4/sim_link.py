@@ -46,7 +46,8 @@ does not come within ``stall_s`` (Gazebo: a 1 s poll timeout) lets the step go o
 controls held (counted, ``reply_stalls``); the shell gives up after its own timeout.
 
 Held phase (before the flight). PX4 needs seconds of sensors to align EKF2, pass its preflight
-checks and arm. Until the first *armed* reply, the plant is not flown: the link reports steady
+checks and arm. Until the first *armed* reply with a live elevator (nonzero; at most
+:data:`LIVE_WAIT_STEPS` armed replies), the plant is not flown: the link reports steady
 level trim flight at the scenario's initial altitude, pitch θ0 = α0 (flight-path angle 0), body
 rates 0, airspeed V, specific force −g in body axes (fx = g sin θ0, fz = −g cos θ0), heading
 the track's, and a position that advances along the track at V (the GPS velocity it reports),
@@ -93,6 +94,10 @@ HIL_STATE_QUATERNION_ID = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION  # 115
 _CONTROLS_ID = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _COMMAND_LONG_ID = mavlink2.MAVLINK_MSG_ID_COMMAND_LONG
 _HEARTBEAT_ID = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+#: Armed replies whose elevator output is exactly 0 (PX4's allocator not yet running its
+#: armed outputs: 13 steps, 52 ms, measured) keep the plant held, up to this many [steps]:
+#: flying them dropped the untrimmed plant into q = -89 deg/s before PX4's first elevator.
+LIVE_WAIT_STEPS = 125
 #: PX4's ``mode_flag_armed`` (SimulatorMavlink.cpp): the reply's mode bit for an armed vehicle.
 MODE_ARMED = 128
 
@@ -180,6 +185,7 @@ class Px4SimLink:
         self._fresh = False
         self.replies = 0
         self.replies_armed = 0
+        self.armed_dead_steps = 0            # armed replies with the elevator output still 0
         self.stale = Counter()                   # replies not for this step, by kind
         self.reply_stalls = 0                    # steps gone on without their reply
         self.from_px4 = Counter()
@@ -362,8 +368,11 @@ class Px4SimLink:
         if not self.answered and self.lockstep_ready:
             self.reply_stalls += 1
         if self.core is None:
-            if self.armed:
+            if self.armed and (self.controls[self.cmap.elevator] != 0.0
+                               or self.armed_dead_steps >= LIVE_WAIT_STEPS):
                 self._start()
+            elif self.armed:
+                self.armed_dead_steps += 1
         else:
             if self._fresh:
                 self.core.apply_controls(self.cmap.to_ours(self.controls, self.sc))
@@ -395,7 +404,8 @@ class Px4SimLink:
                 "first_reply_s": None if self.first_reply_us is None else self.first_reply_us * 1e-6,
                 "started_after_s": self.started_after_s, "started_px4_time_us": self.started_us,
                 "flight_steps": None if c is None else c.k,
-                "replies": self.replies, "replies_armed": self.replies_armed, "reply_stalls": self.reply_stalls,
+                "replies": self.replies, "replies_armed": self.replies_armed,
+                "armed_dead_steps": self.armed_dead_steps, "reply_stalls": self.reply_stalls,
                 "replies_refused": dict(self.stale), "last_mode": self.last_mode, "last_flags": self.last_flags,
                 "sent": dict(self.sent), "from_px4": dict(self.from_px4),
                 "channel_map": self.cmap.report()}
