@@ -21,7 +21,7 @@ from sitl.flight.bench import (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--what", default="inprocess,breakdown,stream,udp,signing,transport",
+    p.add_argument("--what", default="floor,inprocess,breakdown,stream,udp,signing,transport",
                    help=f"comma-separated sections: {', '.join(WHAT)}")
     p.add_argument("--duration", type=float, default=100.0, help="simulated seconds per flight")
     p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
@@ -36,6 +36,23 @@ def _scenario(args):
     return dataclasses.replace(scenario.load(), duration_s=args.duration).with_rate(args.rate)
 
 
+def _floor_ratios(res: dict) -> list[str]:
+    """Each two-process figure over the floor measured in this run (same placement where there
+    is one: ``fly``'s default pins both processes to one CPU)."""
+    floor = res["floor"][res["floor"]["kind"]]
+    one = floor.get("one CPU", floor["scheduler"])["us_per_round_trip"]
+    out, ratios = [], res.setdefault("floor_ratios", {})
+    for name, v in res.get("udp", {}).items():
+        ref = one if v["placement"].startswith("pinned") else floor["scheduler"]["us_per_round_trip"]
+        ratios[f"udp {name}"] = v["us_per_step"] / ref
+    for name, v in res.get("transport", {}).items():
+        ref = one if v["placement"].startswith("pinned") else floor["scheduler"]["us_per_round_trip"]
+        ratios[f"transport {name}"] = v["us_per_round_trip"] / ref
+    for k, x in ratios.items():
+        out.append(f"  {k} / floor (same placement): {x:.1f}x")
+    return out
+
+
 def run_cli(args) -> int:
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = set(what) - set(WHAT)
@@ -45,6 +62,17 @@ def run_cli(args) -> int:
     res: dict = {"rate_hz": sc.rate_hz, "sim_seconds": sc.duration_s, "repeat": args.repeat}
     lines = [f"saucer-sitl bench: {sc.duration_s:g} s at {sc.rate_hz:g} Hz, median of {args.repeat}"]
     t0 = time.perf_counter()
+    if "floor" in what:
+        from sitl.flight.bench import _wire_frames
+        from sitl.flight.bench_floor import bench_floor
+        from sitl.link.framing import SIGNATURE_LEN
+
+        state, reply = _wire_frames()            # signed, as fly sends them by default
+        r = res["floor"] = bench_floor(len(state) + SIGNATURE_LEN, len(reply) + SIGNATURE_LEN, args.repeat)
+        for name, v in r[r["kind"]].items():
+            lines.append(f"  floor ({r['kind'].upper()} blocking UDP ping-pong, two processes, "
+                         f"{r['frame_bytes'][0]}/{r['frame_bytes'][1]} B), {name}: "
+                         f"{v['us_per_round_trip']:.2f} µs/round trip, {v['round_trips_per_s']:.0f}/s")
     if "inprocess" in what:
         r = res["inprocess"] = bench_inprocess(sc, args.repeat)
         lines.append(f"  in-process, MAVLink frames in memory: RTF {r['mavlink_frames_rtf']:.1f} "
@@ -96,6 +124,8 @@ def run_cli(args) -> int:
         r = res["telemetry"] = bench_telemetry(sc, args.repeat)
         lines.append(f"  telemetry (rerun .rrd) off RTF {r['off_rtf']:.1f}, on RTF {r['on_rtf']:.1f}, "
                      f"on/off wall {r['on_over_off_wall']:.3f}")
+    if "floor" in res:
+        lines += _floor_ratios(res)
     res["bench_wall_s"] = time.perf_counter() - t0
     emit(res, args.json, "\n".join(lines))
     return EXIT_OK

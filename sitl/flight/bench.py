@@ -12,6 +12,10 @@
                                           default) and unsigned, interleaved, and the cost of
                                           signing and verifying one frame
 
+    saucer-sitl bench --what floor        the floor: a C blocking UDP ping-pong of two processes
+                                          (sitl/flight/bench_floor.py); with udp / transport,
+                                          each figure over it
+
 Each figure is the median of ``--repeat`` runs; ratios are taken within the same run.
 """
 
@@ -29,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-WHAT = ("inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry")
+WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry")
 #: CPU placements of the two processes compared side by side (name, launcher ``pin_cpu``).
 PLACEMENTS = (("default (auto)", "auto"), ("scheduler", None))
 
