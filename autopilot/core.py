@@ -46,23 +46,13 @@ from collections import Counter
 
 import numpy as np
 
-from autopilot import eso_backstepping, ins
+from autopilot import ins
 from autopilot import signals as sig
-from autopilot.control_step import (  # noqa: F401  (autopilot_compute, guarded_compute: sitl.flight reads them here)
-    APPLIED_ELEVATOR_SLOT,
-    REF_SLOTS,
-    Fault,
-    autopilot_compute,
-    autopilot_sensor_step,
-    autopilot_step,
-    guarded_compute,
-    reference_lead,
-    trim_elevator_rad,
-)
-from autopilot.controller import N_CTRL_STATE, N_FLAT, O_INS, O_REFZ, ControllerKind, ControllerParams
+from autopilot.control_step import Fault, reference_lead, trim_elevator_rad
+from autopilot.controller import O_INS, O_LAW, O_REFZ, ControllerParams, state_size
 from autopilot.core_state import EstimatorState, FailsafeState, LawState, PredictorState, Snapshot
-from autopilot.eso import XHAT
 from autopilot.estimator import N_STATE as N_EST_STATE
+from autopilot.law_kernels import kernels_for
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods
 from sitl.link import framing, hil
@@ -147,8 +137,10 @@ class AutopilotCore:
             recovery_steps=recovery_steps, fade_steps=recovery_steps,
             engage_hold_steps=0 if lockstep else int(round(engage_hold_s / self.period_s)),
             engage_fade_steps=int(round(engage_fade_s / self.period_s)), trim_delta_rad=trim_elevator_rad(sc))
+        law = params.flying_law()
         self.law = LawState(params, int(params.kind), params.flatten(self.period_s), sc.command_array(), sc.h0_m,
-                            np.array([sc.delta2_rad, sc.delta3_rad, sc.throttle]))
+                            np.array([sc.delta2_rad, sc.delta3_rad, sc.throttle]), law, kernels_for(law),
+                            np.zeros(state_size(params)))
         self._set_delay(self._configured_delay_s())
 
     # read views into the state objects, under the names the harness, the shell and the tests read
@@ -165,6 +157,10 @@ class AutopilotCore:
         self.law.params = params
         self.law.kind = int(params.kind)
         self.law.pc = params.flatten(self.period_s)
+        law = params.flying_law()
+        if law is not self.law.law:       # another law: its own kernels and state, from the next estimate
+            self.law.law, self.law.kernels = law, kernels_for(law)
+            self.law.s_ctrl = np.zeros(state_size(params))
         self._set_delay(self._configured_delay_s())
 
     def _configured_delay_s(self) -> float:
@@ -282,7 +278,7 @@ class AutopilotCore:
             return
         self.estimator.gps_time_usec = time_usec
         self.estimator.gps_last = v
-        self.estimator.s_ins = ins.ins_gps(self.law.pc[O_INS:N_FLAT], self.estimator.s_ins, v, self.period_s)
+        self.estimator.s_ins = ins.ins_gps(self.law.pc[O_INS:O_LAW], self.estimator.s_ins, v, self.period_s)
         self.estimator.gps_fixes += 1
 
     def _on_sample(self, time_usec: int, v: np.ndarray, now: float | None, reset: bool = False) -> bytes | None:
@@ -367,7 +363,7 @@ class AutopilotCore:
         the elevator is held at ``held_rad`` for ``engage_hold_steps`` (real time), then fades
         to the law's output. The predictor's record says ``held_rad`` has been held."""
         self.estimator.s_est = np.zeros(N_EST_STATE)
-        self.law.s_ctrl = np.zeros(N_CTRL_STATE)
+        self.law.s_ctrl = np.zeros(self.law.s_ctrl.size)
         if reset_ins:
             self.estimator.s_ins = np.zeros(ins.N_STATE)
         self._applied(held_rad)
@@ -390,18 +386,17 @@ class AutopilotCore:
         law, est, pred = self.law, self.estimator, self.predictor
         h_override = math.nan if law.h_cmd_override is None else law.h_cmd_override
         if self.sensors:
-            res = autopilot_sensor_step(
-                law.kind, law.pc, est.s_ins, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s,
+            res = law.kernels.autopilot_sensor_step(
+                law.pc, est.s_ins, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s,
                 law.cmds, law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec,
                 self.seq, self._wire, pred.ring, pred.pos, pred.n_pred)
         else:
-            res = autopilot_step(
-                law.kind, law.pc, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s, law.cmds,
+            res = law.kernels.autopilot_step(
+                law.pc, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s, law.cmds,
                 law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec, self.seq,
                 self._wire, pred.ring, pred.pos, pred.n_pred)
         if pred.lead_pending and not res[2]:
-            i_ref, i_cmd = REF_SLOTS[law.kind]
-            reference_lead(law.pc[O_REFZ:O_REFZ + 6], law.s_ctrl, i_ref, i_cmd, pred.lead_pending)
+            reference_lead(law.pc[O_REFZ:O_REFZ + 6], law.s_ctrl, pred.lead_pending)
             pred.lead_pending = 0
         return res
 
@@ -449,7 +444,7 @@ class AutopilotCore:
         return self._cmd_controls(d)
 
     def _applied(self, delta_rad: float) -> None:
-        slot = APPLIED_ELEVATOR_SLOT.get(self.law.kind)
+        slot = self.law.law.applied_elevator_slot
         if slot is not None:
             self.law.s_ctrl[slot] = delta_rad
 
@@ -488,11 +483,8 @@ class AutopilotCore:
         state = self._ins_state_fields(t_us) if self.sensors else \
             (t_us, *self.estimator.v_last.tolist()[1:7], *[int(x) for x in self.estimator.v_last.tolist()[7:16]])
         row = self.rows[-1]
-        err = None
-        if self.law.kind == ControllerKind.ESO:
-            s = self.law.s_ctrl
-            err = (float(s[eso_backstepping.S_MU_PREV] - s[eso_backstepping.S_ESO_MU + XHAT]),
-                   float(s[eso_backstepping.S_Q_PREV] - s[eso_backstepping.S_ESO_Q + XHAT]))
+        observer_error = self.law.law.observer_error
+        err = None if observer_error is None else observer_error(self.law.s_ctrl)
         return Snapshot(t_us, len(self.rows), state, tuple(row.tolist()),
                         tuple(self._cmd_controls(row[sig.DELTA1]).tolist()), channels, h_cmd, err, silent,
                         self.failsafe.stale, self.law.kind, rejected)

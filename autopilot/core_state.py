@@ -8,14 +8,15 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from autopilot.control_step import Fault
-from autopilot.controller import N_CTRL_STATE, ControllerParams
+from autopilot.controller import ControllerParams
 from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.ins import N_STATE as N_INS_STATE
+from autopilot.law import Law
 from autopilot.predictor import RING
 
 
@@ -33,7 +34,7 @@ class EstimatorState:
 
 @dataclass
 class LawState:
-    """What the law flies with: its parameters (flattened), its state, the command."""
+    """What the law flies with: its parameters (flattened), its kernels, its state, the command."""
 
     params: ControllerParams
     kind: int                               # ControllerKind value
@@ -41,7 +42,9 @@ class LawState:
     cmds: np.ndarray                        # the scenario's command schedule
     h0: float                               # the schedule's initial altitude [m]
     u_fixed: np.ndarray                     # [δ2LR, δ3, throttle]: the scenario's fixed effectors
-    s_ctrl: np.ndarray = field(default_factory=lambda: np.zeros(N_CTRL_STATE))
+    law: Law                                # params.flying_law()
+    kernels: Any                            # its step functions (autopilot.law_kernels.kernels_for)
+    s_ctrl: np.ndarray                      # the law's state, then the reference slots (autopilot.law)
     h_cmd_override: float | None = None     # a ground station's altitude target [m] (None: the schedule)
 
 

@@ -1,6 +1,6 @@
 """Layout of the controller output vector shared by all controllers (telemetry reads it;
 nothing feeds it back). Unused entries of a controller are 0. H_EST, MU_EST, THETA_EST and
-Q_EST are the estimate the law flew on (:func:`autopilot.controller.controller_step`),
+Q_EST are the estimate the law flew on (:func:`autopilot.control_step.law_result`),
 compared with the simulator's truth in ``estimation_error`` (:mod:`telemetry.metrics`)."""
 
 (DELTA1, DELTA2, DELTA3, THROTTLE, H_D, H_D_DOT, MU_R, THETA_R, Q_R, X_MU_R, X_THETA_R, X_Q_R,

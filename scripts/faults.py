@@ -72,7 +72,7 @@ def run_cli(args) -> int:
     model = (f"jitter {args.jitter_dist} on [0, J), order {args.jitter_order}"
              + (f", USB frames {args.usb_frame_ms:g} ms" if args.usb_frame_ms else "")
              + (f", transmit buffer {args.tx_buffer} B" if any(args.baud) else ""))
-    print(f"saucer-sitl faults: {sc.name}, controller {params.kind.name.lower()}, {sc.duration_s:g} s at "
+    print(f"saucer-sitl faults: {sc.name}, controller {params.controller}, {sc.duration_s:g} s at "
           f"{sc.rate_hz:g} Hz, {how}, relay seed {args.seed}; loss, delay, jitter and serial line per direction "
           f"({model}); tracking error against the reference on the simulation clock", file=sys.stderr, flush=True)
     print(HEADER, file=sys.stderr, flush=True)
@@ -81,7 +81,7 @@ def run_cli(args) -> int:
                      in_memory=args.in_memory, jitter_ms=args.jitter_ms, baud=args.baud, link=link)
     print("\n" + pivot(rows) + "\n\n" + pivot(rows, "max_abs_error_m"), file=sys.stderr, flush=True)
     if args.json:
-        print(json.dumps({"scenario": sc.name, "controller": params.kind.name.lower(), "in_memory": args.in_memory,
+        print(json.dumps({"scenario": sc.name, "controller": params.controller, "in_memory": args.in_memory,
                           "speed": None if args.in_memory else args.speed,
                           "link": link,
                           "seed": args.seed, "duration_s": sc.duration_s, "rows": rows}, sort_keys=True, default=str))

@@ -278,7 +278,7 @@ def run_cli(args) -> int:
         over = "UDP" if args.link == "udp" else f"a pty serial line at {args.baud} baud"
         mode = (f"two processes over {over} ({summary['mode']}, {summary['cpu_pinning']}, "
                 f"{summary['process_priority']}), run dir {out}")
-    human = (f"saucer-sitl fly: {sc.name}, controller {params.kind.name.lower()}, "
+    human = (f"saucer-sitl fly: {sc.name}, controller {params.controller}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
     emit(summary, args.json, human)
     return EXIT_FAILED if summary["diverged"] else EXIT_OK

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from autopilot import signals as sig
-from autopilot.acfb import ACFBParams
 from autopilot.controller import ControllerKind, ControllerParams
-from autopilot.pid import PIDParams
+from autopilot.laws.acfb import ACFBParams
+from autopilot.laws.pid import PIDParams
 from sitl import scenario
 from sitl.aircraft import DEG
 from sitl.flight.in_process import fly_compiled

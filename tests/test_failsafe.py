@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 from conftest import cli
 
-from autopilot import eso_backstepping
 from autopilot import signals as sig
 from autopilot.controller import ControllerKind, ControllerParams
 from autopilot.core import AutopilotCore, Fault, trim_elevator_rad
 from autopilot.estimator import path_angle
+from autopilot.laws import eso as eso_backstepping
 from sitl import scenario
 from sitl.flight import in_process, launcher
 from sitl.flight.tracking import ideal_reference

@@ -60,7 +60,7 @@ class AutopilotShell(HilReader, GcsTurns, EventApplication):
         where, exposure = endpoints.describe(self.ep, self.hil_sock)
         g = self.guard
         print(f"autopilot: HIL link {self.ep} on {where} ({exposure}), "
-              f"controller {self.core.params.kind.name.lower()}, period {self.core.period_us} µs; peer "
+              f"controller {self.core.params.controller}, period {self.core.period_us} µs; peer "
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first state answered'}, "
               f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}",
               file=sys.stderr, flush=True)

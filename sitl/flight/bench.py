@@ -59,7 +59,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     and the autopilot's (measurement, command, law, guard, frame), and the Python glue of both
     cores around them (whole core step minus those four calls)."""
     from autopilot.controller import ControllerParams
-    from autopilot.core import AutopilotCore, autopilot_step, guarded_compute
+    from autopilot.core import AutopilotCore
     from sitl.link import hil
     from sitl.simulator import SimulatorCore, sim_advance, sim_sense, sim_take_and_fly
 
@@ -85,7 +85,8 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
                    + t(lambda: hil.controls_frame_into(buf, t_us, c, 160, 1, 0, 1, 1)))
     conv = (t(lambda: hil.state_measurement(v))
             + t(lambda: hil.controls_to_actuators(c, sim.cmap)))
-    controller = t(lambda: guarded_compute(ap.kind, ap.pc, ap.s_est, ap.s_ctrl, m, 450.0, ap.u_fixed,
+    guarded_compute, autopilot_step = ap.law.kernels.guarded_compute, ap.law.kernels.autopilot_step
+    controller = t(lambda: guarded_compute(ap.pc, ap.s_est, ap.s_ctrl, m, 450.0, ap.u_fixed,
                                            ap.cmap, ap.period_s, ap._ring, 0, 0))
     plant = (t(lambda: sim_advance(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.period_us, sim.h_max_s))
              + t(lambda: sim_sense(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.geo)))
@@ -93,7 +94,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     copies = t(lambda: (x.copy(), s_est.copy(), s_ctrl.copy()))
     sim_kernel = t(lambda: sim_take_and_fly(x.copy(), u, c, sim.cmap, sim.p, sim.w, sim.pn, sim.geo,
                                             sim.period_us, sim.h_max_s, row, buf, ids)) - copies / 3
-    ap_kernel = t(lambda: autopilot_step(ap.kind, ap.pc, s_est.copy(), s_ctrl.copy(), v, 0.3, ap.cmds, ap.h0,
+    ap_kernel = t(lambda: autopilot_step(ap.pc, s_est.copy(), s_ctrl.copy(), v, 0.3, ap.cmds, ap.h0,
                                          math.nan, ap.u_fixed, ap.cmap, ap.period_s, buf, t_us, 0,
                                          ap._wire, ap._ring, 0, 0)) - copies * 2 / 3
     long = dataclasses.replace(sc, duration_s=max(sc.duration_s, 10 * n * sc.period_us * 1e-6))

@@ -21,24 +21,19 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from autopilot import signals as sig
-from autopilot.controller import (
-    N_CTRL_STATE,
-    ControllerKind,
-    ControllerParams,
-    controller_step,
-)
-from autopilot.core import AutopilotCore, autopilot_compute, command_at
-from autopilot.estimator import N_STATE as N_EST_STATE
+from autopilot.controller import ControllerKind, ControllerParams
+from autopilot.core import AutopilotCore
+from autopilot.law import LawError
+from sitl.flight.compiled_loop import loop_for
 from sitl.link import hil
 from sitl.plant import (
     H_MAX_S,
     initial_state,
 )
 from sitl.scenario import Scenario
-from sitl.simulator import SimulatorCore, diverged, sim_advance, sim_sense
+from sitl.simulator import SimulatorCore, diverged
 from telemetry import history as hc
 from telemetry import metrics as tm
 
@@ -63,7 +58,7 @@ class FlightResult:
         m = dict(self.metrics)
         m["wall_seconds"] = self.wall_seconds
         m["real_time_factor"] = (m["sim_seconds"] / self.wall_seconds) if self.wall_seconds > 0 else float("inf")
-        m["controller"] = self.params.kind.name.lower()
+        m["controller"] = self.params.controller
         m["rate_hz"] = self.scenario.rate_hz
         m["scenario"] = self.scenario.name
         m["protocol"] = self.protocol
@@ -77,57 +72,22 @@ def plant_arrays(sc: Scenario):
             sc.geodesy.to_array())
 
 
-@njit(cache=True)
-def _run(kind, pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_max, wire):
-    sim = np.zeros((steps, hc.N_SIM))
-    ap = np.zeros((steps, sig.N_OUT))
-    x = x0.copy()
-    s_ctrl = np.zeros(N_CTRL_STATE)
-    s_est = np.zeros(N_EST_STATE)
-    ring = np.zeros(1)   # no predictor: lockstep has no loop delay
-    u = np.zeros(4)
-    u[1] = u_fixed[0]
-    u[2] = u_fixed[1]
-    u[3] = u_fixed[2]
-    period = period_us * 1e-6
-    n = steps
-    for k in range(steps):
-        t_us = k * period_us
-        t = t_us * 1e-6
-        h_cmd = command_at(cmds, t, x0[0])
-        if wire:
-            f = sim_sense(t_us, x, u, p, w, pn, geo)
-            m = hil.state_measurement(f)
-            s_est, s_ctrl, out, c = autopilot_compute(kind, pc, s_est, s_ctrl, m, h_cmd, u_fixed,
-                                                      cmap, period, ring, 0, 0)
-            u = hil.controls_to_actuators(c, cmap)
-        else:
-            s_ctrl, out = controller_step(kind, pc, s_ctrl, x[:4].copy(), h_cmd, period)
-            u = np.empty(4)
-            u[0] = out[sig.DELTA1]
-            u[1] = u_fixed[0]
-            u[2] = u_fixed[1]
-            u[3] = u_fixed[2]
-        row, x = sim_advance(t_us, x, u, p, w, pn, period_us, h_max)
-        sim[k] = row
-        ap[k] = out
-        if diverged(x, out[sig.H_D]):
-            n = k + 1
-            break
-    return sim[:n], ap[:n], n < steps
-
-
 def fly_compiled(sc: Scenario, params: ControllerParams | None = None, wire: bool = True,
                  h_max_s: float = H_MAX_S) -> FlightResult:
     """Fly ``sc`` in one compiled loop (see module docstring)."""
     params = params or ControllerParams()
+    law = params.flying_law()
+    if not law.compiled:
+        raise LawError(f"{law.name}: the compiled loop needs a compiled law (numba @njit step and init); "
+                       f"a plain-Python law flies through fly() (saucer-sitl fly --in-process)")
+    run = loop_for(law)
     p, pn, w, x0, geo = plant_arrays(sc)
     period_s = sc.period_us * 1e-6
     pc = params.flatten(period_s)
     cmap = hil.ChannelMap().to_array()
     u_fixed = np.array([sc.delta2_rad, sc.delta3_rad, sc.throttle])
     t0 = time.perf_counter()
-    sim, ap, diverged = _run(int(params.kind), pc, p, pn, w, x0, sc.command_array(), geo, cmap,
+    sim, ap, diverged = run(pc, p, pn, w, x0, sc.command_array(), geo, cmap,
                              u_fixed, sc.period_us, sc.steps, h_max_s, wire)
     wall = time.perf_counter() - t0
     metrics = tm.compute(sim, ap, bool(diverged), sc.duration_s, sc.disturbances.pulse_start_s)

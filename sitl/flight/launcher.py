@@ -368,7 +368,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                           "--upstream-port", str(ap_peer), "--report", str(out / "relay_report.json")] + relay_opts
         sim_hil = f"udpout:127.0.0.1:{rport}"
     ap_cmd = py + ["autopilot", "--hil", ap_hil, "--controller",
-                   params.kind.name.lower(), "--out", str(out), "--idle-exit", "30"] + common
+                   params.controller, "--out", str(out), "--idle-exit", "30"] + common
     sim_cmd = py + ["sim", "--hil", sim_hil, "--out", str(out),
                     "--timeout", repr(timeout_s), "--hil-local-port", str(sim_port)] + common
     ap_cmd += _param_file_args(params, out)
@@ -491,7 +491,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     flight_wall = sim_report.get("wall_seconds", wall)
     summary = dict(metrics, wall_seconds=flight_wall, launcher_wall_seconds=wall,
                    real_time_factor=metrics["sim_seconds"] / flight_wall if flight_wall else float("inf"),
-                   controller=params.kind.name.lower(), rate_hz=sc.rate_hz, scenario=sc.name,
+                   controller=params.controller, rate_hz=sc.rate_hz, scenario=sc.name,
                    mode="realtime" if realtime else "lockstep", processes=2, sim_report=sim_report,
                    cpu_pinning=pinning, pinned_cpu=cpu, process_priority=priority,
                    hil_signed=key_hex is not None, interrupted=interrupted)

@@ -1,13 +1,15 @@
-"""The proposed controller (Figure 2): FTCD + nonlinear ESO + backstepping, one step.
+"""The proposed controller (Figure 2): FTCD + nonlinear ESO + backstepping, one step; the
+first client of the controller interface (:mod:`autopilot.law`).
 
-Per control period, with estimate (h, μ, θ, q) at t_k:
-  reference filter → (h_d, ḣ_d); Eq. (9) μ_r → FTCD → x_μr; ESO (15) → d̂_μ;
+Per control period, with estimate (h, μ, θ, q) at t_k and the reference (h_d, ḣ_d):
+  Eq. (9) μ_r → FTCD → x_μr; ESO (15) → d̂_μ;
   Eq. (16) θ_r → FTCD → x_θr; Eq. (23) q_r → FTCD → x_qr; ESO (27) → d̂_q; Eq. (29) δ1LR.
 
 Each FTCD and ESO is advanced over the period that ends at t_k with its input interpolated
 between the previous and the current sample; the q-loop ESO uses the elevator that was held
 over that period. State layout below; all blocks initialise on the first call (FTCD at the
-first virtual control, ESO at the first measurement, d̂ = 0, reference at rest at h).
+first virtual control, ESO at the first measurement, d̂ = 0; the autopilot starts the
+reference at rest at h).
 """
 
 from __future__ import annotations
@@ -17,42 +19,46 @@ from numba import njit
 
 from autopilot import backstepping as bs
 from autopilot import signals as sig
+from autopilot.backstepping import LawParams
 from autopilot.differentiator import N_STATE as FTCD_N
-from autopilot.differentiator import P_SUBSTEPS, X2, ftcd_step
-from autopilot.eso import DHAT, eso_step
+from autopilot.differentiator import P_SUBSTEPS, X2, FTCDParams, ftcd_step
+from autopilot.eso import DHAT, XHAT, ESOParams, eso_step
 from autopilot.eso import N_STATE as ESO_N
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
-from autopilot.reference import reference_advance
+from autopilot.law import REF_HD, REF_HD_DOT, Law, keep_state
 from sitl.aircraft import P_V, control_model
 
 # state layout
-S_REF = 0          # [h_d, ḣ_d]
-S_FT_MU = 2        # FTCD state (5)
-S_FT_TH = 7
-S_FT_Q = 12
-S_ESO_MU = 17      # ESO state (3)
-S_ESO_Q = 20
-S_MU_PREV, S_TH_PREV, S_Q_PREV, S_DELTA_PREV, S_DRIFT_MU_PREV, S_FQ_PREV, S_CMD_PREV, S_INIT = range(23, 31)
-N_STATE = 31
+S_FT_MU = 0        # FTCD state (5)
+S_FT_TH = 5
+S_FT_Q = 10
+S_ESO_MU = 15      # ESO state (3)
+S_ESO_Q = 18
+S_MU_PREV, S_TH_PREV, S_Q_PREV, S_DELTA_PREV, S_DRIFT_MU_PREV, S_FQ_PREV, S_INIT = range(21, 28)
+N_STATE = 28
 assert FTCD_N == 5 and ESO_N == 3  # layout above
 
 # law parameter indices (LawParams field order)
 L_K1, L_K2, L_K3, L_K4, L_LAMBDA1, L_DE_LIM = range(6)
+#: The law's flat parameters: LawParams, the μ-loop ESO, the q-loop ESO, the FTCD (each in
+#: field order; offsets derived from the blocks).
+_SIZES = (len(LawParams.table()), len(ESOParams.table()), len(ESOParams.table()), len(FTCDParams.table()))
+P_LAW, P_EMU, P_EQ, P_FTCD, N_P = (int(o) for o in np.concatenate([[0], np.cumsum(_SIZES)]))
 
 
 @njit(cache=True)
-def step(law: np.ndarray, eso_mu: np.ndarray, eso_q: np.ndarray, ftcd: np.ndarray,
-         ref_zoh: np.ndarray, nominal: np.ndarray, s: np.ndarray, est: np.ndarray, h_cmd: float,
+def step(p: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray, nominal: np.ndarray,
          period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(new state, output vector of :mod:`autopilot.signals`) for estimate ``est``."""
+    """(new state, output vector of :mod:`autopilot.signals`) for estimate ``est`` and
+    reference ``ref`` (the :mod:`autopilot.law` interface)."""
+    law, eso_mu, eso_q, ftcd = p[P_LAW:P_EMU], p[P_EMU:P_EQ], p[P_EQ:P_FTCD], p[P_FTCD:N_P]
     out = np.zeros(sig.N_OUT)
     ns = s.copy()
     h, mu, theta, q = est[E_H], est[E_MU], est[E_THETA], est[E_Q]
     v = nominal[P_V]
     first = s[S_INIT] == 0.0
-    ns[S_REF:S_REF + 2] = reference_advance(ref_zoh, s[S_REF:S_REF + 2], s[S_CMD_PREV], h, first)
-    h_d = ns[S_REF]
-    h_d_dot = ns[S_REF + 1]
+    h_d = ref[REF_HD]
+    h_d_dot = ref[REF_HD_DOT]
     f_mu, phi2, f_q, phi4 = control_model(nominal, mu, theta, q)
     n_sub = int(ftcd[P_SUBSTEPS])
 
@@ -101,7 +107,6 @@ def step(law: np.ndarray, eso_mu: np.ndarray, eso_q: np.ndarray, ftcd: np.ndarra
     ns[S_DELTA_PREV] = delta
     ns[S_DRIFT_MU_PREV] = drift_mu
     ns[S_FQ_PREV] = f_q
-    ns[S_CMD_PREV] = h_cmd
     ns[S_INIT] = 1.0
 
     out[sig.DELTA1] = delta
@@ -122,3 +127,19 @@ def step(law: np.ndarray, eso_mu: np.ndarray, eso_q: np.ndarray, ftcd: np.ndarra
     out[sig.H_EST] = h
     out[sig.MU_EST] = mu
     return ns, out
+
+
+def flatten(cp, period_s: float) -> np.ndarray:
+    """The law's parameters from :class:`autopilot.controller.ControllerParams` ``cp``."""
+    return np.concatenate([cp.law.to_array(), cp.eso_mu.to_array(), cp.eso_q.to_array(), cp.ftcd.to_array()])
+
+
+def observer_error(s: np.ndarray) -> tuple[float, float]:
+    """(μ − μ̂ [rad], q − q̂ [rad/s]) of the two ESOs at their last update."""
+    return (float(s[S_MU_PREV] - s[S_ESO_MU + XHAT]), float(s[S_Q_PREV] - s[S_ESO_Q + XHAT]))
+
+
+LAW = Law(name="eso", params=None, n_state=N_STATE, step=step, init=keep_state, flatten=flatten,
+          doc="FTCD + nonlinear ESO + backstepping (Figure 2, Eqs. 9, 16, 23, 29)",
+          applied_elevator_slot=S_DELTA_PREV, disturbance_slots=(S_ESO_MU + DHAT, S_ESO_Q + DHAT),
+          observer_error=observer_error, select=lambda cp: cp)

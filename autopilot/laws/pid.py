@@ -35,7 +35,7 @@ from numba import njit
 
 from autopilot import signals as sig
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
-from autopilot.reference import reference_advance
+from autopilot.law import REF_HD, REF_HD_DOT, Law, block_array, keep_state
 from sitl.aircraft import ALPHA0_RAD, DEG, ELEVATOR_LIMIT_RAD, P_V, control_model
 from sitl.parameters import ParamBlock, param
 
@@ -60,20 +60,19 @@ class PIDParams(ParamBlock):
 
 (K_H, CLIMB_MAX, K_GAM, KI_GAM, A_TRIM, TH_MAX, TAU_TH, Q_MAX, K_P, K_I, K_FF, I_MAX, IG_MAX,
  DE_LIM) = range(14)
-S_REF, S_IG, S_IQ, S_CMD_PREV, S_SAT, S_INIT = 0, 2, 3, 4, 5, 6
-N_STATE = 7
+S_IG, S_IQ, S_SAT, S_INIT = range(4)
+N_STATE = 4
 
 
 @njit(cache=True)
-def step(pp: np.ndarray, ref_zoh: np.ndarray, nominal: np.ndarray, s: np.ndarray,
-         est: np.ndarray, h_cmd: float, period_s: float):
+def step(pp: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray, nominal: np.ndarray,
+         period_s: float):
+    """(new state, outputs) of one control period (the :mod:`autopilot.law` interface)."""
     out = np.zeros(sig.N_OUT)
     ns = s.copy()
     h, mu, theta, q = est[E_H], est[E_MU], est[E_THETA], est[E_Q]
     v = nominal[P_V]
-    first = s[S_INIT] == 0.0
-    ns[S_REF:S_REF + 2] = reference_advance(ref_zoh, s[S_REF:S_REF + 2], s[S_CMD_PREV], h, first)
-    h_d, h_d_dot = ns[S_REF], ns[S_REF + 1]
+    h_d, h_d_dot = ref[REF_HD], ref[REF_HD_DOT]
     f_mu, phi2, f_q, phi4 = control_model(nominal, mu, theta, q)
     # trim elevator of the nominal model at the trim angle of attack, level flight
     _, _, f_trim, _ = control_model(nominal, 0.0, pp[A_TRIM], 0.0)
@@ -100,7 +99,6 @@ def step(pp: np.ndarray, ref_zoh: np.ndarray, nominal: np.ndarray, s: np.ndarray
     ns[S_IG] = ig
     ns[S_IQ] = iq
     ns[S_SAT] = 1.0 if delta != raw else 0.0
-    ns[S_CMD_PREV] = h_cmd
     ns[S_INIT] = 1.0
     out[sig.DELTA1] = delta
     out[sig.H_D] = h_d
@@ -115,3 +113,7 @@ def step(pp: np.ndarray, ref_zoh: np.ndarray, nominal: np.ndarray, s: np.ndarray
     out[sig.H_EST] = h
     out[sig.MU_EST] = mu
     return ns, out
+
+
+LAW = Law(name="pid", params=None, n_state=N_STATE, step=step, init=keep_state, flatten=block_array,
+          doc="cascaded PID (comparator)", select=lambda cp: cp.pid)

@@ -67,9 +67,10 @@ import numpy as np
 from numba import njit
 
 from autopilot import signals as sig
+from autopilot.command_filter import discretise as cf_discretise
 from autopilot.command_filter import filter_step
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA
-from autopilot.reference import reference_advance
+from autopilot.law import REF_HD, REF_HD_DOT, Law, keep_state
 from sitl.aircraft import ELEVATOR_LIMIT_RAD, P_V, control_model
 from sitl.parameters import ParamBlock, param
 
@@ -90,22 +91,24 @@ class ACFBParams(ParamBlock):
 
 
 (A_K1, A_K2, A_K3, A_K4, A_OMEGA, A_ZETA, A_GMU, A_GQ, A_SMU, A_SQ, A_DE_LIM) = range(11)
-S_REF, S_CMU, S_CTH, S_CQ = 0, 2, 4, 6
-S_XI_H, S_XI_MU, S_XI_TH, S_XI_Q, S_DMU, S_DQ, S_CMD_PREV, S_INIT = range(8, 16)
-N_STATE = 16
+#: Flat parameters: ACFBParams (field order), then the command filter's ZOH transition.
+N_A = len(ACFBParams.table())
+S_CMU, S_CTH, S_CQ = 0, 2, 4
+S_XI_H, S_XI_MU, S_XI_TH, S_XI_Q, S_DMU, S_DQ, S_INIT = range(6, 13)
+N_STATE = 13
 
 
 @njit(cache=True)
-def step(pa: np.ndarray, cf_zoh: np.ndarray, ref_zoh: np.ndarray, nominal: np.ndarray,
-         s: np.ndarray, est: np.ndarray, h_cmd: float, period_s: float):
-    """(new state, outputs) of one control period."""
+def step(p: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray, nominal: np.ndarray,
+         period_s: float):
+    """(new state, outputs) of one control period (the :mod:`autopilot.law` interface)."""
+    pa, cf_zoh = p[:N_A], p[N_A:]
     out = np.zeros(sig.N_OUT)
     ns = s.copy()
     h, mu, theta, q = est[E_H], est[E_MU], est[E_THETA], est[E_Q]
     v = nominal[P_V]
     first = s[S_INIT] == 0.0
-    ns[S_REF:S_REF + 2] = reference_advance(ref_zoh, s[S_REF:S_REF + 2], s[S_CMD_PREV], h, first)
-    h_d, h_d_dot = ns[S_REF], ns[S_REF + 1]
+    h_d, h_d_dot = ref[REF_HD], ref[REF_HD_DOT]
     f_mu, phi2, f_q, phi4 = control_model(nominal, mu, theta, q)
     k1, k2, k3, k4 = pa[A_K1], pa[A_K2], pa[A_K3], pa[A_K4]
     T = period_s
@@ -161,7 +164,6 @@ def step(pa: np.ndarray, cf_zoh: np.ndarray, ref_zoh: np.ndarray, nominal: np.nd
     # σ-modified adaptive laws driven by the compensated errors
     ns[S_DMU] = d_mu_hat + T * pa[A_GMU] * (zb_mu - pa[A_SMU] * d_mu_hat)
     ns[S_DQ] = d_q_hat + T * pa[A_GQ] * (zb_q - pa[A_SQ] * d_q_hat)
-    ns[S_CMD_PREV] = h_cmd
     ns[S_INIT] = 1.0
 
     out[sig.DELTA1] = delta
@@ -182,3 +184,12 @@ def step(pa: np.ndarray, cf_zoh: np.ndarray, ref_zoh: np.ndarray, nominal: np.nd
     out[sig.H_EST] = h
     out[sig.MU_EST] = mu
     return ns, out
+
+
+def flatten(block: ACFBParams, period_s: float) -> np.ndarray:
+    """ACFBParams and the command filter discretised for ``period_s``."""
+    return np.concatenate([block.to_array(), cf_discretise(block.omega_rad_s, block.zeta, period_s)])
+
+
+LAW = Law(name="acfb", params=None, n_state=N_STATE, step=step, init=keep_state, flatten=flatten,
+          doc="adaptive command-filtered backstepping (comparator)", select=lambda cp: cp.acfb)
