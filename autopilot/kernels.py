@@ -28,12 +28,13 @@ from autopilot.control_step import (
 from autopilot.controller import O_EST, O_INS, O_LAW, O_LINK, O_NOM
 from autopilot.estimator import P_G
 from autopilot.law import N_REF, R_INIT
-
-# ---- law binding: kernels_for() rewrites these lines for each law --------------------------
-from autopilot.laws.eso import LAW  # noqa: E402  LAW-BINDING
 from sitl.aircraft import P_V
 from sitl.link import hil
 from sitl.scenario import command_at
+
+# ---- law binding: kernels_for() rewrites these lines for each law --------------------------
+# isort: split
+from autopilot.laws.eso import LAW  # isort: skip
 
 law_step = LAW.step
 law_init = LAW.init

@@ -13,14 +13,15 @@ from numba import njit
 
 from autopilot import signals as sig
 from autopilot.estimator import N_STATE as N_EST_STATE
-
-# ---- law binding: kernels_for() rewrites these lines for each law --------------------------
-from autopilot.kernels import LAW, autopilot_compute, controller_step  # noqa: E402  LAW-BINDING
 from autopilot.law import N_REF
 from sitl.link import hil
 from sitl.scenario import command_at
 from sitl.simulator import diverged, sim_advance, sim_sense
 from telemetry import history as hc
+
+# ---- law binding: kernels_for() rewrites these lines for each law --------------------------
+# isort: split
+from autopilot.kernels import LAW, autopilot_compute, controller_step  # isort: skip
 
 N_CTRL_STATE = LAW.n_state + N_REF
 # ---- end of the law binding ---------------------------------------------------------------
