@@ -45,18 +45,18 @@ class ControllerKind(enum.IntEnum):
     ESO = 0     # proposed: FTCD + ESO + backstepping (Figure 2)
     ACFB = 1    # adaptive command-filtered backstepping
     PID = 2     # cascaded PID
-    CUSTOM = 3  # the law loaded with --controller package.module:Name (ControllerParams.custom)
 
     @classmethod
     def parse(cls, name: str) -> ControllerKind:
         try:
-            kind = cls[name.upper()]
+            return cls[name.upper()]
         except KeyError:
-            kind = None
-        if kind is None or kind is cls.CUSTOM:
             raise ParameterError(f"unknown controller {name!r}; use one of eso, acfb, pid or "
                                  f"package.module:Name") from None
-        return kind
+
+
+#: CTRL_KIND (and the HEARTBEAT custom mode) of a loaded law (ControllerParams.custom).
+CUSTOM_KIND = 3
 
 
 #: The built-in laws by kind (a table, not a dispatch: each is an autopilot.law.Law).
@@ -78,7 +78,7 @@ O_REFZ, O_REFC, O_EST, O_NOM, O_LINK, O_INS, O_LAW = (int(o) for o in np.concate
 class ControllerParams:
     """Everything the autopilot is configured with; every field bounded (ParamBlock).
     ``custom``: the ``package.module:Name`` of a loaded law (:func:`autopilot.law.load`) and
-    ``gains`` its parameters; it flies when ``kind`` is CUSTOM."""
+    ``gains`` its parameters; it flies instead of ``kind`` while ``fly_custom`` (CTRL_KIND 3)."""
 
     kind: ControllerKind = ControllerKind.ESO
     law: LawParams = field(default_factory=LawParams)
@@ -94,9 +94,10 @@ class ControllerParams:
     ins: INSParams = field(default_factory=INSParams)    # flown only from raw sensors
     custom: str = ""
     gains: ParamBlock | None = None
+    fly_custom: bool = False
 
     def __post_init__(self) -> None:
-        if self.kind is ControllerKind.CUSTOM and not self.custom:
+        if self.fly_custom and not self.custom:
             raise ParameterError("CTRL_KIND 3 flies a loaded law: start with --controller package.module:Name")
 
     @classmethod
@@ -108,25 +109,34 @@ class ControllerParams:
         from autopilot.law import load
 
         law = load(name)
-        return cls(kind=ControllerKind.CUSTOM, custom=law.name, gains=law.params)
+        return cls(custom=law.name, gains=law.params, fly_custom=True)
+
+    @property
+    def kind_value(self) -> int:
+        """CTRL_KIND: the ControllerKind flying, or CUSTOM_KIND for the loaded law."""
+        return CUSTOM_KIND if self.fly_custom else int(self.kind)
 
     @property
     def controller(self) -> str:
         """The flying law's name: eso, acfb, pid or package.module:Name."""
-        return self.custom if self.kind is ControllerKind.CUSTOM else self.kind.name.lower()
+        return self.custom if self.fly_custom else self.kind.name.lower()
 
     def flying_law(self) -> Law:
         """The :class:`autopilot.law.Law` that flies."""
-        if self.kind is ControllerKind.CUSTOM:
+        if self.fly_custom:
             from autopilot.law import load
 
             return load(self.custom)
         return BUILTIN[self.kind]
 
     def defaults(self) -> ControllerParams:
-        """The defaults of the same law (the loaded one's gains at their defaults)."""
-        return ControllerParams(kind=self.kind, custom=self.custom,
-                                gains=self.flying_law().params if self.custom else None)
+        """The defaults of the same law (a loaded one's gains at their defaults)."""
+        if not self.custom:
+            return ControllerParams(kind=self.kind)
+        from autopilot.law import load
+
+        return ControllerParams(kind=self.kind, custom=self.custom, gains=load(self.custom).params,
+                                fly_custom=self.fly_custom)
 
     def flatten(self, period_s: float) -> np.ndarray:
         """The kernel array for control period ``period_s`` (filters discretised for it)."""
@@ -147,7 +157,7 @@ class ControllerParams:
     def parameter_table(self) -> list[tuple[str, float, float, float, str, str]]:
         """(MAVLink name, value, min, max, unit, description) in index order."""
         hi = 3.0 if self.custom else 2.0
-        rows = [("CTRL_KIND", float(self.kind), 0.0, hi, "-",
+        rows = [("CTRL_KIND", float(self.kind_value), 0.0, hi, "-",
                  "0 ESO, 1 ACFB, 2 PID" + (f", 3 {self.custom}" if self.custom else ""))]
         for block, prefix in self._blocks():
             for f in dataclasses.fields(block):
@@ -163,7 +173,9 @@ class ControllerParams:
             if value not in allowed:
                 raise ParameterError("CTRL_KIND must be 0 (ESO), 1 (ACFB) or 2 (PID)"
                                      + (f" or 3 ({self.custom})" if self.custom else ""))
-            return dataclasses.replace(self, kind=ControllerKind(int(value)))
+            if value == CUSTOM_KIND:
+                return dataclasses.replace(self, fly_custom=True)
+            return dataclasses.replace(self, kind=ControllerKind(int(value)), fly_custom=False)
         for attr, prefix in BLOCKS:
             block: ParamBlock = getattr(self, attr)
             for f in dataclasses.fields(block):
@@ -189,5 +201,5 @@ def estimate(pc: np.ndarray, s_est: np.ndarray, meas: np.ndarray, period_s: floa
     return estimator_step(pc[O_EST:O_NOM], s_est, meas, pc[O_NOM + P_V], period_s)
 
 
-__all__ = ["BLOCKS", "BUILTIN", "O_EST", "O_INS", "O_LAW", "O_LINK", "O_NOM", "O_REFC", "O_REFZ", "ControllerKind",
-           "ControllerParams", "LawError", "estimate", "state_size"]
+__all__ = ["BLOCKS", "BUILTIN", "CUSTOM_KIND", "O_EST", "O_INS", "O_LAW", "O_LINK", "O_NOM", "O_REFC", "O_REFZ",
+           "ControllerKind", "ControllerParams", "LawError", "estimate", "state_size"]

@@ -138,7 +138,7 @@ class AutopilotCore:
             engage_hold_steps=0 if lockstep else int(round(engage_hold_s / self.period_s)),
             engage_fade_steps=int(round(engage_fade_s / self.period_s)), trim_delta_rad=trim_elevator_rad(sc))
         law = params.flying_law()
-        self.law = LawState(params, int(params.kind), params.flatten(self.period_s), sc.command_array(), sc.h0_m,
+        self.law = LawState(params, params.kind_value, params.flatten(self.period_s), sc.command_array(), sc.h0_m,
                             np.array([sc.delta2_rad, sc.delta3_rad, sc.throttle]), law, kernels_for(law),
                             np.zeros(state_size(params)))
         self._set_delay(self._configured_delay_s())
@@ -155,7 +155,7 @@ class AutopilotCore:
     def set_params(self, params: ControllerParams) -> None:
         """Take new parameters; they apply from the next control step."""
         self.law.params = params
-        self.law.kind = int(params.kind)
+        self.law.kind = params.kind_value
         self.law.pc = params.flatten(self.period_s)
         law = params.flying_law()
         if law is not self.law.law:       # another law: its own kernels and state, from the next estimate

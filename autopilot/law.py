@@ -45,6 +45,8 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -63,7 +65,7 @@ N_REF = 4
 REF_HD, REF_HD_DOT, REF_HD_DDOT, REF_CMD = range(4)
 
 
-class LawError(ValueError):
+class LawError(ParameterError):
     """A law that cannot fly: the message says what to fix (exit status 2 on the command line)."""
 
 
@@ -130,6 +132,8 @@ def load(spec: str) -> Law:
     if not sep or not mod_name or not attr:
         raise LawError(f"--controller {spec!r}: expected eso, acfb, pid or package.module:Name "
                        f"(e.g. examples.lqr:Law)")
+    if os.getcwd() not in sys.path:      # a law in the current directory is found, as `python -m` finds it
+        sys.path.append(os.getcwd())
     try:
         module = importlib.import_module(mod_name)
     except ImportError as exc:
@@ -176,8 +180,10 @@ def check(law: Law, period_s: float = 1e-3) -> None:
                  if f.metadata["info"].mav_name in taken]
         if clash:
             raise LawError(f"{name}: parameter names {clash} are taken by the built-in laws; prefix them")
+    from autopilot.controller import ControllerParams
+
     try:
-        p = np.ascontiguousarray(law.flatten(law.params, period_s), dtype=np.float64)
+        p = law.arrays(ControllerParams(custom=name, gains=law.params), period_s)
     except Exception as exc:       # noqa: BLE001  (a user's code: any error is reported, not raised)
         raise LawError(f"{name}: flatten(params, period_s) raised {type(exc).__name__}: {exc}") from None
     nominal = AircraftParams().to_array()

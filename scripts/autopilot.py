@@ -57,7 +57,7 @@ def run_cli(args) -> int:
     key = signing_key(args)
     hkey = hil_key(args)
     sc = load_scenario(args)
-    return run_autopilot(controller_params(args), sc, args.hil, out_dir=args.out,
+    return run_autopilot(controller_params(args, sc), sc, args.hil, out_dir=args.out,
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,

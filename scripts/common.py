@@ -48,9 +48,11 @@ def scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def controller_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--controller", default="eso", choices=("eso", "acfb", "pid"),
-                   help="eso: proposed ESO backstepping; acfb: adaptive command-filtered backstepping; "
-                        "pid: cascaded PID")
+    p.add_argument("--controller", default=None, metavar="LAW",
+                   help="eso (default): proposed ESO backstepping; acfb: adaptive command-filtered "
+                        "backstepping; pid: cascaded PID; package.module:Name: your own law "
+                        "(docs/own-controller.md), e.g. examples.lqr:Law; default: the scenario's "
+                        "[scenario] controller, else eso")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a controller parameter by its MAVLink name, as a ground station would "
                         "(repeatable), e.g. --param INS_F_LPF=100 --param BS_K3=8")
@@ -140,13 +142,20 @@ def load_scenario(args):
     return sc
 
 
-def controller_params(args):
-    """The controller's parameters: ``--controller``, then each ``--param NAME=VALUE`` in order
-    (bounds checked by the parameter table; a bad one is a UsageError naming it)."""
-    from autopilot.controller import ControllerKind, ControllerParams
+def controller_params(args, sc=None):
+    """The controller's parameters: ``--controller`` (else the scenario's ``controller``, else
+    eso; a loaded law is checked first, :func:`autopilot.law.load`), then each ``--param
+    NAME=VALUE`` in order (bounds checked by the parameter table; a bad one, or a law that
+    cannot fly, is a UsageError naming it)."""
+    from autopilot.controller import ControllerParams
+    from autopilot.law import LawError
     from sitl.parameters import ParameterError
 
-    params = ControllerParams(kind=ControllerKind.parse(args.controller))
+    name = args.controller or (sc.controller if sc is not None and sc.controller else "eso")
+    try:
+        params = ControllerParams.for_controller(name)
+    except (LawError, ParameterError) as exc:
+        raise UsageError(str(exc)) from None
     for item in getattr(args, "param", None) or []:
         name, sep, text = item.partition("=")
         try:

@@ -60,7 +60,7 @@ def run_cli(args) -> int:
     from sitl.flight.link_model import LinkFaults
 
     sc = load_scenario(args)
-    params = controller_params(args)
+    params = controller_params(args, sc)
     link = link_model_kwargs(args)
     try:                                  # every combination the table will fly is a valid link
         for j in args.jitter_ms:

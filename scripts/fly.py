@@ -217,7 +217,7 @@ def run_cli(args) -> int:
     sc = load_scenario(args)
     if args.autopilot == "px4":
         return run_px4(args, sc)
-    params = controller_params(args)
+    params = controller_params(args, sc)
     if args.in_process:
         if args.real_time:
             raise UsageError("--real-time needs the two-process run (drop --in-process)")

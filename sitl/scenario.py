@@ -73,6 +73,7 @@ class Scenario:
     geodesy: Geodesy = field(default_factory=Geodesy)
     sensors: SensorParams = field(default_factory=SensorParams)   # sensor-level HIL only
     source: str = "<built-in>"
+    controller: str = ""      # [scenario] controller: the law unless --controller says (eso, acfb, pid, pkg.mod:Name)
 
     @property
     def period_us(self) -> int:
@@ -193,7 +194,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     _check_keys(doc.get("nominal", {}), fields, "nominal")
     _check_keys(doc.get("aircraft", {}), fields, "aircraft")
     sc = doc.get("scenario", {})
-    _check_keys(sc, {"name", "description", "duration_s", "rate_hz"}, "scenario")
+    _check_keys(sc, {"name", "description", "duration_s", "rate_hz", "controller"}, "scenario")
     ini = doc.get("initial", {})
     _check_keys(ini, {"h_m", "mu_deg", "alpha_deg", "q_deg_s"}, "initial")
     try:
@@ -269,7 +270,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         delta2_rad=_angle(eff, "delta2_deg", d.delta2_rad, "effectors"),
         delta3_rad=_angle(eff, "delta3_deg", d.delta3_rad, "effectors"),
         throttle=_get(eff, "throttle", d.throttle, "effectors"), geodesy=geodesy, sensors=sensors,
-        source=source)
+        source=source, controller=_get(sc, "controller", d.controller, "scenario", str))
     if not 0.0 < s.duration_s <= 1e6:
         raise ScenarioError(f"scenario.duration_s must be in (0, 1e6], got {s.duration_s}")
     try:

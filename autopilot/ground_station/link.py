@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
 
-from autopilot.controller import ControllerKind, ControllerParams
+from autopilot.controller import CUSTOM_KIND, ControllerKind, ControllerParams
 from autopilot.core import Snapshot
 from autopilot.gcs_filter import GcsDrop, classify
 from autopilot.ground_station import commands, ftp, missions, params, streams, targets
@@ -304,8 +304,8 @@ class GroundStation:
         self.last_snap = snap
         if snap.state is not None and not self.flying and not self.failsafe:
             self.flying = True
-            self.text(mav.MAV_SEVERITY_INFO,
-                      f"controller {ControllerKind(snap.kind).name} engaged at t={snap.time_usec * 1e-6:.3f} s")
+            name = self.params.controller if snap.kind == CUSTOM_KIND else ControllerKind(snap.kind).name
+            self.text(mav.MAV_SEVERITY_INFO, f"controller {name} engaged at t={snap.time_usec * 1e-6:.3f} s")
         if self.flying and not self.failsafe and snap.stale:
             self.failsafe = True
             self.text(mav.MAV_SEVERITY_CRITICAL,

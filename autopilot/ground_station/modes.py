@@ -45,7 +45,7 @@ def custom_mode(gcs) -> int:
     """HEARTBEAT custom_mode: the controller kind in bits 0-15, PX4's main / sub mode above
     once the controller flies."""
     snap = gcs.last_snap
-    kind = snap.kind if snap is not None else int(gcs.params.kind)
+    kind = snap.kind if snap is not None else gcs.params.kind_value
     if not gcs.flying:
         return kind
     mode = NavMode.MISSION if gcs.mission_active else gcs.nav_mode

@@ -9,7 +9,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mav
 
-from autopilot.controller import ControllerParams
+from autopilot.controller import CUSTOM_KIND, ControllerParams
 from autopilot.ground_station.events import LoadParams, ParamsChanged, Rx, StoreParams
 from autopilot.ground_station.wire import REAL32, cstr, f32
 from sitl.parameters import ParameterError
@@ -191,8 +191,8 @@ def storage(gcs, action: int) -> int:
 def set_mode(gcs, custom_mode: float) -> int:
     """MAV_CMD_DO_SET_MODE: custom_mode = ControllerKind, i.e. CTRL_KIND (not in flight)."""
     kind = int(custom_mode)
-    if kind == int(gcs.params.kind):
+    if kind == gcs.params.kind_value:
         return mav.MAV_RESULT_ACCEPTED
-    if kind not in (0, 1, 2):
+    if kind not in ((0, 1, 2, CUSTOM_KIND) if gcs.params.custom else (0, 1, 2)):
         return mav.MAV_RESULT_DENIED
     return mav.MAV_RESULT_ACCEPTED if set_param(gcs, "CTRL_KIND", float(kind)) else mav.MAV_RESULT_DENIED

@@ -107,7 +107,7 @@ def px4_params(factors: dict) -> dict[str, float]:
 
 def build_case(base: dict, factors: dict, source: str = "<campaign case>"):
     """(Scenario, ControllerParams) of a case; ScenarioError/ParameterError when invalid."""
-    from autopilot.controller import ControllerKind, ControllerParams
+    from autopilot.controller import ControllerParams
     from sitl import aircraft
     from sitl import scenario as scn
 
@@ -117,7 +117,7 @@ def build_case(base: dict, factors: dict, source: str = "<campaign case>"):
     if coef:
         true = sc.aircraft.replace(**{c: getattr(sc.nominal, c) * (1.0 + d) for c, d in coef.items()})
         sc = dataclasses.replace(sc, aircraft=true)
-    params = ControllerParams(kind=ControllerKind.parse(factors.get("controller", "eso")))
+    params = ControllerParams.for_controller(factors.get("controller", sc.controller or "eso"))
     for k, v in factors.items():
         if k.startswith("param."):
             params = params.with_parameter(k[6:], v)

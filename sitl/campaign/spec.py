@@ -118,6 +118,12 @@ class Case:
         return " ".join(f"{n}={format_value(self.factors[n])}" for n in names if n in self.factors)
 
 
+def _is_law_path(v: str) -> bool:
+    """``package.module:Name``: a law loaded by :func:`autopilot.law.load`."""
+    mod, sep, name = v.partition(":")
+    return bool(sep) and all(p.isidentifier() for p in mod.split(".")) and name.isidentifier()
+
+
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -126,8 +132,11 @@ def check_factor(name: str, value, where: str):
     """The factor's value normalised (numbers as float); CampaignError names what is wrong."""
     head, _, rest = name.partition(".")
     if name == "controller":
+        if isinstance(value, str) and _is_law_path(value):
+            return value          # a law of one's own (autopilot.law.load checks it when the case is built)
         if not isinstance(value, str) or value.lower() not in CONTROLLERS:
-            raise CampaignError(f"{where}: controller must be one of {', '.join(CONTROLLERS)}, got {value!r}")
+            raise CampaignError(f"{where}: controller must be one of {', '.join(CONTROLLERS)} or "
+                                f"package.module:Name, got {value!r}")
         return value.lower()
     if name == "signs":
         if (not isinstance(value, list) or len(value) != len(COEFFICIENTS)

@@ -282,7 +282,7 @@ def _param_file_args(params: ControllerParams, out: Path) -> list[str]:
     So ``config.json`` records what flew."""
     from autopilot.ground_station import apply_param_file, format_param_file
 
-    defaults = ControllerParams(kind=params.kind)
+    defaults = params.defaults()
     if params == defaults:
         return []
     text = format_param_file(params, defaults)

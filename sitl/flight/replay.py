@@ -108,12 +108,26 @@ class ReplayResult:
         return d
 
 
+def params_from_json(d: dict) -> ControllerParams:
+    """ControllerParams from their JSON record (``telemetry.rundir.jsonable``: config.json, the
+    journal): a loaded law (``custom``) is loaded again by its name to read its gains' block."""
+    d = dict(d)
+    gains = d.pop("gains", None)
+    params = rundir.from_jsonable(ControllerParams, d)
+    if params.custom and gains is not None:
+        from autopilot.law import load
+
+        block = load(params.custom).params
+        params = dataclasses.replace(params, gains=rundir.from_jsonable(type(block), gains))
+    return params
+
+
 def build_core(header: dict) -> AutopilotCore:
     """A fresh core configured as the journal header says (ValueError / ParameterError when
     the header is not one this version can rebuild)."""
     try:
         sc = rundir.from_jsonable(Scenario, header["scenario"])
-        params = rundir.from_jsonable(ControllerParams, header["params"])
+        params = params_from_json(header["params"])
         opts = dict(header["core"])
     except KeyError as exc:
         raise ValueError(f"journal header has no {exc.args[0]!r}") from None
@@ -204,7 +218,7 @@ def replay(header: dict, records: Iterable[Record], overrides: Sequence[Override
                 return result(differ(i, "trim frame", rec.out, got, len(core.rows) - 1))
         elif rec.kind == Kind.PARAMS:
             changes += 1
-            core.set_params(with_overrides(rundir.from_jsonable(ControllerParams, json.loads(rec.data))))
+            core.set_params(with_overrides(params_from_json(json.loads(rec.data))))
         elif rec.kind == Kind.ALTITUDE:
             core.set_altitude_target(f64(rec.data))
     if sent:
