@@ -37,13 +37,14 @@ from sitl.parameters import ParamBlock, param
 
 @dataclass(frozen=True)
 class ADRCParams(ParamBlock):
-    """The loops' bandwidths (Gao 2003: ω_o a few times ω_c)."""
+    """The loops' bandwidths (Gao 2003: ω_o 4-5 × ω_c; each loop 2-3 × faster than the one
+    around it). Defaults: the best of a 48-point grid on the paper scenario (docs/own-controller.md)."""
 
-    k_h: float = param(1.0, 0.0, 100.0, "1/s", "altitude loop gain", "ADRC_K_H")
-    wc_mu: float = param(4.0, 0.01, 1e3, "rad/s", "path-angle controller bandwidth ω_cμ", "ADRC_WC_MU")
-    wo_mu: float = param(20.0, 0.01, 1e3, "rad/s", "path-angle observer bandwidth ω_oμ", "ADRC_WO_MU")
-    wc_th: float = param(15.0, 0.01, 1e3, "rad/s", "pitch controller bandwidth ω_cθ", "ADRC_WC_TH")
-    wo_th: float = param(60.0, 0.01, 1e3, "rad/s", "pitch observer bandwidth ω_oθ", "ADRC_WO_TH")
+    k_h: float = param(4.0, 0.0, 100.0, "1/s", "altitude loop gain", "ADRC_K_H")
+    wc_mu: float = param(8.0, 0.01, 1e3, "rad/s", "path-angle controller bandwidth ω_cμ", "ADRC_WC_MU")
+    wo_mu: float = param(40.0, 0.01, 1e3, "rad/s", "path-angle observer bandwidth ω_oμ", "ADRC_WO_MU")
+    wc_th: float = param(25.0, 0.01, 1e3, "rad/s", "pitch controller bandwidth ω_cθ", "ADRC_WC_TH")
+    wo_th: float = param(100.0, 0.01, 1e3, "rad/s", "pitch observer bandwidth ω_oθ", "ADRC_WO_TH")
     elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "ADRC_DE_LIM")
 
 

@@ -155,7 +155,7 @@ def test_gains_set_by_name_redesign_the_lqr():
 # Bands measured on the paper scenario (100 s, 1 kHz, docs/own-controller.md), with margin.
 @pytest.mark.parametrize(("spec", "max_m", "after20_m"), [
     ("examples.lqr:Law", 0.30, 0.05),
-    ("examples.adrc:Law", 3.0, 0.5),
+    ("examples.adrc:Law", 0.30, 0.04),
 ])
 def test_examples_fly_the_paper_scenario(spec, max_m, after20_m):
     res = fly_compiled(scenario.load(None), ControllerParams.for_controller(spec))
