@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import argparse
 
-from scripts.common import EXIT_FAILED, EXIT_OK, emit, load_scenario, scenario_args
+from scripts.common import EXIT_FAILED, EXIT_OK, UsageError, emit, load_scenario, scenario_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     scenario_args(p)
+    p.add_argument("--controller", action="append", default=[], metavar="package.module:Name",
+                   help="also fly this law of your own (compiled; repeatable), e.g. examples.lqr:Law")
     p.add_argument("--corners", action="store_true", help="also fly the proposed law on the 64 sign corners")
     p.add_argument("--smoothness", action="store_true", help="also compare with the 10 µs-step reference (slow)")
     p.add_argument("--top", type=int, default=8, help="corner rows to print (worst first)")
@@ -18,11 +20,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
+    from autopilot.controller import ControllerParams
+    from autopilot.law import LawError
     from sitl.flight import compare
 
     sc = load_scenario(args)
     result: dict = {"scenario": sc.name, "rate_hz": sc.rate_hz}
-    rows = compare.controllers(sc, args.workers)
+    for name in args.controller:
+        try:
+            if not ControllerParams.for_controller(name).flying_law().compiled:
+                raise LawError(f"{name}: compare flies the compiled loop; its step and init must be numba @njit")
+        except LawError as exc:
+            raise UsageError(str(exc)) from None
+    rows = compare.controllers(sc, args.workers, tuple(args.controller))
     for r in rows:
         r["signs_label"] = r["controller"]
     result["controllers"] = rows

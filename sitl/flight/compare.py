@@ -26,10 +26,10 @@ SHORT = {"max_abs_error_m": "max|e| m", "max_abs_error_after_20s_m": "max|e|>20s
 
 
 def _fly(job):
-    sc, kind, signs = job
+    sc, law, signs = job
     if signs is not None:
         sc = sc.with_signs(signs)
-    r = fly_compiled(sc, ControllerParams(kind=kind))
+    r = fly_compiled(sc, ControllerParams.for_controller(law))
     m = r.summary()
     m["signs"] = list(signs) if signs is not None else None
     return m
@@ -44,12 +44,13 @@ def _pool(jobs, workers):
         return list(ex.map(_fly, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
 
 
-def controllers(sc: Scenario, workers: int | None = None) -> list[dict]:
-    return _pool([(sc, k, None) for k in ControllerKind], workers)
+def controllers(sc: Scenario, workers: int | None = None, extra: tuple[str, ...] = ()) -> list[dict]:
+    """The built-in laws, then each law of ``extra`` (``package.module:Name``, compiled), one row each."""
+    return _pool([(sc, k.name.lower(), None) for k in ControllerKind] + [(sc, e, None) for e in extra], workers)
 
 
-def corners(sc: Scenario, kind: ControllerKind = ControllerKind.ESO, workers: int | None = None) -> list[dict]:
-    jobs = [(sc, kind, s) for s in itertools.product((1, -1), repeat=len(COEFFICIENTS))]
+def corners(sc: Scenario, law: str = "eso", workers: int | None = None) -> list[dict]:
+    jobs = [(sc, law, s) for s in itertools.product((1, -1), repeat=len(COEFFICIENTS))]
     return _pool(jobs, workers)
 
 
