@@ -16,6 +16,7 @@ from sitl.campaign import (
     load_campaign,
     plan,
     run_campaign,
+    with_controllers,
     with_duration,
 )
 
@@ -53,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S",
                    help="every case flies S seconds (a duration_s factor replacing the file's: the cases get ids "
                         "of their own, never taken for the full-length ones)")
+    p.add_argument("--controller", action="append", metavar="LAW",
+                   help="fly these laws instead of the campaign's controller axis (repeatable): eso, acfb, "
+                        "pid or package.module:Name, e.g. --controller eso --controller examples.lqr:Law")
     p.add_argument("--max-cases", type=_count, metavar="N", help="fly at most N unfinished cases, then stop")
     p.add_argument("--fresh", action="store_true", help="discard the results already in the directory")
     p.add_argument("--list", action="store_true", help="print the expanded cases and exit")
@@ -95,6 +99,8 @@ def run_cli(args) -> int:
             c = dataclasses.replace(c, mode=Mode(args.mode))
         if args.duration is not None:
             c = with_duration(c, args.duration)
+        if args.controller:
+            c = with_controllers(c, args.controller)
         if args.list:
             cases = plan(c)
             names = list(dict.fromkeys(n for k in cases for n in k.factors))

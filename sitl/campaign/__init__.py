@@ -40,7 +40,8 @@ scenario file's:
                                     case has no controller (the controller axis does not multiply
                                     px4 cases) and takes no coef.* or param.*; an "ours" case has
                                     the id it had before the factor existed
-    controller                      eso | acfb | pid
+    controller                      eso | acfb | pid | package.module:Name (a law of one's own,
+                                    docs/own-controller.md; ``campaign --controller`` replaces the axis)
     rate_hz, duration_s             control rate [Hz], flight length [s]
     uncertainty                     magnitude of the sign corners (0.15 = ±15 %)
     signs                           six of -1/0/+1 (true = nominal·(1 + sign·uncertainty))
@@ -101,6 +102,7 @@ from sitl.campaign.spec import (
     format_value,
     from_dict,
     load_campaign,
+    with_controllers,
     with_duration,
 )
 from sitl.campaign.store import Store, table_row
@@ -111,5 +113,5 @@ __all__ = [
     "InterruptGuard", "CampaignProgress", "default_out", "run_campaign", "AUTOPILOTS",
     "COEFFICIENTS", "CONTROLLERS", "Campaign",
     "CampaignError", "Case", "Draw", "Histories", "Mode", "Status", "TIMING_FIELDS", "check_factor",
-    "format_value", "from_dict", "load_campaign", "with_duration", "Store", "table_row",
+    "format_value", "from_dict", "load_campaign", "with_controllers", "with_duration", "Store", "table_row",
 ]

@@ -345,6 +345,21 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
                     random=tuple(random))
 
 
+def with_controllers(c: Campaign, controllers: list[str]) -> Campaign:
+    """``c`` with its controller axis replaced by ``controllers`` (``campaign --controller``:
+    eso, acfb, pid or package.module:Name each), in place in the grid's order (appended if
+    the file has none)."""
+    import dataclasses
+
+    values = tuple(check_factor("controller", v, "--controller") for v in controllers)
+    names = [n for n, _ in c.grid]
+    if "controller" in names:
+        grid = tuple((n, values if n == "controller" else v) for n, v in c.grid)
+    else:
+        grid = (("controller", values),) + c.grid
+    return dataclasses.replace(c, grid=grid)
+
+
 def with_duration(c: Campaign, duration_s: float) -> Campaign:
     """``c`` with every case flying ``duration_s`` [s] (``campaign --duration``): a grid axis
     ``duration_s`` of one value in place of the file's (a factor: the cases get ids of their own)."""
