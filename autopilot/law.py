@@ -152,7 +152,8 @@ def load(spec: str) -> Law:
 def _from_object(spec: str, obj) -> Law:
     missing = [a for a in ("params", "n_state", "step") if not hasattr(obj, a)]
     if missing:
-        raise LawError(f"--controller {spec!r}: {type(obj).__name__} lacks {', '.join(missing)} "
+        what = obj.__name__ if isinstance(obj, type) else type(obj).__name__
+        raise LawError(f"--controller {spec!r}: {what} lacks {', '.join(missing)} "
                        f"(a law has params (a ParamBlock), n_state (int) and step(p, s, est, ref, "
                        f"nominal, period_s) -> (s_new, out); see docs/own-controller.md)")
     extra = {a: getattr(obj, a) for a in ("init", "flatten", "doc") if hasattr(obj, a)}

@@ -12,6 +12,7 @@ from sitl.flight.bench import (
     WHAT,
     bench_breakdown,
     bench_inprocess,
+    bench_laws,
     bench_signing,
     bench_stream,
     bench_telemetry,
@@ -27,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
     p.add_argument("--repeat", type=int, default=3, help="runs per figure (median)")
     p.add_argument("--pin", action="store_true", help="udp, transport: also with both processes on CPU 0")
+    p.add_argument("--controller", action="append", default=[], metavar="LAW",
+                   help="laws: a law of one's own (package.module:Name, repeatable) timed beside the paper's")
     p.add_argument("--json", action="store_true")
 
 
@@ -58,6 +61,18 @@ def run_cli(args) -> int:
                      + ", ".join(f"{k[:-3]} {r[k]:.2f}" for k in parts))
         lines.append("  per step in memory [µs], as the cores run: "
                      + ", ".join(f"{k[:-3]} {v:.2f}" for k, v in r.items() if k not in parts))
+    if "laws" in what:
+        from autopilot.controller import ControllerParams
+        from autopilot.law import LawError
+
+        try:
+            for name in args.controller:
+                ControllerParams.for_controller(name)
+        except LawError as exc:
+            raise UsageError(str(exc)) from None
+        r = res["laws"] = bench_laws(sc, args.controller, args.repeat)
+        lines.append("  control step (measurement to reply, law included), best of the rounds [µs]: "
+                     + ", ".join(f"{k} {v['step_us']:.2f} ({v['over_eso']:.2f}x eso)" for k, v in r.items()))
     if "stream" in what:
         r = res["stream"] = bench_stream(sc, args.repeat)
         lines.append(f"  stream receive path (serial), {r['frames']} frames of a flight, per frame [µs]: parser "

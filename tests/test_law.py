@@ -92,7 +92,7 @@ def test_builtin_laws_are_clients_with_derived_layout():
     ("nocolon", "eso, acfb, pid or package.module:Name"),
     ("no_such_module_xyz:Law", "cannot import module 'no_such_module_xyz'"),
     ("userlaws:Missing", "has no 'Missing'"),
-    ("userlaws:NoStep", "lacks step"),
+    ("userlaws:NoStep", "NoStep lacks step"),
     ("userlaws:BadShape", "step's out must be a float64 array of shape (23,), got float"),
     ("userlaws:WrongState", "step's s_new must be a float64 array of shape (1,), got float64[2]"),
     ("userlaws:NaNOut", "not finite"),

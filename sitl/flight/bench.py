@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-WHAT = ("inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry")
+WHAT = ("inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws")
 #: CPU placements of the two processes compared side by side (name, launcher ``pin_cpu``).
 PLACEMENTS = (("default (auto)", "auto"), ("scheduler", None))
 
@@ -103,6 +103,53 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
     return {"codec_us": codec, "wire_conversions_us": conv, "controller_us": controller, "plant_us": plant,
             "decode_x2_us": dec, "sim_kernel_us": sim_kernel, "autopilot_kernel_us": ap_kernel,
             "glue_us": whole - dec - sim_kernel - ap_kernel, "cores_step_us": whole}
+
+
+def _python_twin(params):
+    """``params`` flying its law's plain-Python twin (the numba functions' ``py_func``)."""
+    import autopilot.law as al
+
+    law = params.flying_law()
+    twin = dataclasses.replace(law, name=f"{law.name} (plain Python)", step=law.step.py_func,
+                               init=getattr(law.init, "py_func", law.init))
+    al._LOADED[twin.name] = twin
+    return dataclasses.replace(params, custom=twin.name, gains=params.gains if params.custom else None,
+                               fly_custom=True) if params.custom else None
+
+
+def bench_laws(sc, laws: list[str], repeat: int, n: int = 5000) -> dict:
+    """Per-step cost [µs] of each law's compiled control step (:mod:`autopilot.kernels`:
+    measurement to framed reply, estimator, reference, law and guard) beside the paper law's,
+    and of a law of one's own as plain Python (its numba functions' ``py_func``): the best of
+    ``repeat`` rounds (the laws interleaved within each) of ``n`` calls, after 300 steps of the
+    scenario (so every block is initialised), as the core calls it."""
+    from autopilot.controller import ControllerParams
+    from autopilot.core import AutopilotCore
+    from sitl.link import hil
+    from sitl.simulator import SimulatorCore
+
+    cases = {"eso": ControllerParams()}
+    for name in laws:
+        cases[name] = ControllerParams.for_controller(name)
+        twin = _python_twin(cases[name]) if cases[name].flying_law().compiled else None
+        if twin is not None:
+            cases[twin.controller] = twin
+    calls = {}
+    for name, params in cases.items():
+        sim, ap = SimulatorCore(sc), AutopilotCore(params, sc)
+        for _ in range(300):
+            sim.receive(ap.receive(sim.state_frame()))
+        _, t_us, v = hil.decode_state(sim.state_frame(), hil.SIM_SYSID, hil.SIM_COMPID)
+        k, buf, s_est, s_ctrl = ap.law.kernels, np.empty(hil.FRAME_MAX, np.uint8), ap.s_est.copy(), ap.s_ctrl.copy()
+        calls[name] = (lambda k=k, ap=ap, buf=buf, s_est=s_est, s_ctrl=s_ctrl, t_us=t_us, v=v: k.autopilot_step(
+            ap.pc, s_est, s_ctrl, v, 0.3, ap.cmds, ap.h0, math.nan, ap.u_fixed, ap.cmap, ap.period_s, buf, t_us,
+            0, ap._wire, ap._ring, 0, 0))
+    best = {name: math.inf for name in calls}
+    for _ in range(repeat):
+        for name, fn in calls.items():
+            m = n // 20 if "plain Python" in name else n
+            best[name] = min(best[name], timeit.timeit(fn, number=m) / m * 1e6)
+    return {name: {"step_us": us, "over_eso": us / best["eso"]} for name, us in best.items()}
 
 
 def bench_stream(sc, repeat: int, steps: int = 5000) -> dict:
