@@ -33,7 +33,8 @@ Failsafes (h11/aioquic style: the shell passes ``now`` and calls :meth:`handle_t
   becomes the held output, the states re-initialise from the next measurement and the
   elevator fades back. The output is always within the effector limits.
 
-The compiled step is :mod:`autopilot.control_step`; the state is in named objects
+The compiled step is the flying law's :mod:`autopilot.kernels` (:func:`autopilot.law_kernels.kernels_for`;
+its law-independent parts :mod:`autopilot.control_step`); the state is in named objects
 (:mod:`autopilot.core_state`): ``core.estimator``, ``core.law``, ``core.predictor``,
 ``core.link`` (the link monitor) and ``core.failsafe``; the names it had before are
 read-only views (``core.s_ctrl`` is ``core.law.s_ctrl``).
