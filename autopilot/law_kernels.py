@@ -19,6 +19,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from types import ModuleType
 
@@ -28,6 +29,9 @@ BEGIN = "# ---- law binding"
 END = "# ---- end of the law binding"
 
 _MODULES: dict[str, ModuleType] = {}
+#: Threads of one process (a Dask worker's) instantiate one at a time: a module is visible
+#: in ``sys.modules`` before its body has run.
+_LOCK = threading.RLock()
 
 
 def _generated_dir() -> Path:
@@ -61,8 +65,13 @@ def instantiate(template: Path, binding: str, law: Law) -> ModuleType:
     digest = hashlib.sha1((body + _law_source_digest(law)).encode()).hexdigest()[:16]
     stem = re.sub(r"\W", "_", law.name)[:40]
     name = f"saucer_kernels_{template.stem}_{stem}_{digest}"
-    if name in _MODULES:
+    with _LOCK:
+        if name not in _MODULES:
+            _MODULES[name] = _write_and_import(name, body)
         return _MODULES[name]
+
+
+def _write_and_import(name: str, body: str) -> ModuleType:
     path = _generated_dir() / f"{name}.py"
     if not path.exists():       # written once: numba's cache keys on the file's time stamp
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
@@ -71,8 +80,11 @@ def instantiate(template: Path, binding: str, law: Law) -> ModuleType:
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
-    spec.loader.exec_module(module)
-    _MODULES[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
     return module
 
 

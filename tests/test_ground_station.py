@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from autopilot import ground_station as gs
 from autopilot import signals as sig
-from autopilot.controller import ControllerKind, ControllerParams
+from autopilot.controller import O_LAW, ControllerKind, ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.reference import discretise, reference_step
 from sitl import scenario
@@ -243,7 +243,7 @@ def test_param_set_is_checked_applied_from_the_next_step_and_echoed_on_every_lin
     assert rig.applied == [{"after_time_us": 99_000, "event": "param", "name": "BS_K1", "value": 6.25}]
     assert rig.core.params.law.k1 == 6.25 and rig.gcs.params.law.k1 == 6.25
     rig.step(1)                                   # the next step runs with it
-    assert rig.core.pc[0] == 6.25
+    assert rig.core.pc[O_LAW] == 6.25               # BS_K1: the law's first parameter
 
 
 def test_param_set_out_of_bounds_is_rejected_with_the_old_value_and_a_reason():

@@ -60,11 +60,11 @@ def test_reference_lead_steps_the_filter_to_t_plus_the_horizon():
     discretised for n T applied once on the same command."""
     ref = ReferenceParams()
     n, period = 39, 1e-3
-    s = np.array([350.0, 0.0, 7.0, 450.0])       # [h_d, ḣ_d] at rest, another slot, the command
-    reference_lead(discretise(ref, period), s, 0, 3, n)
+    s = np.array([7.0, 350.0, 0.0, 450.0, 1.0])  # a law's slot, then [h_d, ḣ_d] at rest, the command, init
+    reference_lead(discretise(ref, period), s, n)
     z = discretise(ref, n * period)
     want = [z[0] * 350.0 + z[4] * 450.0, z[2] * 350.0 + z[5] * 450.0]
-    assert s[:2] == pytest.approx(want, rel=1e-12)
+    assert s[1:3] == pytest.approx(want, rel=1e-12) and s[0] == 7.0 and s[3] == 450.0
 
 
 def test_horizon_and_margin():
