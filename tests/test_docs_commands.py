@@ -411,18 +411,18 @@ def test_checker_catches_rot(tmp_path):
     (tmp_path / "docs").mkdir()
     (tmp_path / "README.md").write_text(
         "Fly with `saucer-sitl levitate --high` or `saucer-sitl fly --warp 9`, or `saucer-sitl "
-        "fly --controller eso|lqr`; see [the page](docs/nowhere.md) and [here](docs/a.md#nothing).\n",
+        "fly --protocol state|lqr`; see [the page](docs/nowhere.md) and [here](docs/a.md#nothing).\n",
         encoding="utf-8")
     (tmp_path / "docs" / "a.md").write_text(
         "# A\n\n```sh\n$ saucer-sitl fly --rate fast\nsaucer-sitl fly: this line is output\n"
         "saucer-sitl replay run \\\n    --no-such-flag\n```\n", encoding="utf-8")
     cmds = all_commands(tmp_path)
     assert sorted(c.text for c in cmds) == sorted(["fly --rate fast", "replay run --no-such-flag",
-                                                   "levitate --high", "fly --warp 9", "fly --controller eso|lqr"])
+                                                   "levitate --high", "fly --warp 9", "fly --protocol state|lqr"])
     problems = {c.text: static_problems(c) for c in cmds}
     assert "no subcommand 'levitate'" in problems["levitate --high"][0]
     assert "has no option --warp" in problems["fly --warp 9"][0]
-    assert "'lqr' is not one of" in problems["fly --controller eso|lqr"][0]
+    assert "'lqr' is not one of" in problems["fly --protocol state|lqr"][0]
     assert "does not parse" in problems["fly --rate fast"][0]
     assert "has no option --no-such-flag" in problems["replay run --no-such-flag"][0]
     links = link_problems(tmp_path, pending=set())
