@@ -118,6 +118,12 @@ class Case:
         return " ".join(f"{n}={format_value(self.factors[n])}" for n in names if n in self.factors)
 
 
+def _is_law_path(v: str) -> bool:
+    """``package.module:Name``: a law loaded by :func:`autopilot.law.load`."""
+    mod, sep, name = v.partition(":")
+    return bool(sep) and all(p.isidentifier() for p in mod.split(".")) and name.isidentifier()
+
+
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -126,8 +132,11 @@ def check_factor(name: str, value, where: str):
     """The factor's value normalised (numbers as float); CampaignError names what is wrong."""
     head, _, rest = name.partition(".")
     if name == "controller":
+        if isinstance(value, str) and _is_law_path(value):
+            return value          # a law of one's own (autopilot.law.load checks it when the case is built)
         if not isinstance(value, str) or value.lower() not in CONTROLLERS:
-            raise CampaignError(f"{where}: controller must be one of {', '.join(CONTROLLERS)}, got {value!r}")
+            raise CampaignError(f"{where}: controller must be one of {', '.join(CONTROLLERS)} or "
+                                f"package.module:Name, got {value!r}")
         return value.lower()
     if name == "signs":
         if (not isinstance(value, list) or len(value) != len(COEFFICIENTS)
@@ -334,6 +343,21 @@ def from_dict(doc: dict, source: str = "<dict>", base_dir: Path | None = None) -
                     scenario_doc=scenario_doc, scenario_source=scenario_source, seed=seed, mode=mode,
                     protocol=protocol, histories=histories, bucket_s=bucket_s, grid=grid, draws=draws,
                     random=tuple(random))
+
+
+def with_controllers(c: Campaign, controllers: list[str]) -> Campaign:
+    """``c`` with its controller axis replaced by ``controllers`` (``campaign --controller``:
+    eso, acfb, pid or package.module:Name each), in place in the grid's order (appended if
+    the file has none)."""
+    import dataclasses
+
+    values = tuple(check_factor("controller", v, "--controller") for v in controllers)
+    names = [n for n, _ in c.grid]
+    if "controller" in names:
+        grid = tuple((n, values if n == "controller" else v) for n, v in c.grid)
+    else:
+        grid = (("controller", values),) + c.grid
+    return dataclasses.replace(c, grid=grid)
 
 
 def with_duration(c: Campaign, duration_s: float) -> Campaign:
