@@ -133,8 +133,10 @@ class AutopilotCore:
         self.seq = 0
         self.last_time_usec = -1
         self.last_reply = b""
+        # the history: rows not yet taken by the shell (:meth:`take_rows`) and their times
         self.rows: list[np.ndarray] = []
         self.times_us: list[int] = []
+        self.rows_taken = 0        # rows handed to the shell (streamed to disk) before rows[0]
         self.rejected: Counter = Counter()
         self.last_drop: hil.Drop | None = None   # kind of the last datagram refused (for logging)
         # the state, in named objects (autopilot.core_state)
@@ -565,4 +567,21 @@ class AutopilotCore:
                 "beyond_delay_margin": self.predictor.beyond_delay_margin} | self.link.report()
 
     def history(self) -> np.ndarray:
+        """The rows held (all of them unless the shell took some: :meth:`take_rows`)."""
         return np.array(self.rows) if self.rows else np.zeros((0, sig.N_OUT))
+
+    @property
+    def states_answered(self) -> int:
+        """Control steps flown (rows recorded), those taken included."""
+        return self.rows_taken + len(self.rows)
+
+    def take_rows(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, time_usec) of the ``n`` oldest rows held, removed from the core (the shell
+        streams them to disk, so a long flight's memory stays flat). The newest row is never
+        taken: the failsafe and the ground station read it."""
+        n = max(0, min(n, len(self.rows) - 1))
+        rows = np.array(self.rows[:n]) if n else np.zeros((0, sig.N_OUT))
+        t = np.array(self.times_us[:n], dtype=np.int64)
+        del self.rows[:n], self.times_us[:n]
+        self.rows_taken += n
+        return rows, t

@@ -5,6 +5,10 @@ Like :mod:`autopilot.signals` for the autopilot, the table lives beside the core
 it, so the core never imports telemetry.
 """
 
+import mmap
+
+import numpy as np
+
 #: (name, unit) of each simulator column (UDUNITS strings): names here, units in the Parquet
 #: schema of a run directory (telemetry.rundir).
 SIM_TABLE = (("t_s", "s"), ("h_m", "m"), ("mu_rad", "rad"), ("theta_rad", "rad"), ("q_rad_s", "rad/s"),
@@ -16,3 +20,32 @@ SIM_UNITS = dict(SIM_TABLE)
 N_SIM = len(SIM_COLUMNS)
 (C_T, C_H, C_MU, C_THETA, C_Q, C_ALPHA, C_D1, C_D2, C_D3, C_DMU, C_DQ, C_DMU_EXT,
  C_DQ_EXT) = range(N_SIM)
+
+
+class RowStore:
+    """A flight's rows (float64 [steps, columns]) in anonymous memory that is committed as the
+    rows are written and can be given back once they are stored elsewhere.
+
+    ``rows`` is an ordinary C-contiguous writable array (the compiled step writes into
+    ``rows[k]``), mapped with ``mmap`` rather than allocated with ``np.zeros`` so that
+    :meth:`release` can return the pages of rows a shell has streamed to disk
+    (``madvise(MADV_DONTNEED)``: they read as zeros afterwards). A process that streams its
+    history thus holds at most a chunk or so of rows, however long the flight.
+    """
+
+    def __init__(self, steps: int, columns: int) -> None:
+        self.row_bytes = 8 * columns
+        # private: MADV_DONTNEED frees private anonymous pages (a shared mapping keeps them)
+        self._map = mmap.mmap(-1, max(steps * self.row_bytes, 1), flags=mmap.MAP_PRIVATE,
+                              prot=mmap.PROT_READ | mmap.PROT_WRITE)
+        self.rows = np.frombuffer(self._map, np.float64, steps * columns).reshape(steps, columns)
+        self.released = 0        # rows below this index may have been given back (read as zeros)
+        self._freed = 0          # bytes given back: whole pages from the start
+
+    def release(self, upto: int) -> None:
+        """Rows below ``upto`` are stored elsewhere: give back the whole pages they fill."""
+        b = upto * self.row_bytes // mmap.PAGESIZE * mmap.PAGESIZE
+        if b > self._freed and hasattr(self._map, "madvise"):
+            self._map.madvise(mmap.MADV_DONTNEED, self._freed, b - self._freed)
+            self._freed = b
+        self.released = max(self.released, upto)

@@ -37,6 +37,7 @@ the report's ``tlog`` says how many were not written.
 
 from __future__ import annotations
 
+import array
 import asyncio
 import dataclasses
 import logging
@@ -59,6 +60,7 @@ from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
+from telemetry.history_stream import chunk_rows
 
 log = logging.getLogger("saucer-sitl.sim")
 _clock = time.perf_counter
@@ -85,6 +87,9 @@ class SimulatorShell:
         self.max_catchup_s = max_catchup_s
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
+        self.hist = None         # telemetry.history_stream.HistoryStream: the history, chunk by chunk
+        self.hist_chunk = 0      # rows per chunk written to it
+        self.hist_next = math.inf   # core.k at which the next chunk is due (the hot path's one comparison)
         self.startup_timeout_s = max(startup_timeout_s, timeout_s)
         self.core = core
         self.ep = ep
@@ -102,7 +107,7 @@ class SimulatorShell:
         self.link_open = float("nan")    # when the first state was sent [perf_counter s]
         self.finished: asyncio.Future | None = None
         self.send_errors = 0
-        self.lateness_s: list[float] = []
+        self.lateness_s = array.array("d")   # real time: tick lateness [s] (8 bytes a tick)
         self.last_progress_wall = 0.0
         self.waiting_logged = False
         self.next_startup_note_s = 0.0   # before the first reply: when to say it is still waiting
@@ -229,6 +234,8 @@ class SimulatorShell:
             self._first_reply.set_result(None)
         for tap in self.taps:
             tap.on_step(core)
+        if core.k >= self.hist_next:
+            self.stream_history()
         if core.k % self.progress_every == 0 and core.k:
             row = core.history[core.k - 1]
             print(f"sim t={row[hc.C_T] + core.period_us * 1e-6:7.1f} s  h={row[hc.C_H]:8.3f} m",
@@ -238,6 +245,20 @@ class SimulatorShell:
                 self._finish()
             else:
                 self.send_state()
+
+    def stream_history(self, final: bool = False) -> None:
+        """Write the rows flown since the last chunk to the history stream and give their
+        memory back (:meth:`SimulatorCore.release`; the last row stays for the progress line).
+        Rows a rerun tap has not sent yet wait for it (unless ``final``: the taps are closed)."""
+        core = self.core
+        upto = core.k
+        if self.taps and not final:
+            upto = min([upto] + [getattr(t, "n_sent", upto) for t in self.taps])
+        done = self.hist.rows_written
+        if upto > done:
+            self.hist.write(core.history[done:upto])
+            core.release(upto - 1)
+        self.hist_next = core.k + self.hist_chunk
 
     def _bound(self, addr, how: str) -> None:
         if self.guard.handshake(addr):
@@ -329,6 +350,8 @@ class SimulatorShell:
             core.advance_holding()
             for tap in self.taps:
                 tap.on_step(core)
+            if core.k >= self.hist_next:
+                self.stream_history()
             if core.done:
                 break
             if self.stream and clock() >= t0 + (core.k - k0 + 1) * period_wall:
@@ -467,6 +490,11 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         shell.tlog = TlogWriter(Path(out_dir) / "hil.tlog")
+        # the history goes to disk a chunk at a time (telemetry.history_stream): flat memory,
+        # and a process killed outright leaves every chunk written
+        shell.hist = rundir.open_stream(out_dir, "sim")
+        shell.hist_chunk = chunk_rows(core.period_us)
+        shell.hist_next = shell.hist_chunk
     status = 0
     try:
         asyncio.run(_run_with_signals(shell))
@@ -482,7 +510,9 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         shell.tlog.close()
     report = shell.report()
     if out_dir:
-        rundir.write_simulator_run(out_dir, core.flown(), report)
+        shell.stream_history(final=True)
+        rundir.finish_stream(shell.hist)
+        rundir.write_simulator_report(out_dir, report)
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"
              if 'drift_ms' in report else "")

@@ -237,7 +237,10 @@ class SimulatorCore:
         self.k = 0
         self.seq = 0
         self.u = np.array([0.0, sc.delta2_rad, sc.delta3_rad, sc.throttle])
-        self.history = np.zeros((self.steps, hc.N_SIM))
+        # the history rows, committed as they are written; a shell that streams them to disk
+        # gives them back (:meth:`release`), so its memory stays flat on a long flight
+        self.store = hc.RowStore(self.steps, hc.N_SIM)
+        self.history = self.store.rows
         self.rejected: Counter = Counter()   # refused datagrams per Drop kind (the autopilot core's shape)
         self.replies = 0
         self.held = 0            # real time: periods flown on a held (late/missing) actuator
@@ -444,8 +447,13 @@ class SimulatorCore:
         self.suite.k = self.k + 1
 
     def flown(self) -> np.ndarray:
-        """History rows flown so far."""
+        """History rows flown so far (rows given back by :meth:`release` read as zeros)."""
         return self.history[: self.k]
+
+    def release(self, upto: int) -> None:
+        """History rows below ``upto`` are stored elsewhere (the shell streamed them to disk):
+        give back their memory (:class:`sitl.history.RowStore`)."""
+        self.store.release(min(upto, self.k))
 
     def control_age_report(self, bins: int = 8) -> dict:
         """Age of the actuator flown in each period so far: ms percentiles, mean, std, jitter

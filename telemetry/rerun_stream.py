@@ -395,8 +395,9 @@ class SimTap(_Tap):
 
 
 class AutopilotTap(_Tap):
-    """What the autopilot knows, from :class:`autopilot.core.AutopilotCore`: ``core.rows``
-    (a repeated state answered again adds no row, so it adds no sample)."""
+    """What the autopilot knows, from :class:`autopilot.core.AutopilotCore`: ``core.rows``,
+    counted from the first row of the flight (``core.rows_taken`` of them may be on disk
+    already; a repeated state answered again adds no row, so it adds no sample)."""
 
     side = "autopilot"
 
@@ -404,16 +405,19 @@ class AutopilotTap(_Tap):
         super().__init__(rec, key, core, core.period_us)
 
     def on_step(self, core) -> None:
-        n = len(core.rows)
+        n = len(core.rows) + core.rows_taken
         if n >= self.next_mark:               # the hot path is this one comparison
             self._mark(n)
 
     def _count(self) -> int:
-        return len(self.core.rows)
+        return len(self.core.rows) + self.core.rows_taken
 
     def _rows(self, k0: int, k1: int):
-        rows = np.concatenate(self.core.rows[k0:k1]).reshape(k1 - k0, -1)
-        return rows, np.array(self.core.times_us[k0:k1], dtype=np.int64) * 1000
+        # rows the shell streamed to disk are gone from the core; it takes none this tap has
+        # not sent (autopilot.process.hil_reader.stream_history)
+        off = self.core.rows_taken
+        rows = np.concatenate(self.core.rows[k0 - off:k1 - off]).reshape(k1 - k0, -1)
+        return rows, np.array(self.core.times_us[k0 - off:k1 - off], dtype=np.int64) * 1000
 
 
 def taps_factory(side: str, args):

@@ -40,6 +40,7 @@ import pyarrow.parquet as pq
 
 from autopilot.signals import NAMES as AP_COLUMNS
 from autopilot.signals import UNITS as AP_UNITS
+from telemetry import history_stream as hs
 from telemetry.history import SIM_COLUMNS, SIM_UNITS
 
 SIM_FILE = "sim.parquet"
@@ -143,23 +144,44 @@ def write_ap_time(path: Path, time_us) -> None:
         f.writelines(f"{int(v)}\n" for v in time_us)
 
 
+def schema(history: str) -> pa.Schema:
+    """The Arrow schema of a history ("sim" or "autopilot"): float64 fields with their units,
+    the autopilot's int64 ``time_usec`` (the stream files of :mod:`telemetry.history_stream`
+    carry it too)."""
+    columns, units = (SIM_COLUMNS, SIM_UNITS) if history == "sim" else (AP_COLUMNS, AP_UNITS)
+    fields = [pa.field(c, pa.float64(), nullable=False, metadata={"unit": units[c]}) for c in columns]
+    if history == "autopilot":
+        fields.append(pa.field(AP_TIME, pa.int64(), nullable=False, metadata={"unit": AP_TIME_UNIT}))
+    return pa.schema(fields, metadata={"history": history})
+
+
 def _write_parquet(path: Path, history: str, columns, units: dict, data, time_us=None) -> None:
     data = np.asarray(data, dtype=np.float64)
     if data.ndim != 2 or data.shape[1] != len(columns):
         raise ValueError(f"{history} history: {data.shape} values for {len(columns)} columns")
-    fields = [pa.field(c, pa.float64(), nullable=False, metadata={"unit": units[c]}) for c in columns]
+    full = schema(history)
     arrays = [pa.array(col) for col in np.ascontiguousarray(data.T)]
     if time_us is not None:
-        fields.append(pa.field(AP_TIME, pa.int64(), nullable=False, metadata={"unit": AP_TIME_UNIT}))
         arrays.append(pa.array(np.asarray(time_us, dtype=np.int64)))
-    table = pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata={"history": history}))
+    elif AP_TIME in full.names:          # an in-process flight: its rows are the steps, no times
+        full = full.remove(full.get_field_index(AP_TIME))
+    table = pa.Table.from_arrays(arrays, schema=full)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     pq.write_table(table, tmp, use_byte_stream_split=list(columns), **_PARQUET)
     os.replace(tmp, path)
+    hs.stream_path(path).unlink(missing_ok=True)    # the complete history replaces a stream of it
+
+
+def _table(path: Path) -> pa.Table:
+    """A history's table: its Parquet file, else the rows its stream file holds (a process
+    killed before it consolidated: every complete chunk)."""
+    if path.exists() or not hs.stream_path(path).exists():
+        return pq.read_table(path)
+    return hs.stream_table(hs.stream_path(path))
 
 
 def _read_parquet(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None]:
-    table = pq.read_table(path)
+    table = _table(path)
     names = [n for n in table.column_names if n != AP_TIME]
     for n in names:
         if table.schema.field(n).type != pa.float64():
@@ -182,6 +204,11 @@ def write_simulator_run(run_dir: str | Path, sim: np.ndarray, report: dict) -> N
     """What a simulator process leaves in RUN_DIR: its history (:func:`write_sim`) and its
     report, ``sim_report.json`` (the directory is created)."""
     write_sim(run_dir, sim)
+    write_simulator_report(run_dir, report)
+
+
+def write_simulator_report(run_dir: str | Path, report: dict) -> None:
+    """RUN_DIR/sim_report.json: the simulator process's counters (after its history)."""
     (Path(run_dir) / SIM_REPORT_FILE).write_text(json.dumps(report, indent=2) + "\n")
 
 
@@ -198,10 +225,26 @@ def write_autopilot(run_dir: str | Path, ap: np.ndarray, time_us=None) -> Path:
     return d / AP_FILE
 
 
+def open_stream(run_dir: str | Path, history: str) -> hs.HistoryStream:
+    """A stream of RUN_DIR's ``history`` ("sim" or "autopilot") that a process appends chunks
+    to as it flies (:mod:`telemetry.history_stream`); :func:`finish_stream` makes it the
+    Parquet file. Until then the readers here read the stream (every complete chunk)."""
+    d = Path(run_dir)
+    name = SIM_FILE if history == "sim" else AP_FILE
+    (d / name).unlink(missing_ok=True)    # an older run's file would shadow the stream
+    return hs.HistoryStream(hs.stream_path(d / name), schema(history))
+
+
+def finish_stream(stream: hs.HistoryStream) -> Path:
+    """The stream's Parquet file (sim.parquet or autopilot.parquet beside it), written from the
+    stream in row groups; the stream file is removed."""
+    return stream.finish(stream.path.with_suffix(".parquet"), _PARQUET)
+
+
 def read_sim(run_dir: str | Path) -> tuple[list[str], np.ndarray]:
     """(columns, rows) of RUN_DIR's simulator history (sim.parquet, else an older sim.csv)."""
     d = Path(run_dir)
-    if (d / SIM_FILE).exists() or not (d / SIM_CSV).exists():
+    if _has(d / SIM_FILE) or not (d / SIM_CSV).exists():
         return _read_parquet(d / SIM_FILE)[:2]
     return read_csv(d / SIM_CSV)
 
@@ -210,7 +253,7 @@ def read_autopilot(run_dir: str | Path) -> tuple[list[str], np.ndarray, np.ndarr
     """(columns, rows, time_usec or None) of RUN_DIR's autopilot history (autopilot.parquet,
     else an older autopilot.csv and autopilot_time.csv)."""
     d = Path(run_dir)
-    if (d / AP_FILE).exists() or not (d / AP_CSV).exists():
+    if _has(d / AP_FILE) or not (d / AP_CSV).exists():
         return _read_parquet(d / AP_FILE)
     cols, ap = read_csv(d / AP_CSV)
     t = d / AP_TIME_CSV
@@ -224,14 +267,46 @@ def read_ap_time(run_dir: str | Path) -> np.ndarray | None:
         if AP_TIME not in pq.read_schema(d / AP_FILE).names:
             return None
         return pq.read_table(d / AP_FILE, columns=[AP_TIME]).column(AP_TIME).to_numpy().astype(np.int64)
+    if _has(d / AP_FILE):
+        return read_autopilot(d)[2]
     return read_autopilot(d)[2] if (d / AP_CSV).exists() else None
+
+
+def history_extent(run_dir: str | Path, history: str) -> tuple[int, int | None, str]:
+    """(rows, time_usec of the last row or None, where: "parquet", "stream", "stream, cut
+    short", "csv" or "absent") of one history ("sim" or "autopilot"), without reading it
+    whole: what a stopped flight kept."""
+    d = Path(run_dir)
+    path = d / (SIM_FILE if history == "sim" else AP_FILE)
+    stream = hs.stream_path(path)
+    if path.is_file():
+        rows = pq.read_metadata(path).num_rows
+        if history == "sim" or not rows or AP_TIME not in pq.read_schema(path).names:
+            return rows, None, "parquet"
+        return rows, int(pq.read_table(path, columns=[AP_TIME]).column(AP_TIME)[-1].as_py()), "parquet"
+    if stream.is_file():
+        _, batches, complete = hs.read_stream(stream)
+        rows = sum(b.num_rows for b in batches)
+        last = (int(batches[-1].column(AP_TIME)[-1].as_py())
+                if history == "autopilot" and batches and batches[-1].num_rows else None)
+        return rows, last, "stream" if complete else "stream, cut short"
+    csv = d / (SIM_CSV if history == "sim" else AP_CSV)
+    if csv.is_file():
+        with open(csv) as f:
+            return sum(1 for _ in f) - 1, None, "csv"
+    return 0, None, "absent"
 
 
 def missing_histories(run_dir: str | Path) -> list[str]:
     """The histories RUN_DIR lacks (Parquet, or the CSV of an older run): [] when it has both."""
     d = Path(run_dir)
     return [f"{new} (or {old})" for new, old in ((SIM_FILE, SIM_CSV), (AP_FILE, AP_CSV))
-            if not ((d / new).is_file() or (d / old).is_file())]
+            if not (_has(d / new) or (d / old).is_file())]
+
+
+def _has(path: Path) -> bool:
+    """A Parquet history is there, or the stream file it is consolidated from."""
+    return path.is_file() or hs.stream_path(path).is_file()
 
 
 def export_csv(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
@@ -257,9 +332,16 @@ def write(run_dir: str | Path, sim: np.ndarray, ap: np.ndarray, metrics: dict, c
     d = Path(run_dir)
     write_sim(d, sim)
     write_autopilot(d, ap, ap_time_us)
+    write_facts(d, metrics, config)
+    return d
+
+
+def write_facts(run_dir: str | Path, metrics: dict, config: dict) -> None:
+    """RUN_DIR/metrics.json and config.json (a stopped flight's launcher writes them beside
+    the histories the processes left)."""
+    d = Path(run_dir)
     (d / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True) + "\n")
     (d / "config.json").write_text(json.dumps(jsonable(config), indent=2, sort_keys=True) + "\n")
-    return d
 
 
 def read(run_dir: str | Path) -> dict:

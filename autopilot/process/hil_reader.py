@@ -9,8 +9,11 @@ the ground stations about drops (:meth:`hil_drop_line`)."""
 
 from __future__ import annotations
 
+import math
 import sys
 import time
+
+import numpy as np
 
 from autopilot import ground_station as gs
 from autopilot import signals as sig
@@ -44,6 +47,9 @@ class HilReader:
         self.tx_burst = BurstLog("autopilot", what="frame not sent")
         self.hil_peer = None
         self.journal = None      # telemetry.journal.JournalWriter: every call into the core (replay)
+        self.hist = None         # telemetry.history_stream.HistoryStream: the history, chunk by chunk
+        self.hist_chunk_us = 0   # simulated time per chunk [µs]
+        self.hist_next_us = math.inf   # a state at or after this time: the next chunk is due
         self.ep = ep
         self.errors = 0
         self.last_state_wall = 0.0
@@ -208,8 +214,28 @@ class HilReader:
                         journal.sent(frame)
             for tap in self.taps:
                 tap.on_step(self.core)
+            if self.core.last_time_usec >= self.hist_next_us:
+                self.stream_history()
             if self.core.last_time_usec >= self.next_progress_us:
                 self.progress_line()
+
+    def stream_history(self, final: bool = False) -> None:
+        """Move the rows of the last chunk (:data:`telemetry.history_stream.CHUNK_S` of simulated
+        time: the rows per chunk do not depend on how many states a real-time flight skipped)
+        from the core to the history stream, all but the newest row, which the core keeps;
+        ``final``: every row, at the end. Rows a rerun tap has not sent
+        yet wait for it (unless ``final``: the taps are closed)."""
+        core = self.core
+        if final:
+            n = min(len(core.rows), len(core.times_us))   # a stop between the two appends
+            self.hist.write(np.array(core.rows[:n]) if n else np.zeros((0, sig.N_OUT)), core.times_us[:n])
+            return
+        n = len(core.rows)            # take_rows keeps the newest
+        if self.taps:
+            n = min([n] + [getattr(t, "n_sent", core.states_answered) - core.rows_taken for t in self.taps])
+        if n > 0:
+            self.hist.write(*core.take_rows(n))
+        self.hist_next_us = (core.last_time_usec // self.hist_chunk_us + 1) * self.hist_chunk_us
 
     def _send_hil(self, frame: bytes, addr) -> None:
         try:

@@ -96,6 +96,11 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
             Path(out_dir) / journal.FILENAME, {"scenario": rundir.jsonable(sc), "params": rundir.jsonable(params),
                                                "core": rundir.jsonable(core.options), "clock": "time.monotonic"},
             buffering=1 << 16)   # 64 KiB: each flush (after a reply) is a short write
+    if out_dir:   # the history goes to disk a chunk at a time (telemetry.history_stream)
+        from telemetry.history_stream import chunk_rows
+
+        shell.hist = rundir.open_stream(out_dir, "autopilot")
+        shell.hist_chunk_us = shell.hist_next_us = chunk_rows(sc.period_us) * sc.period_us
     t_warm = _clock()
     warm_up(sc, params, station.config if station is not None else None, signing=station is not None
             and station.signing is not None)
@@ -118,8 +123,9 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     if out_dir:
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
-        rundir.write_autopilot(d, core.history(), core.times_us)
-        report = {"steps": len(core.rows),
+        shell.stream_history(final=True)
+        rundir.finish_stream(shell.hist)
+        report = {"steps": core.states_answered,
                   "rejected": {k.value: v for k, v in core.rejected.items()} | shell.guard.counts(),
                   "hil_link": shell.guard.report(),
                   "errors": shell.errors,
@@ -144,7 +150,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
             (d / "gcs_events.json").write_text(json.dumps(shell.events, indent=2) + "\n")
         (d / "autopilot_report.json").write_text(json.dumps(report, indent=2) + "\n")
     lat = shell.reply_latency.summary()
-    print(f"autopilot: answered {len(core.rows)} states" + (
+    print(f"autopilot: answered {core.states_answered} states" + (
         f" ({shell.superseded} superseded), reply latency p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / "
         f"p99.9 {lat['p99.9']:.3f} / max {lat['max']:.3f} ms" if lat["n"] else ""), file=sys.stderr, flush=True)
     if late:

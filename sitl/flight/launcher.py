@@ -36,6 +36,7 @@ from pathlib import Path
 
 from autopilot.controller import ControllerParams
 from sitl import numba_cache
+from sitl.flight.stopped import exit_reason, stopped_summary
 from sitl.link.signing import KEY_ENV
 from sitl.scenario import Scenario
 from telemetry import history as hc
@@ -81,16 +82,6 @@ def _die_with_parent() -> None:
         pass
 
 
-def exit_reason(returncode: int) -> str:
-    """How a child ended, for a message: ``killed by SIGKILL`` or ``exit status 1``."""
-    if returncode < 0:
-        try:
-            return f"killed by {signal.Signals(-returncode).name}"
-        except ValueError:
-            return f"killed by signal {-returncode}"
-    return f"exit status {returncode}"
-
-
 def _key_pipe(key_hex: bytes) -> int:
     """The read end of a pipe holding ``key_hex`` (written and closed here: 64 bytes fit any pipe)."""
     r, w = os.pipe()
@@ -101,8 +92,9 @@ def _key_pipe(key_hex: bytes) -> int:
     return r
 
 
-def stop_children(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> None:
-    """SIGTERM every child's process group, SIGKILL what is left after ``grace_s``; reap all."""
+def stop_children(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> list[subprocess.Popen]:
+    """SIGTERM every child's process group, SIGKILL what is left after ``grace_s``; reap all.
+    Returns the children it had to SIGKILL."""
     for p in procs:
         if p.poll() is None:
             try:
@@ -115,6 +107,7 @@ def stop_children(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) 
             p.wait(timeout=max(deadline - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
             pass
+    forced = [p for p in procs if p.poll() is None]
     for p in procs:
         try:
             os.killpg(p.pid, signal.SIGKILL)   # the group too: nothing it started may outlive it
@@ -123,6 +116,7 @@ def stop_children(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) 
         if p.poll() is None:
             p.kill()
         p.wait(timeout=5)
+    return forced
 
 
 def _cpu_idle_ticks() -> dict[int, int]:
@@ -218,29 +212,6 @@ def _priority_note(want: int | None, procs: list[subprocess.Popen]) -> str:
             f"machine can delay the loop")
     print(f"launcher: warning: {note}", file=sys.stderr, flush=True)
     return note
-
-
-def _stopped_summary(out: Path, sc: Scenario, interrupted: str | None, early, names: dict,
-                     wall: float) -> dict:
-    """What a stopped flight flew, from the children's reports (the histories are left as the
-    children wrote them, not merged: re-reading and re-writing them could take longer than the
-    1 s a stop may take; a child still writing after STOP_GRACE_S was killed, and a history it
-    had not finished is absent, never cut: rundir writes it under a temporary name)."""
-    import json
-
-    try:
-        rep = json.loads((out / "sim_report.json").read_text())
-    except (OSError, ValueError):
-        rep = {}
-    steps = int(rep.get("steps") or 0)
-    why = (f"stopped by {interrupted}" if interrupted else
-           f"{names[early.pid]} ended early ({exit_reason(early.returncode)})")
-    print(f"launcher: {why}: flew {steps} of {sc.steps} steps ({steps * sc.period_us * 1e-6:.3f} of "
-          f"{sc.duration_s:g} s simulated) in {wall:.1f} s; run directory kept as the processes left it: {out}",
-          file=sys.stderr, flush=True)
-    return {"interrupted": interrupted, "stopped": why, "diverged": True, "steps": steps,
-            "sim_seconds": steps * sc.period_us * 1e-6, "wall_seconds": wall, "run_dir": str(out),
-            "sim_report": rep, "mode": "two processes", "processes": 2}
 
 
 def _catch_stop_signals() -> dict | None:
@@ -400,6 +371,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     status = 0
     interrupted: str | None = None
     early: subprocess.Popen | None = None
+    killed: list[subprocess.Popen] = []   # children that died by a signal we did not send
+    forced: list[subprocess.Popen] = []
     t0 = time.perf_counter()
     bar, followers = (Progress(sc.duration_s) if progress else None), []
     pipe = {"stderr": subprocess.PIPE, "text": True, "bufsize": 1} if bar else {}
@@ -436,14 +409,19 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                 raise Interrupted(signal.SIGTERM)
             early = next((p for p in procs if p is not sim and p.poll() is not None), None)
             if early is not None:
-                print(f"launcher: {names[early.pid]} ended early ({exit_reason(early.returncode)}) while the "
-                      f"simulator was still flying: stopping the flight", file=sys.stderr, flush=True)
+                if early.returncode >= 0:   # killed by a signal: the stop's one line says so
+                    print(f"launcher: {names[early.pid]} ended early ({exit_reason(early.returncode)}) while "
+                          f"the simulator was still flying: stopping the flight", file=sys.stderr, flush=True)
                 status = 1
                 break
             time.sleep(0.02)
-        if sim.returncode not in (0, None):
+        if sim.returncode is not None and sim.returncode < 0:   # killed outright (OOM killer, kill -9)
+            early = sim
+            status = 1
+        elif sim.returncode not in (0, None):
             print(f"launcher: simulator ended ({exit_reason(sim.returncode)})", file=sys.stderr, flush=True)
             status = 1
+        killed = [p for p in procs if p.poll() is not None and p.returncode < 0]   # before we stop any
     except KeyboardInterrupt as exc:
         signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
         interrupted = signal.Signals(signum).name
@@ -453,12 +431,15 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         _ignore_stop_signals(handlers)     # a second Ctrl-C must not cut the clean-up short
         try:
             if status != 0:
-                stop_children(procs, stop_grace_s)   # at once: nobody waits for the other side's timeout
+                forced = stop_children(procs, stop_grace_s)   # at once: nobody waits for the other side's timeout
             else:
                 for p in reversed(procs):  # the flight is over: the autopilot writes what it flew
                     if p.poll() is None:
                         p.send_signal(signal.SIGTERM)
-                stop_children(procs, grace_s=30.0)
+                forced = stop_children(procs, grace_s=30.0)
+            # a child killed outright while the others were being stopped (kill -9 of both)
+            killed += [p for p in procs if p not in killed and p not in forced and p.returncode is not None
+                       and p.returncode < 0 and p.returncode != -signal.SIGTERM]
             for th in followers:
                 th.join(timeout=5)
             for fd in pty_fds:
@@ -468,16 +449,14 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         finally:
             _restore_signals(handlers)
     wall = time.perf_counter() - t0
-    if interrupted is not None or early is not None:
-        summary = _stopped_summary(out, sc, interrupted, early, names, wall)
+    config = {"scenario": sc, "controller": params, "scenario_file": scenario_file}
+    if interrupted is not None or early is not None or rundir.missing_histories(out):
+        summary = stopped_summary(out, sc, interrupted, early, names, wall, config, killed)
         if interrupted is not None and reraise:
             raise Interrupted(status - 128)
-        return summary, out, status
-    try:
-        _, simh = rundir.read_sim(out)
-        _, aph, ap_t = rundir.read_autopilot(out)
-    except OSError as exc:
-        raise LaunchFailed(f"run produced no histories in {out}: {exc}") from None
+        return summary, out, status or 1
+    _, simh = rundir.read_sim(out)
+    _, aph, ap_t = rundir.read_autopilot(out)
     # real time: a lost state is a step the autopilot never answered, so only the simulator's
     # history must be complete; rows are paired on the time of the state each row answers
     i_sim, i_ap = hc.pair_rows(len(simh), len(aph), ap_t, sc.period_us)
@@ -506,8 +485,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         summary["relay_report"] = json.loads((out / "relay_report.json").read_text())
     if not realtime:       # lockstep: both histories row for row
         simh, aph, ap_t = simh[i_sim], aph[i_ap], None if ap_t is None else ap_t[i_ap]
-    rundir.write(out, simh, aph, summary, {"scenario": sc, "controller": params,
-                                           "scenario_file": scenario_file}, ap_time_us=ap_t)
+    rundir.write(out, simh, aph, summary, config, ap_time_us=ap_t)
     if summary["diverged"] and status == 0:
         status = 1
     return summary, out, status
