@@ -31,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="what the HIL link carries: HIL_STATE, or HIL_SENSOR + HIL_GPS flown through the INS")
     p.add_argument("--no-lockstep-flag", action="store_true", help="clear flags bit 0 (real-time simulators)")
     p.add_argument("--out", metavar="DIR")
+    p.add_argument("--no-tlog", action="store_true", help="with --out: no gcs.tlog of the ground-station links")
+    p.add_argument("--no-journal", action="store_true",
+                   help="with --out: no replay journal (autopilot_journal.bin, 10 MB per simulated "
+                   "minute at 1 kHz): saucer-sitl replay cannot re-run the flight (docs/long-flights.md)")
     p.add_argument("--gcs", action="append", metavar="URL",
                    help="ground-station link, repeatable, one UDP port per client: udpout:HOST:PORT sends to a "
                         "client (QGC, MAVProxy --master=udpin, MAVSDK udpin://), udpin:HOST:PORT waits for one "
@@ -61,7 +65,7 @@ def run_cli(args) -> int:
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,
-                         **gcs_options(args))
+                         tlog=not args.no_tlog, journal=not args.no_journal, **gcs_options(args))
 
 
 def gcs_options(args) -> dict:

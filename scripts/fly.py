@@ -66,6 +66,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gcs", action="append", metavar="URL",
                    help="ground-station link of the autopilot (repeatable; default udpout 14550 and 14540)")
     p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--no-tlog", action="store_true",
+                   help="with --out: no .tlog of the HIL link (the simulator's hil.tlog, 12 MB per "
+                   "simulated minute at 1 kHz) nor of the ground-station links (gcs.tlog); the histories and "
+                   "the journal are kept (docs/long-flights.md)")
+    p.add_argument("--no-journal", action="store_true",
+                   help="with --out: no replay journal (autopilot_journal.bin, 10 MB per simulated "
+                   "minute at 1 kHz): saucer-sitl replay cannot re-run the flight (docs/long-flights.md)")
     p.add_argument("--no-hil-signing", action="store_true",
                    help="two processes: do not sign the HIL link (default: signed with a fresh key per flight "
                         "that the launcher hands each child through a pipe)")
@@ -259,6 +266,7 @@ def run_cli(args) -> int:
             telemetry_factory("autopilot", args)
         signing = signing_key(args)   # checked here (exit 2 before any child starts); the child reads it again
         ap_args = ["--no-gcs"] if args.no_gcs else [a for url in (args.gcs or []) for a in ("--gcs", url)]
+        ap_args += ["--no-journal"] if args.no_journal else []
         if signing is not None and args.signing_key_file is not None:
             ap_args += ["--signing-key-file", os.path.abspath(args.signing_key_file)]   # a path, never the key
         if args.allow_remote:
@@ -267,7 +275,7 @@ def run_cli(args) -> int:
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice,
-            child_args=telemetry_passthrough(args) + protocol_args,
+            child_args=telemetry_passthrough(args) + protocol_args + (["--no-tlog"] if args.no_tlog else []),
             autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
             reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms)
         summary["run_dir"] = str(out)

@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--autopilot-sysid", type=int, default=1)
     p.add_argument("--out", metavar="DIR")
+    p.add_argument("--no-tlog", action="store_true", help="with --out: no hil.tlog of the HIL link (12 MB per "
+                   "simulated minute at 1 kHz; docs/long-flights.md)")
     p.add_argument("--hil-local-port", type=int, default=0, metavar="PORT",
                    help="udpout: send from this local port (default: an ephemeral one), so that the "
                         "autopilot can be told to accept this simulator only (--hil-peer)")
@@ -163,4 +165,5 @@ def run_cli(args) -> int:
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
-                         local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate)
+                         local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate,
+                         tlog=not args.no_tlog)

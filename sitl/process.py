@@ -455,7 +455,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   sysid: int = hil.SIM_SYSID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
                   taps_factory=None, allow_remote: bool = False, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None, local_port: int = 0,
-                  protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None) -> int:
+                  protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
+                  tlog: bool = True) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -464,7 +465,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     target; udpin: the first heartbeat's sender); ``hil_key``: sign and require signatures
     (:mod:`sitl.link.hil_link`); ``local_port``: the port a udpout simulator sends from;
     ``protocol``: HIL_STATE or sensor-level HIL (:class:`sitl.link.hil.Protocol`), ``gps_rate_hz``
-    the HIL_GPS rate of the latter (default: the scenario's ``[sensors.gps] rate_hz``)."""
+    the HIL_GPS rate of the latter (default: the scenario's ``[sensors.gps] rate_hz``);
+    ``tlog`` False: no hil.tlog in ``out_dir`` (the history is written all the same)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -489,7 +491,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         from telemetry.tlog import TlogWriter
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-        shell.tlog = TlogWriter(Path(out_dir) / "hil.tlog")
+        if tlog:
+            shell.tlog = TlogWriter(Path(out_dir) / "hil.tlog")
         # the history goes to disk a chunk at a time (telemetry.history_stream): flat memory,
         # and a process killed outright leaves every chunk written
         shell.hist = rundir.open_stream(out_dir, "sim")

@@ -67,7 +67,7 @@ class HistoryStream:
         self._raw = pa.OSFile(str(self.path), "wb")
         self._buf = pa.BufferedOutputStream(self._raw, 1 << 20)
         self._w = ipc.new_stream(self._buf, schema)
-        self._buf.flush()                     # the schema is on disk before the first row
+        self._buf.flush()   # (pyarrow writes the schema with the first batch: an empty file has no rows)
         self.rows_written = 0
         self.batches = 0
         self.closed = False
@@ -93,9 +93,10 @@ class HistoryStream:
         self._buf.close()
 
     def finish(self, parquet_path: str | Path, parquet_options: dict) -> Path:
-        """:meth:`close`, then :func:`consolidate` into ``parquet_path``."""
+        """:meth:`close`, then :func:`consolidate` into ``parquet_path`` (a history without a
+        row, as a flight that never started, gives a file of no rows)."""
         self.close()
-        return consolidate(self.path, Path(parquet_path), parquet_options)
+        return consolidate(self.path, Path(parquet_path), parquet_options, self.schema)
 
 
 def read_stream(path: str | Path) -> tuple[pa.Schema | None, list[pa.RecordBatch], bool]:
@@ -141,10 +142,12 @@ def stream_rows(path: str | Path) -> int:
     return sum(b.num_rows for b in read_stream(path)[1])
 
 
-def consolidate(stream: Path, parquet_path: Path, parquet_options: dict) -> Path:
+def consolidate(stream: Path, parquet_path: Path, parquet_options: dict, schema: pa.Schema | None = None) -> Path:
     """Write the stream's rows to ``parquet_path`` (row groups of :data:`ROW_GROUP_ROWS`,
-    under a temporary name renamed when complete), then remove the stream."""
-    schema, batches, _ = read_stream(stream)
+    under a temporary name renamed when complete), then remove the stream. ``schema``: the
+    history's, for a stream cut before its first batch (pyarrow writes the schema with it)."""
+    got, batches, _ = read_stream(stream)
+    schema = got if got is not None else schema
     if schema is None:
         raise ValueError(f"{stream}: not an Arrow IPC stream (cut before its schema)")
     floats = [f.name for f in schema if f.type == pa.float64()]

@@ -177,7 +177,8 @@ def _table(path: Path) -> pa.Table:
     killed before it consolidated: every complete chunk)."""
     if path.exists() or not hs.stream_path(path).exists():
         return pq.read_table(path)
-    return hs.stream_table(hs.stream_path(path))
+    # a stream cut before its first chunk (the schema goes with it) holds no rows
+    return hs.stream_table(hs.stream_path(path), schema("sim" if path.name == SIM_FILE else "autopilot"))
 
 
 def _read_parquet(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None]:

@@ -140,3 +140,13 @@ def test_both_children_killed_outright_leave_histories_report_and_one_line(tmp_p
     r = subprocess.run(cli("replay", str(out), "--partial"), env=env, cwd=REPO, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0 and "reproduced" in r.stderr, r.stderr[-3000:]
+
+
+def test_a_history_without_a_row_consolidates_into_an_empty_file(tmp_path):
+    """A flight that never started (the simulator gave up waiting for the autopilot): each
+    process still leaves its history, of no rows, and the readers read it."""
+    for name in ("sim", "autopilot"):
+        rundir.finish_stream(rundir.open_stream(tmp_path, name))
+    assert rundir.read_sim(tmp_path)[1].shape == (0, hc.N_SIM)
+    cols, ap, t = rundir.read_autopilot(tmp_path)
+    assert ap.shape == (0, sig.N_OUT) and t.shape == (0,) and rundir.missing_histories(tmp_path) == []

@@ -38,7 +38,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   gcs_alt_max_m: float = gs.ALT_MAX_M, gcs_link_timeout_s: float = 5.0,
                   param_file: str | None = None, allow_remote: bool = False,
                   signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
-                  hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE) -> int:
+                  hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE,
+                  tlog: bool = True, journal: bool = True) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
     ``protocol``: what the HIL link carries (sensors: HIL_SENSOR answered through the INS,
@@ -51,7 +52,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     ``signing_key``: (key, where it came from) of :func:`sitl.signing.load_signing_key` to sign and require
     signatures on every ground-station link. ``hil_peer``: the only (host, port) states are
     taken from (None: the first whose state is answered); ``hil_key``: sign and require
-    signatures on the HIL link (:mod:`sitl.hil_link`).
+    signatures on the HIL link (:mod:`sitl.hil_link`). ``tlog`` / ``journal`` False: no
+    gcs.tlog / autopilot_journal.bin in ``out_dir`` (the history is written all the same).
     """
     ep = endpoints.parse(hil_spec)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
@@ -83,17 +85,17 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
                            newest_only=not lockstep, expected_states=sc.steps, guard=guard)
     shell.hil_sock = link
-    if out_dir and station is not None:
+    if out_dir and station is not None and tlog:
         from telemetry.tlog import TlogWriter
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         # 64 KiB buffer: each flush (in a ground-station turn) is a short write
         shell.gcs_tlog = TlogWriter(Path(out_dir) / "gcs.tlog", buffering=1 << 16)
-    if out_dir:   # every call into the core, for saucer-sitl replay (telemetry.journal)
-        from telemetry import journal
+    if out_dir and journal:   # every call into the core, for saucer-sitl replay (telemetry.journal)
+        from telemetry import journal as jn
 
-        shell.journal = journal.JournalWriter(
-            Path(out_dir) / journal.FILENAME, {"scenario": rundir.jsonable(sc), "params": rundir.jsonable(params),
+        shell.journal = jn.JournalWriter(
+            Path(out_dir) / jn.FILENAME, {"scenario": rundir.jsonable(sc), "params": rundir.jsonable(params),
                                                "core": rundir.jsonable(core.options), "clock": "time.monotonic"},
             buffering=1 << 16)   # 64 KiB: each flush (after a reply) is a short write
     if out_dir:   # the history goes to disk a chunk at a time (telemetry.history_stream)
