@@ -16,7 +16,11 @@ Each Parquet field carries its unit in its metadata (``{"unit": "rad/s"}``, UDUN
 and the schema says which history it holds (``{"history": "sim"}``). float64 is stored as
 float64, so a run read back is bit-identical to the arrays written (NaN and -0.0 included).
 Files are written under a temporary name and renamed: a writer killed half-way leaves no
-truncated history. ``saucer-sitl export RUN_DIR --csv`` writes the CSV files this module
+truncated history. A process that streams its history as it flies (:func:`open_stream`,
+:mod:`telemetry.history_stream`) leaves ``sim.arrows`` / ``autopilot.arrows`` until its clean
+end makes the Parquet file of it; the readers here read such a stream (every complete chunk)
+when the Parquet file is absent, so a process killed outright loses only its last chunk.
+``saucer-sitl export RUN_DIR --csv`` writes the CSV files this module
 wrote before (sim.csv, autopilot.csv, autopilot_time.csv; :func:`write_csv`, repr precision,
 also bit-exact), and the readers still read a run directory of CSV files.
 """

@@ -17,8 +17,10 @@ Stopping: each child runs in its own process group and dies with the launcher
 (``PR_SET_PDEATHSIG``, Linux). SIGINT or SIGTERM to the launcher, or a child that exits
 before the simulator has finished (the message names it and how it ended), stops every
 child at once: SIGTERM to each group, SIGKILL to what is left after
-:data:`STOP_GRACE_S`; every child is reaped. What was flown is merged as usual when both
-histories were written; the status is 128 + the signal (130, 143), resp. 1.
+:data:`STOP_GRACE_S`; every child is reaped. The run directory is kept as the children left
+it, with one line saying what was flown, which child ended how (one killed outright by a
+signal is named) and what was kept (:mod:`sitl.flight.stopped`); the status is 128 + the
+signal (130, 143), resp. 1.
 """
 
 from __future__ import annotations
@@ -483,9 +485,15 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     summary["link"] = {"kind": link} | ({"baud": baud, "usb_frame_ms": usb_frame_ms} if link == "pty" else {})
     if (relay is not None or link == "pty") and (out / "relay_report.json").exists():
         summary["relay_report"] = json.loads((out / "relay_report.json").read_text())
-    if not realtime:       # lockstep: both histories row for row
-        simh, aph, ap_t = simh[i_sim], aph[i_ap], None if ap_t is None else ap_t[i_ap]
-    rundir.write(out, simh, aph, summary, config, ap_time_us=ap_t)
+    # every row paired (pair_rows keeps rows in order), both files consolidated by the children
+    whole = (len(i_sim) == len(simh) and len(i_ap) == len(aph) and (out / rundir.SIM_FILE).is_file()
+             and (out / rundir.AP_FILE).is_file())
+    if whole:              # the children's files are the histories already: not written again
+        rundir.write_facts(out, summary, config)
+    else:
+        if not realtime:   # lockstep: both histories row for row
+            simh, aph, ap_t = simh[i_sim], aph[i_ap], None if ap_t is None else ap_t[i_ap]
+        rundir.write(out, simh, aph, summary, config, ap_time_us=ap_t)
     if summary["diverged"] and status == 0:
         status = 1
     return summary, out, status
