@@ -60,7 +60,6 @@ from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
-from telemetry.history_stream import chunk_rows
 
 log = logging.getLogger("saucer-sitl.sim")
 _clock = time.perf_counter
@@ -496,7 +495,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         # the history goes to disk a chunk at a time (telemetry.history_stream): flat memory,
         # and a process killed outright leaves every chunk written
         shell.hist = rundir.open_stream(out_dir, "sim")
-        shell.hist_chunk = chunk_rows(core.period_us)
+        shell.hist_chunk = rundir.chunk_rows(core.period_us)
         shell.hist_next = shell.hist_chunk
     status = 0
     try:
@@ -514,8 +513,9 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     report = shell.report()
     if out_dir:
         shell.stream_history(final=True)
+        shell.hist.close()      # complete: the report next, then the Parquet file (a long one
+        rundir.write_simulator_report(out_dir, report)   # may outlast a stop's grace)
         rundir.finish_stream(shell.hist)
-        rundir.write_simulator_report(out_dir, report)
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"
              if 'drift_ms' in report else "")

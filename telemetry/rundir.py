@@ -240,6 +240,11 @@ def open_stream(run_dir: str | Path, history: str) -> hs.HistoryStream:
     return hs.HistoryStream(hs.stream_path(d / name), schema(history))
 
 
+def chunk_rows(period_us: int) -> int:
+    """Rows per chunk a shell writes to its stream (:data:`telemetry.history_stream.CHUNK_S`)."""
+    return hs.chunk_rows(period_us)
+
+
 def finish_stream(stream: hs.HistoryStream) -> Path:
     """The stream's Parquet file (sim.parquet or autopilot.parquet beside it), written from the
     stream in row groups; the stream file is removed."""

@@ -99,10 +99,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                                                "core": rundir.jsonable(core.options), "clock": "time.monotonic"},
             buffering=1 << 16)   # 64 KiB: each flush (after a reply) is a short write
     if out_dir:   # the history goes to disk a chunk at a time (telemetry.history_stream)
-        from telemetry.history_stream import chunk_rows
-
         shell.hist = rundir.open_stream(out_dir, "autopilot")
-        shell.hist_chunk_us = shell.hist_next_us = chunk_rows(sc.period_us) * sc.period_us
+        shell.hist_chunk_us = shell.hist_next_us = rundir.chunk_rows(sc.period_us) * sc.period_us
     t_warm = _clock()
     warm_up(sc, params, station.config if station is not None else None, signing=station is not None
             and station.signing is not None)
@@ -126,7 +124,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         shell.stream_history(final=True)
-        rundir.finish_stream(shell.hist)
+        shell.hist.close()      # complete: the report first, then the Parquet file (below)
         report = {"steps": core.states_answered,
                   "rejected": {k.value: v for k, v in core.rejected.items()} | shell.guard.counts(),
                   "hil_link": shell.guard.report(),
@@ -151,6 +149,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                 report["gcs"]["tlog"] = shell.gcs_tlog.stats()
             (d / "gcs_events.json").write_text(json.dumps(shell.events, indent=2) + "\n")
         (d / "autopilot_report.json").write_text(json.dumps(report, indent=2) + "\n")
+        rundir.finish_stream(shell.hist)   # a long history may outlast a stop's grace: the stream stays
     lat = shell.reply_latency.summary()
     print(f"autopilot: answered {core.states_answered} states" + (
         f" ({shell.superseded} superseded), reply latency p50 {lat['p50']:.3f} / p99 {lat['p99']:.3f} / "
