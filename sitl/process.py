@@ -1,22 +1,28 @@
 """The plant-simulator process: an asyncio shell around :class:`sitl.simulator.SimulatorCore`.
 
-Lockstep (default): send HIL_STATE for step k, advance as soon as the actuator for step k
-arrives (matched by time_usec), send step k+1 from the same callback. While waiting it
-re-sends the state every ``resend_s`` (a late-starting autopilot still gets it; the
-autopilot answers repeats idempotently) and gives up after ``timeout_s`` with a message
+The shell only feeds (aioquic's asyncio layer): each datagram goes to
+:meth:`~sitl.simulator.SimulatorCore.receive` with ``now``, the core's
+:meth:`~sitl.simulator.SimulatorCore.handle_timer` is called at its
+:meth:`~sitl.simulator.SimulatorCore.get_timer`, and after each what
+:meth:`~sitl.simulator.SimulatorCore.datagrams_to_send` gives is sent. When to re-send, when
+to tick, what a late tick means is the core's (:mod:`sitl.pacing`); the shell owns the
+socket, the clock (``time.perf_counter``: uvloop's ``loop.time()`` has millisecond
+resolution) and how precisely it wakes: real time sleeps to 1.5 ms before the deadline and
+yields to the loop until it (a reply already there is read first).
+
+Lockstep (default): the state for step k goes out, the actuator for step k (matched by
+time_usec) flies the period and step k+1 goes out from the same callback; an unanswered
+state is re-sent every ``resend_s``; the shell gives up after ``timeout_s`` with a message
 that names who waits for what.
 
-Real time: once the autopilot has answered the first state, re-send the then-current state
-and start the clock at that moment (an autopilot that starts slowly never begins the flight
-behind a backlog of ticks; the wait is reported as ``startup_wait_seconds``); then step on
-the wall clock (``time.perf_counter``: uvloop's ``loop.time()`` has millisecond resolution)
-at the control rate × ``speed``; the newest actuator is flown, one that has not arrived by
-the next tick is held and counted; tick lateness is recorded and reported as percentiles,
-and the final drift of simulated vs wall time is reported. The simulated clock is held to the wall clock: ticks
-missed while the process was not scheduled are flown back to back (each still sends its
-state; replies that miss them are held periods) until the clock has caught up, as a real
-vehicle's time does not stop. Only a stall longer than ``max_catchup_s`` re-bases the clock
-(a "slip", counted, its length reported): the machine, not the link, is then the problem.
+Real time: the clock starts with the first actuator (the wait is reported as
+``startup_wait_seconds``), then the core ticks at the control rate × ``speed``: the newest
+actuator is flown, one that has not arrived by the tick is held and counted; tick lateness
+is reported as percentiles, and the final drift of simulated vs wall time. The simulated
+clock is held to the wall clock: ticks missed while the process was not scheduled are
+flown back to back until it has caught up; only a stall longer than ``max_catchup_s``
+re-bases it (a "slip", counted, its length reported): the machine, not the link, is then
+the problem.
 
 Sensors mode (``protocol=Protocol.SENSORS``): each step's frames are the HIL_GPS when one is
 due and the HIL_SENSOR (:meth:`~sitl.simulator.SimulatorCore.frames`), sent and re-sent
@@ -24,9 +30,8 @@ together; the autopilot's reply answers the HIL_SENSOR. Everything else is as ab
 
 TIMESYNC requests from the autopilot are answered from the same callback (the core's
 :meth:`~sitl.simulator.SimulatorCore.datagrams_to_send`), with the simulation clock: lockstep
-t_k; real time the continuous clock on the line the ticks are scheduled on,
-k0 T + (wall − clock start) × speed (re-based with each slip), so a late tick's state reads
-as old as it is.
+t_k; real time the continuous clock on the line the ticks are scheduled on
+(:meth:`sitl.pacing.Pacer.sim_ns`), so a late tick's state reads as old as it is.
 
 Refused datagrams are counted per kind in the report and logged once per burst
 (:class:`sitl.link.ratelimit.BurstLog`). ``out_dir/hil.tlog`` records every frame sent and every
@@ -37,17 +42,13 @@ the report's ``tlog`` says how many were not written.
 
 from __future__ import annotations
 
-import array
 import asyncio
 import dataclasses
 import logging
-import math
 import signal
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from sitl import history as hc
 from sitl.link import endpoints, hil
@@ -56,6 +57,7 @@ from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
 from sitl.link.serial_link import check_serial_rate
 from sitl.link.signing import Signing
+from sitl.pacing import Pacing
 from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
@@ -74,16 +76,16 @@ class SimulationFailed(RuntimeError):
 
 
 class SimulatorShell:
-    def __init__(self, core: SimulatorCore, ep: endpoints.Endpoint, *, realtime: bool = False,
-                 speed: float = 1.0, timeout_s: float = 10.0, resend_s: float = 0.5,
+    def __init__(self, core: SimulatorCore, ep: endpoints.Endpoint, *, timeout_s: float = 10.0,
                  progress_s: float = 10.0, startup_timeout_s: float = 120.0, taps=(),
-                 max_catchup_s: float = 0.02, guard: HilLinkGuard | None = None, local_port: int = 0) -> None:
-        """``guard``: peer binding and signing of the HIL link (default: unsigned; bound to the
-        udpout target, or to the first peer a udpin simulator hears); ``local_port``: udpout
-        binds it (the launcher chose it and told the autopilot) instead of an ephemeral one."""
+                 guard: HilLinkGuard | None = None, local_port: int = 0) -> None:
+        """``core``: lockstep or real time, its pacing (:class:`sitl.pacing.Pacing`: speed,
+        catch-up, re-send period) its own; ``guard``: peer binding and signing of the HIL link
+        (default: unsigned; bound to the udpout target, or to the first peer a udpin simulator
+        hears); ``local_port``: udpout binds it (the launcher chose it and told the autopilot)
+        instead of an ephemeral one."""
         self.guard = guard if guard is not None else HilLinkGuard()
         self.local_port = local_port
-        self.max_catchup_s = max_catchup_s
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
         self.hist = None         # telemetry.history_stream.HistoryStream: the history, chunk by chunk
@@ -92,21 +94,19 @@ class SimulatorShell:
         self.startup_timeout_s = max(startup_timeout_s, timeout_s)
         self.core = core
         self.ep = ep
-        self.realtime = realtime
-        self.speed = speed
+        self.realtime = not core.lockstep
         self.timeout_s = timeout_s
-        self.resend_s = resend_s
+        self.resend_s = core.pacer.pacing.resend_s   # the watchdog's period (give-up, log lines)
         self.progress_every = max(1, int(round(progress_s * 1e6 / core.period_us)))
         # where states go: udpout's target, a serial device's one other end, or (udpin) learnt
         self.peer = (ep.host, ep.port) if ep.mode == "out" else ((ep.device, ep.baud) if ep.mode == "serial" else None)
         self.stream = ep.mode == "serial"   # a byte stream (serial): frames come through a parser
         self.sock = None          # the HIL socket (non-blocking; read from loop.add_reader)
-        self.core_s = 0.0         # wall time spent in the core (receive + state_frame) [s]
+        self.core_s = 0.0         # wall time spent in the core (receive + framing) [s]
         self.first_sent = float("nan")   # when the first state was last (re-)sent [perf_counter s]
         self.link_open = float("nan")    # when the first state was sent [perf_counter s]
         self.finished: asyncio.Future | None = None
         self.send_errors = 0
-        self.lateness_s = array.array("d")   # real time: tick lateness [s] (8 bytes a tick)
         self.last_progress_wall = 0.0
         self.waiting_logged = False
         self.next_startup_note_s = 0.0   # before the first reply: when to say it is still waiting
@@ -115,29 +115,37 @@ class SimulatorShell:
         self.burst = BurstLog("sim")
         self.tx_burst = BurstLog("sim", what="frame not sent")
         self.receive_errors = 0
-        self.resends = 0
         self.local = None
         # from the link opening to the state the first reply answered (lockstep) or to the
         # clock start (real time) [s]
         self.startup_wait_s = float("nan")
-        self.slips = 0            # real time: stalls longer than max_catchup_s, clock re-based
-        self.states_skipped = 0   # real time over serial: catch-up ticks whose state was not sent
-        self.catchup_ticks = 0    # real time: ticks flown more than one period late (catching up)
-        self.slipped_s = 0.0
-        self.clock_start = float("nan")   # real time: wall time [perf_counter s] of simulated k0·T
-        self.clock_k0 = 0
-        self._first_reply: asyncio.Future | None = None   # real time: set by the first actuator
+        self._sleeper: asyncio.Future | None = None   # the timer task's sleep, cut short by _rearm
+        self._armed: float | None = None              # the deadline it sleeps to [perf_counter s]
 
-    # -- lockstep ---------------------------------------------------------------------------
-    def send_state(self) -> None:
-        if self.core.k == 0:
-            self.first_sent = _clock()   # lockstep: the flight's clock starts with the answered state
-        if self.peer is not None and self.sock is not None:
-            t0 = _clock()
-            frames = self.core.frames()
-            self.core_s += _clock() - t0
-            for frame in frames:
-                self._send(frame)
+    # -- feeding the core -------------------------------------------------------------------
+    def _send_due(self) -> None:
+        """Send what the core hands out now (TIMESYNC answers, the current step's frames)."""
+        t0 = _clock()
+        out = self.core.datagrams_to_send()
+        self.core_s += _clock() - t0
+        if out and self.core.k == 0:
+            self.first_sent = t0   # lockstep: the flight's clock starts with the answered state
+        for frame in out:
+            self._send(frame)
+
+    def _stepped(self, k_before: int) -> None:
+        """After a core call: observers and the progress line when it flew a period."""
+        core = self.core
+        if core.k == k_before:
+            return
+        for tap in self.taps:
+            tap.on_step(core)
+        if core.k >= self.hist_next:
+            self.stream_history()
+        if core.k % self.progress_every == 0 and core.k:
+            row = core.history[core.k - 1]
+            print(f"sim t={row[hc.C_T] + core.period_us * 1e-6:7.1f} s  h={row[hc.C_H]:8.3f} m",
+                  file=sys.stderr, flush=True)
 
     def _send(self, frame: bytes) -> None:
         """Send one frame to the peer now (if known) and log it."""
@@ -152,14 +160,6 @@ class SimulatorShell:
                 print(line, file=sys.stderr, flush=True)
         if self.tlog is not None:
             self.tlog.write(frame)
-
-    def sim_now_ns(self, wall: float) -> int | None:
-        """Real time: the simulation clock at ``wall`` [perf_counter s] → [ns]; None before the
-        clock starts (the core then uses t_k: simulated time has not moved)."""
-        if math.isnan(self.clock_start):
-            return None
-        return int(round((self.clock_k0 * self.core.period_us * 1e-6
-                          + (wall - self.clock_start) * self.speed) * 1e9))
 
     def _on_readable(self) -> None:
         """The HIL socket is readable: take one datagram (the loop calls again while more wait).
@@ -201,24 +201,22 @@ class SimulatorShell:
             if line:
                 print(line, file=sys.stderr, flush=True)
             return
+        replies, k = core.replies, core.k
         try:
             t0 = _clock()
-            accepted = core.receive(frame, self.sim_now_ns(t0)) if self.realtime else core.receive(frame)
+            core.receive(frame, t0)
             self.core_s += _clock() - t0
         except Exception as exc:  # never let a bad datagram kill the loop
             self.receive_errors += 1
             log.error("receive path error (dropped): %r", exc)
             return
         if self.tlog is not None:   # before the next state is logged; refused ones up to a budget
-            if accepted or core.last_drop is None:
+            if core.last_drop is None:
                 self.tlog.write_datagram(data)
             else:
                 self.tlog.write_dropped(data)
-        if not accepted:
-            # a TIMESYNC answer is due now (only a datagram not taken can be a request; the
-            # actuator path stays one call)
-            for reply in core.datagrams_to_send():
-                self._send(reply)
+        if core.replies == replies:     # not an actuator: a TIMESYNC answer may be due now
+            self._send_due()
             if core.last_drop is not None:
                 line = self.burst.note(core.last_drop.value, time.monotonic())
                 if line:
@@ -229,21 +227,12 @@ class SimulatorShell:
             return
         self._bound(addr, "first actuator taken")
         self.last_progress_wall = time.monotonic()
-        if self._first_reply is not None and not self._first_reply.done():
-            self._first_reply.set_result(None)
-        for tap in self.taps:
-            tap.on_step(core)
-        if core.k >= self.hist_next:
-            self.stream_history()
-        if core.k % self.progress_every == 0 and core.k:
-            row = core.history[core.k - 1]
-            print(f"sim t={row[hc.C_T] + core.period_us * 1e-6:7.1f} s  h={row[hc.C_H]:8.3f} m",
-                  file=sys.stderr, flush=True)
-        if not self.realtime:
-            if core.done:
-                self._finish()
-            else:
-                self.send_state()
+        self._stepped(k)
+        self._send_due()
+        if core.done:
+            self._finish()
+        elif self.realtime:
+            self._rearm()                # the first actuator starts the clock: the first tick
 
     def stream_history(self, final: bool = False) -> None:
         """Write the rows flown since the last chunk to the history stream and give their
@@ -291,7 +280,8 @@ class SimulatorShell:
                 print(line, file=sys.stderr, flush=True)
             if idle >= self.resend_s and not self.realtime:
                 # once per stall; before the first reply every STARTUP_NOTE_S (an autopilot's
-                # first run compiles its kernels for a minute or more: one line, not one a resend)
+                # first run compiles its kernels for a minute or more: one line, not one a resend;
+                # the core re-sends the state, on its own timer)
                 due = self.core.k == 0 and idle >= self.next_startup_note_s
                 if not self.waiting_logged or due:
                     first = " (an autopilot starting for the first time compiles its kernels first)" if due else ""
@@ -300,69 +290,60 @@ class SimulatorShell:
                     self.waiting_logged = True
                     if due:
                         self.next_startup_note_s = idle + STARTUP_NOTE_S
-                self.resends += 1
-                self.send_state()
 
-    # -- real time -------------------------------------------------------------------------
-    async def _realtime_loop(self) -> None:
-        clock = time.perf_counter
-        core = self.core
-        period_wall = core.period_us * 1e-6 / self.speed
-        slip_s = self.max_catchup_s
-        self._first_reply = asyncio.get_running_loop().create_future()
-        while not core.fresh:                  # the clock starts with the first actuator
-            self.send_state()
+    # -- the core's timer -----------------------------------------------------------------
+    def _rearm(self) -> None:
+        """The core's deadline moved earlier than the one the timer task sleeps to: wake it
+        (a later one needs nothing: the task wakes, finds nothing due, and sleeps again)."""
+        when = self.core.get_timer()
+        if (self._sleeper is not None and not self._sleeper.done() and when is not None
+                and (self._armed is None or when < self._armed)):
+            self._sleeper.set_result(None)
+
+    async def _sleep_until(self, when: float) -> bool:
+        """Sleep until ``when`` [perf_counter s]; False when :meth:`_rearm` cut it short.
+
+        Real time sleeps to 1.5 ms before and yields to the loop until the deadline (asyncio's
+        timers are late by up to a millisecond), and yields once on an overrun, so a reply
+        already there is read before the tick; lockstep's re-send needs no such precision."""
+        loop = asyncio.get_running_loop()
+        wait = when - _clock() - (0.0015 if self.realtime else 0.0)
+        if wait > (0.0005 if self.realtime else 0.0):
+            fut = self._sleeper = loop.create_future()
+            self._armed = when
+            handle = loop.call_later(wait, lambda: fut.done() or fut.set_result(True))
             try:
-                await asyncio.wait_for(asyncio.shield(self._first_reply), min(self.resend_s, 0.05))
-            except asyncio.TimeoutError:
-                pass
-        # re-base on the first reply: send the then-current state again (the autopilot answers
-        # it as a repeat) and start the clock now, not at the re-send before the reply (which
-        # may be 50 ms or a slow start's whole backlog of re-sends ago)
-        self.send_state()
-        t0 = t_start = clock()
-        self.startup_wait_s = t0 - self.link_open
-        k0 = core.k
-        self.clock_start, self.clock_k0 = t0, k0
-        while not core.done:
-            deadline = t0 + (core.k - k0 + 1) * period_wall
-            now = clock()
-            if deadline - now > 0.002:
-                await asyncio.sleep(deadline - now - 0.0015)
+                if not await fut:
+                    return False
+            finally:
+                handle.cancel()
+                self._sleeper = self._armed = None
+        if self.realtime:
             yielded = False
-            while clock() < deadline:          # last ~1.5 ms: yield until the deadline
+            while _clock() < when:             # last ~1.5 ms: yield until the deadline
                 await asyncio.sleep(0)
                 yielded = True
             if not yielded:                    # overrun: read a reply already there first
                 await asyncio.sleep(0)
-            late = clock() - deadline
-            self.lateness_s.append(late)
-            if late > slip_s:
-                # stalled for longer than catching up is worth (a suspended or starved
-                # process): re-base the clock; the slip shows in the drift and is counted
-                t0 += late
-                self.clock_start = t0
-                self.slips += 1
-                self.slipped_s += late
-            elif late > period_wall:
-                self.catchup_ticks += 1
-            core.advance_holding()
-            for tap in self.taps:
-                tap.on_step(core)
-            if core.k >= self.hist_next:
-                self.stream_history()
-            if core.done:
-                break
-            if self.stream and clock() >= t0 + (core.k - k0 + 1) * period_wall:
-                # catching up over a serial line: the next tick is due already, so only its
-                # state goes on the wire. Each frame holds the line bytes x 10 / baud, and a
-                # backlog of superseded states would make the newest one late by all of them
-                # (on UDP a burst arrives at once and the autopilot answers the newest only)
-                self.states_skipped += 1
+        return True
+
+    async def _timer_loop(self) -> None:
+        """Call the core's :meth:`~sitl.simulator.SimulatorCore.handle_timer` at its
+        :meth:`~sitl.simulator.SimulatorCore.get_timer`, and send what it hands out."""
+        core = self.core
+        while not core.done and not self.finished.done():
+            when = core.get_timer()
+            if when is None or not await self._sleep_until(when):
+                if when is None:
+                    await asyncio.sleep(self.resend_s)
                 continue
-            self.send_state()
-        self.wall_s = clock() - t_start
-        self.drift_s = self.wall_s * self.speed - core.k * core.period_us * 1e-6
+            k = core.k
+            core.handle_timer(_clock())
+            self._stepped(k)
+            self._send_due()
+        if self.realtime and core.pacer.started:
+            self.wall_s = _clock() - core.pacer.started_s
+            self.drift_s = self.wall_s * core.pacer.pacing.speed - core.k * core.period_us * 1e-6
         self._finish()
 
     async def run(self) -> None:
@@ -381,17 +362,15 @@ class SimulatorShell:
         print(f"sim: HIL link {self.ep} from {where} ({exposure}), peer "
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first heartbeat'}, "
               f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}, "
-              f"{'real time x' + str(self.speed) if self.realtime else 'lockstep'}, "
+              f"{'real time x' + str(self.core.pacer.pacing.speed) if self.realtime else 'lockstep'}, "
               f"{self._protocol_line()}"
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
         if not self.stream and (line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0])):
             print(line, file=sys.stderr, flush=True)
-        tasks = [asyncio.ensure_future(self._watchdog())]
-        t0 = self.link_open = time.perf_counter()
-        if self.realtime:
-            tasks.append(asyncio.ensure_future(self._realtime_loop()))
-        else:
-            self.send_state()
+        t0 = self.link_open = _clock()
+        self.core.start(t0)
+        self._send_due()
+        tasks = [asyncio.ensure_future(self._watchdog()), asyncio.ensure_future(self._timer_loop())]
         try:
             await self.finished
         finally:
@@ -407,8 +386,10 @@ class SimulatorShell:
                 # (an autopilot still starting is not the loop's speed; that wait is reported
                 # apart as startup_wait_seconds)
                 start = self.first_sent if self.core.k > 0 else t0
-                self.wall_s = time.perf_counter() - start
+                self.wall_s = _clock() - start
                 self.startup_wait_s = start - t0
+            elif self.core.pacer.started:
+                self.startup_wait_s = self.core.pacer.started_s - t0
 
     def _protocol_line(self) -> str:
         su = self.core.suite
@@ -420,7 +401,7 @@ class SimulatorShell:
     def report(self) -> dict:
         r = {"steps": self.core.k, "replies": self.core.replies, "held_periods": self.core.held,
              "rejected": self.rejected(), "hil_link": self.guard.report(),
-             "receive_errors": self.receive_errors, "resends": self.resends,
+             "receive_errors": self.receive_errors, "resends": self.core.pacer.resends,
              "late_replies": self.core.late, "duplicate_replies": self.core.duplicates,
              "local_port": self.local[1] if self.local and not self.stream else None,
              "send_errors": self.send_errors, "wall_seconds": self.wall_s,
@@ -437,14 +418,8 @@ class SimulatorShell:
             r["serial"] = self.sock.report()
         if self.tlog is not None:
             r["tlog"] = self.tlog.stats()
-        if self.realtime and self.lateness_s:
-            lat = np.array(self.lateness_s) * 1e3
-            r.update({"speed": self.speed, "drift_ms": self.drift_s * 1e3, "slips": self.slips,
-                      "states_skipped": self.states_skipped,
-                      "catchup_ticks": self.catchup_ticks, "max_catchup_s": self.max_catchup_s,
-                      "slipped_ms": self.slipped_s * 1e3,
-                      "lateness_ms": {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99, 99.9)}
-                      | {"max": float(lat.max())}})
+        if self.realtime and self.core.pacer.lateness_s:
+            r.update({"drift_ms": self.drift_s * 1e3} | self.core.pacer.report())
         return r
 
 
@@ -476,14 +451,14 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     sensors = sc.sensors
     if gps_rate_hz is not None:
         sensors = dataclasses.replace(sensors, gps=sensors.gps.replace(rate_hz=gps_rate_hz))
+    pacing = Pacing(speed=speed, max_catchup_s=max_catchup_s, skip_superseded=ep.mode == "serial")
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
-                         protocol=protocol, sensors=sensors)
+                         protocol=protocol, sensors=sensors, pacing=pacing)
     warm_up(sc, protocol)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID)
-    shell = SimulatorShell(core, ep, realtime=realtime, speed=speed, timeout_s=timeout_s,
-                           startup_timeout_s=startup_timeout_s, taps=taps, max_catchup_s=max_catchup_s,
+    shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
                            guard=guard, local_port=local_port)
     shell.sock = link
     if out_dir:

@@ -6,8 +6,13 @@ With ``protocol=Protocol.SENSORS`` it emits what a real flight controller in HIL
 instead: one ``HIL_SENSOR`` per step from the sensor models of :mod:`sitl.sensors` and,
 when due, one ``HIL_GPS`` (sent before the step's HIL_SENSOR); the autopilot answers the
 HIL_SENSOR. The plant, its truth history and the lockstep exchange are the same in both.
-``SimulatorCore`` takes datagrams and returns datagrams; it never touches a socket or a
-clock, so tests fly it against the autopilot core in memory and the asyncio shell
+``SimulatorCore`` has the shape of aioquic's connection and of
+:class:`autopilot.core.AutopilotCore`: :meth:`~SimulatorCore.receive` takes a datagram and
+the shell's ``now``, :meth:`~SimulatorCore.datagrams_to_send` gives what to send,
+:meth:`~SimulatorCore.get_timer` says when it wants to be woken and
+:meth:`~SimulatorCore.handle_timer` is that wake-up (the lockstep re-send and the
+real-time tick policy: :mod:`sitl.pacing`). It never touches a socket or a clock, so tests
+fly it against the autopilot core in memory with literal times and the asyncio shell
 (:mod:`sitl.process`) flies it over UDP, bit for bit the same.
 """
 
@@ -23,6 +28,7 @@ from sitl import history as hc
 from sitl import sensors
 from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
 from sitl.link import hil
+from sitl.pacing import Pacer, Pacing
 from sitl.plant import (
     H_MAX_S,
     TRUTH_D_MU,
@@ -197,17 +203,24 @@ class SimulatorCore:
     real time does not re-sense when an actuator arrives between ticks. ``sensors``: the
     suite's parameters (default: the scenario's). Sequence numbers count the frames sent.
 
-    Lockstep protocol: :meth:`state_frame` gives the HIL_STATE for the current step;
-    :meth:`receive` takes a datagram and returns True when it was the actuator reply for the
-    current step (matched by time_usec), after which the plant has advanced one period.
-    Real time: :meth:`receive` takes the newest actuator; :meth:`advance_holding` advances
-    one period on the wall clock's tick, with the last actuator when no new one came.
-    Every refused datagram is counted in ``rejected`` under its :class:`sitl.link.hil.Drop` kind.
+    The shell's side (aioquic's): :meth:`start` when the link opens, :meth:`receive` for
+    each datagram, :meth:`handle_timer` at :meth:`get_timer`, and after each of them
+    :meth:`datagrams_to_send` drained onto the wire; ``now`` is the shell's clock [s]
+    (``pacing``: :class:`sitl.pacing.Pacing`, the re-send period and the real-time clock's
+    speed and catch-up). Lockstep: the reply for the current step (matched by time_usec)
+    flies the period at once and the next step's state is due; an unanswered state is
+    re-sent. Real time: :meth:`receive` takes the newest actuator (the first one starts the
+    clock); the tick (:meth:`handle_timer`) flies one period with the last actuator, a held
+    one when no new one came (:meth:`advance_holding`, the step itself, which a shell with
+    its own clock, a HITL board's, calls directly). :meth:`state_frame` / :meth:`frames`
+    read the current step's frames (in-memory loops feed them to an autopilot core
+    directly). Every refused datagram is counted in ``rejected`` under its
+    :class:`sitl.link.hil.Drop` kind; each actuator taken in ``replies``.
 
     TIMESYNC (MAVLink time synchronisation, as PX4's simulator answers it): a request
     (tc1 = 0) from the autopilot is answered at once with tc1 = the simulation clock [ns] and
-    ts1 echoed; the answer waits in :meth:`datagrams_to_send`, which the shell drains and sends
-    after each datagram the core did not take as an actuator (a TIMESYNC never is one).
+    ts1 echoed (real time: tc1 on the tick clock's continuous line, :meth:`sitl.pacing.Pacer.sim_ns`);
+    the answer waits in :meth:`datagrams_to_send`.
     Answers change nothing else: a flight is the same to the bit with or without requests.
 
     Control age: each period flown records ``t_k − time_usec`` of the actuator flown over it
@@ -219,7 +232,8 @@ class SimulatorCore:
                  compid: int = hil.SIM_COMPID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
                  autopilot_compid: int = hil.AUTOPILOT_COMPID,
-                 protocol: hil.Protocol = hil.Protocol.STATE, sensors: SensorParams | None = None) -> None:
+                 protocol: hil.Protocol = hil.Protocol.STATE, sensors: SensorParams | None = None,
+                 pacing: Pacing | None = None) -> None:
         self.scenario = sc
         self.protocol = hil.Protocol(protocol)
         self.p = sc.aircraft.to_array()
@@ -255,6 +269,8 @@ class SimulatorCore:
         self._ids = np.array([0, sysid, compid], dtype=np.int64)   # [k, sysid, compid]
         self.timesync_answered = 0   # TIMESYNC requests answered
         self._outbox: list[bytes] = []   # TIMESYNC answers the shell has not sent yet
+        self._send_due = False           # the current step's frames are to be sent (drained)
+        self.pacer = Pacer(self.period_us, pacing or Pacing(), lockstep)   # when to wake (sitl.pacing)
         # age of the actuator flown over each period [µs]; lockstep flies the reply to its own
         # state, so 0 without a write per step; real time: NaN until an actuator is flown
         self.control_age_us = np.zeros(self.steps) if lockstep else np.full(self.steps, np.nan)
@@ -307,12 +323,86 @@ class SimulatorCore:
         self._gps_frame = self._buf_gps[:n_gps].tobytes() if n_gps else None
         self.frames_framed += 2 if n_gps else 1
 
-    def receive(self, data: bytes, now_sim_ns: int | None = None) -> bool:
+    # -- the shell's side: start, receive, timers, what to send ------------------------------
+    def start(self, now: float) -> None:
+        """The link is open at ``now`` [s of the shell's clock]: the first state is due, and
+        re-sent until answered (:mod:`sitl.pacing`)."""
+        self._send_due = True
+        self.pacer.sent(now)
+
+    def get_timer(self) -> float | None:
+        """When :meth:`handle_timer` is to be called next [s of the shell's clock]: the
+        re-send of an unanswered state (lockstep; real time before the clock starts), or the
+        next tick (real time); None when the flight is over or nothing was sent yet."""
+        if self.done:
+            return None
+        if not self.pacer.started:
+            return self.pacer.resend_at
+        return self.pacer.deadline(self.k)
+
+    def handle_timer(self, now: float) -> None:
+        """The shell's wake-up at ``now`` [s] (early or late; early does nothing): re-send the
+        unanswered state when due, or (real time) fly the tick — its lateness booked, the
+        clock re-based after a stall (:meth:`sitl.pacing.Pacer.tick`), one period flown on the
+        newest actuator or a held one — and make the next step's frames due (a catch-up tick
+        over a byte stream whose successor is due already sends none)."""
+        p = self.pacer
+        if self.done:
+            return
+        if not p.started:
+            if p.resend_at is not None and now >= p.resend_at:
+                self._send_due = True
+                p.resends += 1
+                p.sent(now)
+            return
+        deadline = p.deadline(self.k)
+        if now < deadline:
+            return
+        p.tick(now, deadline)
+        self.advance_holding()
+        if self.done:
+            return
+        if p.pacing.skip_superseded and now >= p.deadline(self.k):
+            p.states_skipped += 1
+        else:
+            self._send_due = True
+
+    def datagrams_to_send(self) -> list[bytes]:
+        """What the shell sends now, oldest first: TIMESYNC answers due, then the current
+        step's frames (:meth:`frames`) when they are due (a step flown, a re-send, the start)."""
+        out, self._outbox = self._outbox, []
+        if self._send_due:
+            self._send_due = False
+            out.extend(self.frames())
+        return out
+
+    def receive(self, data: bytes, now: float | None = None) -> None:
+        """Take one datagram at ``now`` [s of the shell's clock] (never raises); what it
+        causes waits in :meth:`datagrams_to_send` (the next state in lockstep, the re-based
+        state when real time's clock starts, a TIMESYNC answer). ``now`` None: no clock (an
+        in-memory loop that steps the core itself): real time's clock does not start.
+
+        TIMESYNC's tc1 is the simulation clock at arrival: lockstep t_k, the time of the
+        current step (simulation time moves only with the steps); real time the tick
+        clock's continuous line at ``now`` (t_k before the clock starts).
+        """
+        lockstep = self.lockstep
+        now_sim_ns = None if lockstep or now is None else self.pacer.sim_ns(now)
+        if not self._take(data, now_sim_ns):
+            return
+        if lockstep:
+            self._send_due = not self.done
+            if now is not None:
+                self.pacer.sent(now)
+        elif now is not None and not self.pacer.started:
+            self.pacer.start(now, self.k)          # the clock starts with the first actuator:
+            self._send_due = True                  # the then-current state goes again
+
+    def _take(self, data: bytes, now_sim_ns: int | None = None) -> bool:
         """Take one datagram; True when it was taken as the actuator (never raises).
 
-        ``now_sim_ns``: the simulation clock at arrival [ns], the tc1 of a TIMESYNC answer
-        (real time: the shell's continuous clock between ticks); None: t_k, the time of the
-        current step (lockstep, where simulation time moves only with the steps).
+        ``now_sim_ns``: the simulation clock at arrival [ns], the tc1 of a TIMESYNC answer;
+        None: t_k, the time of the current step.
 
         Checks, in order, each refusal counted under its :class:`sitl.link.hil.Drop` kind: framing
         (:func:`sitl.link.hil.decode`), message (HIL_ACTUATOR_CONTROLS; a heartbeat is ignored
@@ -389,11 +479,6 @@ class SimulatorCore:
         now = self.t_us * 1000 if now_sim_ns is None else int(now_sim_ns)
         self._outbox.append(hil.encode_timesync(max(now, 1), ts1, self.k, self.sysid, self.compid))
         self.timesync_answered += 1
-
-    def datagrams_to_send(self) -> list[bytes]:
-        """TIMESYNC answers due since the last call, oldest first (the shell sends them now)."""
-        out, self._outbox = self._outbox, []
-        return out
 
     def _refuse(self, kind: hil.Drop) -> bool:
         self.rejected[kind] += 1

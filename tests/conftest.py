@@ -34,3 +34,11 @@ def env():
     e = dict(os.environ)
     e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
     return e
+
+
+def took(sim, data: bytes, now: float | None = None) -> bool:
+    """Feed ``data`` to a :class:`sitl.simulator.SimulatorCore`; True when it was taken as the
+    actuator (the core's ``replies`` counted it: ``receive`` returns nothing, aioquic's shape)."""
+    n = sim.replies
+    sim.receive(data, now)
+    return sim.replies == n + 1

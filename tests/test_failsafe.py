@@ -17,7 +17,7 @@ import threading
 
 import numpy as np
 import pytest
-from conftest import cli
+from conftest import cli, took
 
 from autopilot import signals as sig
 from autopilot.controller import ControllerKind, ControllerParams
@@ -67,7 +67,7 @@ class RealTime:
             assert reply is not None
             self.sent.append(_delta(reply, self.ap.cmap))
             if actuators:
-                assert self.sim.receive(reply)
+                assert took(self.sim, reply)
         trim = self.ap.handle_timer(t)
         if trim is not None:
             self.sent.append(_delta(trim, self.ap.cmap))
@@ -106,7 +106,7 @@ def test_stale_timeout_fires_at_the_configured_time_and_holds_trim():
     for _ in range(300):
         sim.advance_holding()
     held = sim.held
-    assert sim.receive(trim)
+    assert took(sim, trim)
     sim.advance_holding()
     assert sim.u[0] == pytest.approx(u[0], abs=0) and sim.late == 1
     for _ in range(10):
@@ -132,11 +132,11 @@ def test_lockstep_stale_is_reported_but_sends_nothing_and_changes_nothing():
             assert ap.handle_timer(t) is None and ap.stale and ap.get_timer() is None
             again = ap.receive(sim.state_frame(), t)     # its re-send: a repeat, answered alike
             assert again == delayed and ap.repeats == 1 and not ap.stale
-            assert sim.receive(again)
-            assert sim.receive(delayed) is False and sim.duplicates == 1   # the late copy: benign
+            assert took(sim, again)
+            assert not took(sim, delayed) and sim.duplicates == 1   # the late copy: benign
             continue
         reply = ap.receive(sim.state_frame(), t)
-        assert sim.receive(reply)
+        assert took(sim, reply)
         t += 1e-4
     assert not ap.stale and ap.stale_events == 1 and ap.reinits == 0
     assert np.array_equal(sim.flown(), ref.sim) and np.array_equal(ap.history(), ref.ap)
@@ -200,12 +200,12 @@ def test_joining_a_flight_in_progress_fades_in_from_trim():
     sc = _sc(20.0)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
     while sim.k < 10000:
-        assert sim.receive(ap.receive(sim.state_frame()))
+        assert took(sim, ap.receive(sim.state_frame()))
     last = ap.rows[-1][sig.DELTA1]
     new = AutopilotCore(ControllerParams(), sc)
     deltas = [last]
     while not sim.done:
-        assert sim.receive(new.receive(sim.state_frame()))
+        assert took(sim, new.receive(sim.state_frame()))
         deltas.append(new.rows[-1][sig.DELTA1])
     assert new.reinits == 1 and not sim.diverged and sim.k == sc.steps
     trim = trim_elevator_rad(sc)
@@ -247,7 +247,7 @@ def test_nan_or_diverging_state_inside_the_controller_never_reaches_the_actuator
     assert ap.failsafe_report()["fault"] == fault.name.lower()
     assert any("FAULT" in e for e in ap.pop_events())
     assert np.all(np.isfinite(ap.rows[-1]))
-    assert sim.receive(reply)
+    assert took(sim, reply)
     deltas = [held]
     while not sim.done:
         sim.receive(ap.receive(sim.state_frame()))
@@ -287,13 +287,13 @@ def test_real_time_simulator_holds_the_last_actuator_and_takes_the_newest_reply(
         replies.append(ap.receive(sim.state_frame()))
         sim.advance_holding()
     assert sim.held == 5 and sim.replies == 0        # nothing arrived: five held periods
-    assert sim.receive(replies[3])                   # a late reply (step 3 at step 5): taken
+    assert took(sim, replies[3])                   # a late reply (step 3 at step 5): taken
     assert sim.late == 1 and sim.fresh
-    assert not sim.receive(replies[3]) and sim.duplicates == 1          # the same again: benign
-    assert not sim.receive(replies[1]) and sim.last_drop is Drop.STALE_TIME   # older: refused
+    assert not took(sim, replies[3]) and sim.duplicates == 1          # the same again: benign
+    assert not took(sim, replies[1]) and sim.last_drop is Drop.STALE_TIME   # older: refused
     future = hil.encode_hil_actuator_controls(sim.t_us + 1000, [0.0] * 16, 0, 0, 0,
                                               hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
-    assert not sim.receive(future) and sim.last_drop is Drop.STALE_TIME
+    assert not took(sim, future) and sim.last_drop is Drop.STALE_TIME
     u = sim.u.copy()
     sim.advance_holding()
     assert sim.held == 5                             # this period flew the late reply

@@ -26,7 +26,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from conftest import cli
+from conftest import cli, took
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v10 import common as m1
@@ -249,7 +249,7 @@ def test_cores_refuse_and_count_every_hostile_datagram(batch):
             assert ap.receive(data, 1.0) is None
             assert ap.last_drop is EXPECT[kind], kind
         else:
-            assert sim.receive(data) is False
+            assert not took(sim, data)
             assert sim.last_drop is EXPECT[kind], kind
         expected[target][EXPECT[kind]] += 1
     assert sim.rejected - before_sim[3] == expected[SIM]
@@ -268,7 +268,7 @@ def test_cores_never_raise_on_arbitrary_bytes(data):
         _CORES["raw"] = _primed_cores()
     sim, ap = _CORES["raw"]
     assert ap.receive(data) is None          # random bytes are never a valid frame (CRC)
-    assert sim.receive(data) is False
+    assert not took(sim, data)
 
 
 def test_state_bounds_are_inclusive_and_one_past_is_refused():

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import cli
+from conftest import cli, took
 
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
@@ -315,7 +315,7 @@ def replay(sc, params: ControllerParams, events: list[dict]):
                 ap.set_params(params)
             else:
                 ap.set_altitude_target(e["alt_m"])
-        assert sim.receive(ap.receive(sim.state_frame()))
+        assert took(sim, ap.receive(sim.state_frame()))
     return sim.flown(), ap.history()
 
 

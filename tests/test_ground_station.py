@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import took
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
@@ -103,7 +104,7 @@ class Rig:
         for _ in range(n):
             frame = self.sim.state_frame()
             reply = self.core.receive(frame, self.now if clock else None)
-            assert self.sim.receive(reply)
+            assert took(self.sim, reply)
 
     def take(self, link=0, type_=None):
         """Messages received on ``link`` (of one type, the others stay), oldest first."""

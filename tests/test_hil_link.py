@@ -10,6 +10,7 @@ import dataclasses
 import hashlib
 
 import numpy as np
+from conftest import took
 from pymavlink.dialects.v20 import common as mav
 
 from autopilot.controller import ControllerParams
@@ -107,7 +108,7 @@ def fly_through_guards(sc, key: bytes | None, spoof: bool) -> tuple[np.ndarray, 
             assert g_sim.accept(fake_controls, SPOOF, now) is None
         state = g_ap.accept(g_sim.seal(sim.state_frame(), now), SIM, now)
         reply = ap.receive(state, now)
-        assert sim.receive(g_sim.accept(g_ap.seal(reply, now), AP, now))
+        assert took(sim, g_sim.accept(g_ap.seal(reply, now), AP, now))
     return sim.flown(), ap.history(), g_sim.counts(), g_ap.counts()
 
 

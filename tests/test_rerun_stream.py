@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import took
 
 from autopilot import signals as sig
 from autopilot.controller import ControllerParams
@@ -161,7 +162,7 @@ def test_autopilot_tap_ignores_repeated_states_and_sim_tap_reads_the_history(tmp
         atap.on_step(ap)
         reply = ap.receive(frame)          # the simulator re-sent the same state
         atap.on_step(ap)
-        assert sim.receive(reply)
+        assert took(sim, reply)
         stap.on_step(sim)
     stap.close()
     atap.close()
@@ -253,7 +254,7 @@ def test_autopilot_progress_line_feeds_the_bar_its_tracking_error(capsys):
     shell.next_progress_us = 200_000
     lines = []
     while not sim.done:
-        assert sim.receive(ap.receive(sim.state_frame(), 0.0))
+        assert took(sim, ap.receive(sim.state_frame(), 0.0))
         if ap.last_time_usec >= shell.next_progress_us:
             shell.progress_line()
             lines.append(capsys.readouterr().err)

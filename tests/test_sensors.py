@@ -10,6 +10,7 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from conftest import took
 
 from sitl import geodesy, scenario
 from sitl.aircraft import DEG, MU, N_STATE, P_V, THETA, TRACK, Q
@@ -151,8 +152,8 @@ def test_noiseless_sensors_flight_reads_the_plant_exactly_and_flies_the_same_pla
         c[0] = 0.1 * math.sin(sim.k * 0.01)                                # some elevator
         reply = hil.encode_hil_actuator_controls(t, c, hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP, 0,
                                                  hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
-        assert ref.state_frame() and ref.receive(reply)
-        assert sim.receive(reply)
+        assert ref.state_frame() and took(ref, reply)
+        assert took(sim, reply)
     assert fixes == 15
     assert np.array_equal(sim.flown(), ref.flown())
 
@@ -287,7 +288,7 @@ def test_same_seed_same_frames_other_seed_other_noise_gps_rate_leaves_imu_alone(
             out += sim.frames()
             c = hil.encode_hil_actuator_controls(sim.t_us, np.zeros(16), hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP,
                                                  0, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
-            assert sim.frames() == sim.frames() and sim.receive(c)
+            assert sim.frames() == sim.frames() and took(sim, c)
         return out
 
     a, b = fly(SensorParams(seed=7)), fly(SensorParams(seed=7))
@@ -341,10 +342,10 @@ def test_sensors_mode_lockstep_and_real_time_exchange():
     assert len(first) == 2 and first[0][7] == hil.HIL_GPS.msgid and first[1] == sim.state_frame()
     ap = (hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
     late = hil.encode_hil_actuator_controls(1000, np.zeros(16), hil.MODE_ARMED_HIL, 1, 0, *ap)
-    assert not sim.receive(late) and sim.last_drop is hil.Drop.STALE_TIME and sim.k == 0
+    assert not took(sim, late) and sim.last_drop is hil.Drop.STALE_TIME and sim.k == 0
     assert sim.frames() == first                                         # a re-send: same bytes
     ok = hil.encode_hil_actuator_controls(0, np.zeros(16), hil.MODE_ARMED_HIL, 1, 0, *ap)
-    assert sim.receive(ok) and sim.k == 1 and len(sim.frames()) == 1
+    assert took(sim, ok) and sim.k == 1 and len(sim.frames()) == 1
     assert hil.decode_hil_sensor(sim.state_frame(), 1, 200)[1] == 1000
     # real time: the period is flown on the tick, a fix every 100 steps
     rt = SimulatorCore(sc, protocol=Protocol.SENSORS, lockstep=False)

@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import took
 
 from autopilot import ins
 from autopilot import signals as sig
@@ -41,7 +42,7 @@ def fly(ap: AutopilotCore, sim: SimulatorCore, record=None, steps: int | None = 
             if record is not None:
                 record(0.0, f, got)
             reply = got or reply
-        assert reply is not None and sim.receive(reply)
+        assert reply is not None and took(sim, reply)
         n += 1
 
 
@@ -60,7 +61,7 @@ def test_sensor_samples_are_answered_and_fixes_are_not():
             else:
                 replies += got is not None
                 reply = got
-        assert sim.receive(reply)
+        assert took(sim, reply)
     assert replies == sc.steps == len(ap.rows)
     # fixes at 0, 0.1, ..., 0.4 s; the first comes before the first sample: nothing to fuse into
     assert fixes == 5 and ap.gps_fixes == 4 and ap.ignored == {"HIL_GPS": 1}

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import took
 from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.controller import ControllerParams
@@ -41,9 +42,10 @@ def test_timesync_request_is_answered_with_the_simulation_clock_and_ts1_echoed_e
     sc = _sc(1.0)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
     for _ in range(3):                                   # lockstep: simulation time is t_k
-        assert sim.receive(ap.receive(sim.state_frame()))
+        assert took(sim, ap.receive(sim.state_frame()))
     ts1 = 2**62 + 12345                                  # past 2^53: a float64 would round it
-    assert not sim.receive(_request(ts1, seq=9))
+    assert sim.datagrams_to_send() == [sim.state_frame()]   # the next state is due (and only once)
+    assert not took(sim, _request(ts1, seq=9))
     assert sim.last_drop is None and sum(sim.rejected.values()) == 0 and sim.k == 3
     (answer,) = sim.datagrams_to_send()
     m = _parse(answer)
@@ -54,24 +56,29 @@ def test_timesync_request_is_answered_with_the_simulation_clock_and_ts1_echoed_e
     # the autopilot's side of the link reads it as a TIMESYNC from its simulator
     code, _, v = hil.decode_state(answer, hil.SIM_SYSID, hil.SIM_COMPID)
     assert code == hil.TIMESYNC_CODE and v[0] == 3e6
-    # real time: the shell's continuous clock between ticks, as given
-    rt = SimulatorCore(sc, lockstep=False)
-    rt.receive(_request(5), now_sim_ns=1_234_567)
+    # real time: t_k before the clock starts; then the tick clock's continuous line at `now`
+    rt, ap = SimulatorCore(sc, lockstep=False), AutopilotCore(ControllerParams(), sc, lockstep=False)
+    rt.start(100.0)
+    rt.receive(_request(4), 100.02)
+    assert _parse(rt.datagrams_to_send()[0]).tc1 == 1            # t_0 = 0 ns, sent as 1 ns
+    rt.receive(ap.receive(rt.state_frame(), 0.0), 100.5)         # the first actuator: the clock starts
+    rt.datagrams_to_send()
+    rt.receive(_request(5), 100.5 + 0.001_234_567)
     assert _parse(rt.datagrams_to_send()[0]).tc1 == 1_234_567
 
 
 def test_timesync_at_time_zero_answers_1_ns_since_tc1_0_marks_a_request():
     sim = SimulatorCore(_sc(1.0))
     sim.receive(_request(77))
-    sim.receive(_request(78), now_sim_ns=0)
+    sim.receive(_request(78), 3.0)                       # lockstep: t_k whatever the shell's clock
     assert [(_parse(a).tc1, _parse(a).ts1) for a in sim.datagrams_to_send()] == [(1, 77), (1, 78)]
 
 
 def test_timesync_answers_and_strangers_are_not_answered():
     sim = SimulatorCore(_sc(1.0))
-    assert not sim.receive(hil.encode_timesync(5_000, 77, 0, *AP))     # an answer (tc1 != 0): ignored
+    assert not took(sim, hil.encode_timesync(5_000, 77, 0, *AP))     # an answer (tc1 != 0): ignored
     assert sim.last_drop is None and sum(sim.rejected.values()) == 0
-    assert not sim.receive(hil.encode_timesync(0, 77, 0, 42, 1))       # a request from another system
+    assert not took(sim, hil.encode_timesync(0, 77, 0, 42, 1))       # a request from another system
     assert sim.last_drop is Drop.WRONG_SOURCE and sim.rejected[Drop.WRONG_SOURCE] == 1
     assert sim.datagrams_to_send() == [] and sim.timesync_answered == 0
 
@@ -81,14 +88,16 @@ def test_lockstep_flight_is_bit_identical_with_timesync_requests():
     ref = in_process.fly(sc)
     sim, ap = SimulatorCore(sc), AutopilotCore(ControllerParams(), sc)
     answers = 0
+    sim.start(0.0)
     while not sim.done:
-        reply = ap.receive(sim.state_frame())
+        (state,) = sim.datagrams_to_send()               # the core hands out each state once
+        reply = ap.receive(state)
         if sim.k % 100 == 7:                             # ~10 Hz, between a state and its reply
-            assert not sim.receive(_request(sim.k))
+            assert not took(sim, _request(sim.k))
             (a,) = sim.datagrams_to_send()
             assert ap.receive(a) is None                 # the autopilot ignores the answer today
             answers += 1
-        assert sim.receive(reply)
+        assert took(sim, reply)
     assert answers == sim.timesync_answered == 20
     assert np.array_equal(sim.flown(), ref.sim) and np.array_equal(ap.history(), ref.ap)
 
@@ -105,11 +114,11 @@ def test_real_time_flight_is_bit_identical_with_timesync_requests():
             t = sim.t_us * 1e-6
             states.append(sim.state_frame())
             reply = ap.receive(states[-1], t)
-            if requests and sim.k % 3 == 0:
-                sim.receive(_request(sim.k), now_sim_ns=sim.t_us * 1000 + 10)
-            sim.receive(reply)
+            if requests and sim.k % 3 == 0:                  # (tc1: t_k before the clock starts)
+                sim.receive(_request(sim.k), t + 10e-9)
+            sim.receive(reply, t)                            # the first one starts the clock at 0
             if requests and sim.k % 5 == 0:
-                sim.receive(_request(sim.k), now_sim_ns=sim.t_us * 1000 + 900)
+                sim.receive(_request(sim.k), t + 900e-9)
             sim.advance_holding()
         return sim.flown(), states
 

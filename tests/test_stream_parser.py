@@ -19,6 +19,7 @@ import random
 
 import numpy as np
 import pytest
+from conftest import took
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v10 import common as m1
@@ -407,5 +408,5 @@ def test_lockstep_loop_through_parsers_flies_the_clean_flight():
         replies = [r for piece in reads(sim.state_frame()) for g in to_ap.feed(piece)
                    if (r := ap.receive(g)) is not None]
         assert len(replies) == 1
-        assert sum(sim.receive(g) for piece in reads(replies[0]) for g in to_sim.feed(piece)) == 1
+        assert sum(took(sim, g) for piece in reads(replies[0]) for g in to_sim.feed(piece)) == 1
     assert np.array_equal(sim.flown(), clean.sim) and np.array_equal(ap.history(), clean.ap)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pymavlink
+from conftest import took
 from pymavlink import mavutil
 from pymavlink.dialects.v10 import common as m1
 from pymavlink.dialects.v20 import common as m2
@@ -34,7 +35,7 @@ def hil_link(tmp_path: Path, steps: int = 50) -> tuple[Path, list[tuple[bytes, b
             log.write(state, T0_US + 1000 * k)
             reply = ap.receive(state)
             log.write_datagram(reply, T0_US + 1000 * k + 400)
-            assert sim.receive(reply)
+            assert took(sim, reply)
             pairs.append((state, reply))
         assert log.frames == 2 * steps
     return path, pairs

@@ -322,10 +322,10 @@ def _echo_sim_core(frame: bytes, steps: int):
         def frames(self) -> list[bytes]:
             return [frame]
 
-        def receive(self, data: bytes) -> bool:
+        def receive(self, data: bytes, now: float | None = None) -> None:
             self.k += 1
             self.replies += 1
-            return True
+            self._send_due = not self.done      # the next "state" goes out (the core's shape)
 
     sc = load()
     return EchoSimCore(dataclasses.replace(sc, duration_s=steps * sc.period_us * 1e-6))

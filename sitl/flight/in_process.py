@@ -124,7 +124,10 @@ def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H
         if reply is None and ap.last_drop in (hil.Drop.OUT_OF_RANGE, hil.Drop.NOT_FINITE):
             is_diverged = True       # the aircraft left what a HIL_STATE (HIL_SENSOR) can carry: a divergence
             break
-        if reply is None or not sim.receive(reply):
+        k = sim.k
+        if reply is not None:
+            sim.receive(reply)           # lockstep: the reply flies the period (nothing to drain)
+        if sim.k == k:
             raise RuntimeError(f"in-process HIL exchange failed at step {sim.k}")
         for tap in taps_a:
             tap.on_step(ap)

@@ -17,8 +17,10 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     Both cores run as in the processes (simulator in real-time mode, autopilot without the
     lockstep flag, its stale-stream timer driven), on the simulation clock with exact
     delays: a discrete-event loop, deterministic for a seed, no sockets and no machine load.
-    A datagram due exactly at a tick is delivered before it. As the shell, the simulator
-    re-sends its state every 50 ms until the first actuator arrives, then re-sends the
+    A datagram due exactly at a tick is delivered before it. The simulator core is driven as
+    its shell drives it (:meth:`~sitl.simulator.SimulatorCore.get_timer` /
+    :meth:`~sitl.simulator.SimulatorCore.handle_timer`, what it hands out posted at once):
+    it re-sends its state every 50 ms until the first actuator arrives, then re-sends the
     then-current state and starts its clock at that instant; TIMESYNC answers go back at once,
     stamped with the continuous simulation clock. ``core_options`` go to
     :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``).
@@ -31,10 +33,8 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     sim = SimulatorCore(sc, lockstep=False)
     ap = AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
     relay = RelayCore(up, down, seed)
-    period = sc.period_us * 1e-6
     heap: list = []
     seq = 0
-    clock: list[float] = []           # [t0, k0 T] once the simulator's clock runs
 
     def post(direction, data, now):
         nonlocal seq
@@ -42,10 +42,17 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
             heapq.heappush(heap, (t, seq, direction, data))
             seq += 1
 
-    def deliver_until(t_end, until_fresh=False):
-        """Deliver what is due by ``t_end``; with ``until_fresh`` stop at the datagram that
-        brings the first actuator and return its time."""
-        while heap and heap[0][0] <= t_end + 1e-9:
+    def send(now):
+        for frame in sim.datagrams_to_send():
+            post(UP, frame, now)
+
+    # as the shell: the core's timer (re-sends before the first actuator, then the ticks);
+    # a datagram due exactly at the timer is delivered before it
+    sim.start(0.0)
+    send(0.0)
+    while not sim.done:
+        when = sim.get_timer()
+        if heap and heap[0][0] <= when + 1e-9:
             t, _, direction, data = heapq.heappop(heap)
             if direction == UP:
                 reply = ap.receive(data, t)
@@ -54,35 +61,18 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
                 for request in ap.datagrams_to_send():   # TIMESYNC: the autopilot measures the link
                     post(DOWN, request, t)
             else:
-                now_ns = round((clock[1] + t - clock[0]) * 1e9) if clock else None
-                if not sim.receive(data, now_ns):
-                    for answer in sim.datagrams_to_send():
-                        post(UP, answer, t)
-                if until_fresh and sim.fresh:
-                    return t
-        return None
-
-    t = 0.0
-    while True:                           # as the shell: the clock starts with the first actuator
-        post(UP, sim.state_frame(), t)
-        t_first = deliver_until(t + 0.05, until_fresh=True)
-        if t_first is not None:
-            break
-        t += 0.05
-        if t > 60.0:
+                sim.receive(data, t)
+                send(t)
+            continue
+        if not sim.pacer.started and when > 60.0:
             raise RuntimeError("in-memory link: no actuator for the first state in 60 s")
-    post(UP, sim.state_frame(), t_first)  # re-based: the then-current state, the clock from now
-    t0, k0 = t_first, sim.k
-    clock[:] = [t0, k0 * period]
-    while not sim.done:
-        t_tick = t0 + (sim.k - k0 + 1) * period
-        deliver_until(t_tick)
-        trim = ap.handle_timer(t_tick)
-        if trim is not None:
-            post(DOWN, trim, t_tick)
-        sim.advance_holding()
-        if not sim.done:
-            post(UP, sim.state_frame(), t_tick)
+        if sim.pacer.started:
+            trim = ap.handle_timer(when)
+            if trim is not None:
+                post(DOWN, trim, when)
+        sim.handle_timer(when)
+        send(when)
+    t0 = sim.pacer.started_s
     hist = sim.flown()
     trk = tracking(sc, params, hist)
     lost = trk["max_abs_error_m"] > DIVERGE_ERROR_M     # the processes' bound (sitl.simulator)
