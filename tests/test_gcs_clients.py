@@ -11,7 +11,6 @@ import json
 import math
 import os
 import queue
-import re
 import shutil
 import signal
 import subprocess
@@ -32,6 +31,7 @@ from autopilot.reference import discretise, reference_step
 from sitl import scenario
 from sitl.flight import in_process as inproc
 from sitl.flight import launcher
+from sitl.flight.gcs_mavproxy import MavProxy
 from sitl.simulator import SimulatorCore
 from telemetry import history as hc
 from telemetry import rundir
@@ -167,54 +167,11 @@ class JsonClient:
         self.err.close()
 
 
-class MavProxy:
-    """MAVProxy with commands on stdin; its output collected for ``expect``."""
-
-    def __init__(self, cwd: Path, port: int, procs, env):
-        self.tlog = cwd / "mavproxy.tlog"
-        self.p = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpin:127.0.0.1:{port}",
-                                   f"--logfile={self.tlog}", f"--state-basedir={cwd}", "--source-system=250"],
-                                  cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True, env=env, bufsize=1)
-        procs.append(self.p)
-        self.out = ""
-        self.lock = threading.Lock()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        while True:
-            chunk = self.p.stdout.readline()
-            if not chunk:
-                return
-            with self.lock:
-                self.out += chunk
-
-    def send(self, line: str) -> int:
-        with self.lock:
-            mark = len(self.out)
-        self.p.stdin.write(line + "\n")
-        self.p.stdin.flush()
-        return mark
-
-    def expect(self, pattern: str, timeout: float = 30.0, since: int = 0) -> re.Match:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            with self.lock:
-                m = re.search(pattern, self.out[since:])
-            if m:
-                return m
-            if self.p.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"MAVProxy never printed {pattern!r}; output:\n{self.out[-3000:]}")
-
-    def close(self):
-        try:
-            self.send("exit")
-            self.p.wait(timeout=15)
-        except (subprocess.TimeoutExpired, BrokenPipeError, OSError):
-            self.p.kill()
-            self.p.wait(timeout=5)
+def mavproxy(cwd: Path, port: int, procs, env) -> MavProxy:
+    """The harness's MAVProxy driver listening on ``port``, its process cleaned up with the test's."""
+    mp = MavProxy(f"udpin:127.0.0.1:{port}", cwd, env)
+    procs.append(mp.p)
+    return mp
 
 
 def scenario_file(tmp: Path, duration_s: float, h_cmd: float | None) -> Path:
@@ -376,7 +333,7 @@ def test_mavsdk_reads_the_truth_lists_and_sets_parameters_and_commands_a_climb(t
 
 def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
     port = launcher.free_udp_port()
-    mp = MavProxy(tmp_path, port, procs, env)
+    mp = mavproxy(tmp_path, port, procs, env)
     flight = Flight(tmp_path, procs, env, scenario_file(tmp_path, 30.0, 350.0), [port])
     mp.expect(rf"Received {N_PARAMS} parameters", timeout=90)              # FTP NAKed, parameter protocol at once
     mark = mp.send("status")
@@ -429,7 +386,7 @@ def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
 
 def test_two_ground_stations_share_telemetry_and_parameters_and_retune_mid_flight(tmp_path, procs, env):
     p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
-    mp = MavProxy(tmp_path, p_mp, procs, env)
+    mp = mavproxy(tmp_path, p_mp, procs, env)
     client = mavsdk_client(tmp_path, procs, env, p_sdk)
     scn = scenario_file(tmp_path, 30.0, None)                    # the paper's 350 -> 450 m step, 30 s
     flight = Flight(tmp_path, procs, env, scn, [p_mp, p_sdk])
@@ -485,7 +442,7 @@ def test_two_clients_attached_do_not_change_the_paper_scenario(tmp_path, procs, 
     params = ControllerParams()
     alone = inproc.fly(sc, params)
     p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
-    mp = MavProxy(tmp_path, p_mp, procs, env)
+    mp = mavproxy(tmp_path, p_mp, procs, env)
     client = mavsdk_client(tmp_path, procs, env, p_sdk)
     watched, out1, st1 = launcher.fly_two_process(
         sc, params, None, str(tmp_path / "watched"), timeout_s=30,
@@ -548,7 +505,7 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     except queue.Empty:
         raise AssertionError("the flight never started:\n" + "".join(err[-30:])) from None
     time.sleep(max(0.0, t0 + 3.5 - time.monotonic()))
-    mp = MavProxy(tmp_path, p_mp, procs, env)               # slow to start: connects at ~5 s
+    mp = mavproxy(tmp_path, p_mp, procs, env)               # slow to start: connects at ~5 s
     time.sleep(max(0.0, t0 + 4.5 - time.monotonic()))
     client = mavsdk_client(tmp_path, procs, env, p_sdk)
     assert client.reply(30).get("ev") == "connected"

@@ -16,10 +16,16 @@ from sitl.flight.gcs_mavsdk import BIN
 from sitl.flight.gcs_tlog import tlog_summary
 
 
-class _MavProxy:
-    """MAVProxy with commands on stdin; its output collected for :meth:`expect`."""
+class MavProxy:
+    """MAVProxy (``mavproxy.py``) in a child process of its own, with commands on its stdin and
+    its output collected for :meth:`find` / :meth:`expect`: the probe's driver and the tests'.
 
-    def __init__(self, url: str, workdir: Path, env: dict | None, source_system: int):
+    ``url``: its ``--master`` (``udpin:127.0.0.1:14550``); ``workdir``: its tlog
+    (``mavproxy.tlog``) and state directory; ``source_system``: its MAVLink system id.
+    The process is ``self.p`` (a test registers it for clean-up); :meth:`close` ends it.
+    """
+
+    def __init__(self, url: str, workdir: Path, env: dict | None = None, source_system: int = 250) -> None:
         exe = shutil.which("mavproxy.py", path=str(BIN)) or shutil.which("mavproxy.py")
         if exe is None:
             raise FileNotFoundError("mavproxy.py not found (pip install -e .[test] installs MAVProxy)")
@@ -39,13 +45,16 @@ class _MavProxy:
                 self.out += line
 
     def send(self, line: str) -> int:
+        """Type ``line`` on MAVProxy's console; returns the output's length before it (a mark)."""
         with self.lock:
             mark = len(self.out)
         self.p.stdin.write(line + "\n")
         self.p.stdin.flush()
         return mark
 
-    def expect(self, pattern: str, timeout: float, since: int = 0) -> re.Match | None:
+    def find(self, pattern: str, timeout: float, since: int = 0) -> re.Match | None:
+        """The first match of ``pattern`` in the output from offset ``since`` (a :meth:`send`
+        mark) within ``timeout`` [s]; None when it did not come (or MAVProxy exited)."""
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             with self.lock:
@@ -55,11 +64,23 @@ class _MavProxy:
             time.sleep(0.05)
         return None
 
+    def expect(self, pattern: str, timeout: float = 30.0, since: int = 0) -> re.Match:
+        """:meth:`find` that raises :class:`TimeoutError` (with the output's tail) when the
+        pattern does not come: for a caller to whom a missing line is a failure (a test)."""
+        m = self.find(pattern, timeout, since)
+        if m is None:
+            with self.lock:
+                tail = self.out[-3000:]
+            raise TimeoutError(f"MAVProxy never printed {pattern!r} in {timeout:g} s; output:\n{tail}")
+        return m
+
     def since(self, mark: int) -> str:
+        """The output from offset ``mark`` on."""
         with self.lock:
             return self.out[mark:]
 
-    def close(self):
+    def close(self) -> None:
+        """``exit`` on its console; killed if it does not end within 15 s."""
         try:
             self.send("exit")
             self.p.wait(timeout=15)
@@ -75,40 +96,40 @@ def probe_mavproxy(url: str, workdir: Path, *, param: str, param_value: float, m
     messages; its tlog summarised by :func:`tlog_summary`. ``mode``: the mode to change to
     (None: the first in MAVProxy's list); ``alt_m``: the changealt target (None: skipped)."""
     workdir.mkdir(parents=True, exist_ok=True)
-    mp = _MavProxy(url, workdir, env, source_system)
+    mp = MavProxy(url, workdir, env, source_system)
     res: dict[str, Any] = {"url": url}
     t0 = time.monotonic()
     try:
-        m = mp.expect(r"Received (\d+) parameters", params_timeout_s)
+        m = mp.find(r"Received (\d+) parameters", params_timeout_s)
         res["params_received"] = int(m.group(1)) if m else None
         res["params_s"] = round(time.monotonic() - t0, 3)
         res["ftp_used"] = bool(re.search(r"ftp|FTP", mp.since(0)) and "param.pck" in mp.since(0))
         mark = mp.send("status")
-        mp.expect(r"SYS_STATUS \{", 5, mark)
+        mp.find(r"SYS_STATUS \{", 5, mark)
         time.sleep(0.3)
         text = mp.since(mark)
         res["status_types"] = sorted(set(re.findall(r"^([A-Z_0-9]+) \{", text, re.M)))
         hb = re.search(r"HEARTBEAT \{([^}]*)\}", text)
         res["status_heartbeat"] = hb.group(1) if hb else None
         mark = mp.send(f"param fetch {param}")           # one value, whether or not the list is complete
-        m = mp.expect(rf"{param} = (-?[0-9.e+-]+)", 10, mark)
+        m = mp.find(rf"{param} = (-?[0-9.e+-]+)", 10, mark)
         res["param_fetch"] = float(m.group(1)) if m else None
         mark = mp.send(f"param show {param}")
-        m = mp.expect(rf"{param}\s+(-?[0-9.e+-]+)", 5, mark)
+        m = mp.find(rf"{param}\s+(-?[0-9.e+-]+)", 5, mark)
         res["param_show"] = float(m.group(1)) if m else None
         # MAVProxy prints a fetched value only when it changes what it holds: read = either
         res["param_read"] = res["param_fetch"] if res["param_fetch"] is not None else res["param_show"]
         mark = mp.send(f"param set {param} {param_value!r}")
         time.sleep(1.5)
         mark2 = mp.send(f"param fetch {param}")
-        m = mp.expect(rf"{param} = (-?[0-9.e+-]+)", 10, mark2)
+        m = mp.find(rf"{param} = (-?[0-9.e+-]+)", 10, mark2)
         res["param_set_then_fetch"] = float(m.group(1)) if m else None
         res["param_set_output"] = mp.since(mark)[-400:]
         if res["param_read"] is not None:
             mp.send(f"param set {param} {res['param_read']!r}")
             time.sleep(0.5)
         mark = mp.send("mode")
-        m = mp.expect(r"Available modes: *(.*)", 5, mark)
+        m = mp.find(r"Available modes: *(.*)", 5, mark)
         modes = re.split(r"[,\s]+", m.group(1).strip()) if m else []
         res["modes"] = modes
         res["mode_before"] = _mode_line(mp.since(0))
@@ -121,7 +142,7 @@ def probe_mavproxy(url: str, workdir: Path, *, param: str, param_value: float, m
             res["mode_after"] = _mode_line(mp.since(mark))
         if alt_m is not None:
             mark = mp.send(f"changealt {alt_m!r}")
-            mp.expect(r"Got COMMAND_ACK: DO_CHANGE_ALTITUDE", 15, mark)
+            mp.find(r"Got COMMAND_ACK: DO_CHANGE_ALTITUDE", 15, mark)
             time.sleep(1.0)                              # its MISSION_ITEM's MISSION_ACK
             res["changealt_output"] = mp.since(mark)[-400:]
         for msgid in REQUESTS.values():
