@@ -51,7 +51,7 @@ from autopilot import ins
 from autopilot import signals as sig
 from autopilot.control_step import Fault, reference_lead, trim_elevator_rad
 from autopilot.controller import O_INS, O_LAW, O_REFZ, ControllerParams, state_size
-from autopilot.core_state import EstimatorState, FailsafeState, LawState, PredictorState, Snapshot
+from autopilot.core_state import EstimatorState, FailsafeState, LawState, PredictorState, Snapshot, VehicleState
 from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.law_kernels import kernels_for
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
@@ -483,8 +483,7 @@ class AutopilotCore:
         if not self.rows or self.estimator.v_last is None:
             return Snapshot(-1, 0, None, None, _NO_CONTROLS, channels, h_cmd, None, silent, self.failsafe.stale,
                             self.law.kind, rejected)
-        state = self._ins_state_fields(t_us) if self.sensors else \
-            (t_us, *self.estimator.v_last.tolist()[1:7], *[int(x) for x in self.estimator.v_last.tolist()[7:16]])
+        state = self._ins_state(t_us) if self.sensors else self._received_state(t_us)
         row = self.rows[-1]
         observer_error = self.law.law.observer_error
         err = None if observer_error is None else observer_error(self.law.s_ctrl)
@@ -492,14 +491,22 @@ class AutopilotCore:
                         tuple(self._cmd_controls(row[sig.DELTA1]).tolist()), channels, h_cmd, err, silent,
                         self.failsafe.stale, self.law.kind, rejected)
 
-    def _ins_state_fields(self, t_us: int) -> tuple:
-        """Sensors mode: the INS estimate as the 16 HIL_STATE fields of :class:`Snapshot`
-        (wings level; lat/lon of the last fix, 0 before one)."""
+    def _received_state(self, t_us: int) -> VehicleState:
+        """State mode: the HIL_STATE answered, from its wire units to SI (as the compiled step
+        reads it: :func:`sitl.link.hil.wire_to_measurement`'s factors)."""
+        v = self.estimator.v_last.tolist()
+        g = hil.G0_M_S2 * 1e-3
+        return VehicleState(t_us, *v[1:7], v[7] * 1e-7, v[8] * 1e-7, v[9] * 1e-3, v[10] * 1e-2, v[11] * 1e-2,
+                            v[12] * 1e-2, v[13] * g, v[14] * g, v[15] * g)
+
+    def _ins_state(self, t_us: int) -> VehicleState:
+        """Sensors mode: the INS estimate (wings level; lat/lon of the last fix, 0 before one), SI."""
         m = ins.measurement(self.estimator.s_ins)
         g = self.estimator.gps_last
-        lat, lon = (0.0, 0.0) if g is None else (g[hil.GPS_LAT_DEG], g[hil.GPS_LON_DEG])
-        return hil.state_fields(t_us, 0.0, m[M_PITCH], self.estimator.s_ins[ins.S_PSI], 0.0, m[M_Q], 0.0, lat, lon,
-                                m[M_H], m[M_VN], m[M_VE], m[M_VD], m[M_FX], 0.0, m[M_FZ])
+        lat, lon = (0.0, 0.0) if g is None else (float(g[hil.GPS_LAT_DEG]), float(g[hil.GPS_LON_DEG]))
+        return VehicleState(t_us, 0.0, float(m[M_PITCH]), float(self.estimator.s_ins[ins.S_PSI]), 0.0, float(m[M_Q]),
+                            0.0, lat, lon, float(m[M_H]), float(m[M_VN]), float(m[M_VE]), float(m[M_VD]),
+                            float(m[M_FX]), 0.0, float(m[M_FZ]))
 
     # -- timer (stale-stream failsafe) -------------------------------------------------------
     def get_timer(self) -> float | None:

@@ -92,16 +92,37 @@ class FailsafeState:
         return self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
 
 
+class VehicleState(NamedTuple):
+    """The vehicle as the autopilot knows it at its last control step, in SI (:class:`Snapshot`'s
+    ``state``): state mode the HIL_STATE answered (its wire quantisation is what the autopilot
+    received, so it stays), sensors mode the INS estimate (wings level; the last fix's
+    position), unquantised. MAVLink's units are the ground-station codec's business."""
+
+    time_usec: int                 # sim time of the step [µs]
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    rollspeed_rad_s: float
+    pitchspeed_rad_s: float
+    yawspeed_rad_s: float
+    lat_deg: float                 # 0 and 0: no position yet
+    lon_deg: float
+    alt_m: float                   # above mean sea level [m]
+    v_n_m_s: float                 # velocity, north-east-down [m/s]
+    v_e_m_s: float
+    v_d_m_s: float
+    f_x_m_s2: float                # body specific force [m/s²]
+    f_y_m_s2: float
+    f_z_m_s2: float
+
+
 class Snapshot(NamedTuple):
     """What a ground station may see of an :class:`AutopilotCore` between two control steps
     (read-only, built by :meth:`AutopilotCore.snapshot` from the core's own state)."""
 
     time_usec: int                 # sim time of the last control step [µs]; -1 before the first
     steps: int                     # control steps taken
-    state: tuple | None            # the last HIL_STATE answered (sensors mode: the INS estimate as
-                                   # one): its 16 fields in wire units and
-                                   # declaration order (time_usec, roll..yawspeed [rad, rad/s],
-                                   # lat, lon [degE7], alt [mm], vx..vz [cm/s], xacc..zacc [mG])
+    state: VehicleState | None     # the last HIL_STATE answered (sensors mode: the INS estimate), SI
     out: tuple | None              # last controller output row (autopilot.signals order)
     controls: tuple                # the 16 normalised controls of the last reply (float32 values)
     channels: tuple                # controls[] index of (δ1LR, δ2LR, δ3, throttle)
@@ -114,4 +135,4 @@ class Snapshot(NamedTuple):
 
 
 
-__all__ = ["EstimatorState", "FailsafeState", "LawState", "PredictorState", "Snapshot"]
+__all__ = ["EstimatorState", "FailsafeState", "LawState", "PredictorState", "Snapshot", "VehicleState"]

@@ -123,3 +123,14 @@ def cmd_int(cmd, frame, p1=0, p2=0, p3=0, p4=0, x=0, y=0, z=0.0):
 
 def acks(rig, link=0):
     return [(m.command, m.result) for m in rig.take(link, "COMMAND_ACK")]
+
+
+def upload(rig, alts, link=0, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, hold_s=0.0, radius=0.0):
+    rig.send(mav.MAVLink_mission_count_message(1, 1, len(alts)), link)
+    for _ in alts:
+        req = rig.take(link, "MISSION_REQUEST_INT")
+        assert len(req) == 1
+        s = req[0].seq
+        rig.send(mav.MAVLink_mission_item_int_message(1, 1, s, frame, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                                      hold_s, radius, 0, 0, 473977420, 85455940, alts[s]), link)
+    return rig.take(link, "MISSION_ACK")

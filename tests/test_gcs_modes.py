@@ -1,14 +1,14 @@
 """What PX4 answers a ground station and ours did not (issue 19, 4(b); the table is in
 docs/ground-stations-vs-px4.md): PX4's flight modes in HEARTBEAT and MAV_CMD_DO_SET_MODE as
 MAVSDK sends them (Hold, Mission), GPS_RAW_INT, ALTITUDE and FLIGHT_INFORMATION. Sans-IO: a
-pymavlink client against the link core with an in-memory flight (``test_ground_station.Rig``);
+pymavlink client against the link core with an in-memory flight (``gcs_rig.Rig``);
 the same through MAVSDK and MAVProxy over UDP is ``tests/test_gcs_vs_px4.py``.
 """
 
 from __future__ import annotations
 
+from gcs_rig import Rig, acks, cmd_long, short, upload
 from pymavlink.dialects.v20 import common as mav
-from test_ground_station import Rig, acks, cmd_long, short, upload
 
 from autopilot import ground_station as gs
 from autopilot import signals as sig
@@ -115,8 +115,10 @@ def test_gps_raw_int_altitude_and_flight_information():
     gps = rig.take(0, "GPS_RAW_INT")
     assert len(gps) == 3                                                      # 1 Hz of wall time
     g = gps[-1]
-    state = rig.core.snapshot(rig.now).state
-    assert (g.fix_type, g.lat, g.lon, g.alt) == (mav.GPS_FIX_TYPE_3D_FIX, state[7], state[8], state[9])
+    state = rig.core.snapshot(rig.now).state                                  # SI ...
+    wire = [int(v) for v in rig.core.estimator.v_last[7:10]]                  # ... of the HIL_STATE's integers
+    assert (g.fix_type, g.lat, g.lon, g.alt) == (mav.GPS_FIX_TYPE_3D_FIX, *wire)   # back to them exactly
+    assert state.lat_deg == wire[0] * 1e-7 and state.alt_m == wire[2] * 1e-3
     assert (g.satellites_visible, g.eph, g.epv) == (255, 65535, 65535)        # unknown, as MAVLink says
     assert g.time_usec == rig.core.last_time_usec and 2150 < g.vel < 2250     # ~21.9 m/s ground speed
     alt = rig.take(0, "ALTITUDE")

@@ -10,7 +10,7 @@ import random
 
 import numpy as np
 import pytest
-from gcs_rig import N_PARAMS, Rig, acks, cmd_long, short
+from gcs_rig import N_PARAMS, Rig, acks, cmd_long, short, upload
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
@@ -21,17 +21,6 @@ from autopilot.controller import ControllerParams
 from autopilot.reference import discretise, reference_step
 
 # ------------------------------------------------------------------------------ mission, FTP
-
-def upload(rig, alts, link=0, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, hold_s=0.0, radius=0.0):
-    rig.send(mav.MAVLink_mission_count_message(1, 1, len(alts)), link)
-    for _ in alts:
-        req = rig.take(link, "MISSION_REQUEST_INT")
-        assert len(req) == 1
-        s = req[0].seq
-        rig.send(mav.MAVLink_mission_item_int_message(1, 1, s, frame, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
-                                                      hold_s, radius, 0, 0, 473977420, 85455940, alts[s]), link)
-    return rig.take(link, "MISSION_ACK")
-
 
 def test_mission_upload_download_and_an_altitude_profile_flown_in_order():
     fast = ControllerParams().with_parameter("REF_WN2", 0.5).with_parameter("REF_2ZW", 1.5)   # quicker reference

@@ -14,18 +14,7 @@ from autopilot.ground_station import modes
 from autopilot.ground_station.missions import mission_current
 from autopilot.ground_station.wire import clamp_i32
 from sitl.aircraft import R2D as DEG_PER_RAD
-from sitl.link.hil import HS_ALT as S_ALT  # HIL_STATE fields of Snapshot.state (wire units)
-from sitl.link.hil import HS_LAT as S_LAT
-from sitl.link.hil import HS_LON as S_LON
-from sitl.link.hil import HS_PITCH as S_PITCH
-from sitl.link.hil import HS_PITCHSPEED as S_PITCHSPEED
-from sitl.link.hil import HS_ROLL as S_ROLL
-from sitl.link.hil import HS_ROLLSPEED as S_ROLLSPEED
-from sitl.link.hil import HS_VX as S_VX
-from sitl.link.hil import HS_VY as S_VY
-from sitl.link.hil import HS_VZ as S_VZ
-from sitl.link.hil import HS_YAW as S_YAW
-from sitl.link.hil import HS_YAWSPEED as S_YAWSPEED
+from sitl.link.hil import I16, I32, round_wire
 
 #: Default stream rates [Hz] per link; 0 = only on request.
 STREAM_DEFAULT_HZ: dict[int, float] = {
@@ -171,11 +160,23 @@ def gps_raw_int(snap, ground_speed: float, course_deg: float):
     else NO_FIX. The receiver's quality is not on our wire, so satellites_visible is 255 and
     eph / epv UINT16_MAX, MAVLink's "unknown" (common.xml GPS_RAW_INT)."""
     s = snap.state
-    fix = mav.GPS_FIX_TYPE_NO_FIX if s[S_LAT] == 0 and s[S_LON] == 0 else mav.GPS_FIX_TYPE_3D_FIX
+    fix = mav.GPS_FIX_TYPE_NO_FIX if s.lat_deg == 0 and s.lon_deg == 0 else mav.GPS_FIX_TYPE_3D_FIX
     vel = min(int(round(ground_speed * 100)), 65534)
     cog = int(round(course_deg * 100)) % 36000
-    return mav.MAVLink_gps_raw_int_message(max(snap.time_usec, 0), fix, s[S_LAT], s[S_LON], clamp_i32(s[S_ALT]),
-                                           65535, 65535, vel, cog, 255)
+    alt_mm = round_wire(s.alt_m * 1000.0, -I32, I32)
+    return mav.MAVLink_gps_raw_int_message(max(snap.time_usec, 0), fix, *lat_lon_e7(s), alt_mm, 65535, 65535, vel, cog,
+                                           255)
+
+
+def lat_lon_e7(s) -> tuple[int, int]:
+    """Latitude, longitude [deg] → MAVLink's [degE7], rounded and clamped as the HIL codec does
+    (:func:`sitl.link.hil.round_wire`): a HIL_STATE's position comes back to the integer it was."""
+    return round_wire(s.lat_deg * 1e7, -I32, I32), round_wire(s.lon_deg * 1e7, -I32, I32)
+
+
+def velocity_cm_s(s) -> tuple[int, int, int]:
+    """Velocity north-east-down [m/s] → MAVLink's int16 [cm/s], as the HIL codec rounds it."""
+    return tuple(round_wire(v * 100.0, -I16, I16) for v in (s.v_n_m_s, s.v_e_m_s, s.v_d_m_s))
 
 
 def servo_pwm(snap) -> list[int]:
@@ -208,20 +209,21 @@ def telemetry(gcs, msgid: int, snap) -> list:
     s, out = snap.state, snap.out
     t_ms = max(snap.time_usec, 0) // 1000 & 0xFFFFFFFF
     h = out[sig.H_EST]
-    v_n, v_e, v_d = s[S_VX] * 0.01, s[S_VY] * 0.01, s[S_VZ] * 0.01
+    v_n, v_e, v_d = s.v_n_m_s, s.v_e_m_s, s.v_d_m_s
     airspeed = math.sqrt(v_n * v_n + v_e * v_e + v_d * v_d)
     climb = airspeed * math.sin(out[sig.MU_EST])
-    hdg_deg = (s[S_YAW] * DEG_PER_RAD) % 360.0
-    rates = (s[S_ROLLSPEED], s[S_PITCHSPEED], s[S_YAWSPEED])
+    hdg_deg = (s.yaw_rad * DEG_PER_RAD) % 360.0
+    rates = (s.rollspeed_rad_s, s.pitchspeed_rad_s, s.yawspeed_rad_s)
     if msgid == mav.MAVLINK_MSG_ID_ATTITUDE:
-        return [mav.MAVLink_attitude_message(t_ms, s[S_ROLL], s[S_PITCH], s[S_YAW], *rates)]
+        return [mav.MAVLink_attitude_message(t_ms, s.roll_rad, s.pitch_rad, s.yaw_rad, *rates)]
     if msgid == mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-        return [mav.MAVLink_attitude_quaternion_message(t_ms, *quaternion(s[S_ROLL], s[S_PITCH], s[S_YAW]), *rates)]
+        return [mav.MAVLink_attitude_quaternion_message(t_ms, *quaternion(s.roll_rad, s.pitch_rad, s.yaw_rad),
+                                                        *rates)]
     if msgid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
         alt_mm = clamp_i32(h * 1000.0)
         rel_mm = clamp_i32((h - gcs.config.home_alt_m) * 1000.0)
-        return [mav.MAVLink_global_position_int_message(t_ms, s[S_LAT], s[S_LON], alt_mm, rel_mm,
-                                                        s[S_VX], s[S_VY], s[S_VZ], int(round(hdg_deg * 100)) % 36000)]
+        return [mav.MAVLink_global_position_int_message(t_ms, *lat_lon_e7(s), alt_mm, rel_mm, *velocity_cm_s(s),
+                                                        int(round(hdg_deg * 100)) % 36000)]
     if msgid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
         return [gps_raw_int(snap, math.hypot(v_n, v_e), hdg_deg)]
     if msgid == mav.MAVLINK_MSG_ID_VFR_HUD:
