@@ -151,34 +151,38 @@ def coupling_coefficients(p: np.ndarray, d1: float, d2: float, d3: float) -> tup
 
 
 @njit(cache=True)
-def lift_and_moment(p: np.ndarray, mu: float, theta: float, q: float, d1: float, d2: float,
-                    d3: float) -> tuple[float, float]:
-    """L [N] and M [N m] of Section 2 (α = θ − μ; derivatives per degree, see module doc)."""
-    qs = 0.5 * p[P_RHO] * p[P_V] * p[P_V] * p[P_S]
-    alpha_deg = (theta - mu) * R2D
+def air_loads(p: np.ndarray, v_air: float, alpha: float, q_air: float, d1: float, d2: float,
+              d3: float) -> tuple[float, float]:
+    """L [N] and M [N m] of Section 2 at airspeed ``v_air`` [m/s], angle of attack ``alpha``
+    and aerodynamic pitch rate ``q_air`` (derivatives per degree, see module doc)."""
+    qs = 0.5 * p[P_RHO] * v_air * v_air * p[P_S]
+    alpha_deg = alpha * R2D
     dcl, dcm = coupling_coefficients(p, d1, d2, d3)
     lift = qs * (p[P_CL0] + p[P_CLA] * alpha_deg + dcl)
     c = p[P_C]
-    cm = (p[P_CM0] + p[P_CMA] * alpha_deg + p[P_CMQ] * c * q / (2.0 * p[P_V])
+    cm = (p[P_CM0] + p[P_CMA] * alpha_deg + p[P_CMQ] * c * q_air / (2.0 * v_air)
           + p[P_CMDE] * d1 * R2D + dcm)
     return lift, qs * c * cm
 
 
 @njit(cache=True)
-def derivatives(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray,
-                d_mu_ext: float, d_q_ext: float) -> np.ndarray:
-    """ẋ = f(t, x, u, p): Eq. (1) with p = r = β = γ = 0 and thrust folded into d_μ, d_q.
+def lift_and_moment(p: np.ndarray, mu: float, theta: float, q: float, d1: float, d2: float,
+                    d3: float) -> tuple[float, float]:
+    """L [N] and M [N m] of Section 2 in still air (airspeed V, α = θ − μ, rate q)."""
+    return air_loads(p, p[P_V], theta - mu, q, d1, d2, d3)
 
-    ``d_mu_ext`` [rad/s] is added to μ̇ and ``d_q_ext`` [rad/s²] to q̇ (Section 5).
-    """
-    mu, theta, q, d1 = x[MU], x[THETA], x[Q], x[DELTA1]
-    lift, moment = lift_and_moment(p, mu, theta, q, d1, u[U_DELTA2], u[U_DELTA3])
+
+@njit(cache=True)
+def _rates(x: np.ndarray, u: np.ndarray, p: np.ndarray, lift_normal: float, moment: float,
+           d_mu_ext: float, d_q_ext: float) -> np.ndarray:
+    """ẋ of Eq. (1) from the lift normal to the path [N] and the pitching moment [N m]."""
+    mu, d1 = x[MU], x[DELTA1]
     m = p[P_M]
     v = p[P_V]
     xdot = np.empty(N_STATE)
     xdot[H] = v * math.sin(mu)
-    xdot[MU] = (lift - m * p[P_G] * math.cos(mu)) / (m * v) + d_mu_ext
-    xdot[THETA] = q
+    xdot[MU] = (lift_normal - m * p[P_G] * math.cos(mu)) / (m * v) + d_mu_ext
+    xdot[THETA] = x[Q]
     xdot[TRACK] = v * math.cos(mu)
     xdot[Q] = moment / p[P_IY] + d_q_ext
     lim = p[P_DE_LIM]
@@ -188,6 +192,49 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray,
     else:
         xdot[DELTA1] = 0.0  # no lag: the applied deflection is set to the command (see apply_input)
     return xdot
+
+
+@njit(cache=True)
+def derivatives(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray,
+                d_mu_ext: float, d_q_ext: float) -> np.ndarray:
+    """ẋ = f(t, x, u, p): Eq. (1) with p = r = β = γ = 0 and thrust folded into d_μ, d_q.
+
+    ``d_mu_ext`` [rad/s] is added to μ̇ and ``d_q_ext`` [rad/s²] to q̇ (Section 5).
+    """
+    lift, moment = lift_and_moment(p, x[MU], x[THETA], x[Q], x[DELTA1], u[U_DELTA2], u[U_DELTA3])
+    return _rates(x, u, p, lift, moment, d_mu_ext, d_q_ext)
+
+
+@njit(cache=True)
+def air_data(p: np.ndarray, x: np.ndarray, u_g: float, w_g: float) -> tuple[float, float]:
+    """(airspeed V_a [m/s], Δα = α − α_a [rad]) in a wind of along-track ``u_g`` (+ forward)
+    and vertical ``w_g`` (+ down) [m/s] (earth axes, :mod:`sitl.turbulence`).
+
+    V, the paper's constant speed, is the speed along the inertial path (the kinematics of
+    Eq. (1) keep it); the air moves at (u_g, w_g), so in path axes (along, normal-down) the
+    wind is (u_p, w_p) = (u_g cos μ − w_g sin μ, u_g sin μ + w_g cos μ), the air-relative
+    velocity (V − u_p, −w_p), V_a = |·| and the relative wind is turned by
+    Δα = atan2(w_p, V − u_p): a downdraft lowers α, a headwind raises V_a (q̄ = ρ V_a²/2)."""
+    cm = math.cos(x[MU])
+    sm = math.sin(x[MU])
+    u_p = u_g * cm - w_g * sm
+    w_p = u_g * sm + w_g * cm
+    vr = p[P_V] - u_p
+    return math.sqrt(vr * vr + w_p * w_p), math.atan2(w_p, vr)
+
+
+@njit(cache=True)
+def derivatives_in_wind(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, d_mu_ext: float,
+                        d_q_ext: float, u_g: float, w_g: float, q_g: float) -> np.ndarray:
+    """:func:`derivatives` in moving air: the loads at airspeed V_a, α_a = α − Δα and
+    aerodynamic rate q − q_g (:func:`air_data`; q_g = −∂w_g/∂x, MIL-F-8785C §3.7.2.1 sign as
+    Etkin's). Lift is normal to the air-relative velocity: its component normal to the
+    inertial path, L cos Δα, turns the path; the along-path part L sin Δα is taken up by
+    whatever holds V constant (Section 2's assumption), as the thrust is."""
+    v_air, dalpha = air_data(p, x, u_g, w_g)
+    lift, moment = air_loads(p, v_air, x[THETA] - x[MU] - dalpha, x[Q] - q_g, x[DELTA1],
+                             u[U_DELTA2], u[U_DELTA3])
+    return _rates(x, u, p, lift * math.cos(dalpha), moment, d_mu_ext, d_q_ext)
 
 
 @njit(cache=True)

@@ -5,6 +5,9 @@ handed to the plant kernel is a flat float64 array:
 
     [n_mu, n_q, (a, b, ω, φ) × n_mu, (a, b, ω, φ) × n_q, t_pulse, duration, moment_Nm]
 
+followed, when the scenario has any wind, by the wind table of :mod:`sitl.turbulence`
+(from :func:`table_end`; absent in calm air).
+
 Section 5: d_μ = 0.5 sin(0.3t) + 2.5 e^(−0.2t) sin(1.2t) [rad/s] on μ̇,
 d_q = 2 sin(0.4t) + 12 e^(−0.09t) sin(0.8t) [rad/s²] on q̇, and a 10 N·m pitch moment for
 0.5 s from t = 60 s (10 / I_y added to q̇).
@@ -82,3 +85,9 @@ def evaluate(w: np.ndarray, t: float, iy_kg_m2: float) -> tuple[float, float]:
     if w[j] <= t < w[j] + w[j + 1]:
         d_q += w[j + 2] / iy_kg_m2
     return d_mu, d_q
+
+
+@njit(cache=True)
+def table_end(w: np.ndarray) -> int:
+    """Index just past this module's table in ``w`` (where a wind table would start)."""
+    return 2 + 4 * (int(w[0]) + int(w[1])) + 3

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
-from sitl import disturbances
+from sitl import disturbances, turbulence
 from sitl.aircraft import (
     DELTA1,
     MU,
@@ -26,6 +26,7 @@ from sitl.aircraft import (
     apply_input,
     control_model,
     derivatives,
+    derivatives_in_wind,
     specific_force_body,
 )
 from sitl.integrators import rk4_integrator
@@ -34,15 +35,31 @@ from sitl.integrators import rk4_integrator
 H_MAX_S = 1e-3
 
 # Truth vector (what the plant knows that no sensor tells):
-TRUTH_D_MU, TRUTH_D_Q, TRUTH_DMU_EXT, TRUTH_DQ_EXT, TRUTH_MU_DOT, TRUTH_Q_DOT, TRUTH_FX, TRUTH_FZ = range(8)
-N_TRUTH = 8
+(TRUTH_D_MU, TRUTH_D_Q, TRUTH_DMU_EXT, TRUTH_DQ_EXT, TRUTH_MU_DOT, TRUTH_Q_DOT, TRUTH_FX, TRUTH_FZ,
+ TRUTH_U_G, TRUTH_W_G, TRUTH_Q_G) = range(11)
+N_TRUTH = 11
 
 
 @njit(cache=True)
 def model_rhs(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """f(t, x, u, p, w): the aircraft with the scenario's disturbances ``w`` evaluated at t."""
+    """f(t, x, u, p, w): the aircraft with the scenario's disturbances ``w`` evaluated at t;
+    the wind of :mod:`sitl.turbulence` when ``w`` carries its table (calm air: the plant of
+    :func:`sitl.aircraft.derivatives` exactly, not the wind model with zeros)."""
     d_mu, d_q = disturbances.evaluate(w, t, p[P_IY])
+    j = disturbances.table_end(w)
+    if w.size > j:
+        u_g, w_g, q_g = turbulence.evaluate(w, j, t)
+        return derivatives_in_wind(t, x, u, p, d_mu, d_q, u_g, w_g, q_g)
     return derivatives(t, x, u, p, d_mu, d_q)
+
+
+@njit(cache=True)
+def wind_at(w: np.ndarray, t: float) -> tuple[float, float, float]:
+    """(u_g, w_g, q_g) the plant flies in at t [m/s, m/s, rad/s] (zeros in calm air)."""
+    j = disturbances.table_end(w)
+    if w.size > j:
+        return turbulence.evaluate(w, j, t)
+    return 0.0, 0.0, 0.0
 
 
 @njit(cache=True)
@@ -69,7 +86,8 @@ def truth(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
           p_nominal: np.ndarray) -> np.ndarray:
     """Ground truth at (t, x) under input u: compound disturbances of Eq. (2) against the
     nominal model ``p_nominal`` (d_μ = μ̇ − f_μ − φ2 θ, d_q = q̇ − f − φ4 δ1LR, δ1LR the
-    applied deflection), the external parts alone, μ̇, q̇ and the specific force."""
+    applied deflection), the external parts alone, μ̇, q̇, the specific force and the wind
+    (u_g, w_g, q_g of :mod:`sitl.turbulence`; its effect is inside d_μ, d_q)."""
     x0 = apply_input(x, u, p)
     xdot = model_rhs(t, x0, u, p, w)
     f_mu, phi2, f_q, phi4 = control_model(p_nominal, x0[MU], x0[THETA], x0[Q])
@@ -84,6 +102,10 @@ def truth(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
     out[TRUTH_Q_DOT] = xdot[Q]
     out[TRUTH_FX] = fx
     out[TRUTH_FZ] = fz
+    u_g, w_g, q_g = wind_at(w, t)
+    out[TRUTH_U_G] = u_g
+    out[TRUTH_W_G] = w_g
+    out[TRUTH_Q_G] = q_g
     return out
 
 
@@ -99,4 +121,4 @@ def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: floa
     return x
 
 
-__all__ = ["plant_step", "truth", "model_rhs", "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]
+__all__ = ["plant_step", "truth", "model_rhs", "wind_at", "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]

@@ -2,7 +2,11 @@
 schedule, control rate and duration, and the sensor models of sensor-level HIL
 (``[sensors]``: ``seed``, ``noiseless = true`` for every noise, bias and lag at zero, then
 per-sensor overrides of :mod:`sitl.sensors`' blocks in ``[sensors.imu]``, ``[sensors.baro]``,
-``[sensors.mag]``, ``[sensors.gps]``, ``[sensors.airspeed]``, applied after ``noiseless``).
+``[sensors.mag]``, ``[sensors.gps]``, ``[sensors.airspeed]``, applied after ``noiseless``), and
+the air of :mod:`sitl.turbulence`: ``[turbulence]`` (``intensity`` = off | light | moderate |
+severe, ``seed``, overrides ``altitude_m``, ``sigma_u_m_s``, ``sigma_w_m_s``, ``L_u_m``,
+``L_w_m``, ``span_m``), ``[wind]`` (steady ``along_track_m_s``, + = tailwind, and ``up_m_s``)
+and ``[[gust]]`` (``t_s``, ``length_m``, ``u_m_s``, ``up_m_s``, ``hold_s``).
 The paper's Section 5 is the shipped default (``sitl/scenarios/paper_section5.toml``).
 Loading validates everything and raises :class:`ScenarioError` with a message that names
 the offending key.
@@ -26,6 +30,7 @@ from sitl.disturbances import DampedSine, Disturbances
 from sitl.geodesy import Geodesy
 from sitl.parameters import ParameterError
 from sitl.sensors import SensorParams
+from sitl.turbulence import INTENSITIES, Gust, Wind
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -72,6 +77,7 @@ class Scenario:
     throttle: float = 0.0
     geodesy: Geodesy = field(default_factory=Geodesy)
     sensors: SensorParams = field(default_factory=SensorParams)   # sensor-level HIL only
+    wind: Wind = field(default_factory=Wind)      # steady wind, turbulence, discrete gusts
     source: str = "<built-in>"
 
     @property
@@ -81,6 +87,17 @@ class Scenario:
     @property
     def steps(self) -> int:
         return int(round(self.duration_s * 1e6)) // self.period_us
+
+    def plant_w(self) -> np.ndarray:
+        """The plant's disturbance array ``w``: :meth:`Disturbances.to_array`, then the wind
+        table of :mod:`sitl.turbulence` sampled at the control period over the flight (none
+        in calm air, so a calm flight's ``w`` is what it was before winds existed)."""
+        w = self.disturbances.to_array()
+        if self.wind.calm:
+            return w
+        table = self.wind.to_array(self.aircraft.V_m_s, self.aircraft.S_m2, self.h0_m,
+                                   self.period_us * 1e-6, self.steps + 2)
+        return np.concatenate([w, table])
 
     def command_array(self) -> np.ndarray:
         """(n, 2) float64 [t_s, altitude_m], sorted by time (n may be 0)."""
@@ -186,7 +203,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     if not isinstance(doc, dict):
         raise ScenarioError(f"{source}: a scenario is a TOML table")
     _check_keys(doc, {"scenario", "initial", "aircraft", "nominal", "uncertainty", "disturbance",
-                      "commands", "effectors", "geodesy", "sensors"}, source)
+                      "commands", "effectors", "geodesy", "sensors", "turbulence", "wind", "gust"}, source)
     for key in ("scenario", "initial", "aircraft", "nominal", "uncertainty", "disturbance", "effectors", "geodesy"):
         _table(doc, key)
     fields = {f.name for f in dataclasses.fields(AircraftParams)}
@@ -255,6 +272,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     except ParameterError as exc:
         raise ScenarioError(str(exc)) from None
     sensors = _sensors(_table(doc, "sensors"))
+    wind = _wind(doc)
     d = _DEFAULT
     s = Scenario(
         name=_get(sc, "name", d.name, "scenario", str),
@@ -269,7 +287,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         delta2_rad=_angle(eff, "delta2_deg", d.delta2_rad, "effectors"),
         delta3_rad=_angle(eff, "delta3_deg", d.delta3_rad, "effectors"),
         throttle=_get(eff, "throttle", d.throttle, "effectors"), geodesy=geodesy, sensors=sensors,
-        source=source)
+        wind=wind, source=source)
     if not 0.0 < s.duration_s <= 1e6:
         raise ScenarioError(f"scenario.duration_s must be in (0, 1e6], got {s.duration_s}")
     try:
@@ -279,6 +297,47 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     if not 0.0 <= s.throttle <= 1.0:
         raise ScenarioError("effectors.throttle must be within 0..1")
     return s
+
+
+_TURBULENCE_OVERRIDES = ("altitude_m", "sigma_u_m_s", "sigma_w_m_s", "L_u_m", "L_w_m", "span_m")
+_GUST_KEYS = ("t_s", "length_m", "u_m_s", "up_m_s", "hold_s")
+
+
+def _wind(doc: dict) -> Wind:
+    """``[turbulence]``, ``[wind]`` and ``[[gust]]`` (module docstring) as a :class:`Wind`."""
+    tu = _table(doc, "turbulence")
+    _check_keys(tu, {"intensity", "seed", *_TURBULENCE_OVERRIDES}, "turbulence")
+    intensity = _get(tu, "intensity", "off", "turbulence", str)
+    if intensity not in INTENSITIES:
+        raise ScenarioError(f"turbulence.intensity must be one of {', '.join(INTENSITIES)}, got {intensity!r}")
+    seed = _get(tu, "seed", 0, "turbulence", int)
+    if isinstance(seed, bool) or not 0 <= seed < 2**63:
+        raise ScenarioError(f"turbulence.seed must be an integer in [0, 2^63), got {seed!r}")
+    over = {k: _get(tu, k, None, "turbulence") for k in _TURBULENCE_OVERRIDES if k in tu}
+    wi = _table(doc, "wind")
+    _check_keys(wi, {"along_track_m_s", "up_m_s"}, "wind")
+    rows = doc.get("gust", [])
+    if not isinstance(rows, list):
+        raise ScenarioError("gust must be an array of tables ([[gust]])")
+    gusts = []
+    for i, r in enumerate(rows):
+        w = f"gust[{i}]"
+        if not isinstance(r, dict):
+            raise ScenarioError(f"{w} must be a table")
+        _check_keys(r, set(_GUST_KEYS), w)
+        if "t_s" not in r or "length_m" not in r:
+            raise ScenarioError(f"{w} needs t_s and length_m")
+        hold = r.get("hold_s", math.inf)
+        try:
+            gusts.append(Gust(_get(r, "t_s", 0.0, w), _get(r, "length_m", 0.0, w), _get(r, "u_m_s", 0.0, w),
+                              _get(r, "up_m_s", 0.0, w), math.inf if hold == math.inf else _get(r, "hold_s", 0.0, w)))
+        except ValueError as exc:
+            raise ScenarioError(f"{w}: {exc}") from None
+    try:
+        return Wind(intensity=intensity, seed=seed, along_track_m_s=_get(wi, "along_track_m_s", 0.0, "wind"),
+                    up_m_s=_get(wi, "up_m_s", 0.0, "wind"), gusts=tuple(gusts), **over)
+    except ValueError as exc:
+        raise ScenarioError(f"turbulence: {exc}") from None
 
 
 _SENSOR_BLOCKS = ("imu", "baro", "mag", "gps", "airspeed")

@@ -31,6 +31,9 @@ from sitl.plant import (
     TRUTH_DQ_EXT,
     TRUTH_FX,
     TRUTH_FZ,
+    TRUTH_Q_G,
+    TRUTH_U_G,
+    TRUTH_W_G,
     initial_state,
     plant_step,
     truth,
@@ -81,6 +84,9 @@ def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nd
     row[hc.C_DQ] = tr[TRUTH_D_Q]
     row[hc.C_DMU_EXT] = tr[TRUTH_DMU_EXT]
     row[hc.C_DQ_EXT] = tr[TRUTH_DQ_EXT]
+    row[hc.C_U_G] = tr[TRUTH_U_G]
+    row[hc.C_W_G] = tr[TRUTH_W_G]
+    row[hc.C_Q_G] = tr[TRUTH_Q_G]
     return row, x_next
 
 
@@ -224,7 +230,7 @@ class SimulatorCore:
         self.protocol = hil.Protocol(protocol)
         self.p = sc.aircraft.to_array()
         self.pn = sc.nominal.to_array()
-        self.w = sc.disturbances.to_array()
+        self.w = sc.plant_w()
         self.geo = sc.geodesy.to_array()
         self.cmap = (channel_map or hil.ChannelMap()).to_array()
         self.x = initial_state(sc.h0_m, sc.mu0_rad, sc.alpha0_rad, sc.q0_rad_s)

@@ -18,6 +18,9 @@ Entities (each a ``Scalars`` series; path ← history column; unit):
       /disturbance_mu/d_mu_ext       ← d_mu_ext_rad_s   its external part [rad/s]
       /disturbance_q/d_q             ← d_q_rad_s2       true compound disturbance d_q [rad/s²]
       /disturbance_q/d_q_ext         ← d_q_ext_rad_s2   its external part [rad/s²]
+      /wind/u_g                      ← u_g_m_s          along-track wind + gust (+ forward) [m/s]
+      /wind/w_g                      ← w_g_m_s          vertical wind + gust (+ down) [m/s]
+      /wind_rate/q_g                 ← q_g_rad_s        pitch-rate gust q_g [rad/s]
     what the autopilot knows (columns autopilot.signals.NAMES)
       /altitude/h_d                  ← h_d_m            reference altitude h_d [m]
       /altitude/h_est                ← h_est_m          estimated altitude [m]
@@ -45,7 +48,7 @@ Blueprint (sent as the default blueprint with every sink), tab "Paper Figures 3-
 /altitude, Fig. 3b /altitude_error, Fig. 4 /flight_path_angle, Fig. 5 /angle_of_attack,
 Fig. 6 /pitch_rate, Fig. 7 /elevator, Fig. 8 /differentiator, Fig. 9a /disturbance_mu,
 Fig. 9b /disturbance_q; tab "Loop internals": /pitch_angle, /tracking_error, /altitude_rate,
-/effectors. The time panel starts on ``sim_time``.
+/effectors, /wind, /wind_rate. The time panel starts on ``sim_time``.
 """
 
 from __future__ import annotations
@@ -90,6 +93,9 @@ ENTITIES: tuple[Entity, ...] = (
     _e("/disturbance_mu/d_mu_ext", "sim", "d_mu_ext_rad_s", "d_μ external part", "rad/s"),
     _e("/disturbance_q/d_q", "sim", "d_q_rad_s2", "d_q (truth)", "rad/s²"),
     _e("/disturbance_q/d_q_ext", "sim", "d_q_ext_rad_s2", "d_q external part", "rad/s²"),
+    _e("/wind/u_g", "sim", "u_g_m_s", "u_g along track", "m/s"),
+    _e("/wind/w_g", "sim", "w_g_m_s", "w_g down", "m/s"),
+    _e("/wind_rate/q_g", "sim", "q_g_rad_s", "q_g", "rad/s"),
     _e("/altitude/h_d", "autopilot", "h_d_m", "h_d", "m"),
     _e("/altitude/h_est", "autopilot", "h_est_m", "h estimate", "m"),
     _e("/altitude_error/z_h", "autopilot", "z_h_m", "z_h = ĥ − h_d", "m"),
@@ -125,6 +131,8 @@ VIEWS = (
     ("Loop internals", "tracking errors z_μ, z_θ, z_q", "/tracking_error"),
     ("Loop internals", "reference rate ḣ_d [m/s]", "/altitude_rate"),
     ("Loop internals", "effectors δ2LR, δ3 flown [rad]", "/effectors"),
+    ("Loop internals", "wind u_g, w_g (sitl.turbulence) [m/s]", "/wind"),
+    ("Loop internals", "pitch-rate gust q_g [rad/s]", "/wind_rate"),
 )
 
 #: Truth is drawn dark blue; the autopilot's series of a group take the next colours.

@@ -48,6 +48,10 @@ scenario file's:
                                     (0.1 = +10 %; overrides ``signs`` for C; in-process only)
     initial.<h_m|mu_deg|alpha_deg|q_deg_s>
     pulse.<start_s|duration_s|moment_Nm>
+    turbulence.intensity            off | light | moderate | severe (sitl.turbulence, MIL-F-8785C)
+    turbulence.seed                 seed of the turbulence noise (an integer)
+    turbulence.<altitude_m|sigma_u_m_s|sigma_w_m_s|L_u_m|L_w_m|span_m>   overrides [m, m/s]
+    wind.<along_track_m_s|up_m_s>   steady wind [m/s] (+ tailwind, + updraft)
     disturbance.<mu|q>.<i>.<amplitude|decay_per_s|omega_rad_s|phase_rad>   term i
     disturbance.<mu|q>.scale        every amplitude of that loop multiplied [-]
     param.<NAME>                    controller parameter by MAVLink name (two-process too: the

@@ -11,7 +11,7 @@ import zlib
 
 import numpy as np
 
-from sitl.campaign.spec import COEFFICIENTS, Campaign, CampaignError, Case, Mode
+from sitl.campaign.spec import COEFFICIENTS, INTENSITIES, Campaign, CampaignError, Case, Mode
 
 
 def is_px4(factors: dict) -> bool:
@@ -84,6 +84,8 @@ def case_document(base: dict, factors: dict) -> dict:
             doc.setdefault("initial", {})[rest] = v
         elif head == "pulse":
             doc.setdefault("disturbance", {}).setdefault("pulse", {})[rest] = v
+        elif head in ("turbulence", "wind"):
+            doc.setdefault(head, {})[rest] = v
         elif head == "disturbance":
             loop, _, what = rest.partition(".")
             if what == "scale":
@@ -108,10 +110,11 @@ def px4_params(factors: dict) -> dict[str, float]:
 def build_case(base: dict, factors: dict, source: str = "<campaign case>"):
     """(Scenario, ControllerParams) of a case; ScenarioError/ParameterError when invalid."""
     from autopilot.controller import ControllerKind, ControllerParams
-    from sitl import aircraft
+    from sitl import aircraft, turbulence
     from sitl import scenario as scn
 
     assert aircraft.COEFFICIENTS == COEFFICIENTS
+    assert turbulence.INTENSITIES == INTENSITIES
     sc = scn.from_dict(case_document(base, factors), source)
     coef = {k[5:]: v for k, v in factors.items() if k.startswith("coef.")}
     if coef:

@@ -43,6 +43,11 @@ _INITIAL = ("h_m", "mu_deg", "alpha_deg", "q_deg_s")
 _PULSE = ("start_s", "duration_s", "moment_Nm")
 _SINE = ("amplitude", "decay_per_s", "omega_rad_s", "phase_rad")
 _LOOPS = ("mu", "q")
+#: sitl.turbulence.INTENSITIES and the numeric [turbulence]/[wind] keys of a scenario
+#: (sitl.scenario), spelled here for the same reason (checked in build_case()).
+INTENSITIES = ("off", "light", "moderate", "severe")
+_TURBULENCE = ("altitude_m", "sigma_u_m_s", "sigma_w_m_s", "L_u_m", "L_w_m", "span_m")
+_WIND = ("along_track_m_s", "up_m_s")
 _DISTRIBUTIONS = ("uniform", "normal", "choice")
 #: Row fields that describe how a case ran, not what it gave (left out of bit comparisons).
 TIMING_FIELDS = ("wall_seconds", "code_digest")
@@ -137,6 +142,15 @@ def check_factor(name: str, value, where: str):
         return [int(s) for s in value]
     if name == "draw":
         return int(value)
+    if name == "turbulence.intensity":
+        if not isinstance(value, str) or value.lower() not in INTENSITIES:
+            raise CampaignError(f"{where}: turbulence.intensity must be one of {', '.join(INTENSITIES)}, "
+                                f"got {value!r}")
+        return value.lower()
+    if name == "turbulence.seed":
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**63:
+            raise CampaignError(f"{where}: turbulence.seed must be an integer in [0, 2^63), got {value!r}")
+        return value
     if name == "autopilot":
         if not isinstance(value, str) or value.lower() not in AUTOPILOTS:
             raise CampaignError(f"{where}: autopilot must be one of {', '.join(AUTOPILOTS)}, got {value!r}")
@@ -146,6 +160,8 @@ def check_factor(name: str, value, where: str):
              or (head == "coef" and rest in COEFFICIENTS)
              or (head == "initial" and rest in _INITIAL)
              or (head == "pulse" and rest in _PULSE)
+             or (head == "turbulence" and rest in _TURBULENCE)
+             or (head == "wind" and rest in _WIND)
              or (head == "disturbance" and len(parts) == 2 and parts[0] in _LOOPS and parts[1] == "scale")
              or (head == "disturbance" and len(parts) == 3 and parts[0] in _LOOPS and parts[1].isdigit()
                  and parts[2] in _SINE)
@@ -155,7 +171,8 @@ def check_factor(name: str, value, where: str):
         raise CampaignError(
             f"{where}: unknown factor {name!r}; factors are autopilot, controller, rate_hz, duration_s, uncertainty, "
             f"signs, coef.<{'|'.join(COEFFICIENTS)}>, initial.<{'|'.join(_INITIAL)}>, "
-            f"pulse.<{'|'.join(_PULSE)}>, disturbance.<mu|q>.<i>.<{'|'.join(_SINE)}>, "
+            f"pulse.<{'|'.join(_PULSE)}>, turbulence.<intensity|seed|{'|'.join(_TURBULENCE)}>, "
+            f"wind.<{'|'.join(_WIND)}>, disturbance.<mu|q>.<i>.<{'|'.join(_SINE)}>, "
             "disturbance.<mu|q>.scale, param.<MAVLink name>, px4.<PX4 parameter name>")
     if not _is_number(value) or not math.isfinite(value):
         raise CampaignError(f"{where}: {name} must be a finite number, got {value!r}")

@@ -73,7 +73,7 @@ class FlightResult:
 def plant_arrays(sc: Scenario):
     """(true params, nominal params, disturbance table, initial state, geodesy) arrays."""
     x0 = initial_state(sc.h0_m, sc.mu0_rad, sc.alpha0_rad, sc.q0_rad_s)
-    return (sc.aircraft.to_array(), sc.nominal.to_array(), sc.disturbances.to_array(), x0,
+    return (sc.aircraft.to_array(), sc.nominal.to_array(), sc.plant_w(), x0,
             sc.geodesy.to_array())
 
 
