@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 from scipy import integrate, signal
 
+from autopilot.controller import ControllerKind, ControllerParams
 from sitl import aircraft as ac
+from sitl import history as hc
 from sitl import plant, scenario, turbulence
 from sitl.campaign.expansion import build_case, case_document
 from sitl.campaign.spec import CampaignError, check_factor
 from sitl.disturbances import PAPER_SECTION5
-from telemetry import history as hc
 
 V = 20.0
 SPAN = 1.6
@@ -56,15 +57,25 @@ def test_seeded_samples_have_the_dryden_variance(series):
     assert np.all(np.abs(series.mean(axis=0)) < 0.05 * np.sqrt(want))
 
 
-@pytest.mark.parametrize("band", [(0.004, 0.03), (1.0, 5.0)], ids=["low", "high"])
+def _sampled_psd(f):
+    """One-sided PSD per Hz of the process sampled exactly at 1/DT: 2π Φ(2π f) folded
+    (aliased) from every |f + k/DT| (q_g falls only as 1/ω², so its folding shows below the
+    corner: about 10 % at 0.02 Hz here)."""
+    fs = 1 / DT
+    total = 0.0
+    for k in range(-200, 201):
+        total = total + np.stack(_phi(D, V, SPAN, 2 * np.pi * np.abs(f + k * fs)), axis=1)
+    return 2 * np.pi * total
+
+
+@pytest.mark.parametrize("band", [(0.01, 0.04), (1.0, 5.0)], ids=["low", "high"])
 def test_seeded_samples_have_the_dryden_spectrum(series, band):
-    """Welch PSD (one-sided, per Hz) against 2π Φ(2π f), averaged over a band below the
-    corners (f_u = V/(2π L_u) = 0.08 Hz) and well above them (but far below Nyquist)."""
-    f, p = signal.welch(series, fs=1 / DT, nperseg=2**14, axis=0)
+    """Welch PSD (one-sided, per Hz) against the Dryden form, averaged over a band below the
+    corners (f_u = V/(2π L_u) = 0.08 Hz, f_w = 0.16 Hz) and one well above them."""
+    f, p = signal.welch(series, fs=1 / DT, nperseg=2**15, axis=0)
     sel = (f >= band[0]) & (f <= band[1])
-    want = np.stack(_phi(D, V, SPAN, 2 * np.pi * f[sel]), axis=1) * 2 * np.pi
-    ratio = p[sel].mean(axis=0) / want.mean(axis=0)
-    assert np.all(np.abs(ratio - 1) < 0.15), ratio
+    ratio = p[sel].mean(axis=0) / _sampled_psd(f[sel]).mean(axis=0)
+    assert np.all(np.abs(ratio - 1) < 0.1), ratio
 
 
 def test_same_seed_same_samples_other_seed_other():
@@ -100,7 +111,7 @@ def test_scale_lengths_and_intensities_of_the_standard():
 
 def test_discrete_gust_is_the_one_minus_cosine_of_the_standard():
     g = turbulence.Gust(t_s=2.0, length_m=40.0, up_m_s=3.0)
-    t = 2.0 + np.array([-1.0, 0.0, 0.5, 1.0, 2.0, 10.0])   # x = V (t − t0), d_m = 40 m at 20 m/s
+    t = 2.0 + np.array([-1.0, 0.0, 1.0, 2.0, 3.0, 10.0])   # x = V (t − t0): d_m = 40 m is 2 s at 20 m/s
     assert g.shape(t, V) == pytest.approx([0.0, 0.0, 0.5, 1.0, 1.0, 1.0])
     x = np.linspace(0, 40, 9)
     assert g.shape(2.0 + x / V, V) == pytest.approx(0.5 * (1 - np.cos(np.pi * x / 40)))
@@ -191,23 +202,37 @@ def test_campaign_factors_over_intensity_and_seed():
     assert sc.wind.intensity == "light" and sc.wind.seed == 9
 
 
-def test_history_records_the_wind_and_the_paper_law_holds_in_moderate_turbulence():
-    """The shipped scenario (moderate, seed 1, the 80 s updraft gust), compiled loop: the band
-    measured for it (docs/turbulence.md) is max |e| 0.30 m, 0.12 m after 20 s; asserted with
-    margin. The recorded wind is the scenario's table at the rows' times."""
+@pytest.fixture(scope="module")
+def rough():
+    return scenario.load(scenario.resources.files("sitl.scenarios") / "paper_section5_turbulence.toml")
+
+
+def test_history_records_the_wind_and_calm_records_zeros(rough):
     from sitl.flight.in_process import fly_compiled
 
-    sc = scenario.load(scenario.resources.files("sitl.scenarios") / "paper_section5_turbulence.toml")
-    assert sc.wind.intensity == "moderate" and sc.disturbances == PAPER_SECTION5
-    r = fly_compiled(sc)
-    m = r.metrics
-    assert not m["diverged"]
-    assert m["max_abs_error_m"] < 0.5 and m["max_abs_error_after_20s_m"] < 0.3
-    sim = r.sim
-    w = sc.plant_w()
-    for k in (0, 12345, 80_500):
+    assert rough.wind.intensity == "moderate" and rough.disturbances == PAPER_SECTION5
+    short = dataclasses.replace(rough, duration_s=3.0)
+    sim = fly_compiled(short, ControllerParams(kind=ControllerKind.ACFB)).sim
+    w = short.plant_w()
+    for k in (0, 1234, 2999):
         assert tuple(sim[k, [hc.C_U_G, hc.C_W_G, hc.C_Q_G]]) == plant.wind_at(w, sim[k, hc.C_T])
-    d = sc.wind.dryden(sc.h0_m)
-    assert 0.3 * d.sigma_w_m_s < sim[:, hc.C_W_G].std() < 2.5 * d.sigma_w_m_s
-    calm = fly_compiled(dataclasses.replace(sc, wind=turbulence.Wind()))
+    calm = fly_compiled(dataclasses.replace(short, wind=turbulence.Wind()), ControllerParams(kind=ControllerKind.ACFB))
     assert not np.any(calm.sim[:, [hc.C_U_G, hc.C_W_G, hc.C_Q_G]])
+    assert not np.array_equal(calm.sim[:, hc.C_H], sim[:, hc.C_H])
+
+
+@pytest.mark.parametrize("intensity, kind, band", [
+    ("light", "ESO", (0.03, 0.02)),        # measured 0.007 / 0.006 m (seed 1)
+    ("moderate", "ACFB", (0.3, 0.1)),      # measured 0.185 / 0.051 m
+    ("moderate", "PID", (1.5, 0.5)),       # measured 0.991 / 0.305 m
+])
+def test_flights_through_turbulence_stay_in_the_band_measured(rough, intensity, kind, band):
+    """The shipped scenario (seed 1, the 80 s updraft gust), 100 s in the compiled loop: max
+    |e| and max |e| after 20 s below about 1.5-4× what docs/turbulence.md measured. (The
+    paper's law does not survive moderate turbulence: docs/turbulence.md.)"""
+    from sitl.flight.in_process import fly_compiled
+
+    sc = dataclasses.replace(rough, wind=dataclasses.replace(rough.wind, intensity=intensity))
+    m = fly_compiled(sc, ControllerParams(kind=ControllerKind[kind])).metrics
+    assert not m["diverged"] and m["sim_seconds"] == pytest.approx(100.0)
+    assert m["max_abs_error_m"] < band[0] and m["max_abs_error_after_20s_m"] < band[1]
