@@ -236,3 +236,14 @@ def test_flights_through_turbulence_stay_in_the_band_measured(rough, intensity, 
     m = fly_compiled(sc, ControllerParams(kind=ControllerKind[kind])).metrics
     assert not m["diverged"] and m["sim_seconds"] == pytest.approx(100.0)
     assert m["max_abs_error_m"] < band[0] and m["max_abs_error_after_20s_m"] < band[1]
+
+
+def test_the_wind_round_trips_through_a_run_directory_config():
+    """replay rebuilds the scenario from config.json (telemetry.rundir): the wind comes back."""
+    from telemetry import rundir
+
+    wind = turbulence.Wind(intensity="severe", seed=4, L_w_m=80.0, up_m_s=0.5,
+                           gusts=(turbulence.Gust(1.0, 10.0, up_m_s=1.0), turbulence.Gust(2.0, 5.0, 1.0, hold_s=1.0)))
+    sc = dataclasses.replace(scenario.load(), wind=wind)
+    back = rundir.from_jsonable(scenario.Scenario, rundir.jsonable(sc))
+    assert back == sc and np.array_equal(back.plant_w(), sc.plant_w())
