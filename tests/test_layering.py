@@ -41,8 +41,9 @@ HARNESS = ("sitl.flight", "sitl.campaign", "sitl.px4")
 #: and the stand-in board (a process of its own on a serial line).
 SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process", "sitl.boards.px4_standin",
           "sitl.px4.sim_process")
-#: The PX4 SITL link's sans-IO core inside the PX4 harness package (its shell is in SHELLS).
-PX4_CORES = ("sitl.px4.sim_link", "sitl.px4.airframe")
+#: The PX4 SITL link's sans-IO cores inside the PX4 harness package (their shell is in SHELLS):
+#: the link, the airframe's channel map, and the ground station PX4 needs with its lockstep turns.
+PX4_CORES = ("sitl.px4.sim_link", "sitl.px4.airframe", "sitl.px4.gcs", "sitl.px4.gcs_turns")
 #: What the simulator shells share (ending a run, the warm-up): shells import it, cores not.
 SHELL_SHARED = ("sitl.shell",)
 #: The link's I/O: UDP endpoints and serial devices (imported by shells and the harness).
