@@ -83,15 +83,22 @@ def law_result(s_ctrl: np.ndarray, ns: np.ndarray, out: np.ndarray, est: np.ndar
 
 
 @njit(cache=True)
-def law_controls(out: np.ndarray, u_fixed: np.ndarray, cmap: np.ndarray) -> np.ndarray:
-    """The 16 normalised controls for the law's elevator and the scenario's fixed effectors
-    (``u_fixed``: [δ2LR, δ3, throttle])."""
+def effector_controls(delta_rad: float, u_fixed: np.ndarray, cmap: np.ndarray) -> np.ndarray:
+    """The 16 normalised controls of elevator ``delta_rad`` [rad] and the scenario's fixed
+    effectors ``u_fixed`` ([δ2LR, δ3, throttle]) through the channel map
+    (:func:`sitl.link.hil.actuators_to_controls`)."""
     cmd = np.empty(4)
-    cmd[U_DELTA1] = out[sig.DELTA1]
+    cmd[U_DELTA1] = delta_rad
     cmd[U_DELTA2] = u_fixed[0]
     cmd[U_DELTA3] = u_fixed[1]
     cmd[U_THROTTLE] = u_fixed[2]
     return hil.actuators_to_controls(cmd, cmap)
+
+
+@njit(cache=True)
+def law_controls(out: np.ndarray, u_fixed: np.ndarray, cmap: np.ndarray) -> np.ndarray:
+    """The 16 normalised controls for the law's elevator (:func:`effector_controls`)."""
+    return effector_controls(out[sig.DELTA1], u_fixed, cmap)
 
 
 class Fault(enum.IntEnum):
@@ -148,6 +155,22 @@ def guard(s_est: np.ndarray, s_ctrl: np.ndarray, out: np.ndarray, m: np.ndarray,
 
 
 @njit(cache=True)
+def sent_controls(out: np.ndarray, controls: np.ndarray, fault: int, fade_w: float, fade_from: float,
+                  held_rad: float, u_fixed: np.ndarray, cmap: np.ndarray) -> np.ndarray:
+    """What the reply carries, decided before it is framed (framed once, by the compiled
+    step): the law's ``controls``; on a fault the held elevator ``held_rad`` [rad]; while held
+    or fading (``fade_w`` > 0, the failsafe's weight) the bumpless transfer
+    δ = δ_law + w (δ_held − δ_law) from ``fade_from`` [rad], written into ``out`` too."""
+    if fault != _NONE:
+        return effector_controls(held_rad, u_fixed, cmap)
+    if fade_w > 0.0:
+        d = out[sig.DELTA1] + fade_w * (fade_from - out[sig.DELTA1])
+        out[sig.DELTA1] = d
+        return effector_controls(d, u_fixed, cmap)
+    return controls
+
+
+@njit(cache=True)
 def reference_lead(ref_zoh: np.ndarray, s_ctrl: np.ndarray, n: int) -> None:
     """Step the reference filter (after the law's state in ``s_ctrl``) n periods ahead on its
     current command (in place): the filter is time-invariant, so from then on it gives
@@ -164,4 +187,5 @@ def trim_elevator_rad(sc: Scenario) -> float:
 
 
 __all__ = ["EST_H_DEVIATION_MAX_M", "EST_MU_DEVIATION_MAX_RAD", "STATE_MAX", "Fault", "estimate_ahead", "guard",
-           "law_controls", "law_reference", "law_result", "numeric_fault", "reference_lead", "trim_elevator_rad"]
+           "effector_controls", "law_controls", "law_reference", "law_result", "numeric_fault", "reference_lead",
+           "sent_controls", "trim_elevator_rad"]

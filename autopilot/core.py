@@ -49,7 +49,7 @@ import numpy as np
 
 from autopilot import ins
 from autopilot import signals as sig
-from autopilot.control_step import Fault, reference_lead, trim_elevator_rad
+from autopilot.control_step import Fault, effector_controls, reference_lead, trim_elevator_rad
 from autopilot.controller import O_INS, O_LAW, O_REFZ, ControllerParams, state_size
 from autopilot.core_state import EstimatorState, FailsafeState, LawState, PredictorState, Snapshot, VehicleState
 from autopilot.estimator import N_STATE as N_EST_STATE
@@ -317,23 +317,18 @@ class AutopilotCore:
         elif gap_us > self.period_us:
             self._fly_gap(v, int(round(gap_us / self.period_us)))
         self.estimator.v_last = v
-        out, n, fault = self._step(v, time_usec)
-        controls = None
+        out, n, fault = self._step(v, time_usec, self._fade_weight())
         if fault:
-            out, controls = self._on_fault(Fault(fault), out, time_usec)
+            out = self._on_fault(Fault(fault), out, time_usec)
         elif self.failsafe.fade_left or self.failsafe.hold_left:
-            controls = self._fade(out)
+            self._faded(out)
         if self.failsafe.fault:
             out[sig.FAULT] = float(self.failsafe.fault)
         self.failsafe.delta_out_rad = float(out[sig.DELTA1])
         self._sent(self.failsafe.delta_out_rad)
         self.rows.append(out)
         self.times_us.append(time_usec)
-        if controls is None:       # the law's output, framed by the compiled step
-            reply = self._buf[:n].tobytes()
-        else:                      # held or fading: frame what is sent instead
-            reply = hil.encode_hil_actuator_controls(time_usec, controls, hil.MODE_ARMED_HIL,
-                                                     self.flags, self.seq, self.sysid, self.compid)
+        reply = self._buf[:n].tobytes()   # framed once, by the compiled step (held and fading too)
         self.seq = (self.seq + 1) & 0xFF
         self.last_time_usec = time_usec
         self.last_reply = reply
@@ -382,22 +377,25 @@ class AutopilotCore:
                     f"measured state; elevator held at {math.degrees(held_rad):.2f} deg for "
                     f"{self.failsafe.engage_hold_steps} steps, then fades to the law's over {self.failsafe.fade_steps}")
 
-    def _step(self, v: np.ndarray, time_usec: int):
-        """One compiled control step at the state with wire fields ``v``. With a predicted
-        horizon the reference leads by it as the state does: the command is read at its end,
-        and the filter is stepped ahead (:func:`reference_lead`) once it has started."""
-        law, est, pred = self.law, self.estimator, self.predictor
+    def _step(self, v: np.ndarray, time_usec: int, fade_w: float = 0.0):
+        """One compiled control step at the state with wire fields ``v``, its reply framed
+        with what is sent (:func:`autopilot.control_step.sent_controls`: ``fade_w`` > 0 while
+        held or fading; on a fault the held elevator). With a predicted horizon the reference
+        leads by it as the state does: the command is read at its end, and the filter is
+        stepped ahead (:func:`reference_lead`) once it has started."""
+        law, est, pred, fs = self.law, self.estimator, self.predictor, self.failsafe
         h_override = math.nan if law.h_cmd_override is None else law.h_cmd_override
+        held = self._fault_held_rad()
         if self.sensors:
             res = law.kernels.autopilot_sensor_step(
                 law.pc, est.s_ins, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s,
                 law.cmds, law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec,
-                self.seq, self._wire, pred.ring, pred.pos, pred.n_pred)
+                self.seq, self._wire, pred.ring, pred.pos, pred.n_pred, fade_w, fs.fade_from, held)
         else:
             res = law.kernels.autopilot_step(
                 law.pc, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s, law.cmds,
                 law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec, self.seq,
-                self._wire, pred.ring, pred.pos, pred.n_pred)
+                self._wire, pred.ring, pred.pos, pred.n_pred, fade_w, fs.fade_from, held)
         if pred.lead_pending and not res[2]:
             reference_lead(law.pc[O_REFZ:O_REFZ + 6], law.s_ctrl, pred.lead_pending)
             pred.lead_pending = 0
@@ -429,22 +427,30 @@ class AutopilotCore:
             self.failsafe.gap_steps += 1
 
     def _cmd_controls(self, delta_rad: float) -> np.ndarray:
-        cmd = np.array([delta_rad, self.law.u_fixed[0], self.law.u_fixed[1], self.law.u_fixed[2]])
-        return hil.actuators_to_controls(cmd, self.cmap)
+        """The 16 controls of elevator ``delta_rad`` [rad] (the compiled step's own mapping)."""
+        return effector_controls(delta_rad, self.law.u_fixed, self.cmap)
 
-    def _fade(self, out: np.ndarray) -> np.ndarray:
-        """Bumpless transfer: δ = δ_law + w (δ_held − δ_law), w = 1 while held, then
-        n_left / n falling to 1/n."""
+    def _fade_weight(self) -> float:
+        """Bumpless transfer's weight w of this step, δ = δ_law + w (δ_held − δ_law): 1 while
+        held, then n_left / n falling to 1/n; 0 when neither (the law's δ)."""
+        fs = self.failsafe
+        if fs.hold_left:
+            return 1.0
+        return fs.fade_left / fs.fade_steps if fs.fade_left else 0.0
+
+    def _faded(self, out: np.ndarray) -> None:
+        """A held or fading step was flown (``out`` carries the δ sent): count it down and
+        book the applied elevator."""
         if self.failsafe.hold_left:
             self.failsafe.hold_left -= 1
-            w = 1.0
         else:
-            w = self.failsafe.fade_left / self.failsafe.fade_steps
             self.failsafe.fade_left -= 1
-        d = out[sig.DELTA1] + w * (self.failsafe.fade_from - out[sig.DELTA1])
-        out[sig.DELTA1] = d
-        self._applied(d)
-        return self._cmd_controls(d)
+        self._applied(out[sig.DELTA1])
+
+    def _fault_held_rad(self) -> float:
+        """The elevator a fault holds [rad]: the last sound output within the effector limit."""
+        lim = self.cmap[hil.CM_ELEVATOR_LIM]
+        return min(max(self.failsafe.held_rad(), -lim), lim)
 
     def _applied(self, delta_rad: float) -> None:
         slot = self.law.law.applied_elevator_slot
@@ -458,14 +464,12 @@ class AutopilotCore:
             self.failsafe.fault = fault
             self._event(f"FAULT {fault.name} latched at time_usec={time_usec}: output held, "
                         f"states re-initialised")
-        held = self.failsafe.held_rad()
-        lim = self.cmap[hil.CM_ELEVATOR_LIM]
-        held = min(max(held, -lim), lim)
+        held = self._fault_held_rad()      # what the compiled step framed
         prev = self.rows[-1] if self.rows else np.zeros(sig.N_OUT)
         out = np.where(np.isfinite(out), out, prev)   # telemetry: no NaN rows
         out[sig.DELTA1] = held
         self._reinit(held, f"fault {fault.name}", reset_ins=not np.all(np.isfinite(self.estimator.s_ins[:ins.N_X])))
-        return out, self._cmd_controls(held)
+        return out
 
     def snapshot(self, now: float | None = None) -> Snapshot:
         """The :class:`Snapshot` at ``now`` [s, the shell's clock; None: silence unknown].

@@ -24,6 +24,7 @@ from autopilot.control_step import (
     law_controls,
     law_reference,
     law_result,
+    sent_controls,
 )
 from autopilot.controller import O_EST, O_INS, O_LAW, O_LINK, O_NOM
 from autopilot.estimator import P_G
@@ -86,18 +87,21 @@ def guarded_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np
 def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.ndarray, t: float,
                    cmds: np.ndarray, h0: float, h_cmd_override: float, u_fixed: np.ndarray, cmap: np.ndarray,
                    period_s: float, buf: np.ndarray, time_usec: int, seq: int, wire: np.ndarray,
-                   ring: np.ndarray, pos: int, n_pred: int):
+                   ring: np.ndarray, pos: int, n_pred: int, fade_w: float = 0.0, fade_from: float = 0.0,
+                   held_rad: float = 0.0):
     """One control step from HIL_STATE wire fields ``v`` (float64[16], wire order) to the
     framed reply, in one compiled call (the hot path): :func:`sitl.hil.wire_to_measurement`,
     :func:`command_at` (``h_cmd_override`` NaN: the schedule), :func:`guarded_compute` and
     :func:`sitl.hil.controls_frame_into` (``wire`` = [mode, flags, sysid, compid]).
     ``t`` [s] is the time the command schedule is read at (the state's time plus the
-    predicted horizon). Returns (outputs, reply length, fault code).
+    predicted horizon). The reply carries :func:`autopilot.control_step.sent_controls`
+    (``fade_w``, ``fade_from``, ``held_rad``: the failsafe's hold and fade, and the elevator a
+    fault holds), framed once. Returns (outputs, reply length, fault code).
 
     The new estimator and controller states and the reply are written into ``s_est``,
     ``s_ctrl`` and ``buf`` in place: output arguments, against the house style, because
     boxing fresh arrays per step is a measurable share of the step (sitl/flight/bench.py). On a
-    fault the caller re-initialises both states and frames the held output instead
+    fault the reply holds ``held_rad`` and the caller re-initialises both states
     (:meth:`AutopilotCore._on_fault`).
     """
     m = hil.wire_to_measurement(v[2], v[5], v[9], v[10], v[11], v[12], v[13], v[15])
@@ -106,6 +110,7 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
                                                      ring, pos, n_pred)
     s_est[:] = s_e
     s_ctrl[:] = s_c
+    controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
     n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3])
     return out, n, fault
 
@@ -114,7 +119,8 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
 def autopilot_sensor_step(pc: np.ndarray, s_ins: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray,
                           imu: np.ndarray, t: float, cmds: np.ndarray, h0: float, h_cmd_override: float,
                           u_fixed: np.ndarray, cmap: np.ndarray, period_s: float, buf: np.ndarray,
-                          time_usec: int, seq: int, wire: np.ndarray, ring: np.ndarray, pos: int, n_pred: int):
+                          time_usec: int, seq: int, wire: np.ndarray, ring: np.ndarray, pos: int, n_pred: int,
+                          fade_w: float = 0.0, fade_from: float = 0.0, held_rad: float = 0.0):
     """:func:`autopilot_step` from a HIL_SENSOR sample ``imu`` (decoded, sitl.hil IMU_*):
     the INS (:func:`autopilot.ins.ins_imu`) makes the measurement the estimator takes from
     HIL_STATE in state mode, then the same guarded step and reply. ``s_ins`` is written in
@@ -130,6 +136,7 @@ def autopilot_sensor_step(pc: np.ndarray, s_ins: np.ndarray, s_est: np.ndarray, 
     s_ins[:] = s_i
     s_est[:] = s_e
     s_ctrl[:] = s_c
+    controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
     n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3])
     return out, n, fault
 

@@ -348,3 +348,38 @@ def test_restarting_the_autopilot_mid_flight_in_lockstep_resumes_the_flight(tmp_
     e = simh[-n2:, 1] - ap2h[:, sig.H_D]             # it flew on, tracking its reference
     assert np.max(np.abs(e)) < JOIN_ERROR_M and np.max(np.abs(e[3000:])) < 0.01
     assert np.max(np.abs(np.diff(simh[-n2:, 6]))) * R2D <= MAX_RECOVERY_STEP_DEG   # applied elevator
+
+
+def test_held_fading_and_fault_replies_are_framed_once_by_the_compiled_step(monkeypatch):
+    """Engagement hold and fade (real time), a re-initialisation after a dropout and a fault's
+    held output: each reply is the compiled step's frame, never framed again in Python, and
+    carries the elevator the history says was sent."""
+    import autopilot.core as core_mod
+
+    def no_second_framing(*a, **k):
+        raise AssertionError("a reply was framed again outside the compiled step")
+
+    monkeypatch.setattr(core_mod.hil, "encode_hil_actuator_controls", no_second_framing)
+    sc = dataclasses.replace(scenario.load(), duration_s=3.0)
+    sim, ap = SimulatorCore(sc, lockstep=False), AutopilotCore(ControllerParams(), sc, lockstep=False)
+    held = faded = 0
+    while not sim.done:
+        k, t = sim.k, sim.k * sc.period_us * 1e-6
+        state = sim.state_frame()
+        if 1000 <= k < 1400:                                   # a dropout: re-initialised after it
+            sim.advance_holding()
+            continue
+        if k == 2500:                                          # 400 m off: the guard's fault
+            f = list(hil.decode(state).fields)
+            f[hil.HS_ALT] += 400_000
+            state = hil.encode_hil_state(tuple(f), k, hil.SIM_SYSID, hil.SIM_COMPID)
+        hold, fade = ap.failsafe.hold_left, ap.failsafe.fade_left
+        reply = ap.receive(state, t)
+        held += bool(hold)
+        faded += bool(fade) and not hold
+        code, _, controls = hil.decode_controls(reply, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
+        sent = hil.controls_to_actuators(controls, sim.cmap)
+        assert sent[0] == pytest.approx(ap.rows[-1][sig.DELTA1], abs=1e-6)   # float32 on the wire
+        sim.receive(reply)
+        sim.advance_holding()
+    assert ap.reinits == 2 and ap.faults[Fault.DIVERGED] == 1 and held > 0 and faded > 100
