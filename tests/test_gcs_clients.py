@@ -187,7 +187,7 @@ def scenario_file(tmp: Path, duration_s: float, h_cmd: float | None) -> Path:
 class Flight:
     """The autopilot with ground-station links, then the simulator, over UDP in lockstep."""
 
-    def __init__(self, tmp: Path, procs, env, scn: Path, gcs_ports: list[int]):
+    def __init__(self, tmp: Path, procs, env, scn: Path, gcs_ports: list[int], extra: tuple[str, ...] = ()):
         self.tmp, self.procs, self.env, self.scn = tmp, procs, env, scn
         self.out = tmp / "run"
         self.hil = launcher.free_udp_port()
@@ -195,6 +195,7 @@ class Flight:
                 "--param-file", str(tmp / "params.parm"), "--idle-exit", "120"]
         for p in gcs_ports:
             args += ["--gcs", f"udpout:127.0.0.1:{p}"]
+        args += list(extra)
         self.ap_err = open(tmp / "autopilot.err", "w")
         self.ap = subprocess.Popen(cli(*args), stderr=self.ap_err, env=env)
         procs.append(self.ap)
@@ -382,6 +383,40 @@ def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
     assert 8.0 < (len(moving) - 1) / (t1 - t0) < 11.5                  # ATTITUDE at its default 10 Hz
     print(f"lockstep x{sim_s / (t1 - t0):.1f}: heartbeat gaps {np.round(np.diff(hb), 3).tolist()} s, "
           f"ATTITUDE {(len(moving) - 1) / (t1 - t0):.2f} Hz", file=sys.stderr)
+
+
+def test_mavproxy_tunes_a_users_law_mid_flight_and_the_replay_reproduces_it(tmp_path, procs, env):
+    """docs/own-controller.md step 4 with MAVProxy itself: a law loaded from examples/ shows its
+    parameters beside the autopilot's, takes a gain within its bounds mid-flight, refuses one
+    outside them, and the journal carries the change so that replay reproduces the flight."""
+    from examples.pd import PDParams
+
+    port = launcher.free_udp_port()
+    mp = mavproxy(tmp_path, port, procs, env)
+    flight = Flight(tmp_path, procs, env, scenario_file(tmp_path, 40.0, 350.0), [port],
+                    extra=("--controller", "examples.pd:Law"))
+    # (the law's kernels compile on its first flight: up to minutes on a loaded 2-core machine)
+    n = int(mp.expect(r"Received (\d+) parameters", timeout=400).group(1))
+    assert n == N_PARAMS + len(PDParams.table())             # the law's gains listed too
+    mark = mp.send("param show PD_K_H")
+    mp.expect(r"PD_K_H\s+1\.0", since=mark)
+    flight.fly()
+    mp.expect(r"AP: controller \S+ engaged", timeout=60)
+    mark = mp.send("param set PD_K_H 2")
+    mp.expect(r"AP: param PD_K_H = 2", since=mark)
+    mark = mp.send("param set PD_K_H 500")
+    mp.expect(r"AP: param PD_K_H=500 rejected: outside \[0, 100\]", since=mark)
+    flight.wait_landed()
+    mp.close()
+    run = flight.stop()
+    changes = [(e["event"], e.get("name"), e.get("value")) for e in run["events"]]
+    assert changes == [("param", "PD_K_H", 2.0)]                          # the refused value never reached the law
+    assert b"examples.pd:Law" in (flight.out / "autopilot_journal.bin").read_bytes()   # replay loads it from there
+    rep = subprocess.run(cli("replay", str(flight.out), "--json"), capture_output=True, text=True, env=env,
+                         timeout=300)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    res = json.loads(rep.stdout)
+    assert res["reproduced"] is True and res["param_changes"] == 1
 
 
 def test_two_ground_stations_share_telemetry_and_parameters_and_retune_mid_flight(tmp_path, procs, env):
