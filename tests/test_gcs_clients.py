@@ -71,6 +71,7 @@ async def keep(gen, store, key, fn):
 async def main(url):
     async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as m:
         await m.add_any_connection(url)
+        say(ev="listening")
         system = await m.first_autopilot(timeout_s=60.0)
         if system is None:
             say(ev="no autopilot"); return
@@ -225,6 +226,9 @@ def mavsdk_client(tmp: Path, procs, env, port: int) -> JsonClient:
     path = tmp / "mavsdk_client.py"
     path.write_text(MAVSDK_CLIENT)
     c = JsonClient(path, f"udpin://127.0.0.1:{port}", procs, env, tmp / "mavsdk.err")
+    # its server started and listening (importing mavsdk and starting mavsdk_server took over
+    # 30 s on a loaded machine): a lockstep flight flown after this is seen from its start
+    assert c.reply(180).get("ev") == "listening"
     return c
 
 
@@ -480,6 +484,7 @@ def test_two_clients_attached_do_not_change_the_paper_scenario(tmp_path, procs, 
     p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
     mp = mavproxy(tmp_path, p_mp, procs, env)
     client = mavsdk_client(tmp_path, procs, env, p_sdk)
+    mp.expect(r"MAV>", timeout=180)                          # MAVProxy up and listening too
     watched, out1, st1 = launcher.fly_two_process(
         sc, params, None, str(tmp_path / "watched"), timeout_s=30,
         autopilot_args=["--gcs", f"udpout:127.0.0.1:{p_mp}", "--gcs", f"udpout:127.0.0.1:{p_sdk}"])
@@ -513,13 +518,14 @@ def test_clients_installed():
 
 
 def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_it(tmp_path, procs, env):
-    """Real time, 30 s of the paper's scenario (its uncertainty and disturbances): at t ≈ 5 s
+    """Real time, 40 s of the paper's scenario (its uncertainty and disturbances): at t ≈ 5 s
     MAVSDK and MAVProxy connect (a parameter download each, a parameter set each, a new
     altitude target of 460 m from MAVSDK). Before issue 10 the autopilot stalled up to
     ~60 ms here and the flight could diverge; the law now rides through such stalls
     (gaps stepped through, newest state only, nice -10)."""
-    duration = 30.0     # the clients join at ~5 s; on a loaded machine they take longer to
-                        # download and set (12.7 s seen), and the flight must outlast that
+    duration = 40.0     # the clients join at ~5 s; on a loaded machine they take longer to
+                        # download and set (12.7 s seen, 26.6 s at load 11), and the flight
+                        # must outlast that
     p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
     out = tmp_path / "run"
     fly = subprocess.Popen(cli("fly", "--real-time", "--duration", repr(duration), "--out", str(out), "--json",

@@ -146,7 +146,14 @@ async def main():
             await asyncio.sleep(1.5)
             ac["flight_mode_after_hold"] = store["flight_mode"].get("last")
             if None not in (lat, lon, alt):
-                await step(ac, "goto", act.goto_location(lat, lon, alt + OPT.get("climb_m", 10.0), float("nan")))
+                # on a busy machine the command's ack can miss MAVSDK's own retries (ActionError
+                # TIMEOUT, seen against PX4 at load 11): a ground station sends it again, so do we
+                for attempt in range(3):
+                    target = (lat, lon, alt + OPT.get("climb_m", 10.0), float("nan"))
+                    r = await step(ac, "goto", act.goto_location(*target))
+                    if r["ok"] or "TIMEOUT" not in str(r.get("error")):
+                        break
+                    ac["goto"]["attempt"] = attempt + 1
                 await asyncio.sleep(1.5)
                 ac["flight_mode_after_goto"] = store["flight_mode"].get("last")
             if ms.get("upload", {}).get("ok"):
