@@ -34,10 +34,9 @@ Failsafes (h11/aioquic style: the shell passes ``now`` and calls :meth:`handle_t
   elevator fades back. The output is always within the effector limits.
 
 The compiled step is the flying law's :mod:`autopilot.kernels` (:func:`autopilot.law_kernels.kernels_for`;
-its law-independent parts :mod:`autopilot.control_step`); the state is in named objects
-(:mod:`autopilot.core_state`): ``core.estimator``, ``core.law``, ``core.predictor``,
-``core.link`` (the link monitor) and ``core.failsafe``; the names it had before are
-read-only views (``core.s_ctrl`` is ``core.law.s_ctrl``).
+its law-independent parts :mod:`autopilot.control_step`); the state is in named objects (:mod:`autopilot.core_state`):
+``core.estimator``, ``core.law``, ``core.predictor``, ``core.link`` (the link monitor), ``core.failsafe`` and
+(sensors mode) ``core.health`` (:mod:`autopilot.sensor_health`); older names are read-only views.
 """
 
 from __future__ import annotations
@@ -56,6 +55,7 @@ from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.law_kernels import kernels_for
 from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods
+from autopilot.sensor_health import SensorHealth
 from sitl.link import framing, hil
 from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 from sitl.scenario import Scenario, command_at
@@ -67,8 +67,7 @@ _NO_CONTROLS = (0.0,) * 16
 
 
 def _view(group: str, name: str) -> property:
-    """Read access to ``core.<group>.<name>`` as ``core.<name>`` (the name it had before the
-    state was grouped, issue 23)."""
+    """Read access to ``core.<group>.<name>`` as ``core.<name>`` (its name before issue 23)."""
     return property(lambda self: getattr(getattr(self, group), name), doc=f"``{group}.{name}`` (read-only)")
 
 
@@ -111,6 +110,7 @@ class AutopilotCore:
         self._foreign = ({hil.HIL_STATE.msgid: "HIL_STATE"} if self.sensors else
                          {hil.HIL_SENSOR.msgid: "HIL_SENSOR", hil.HIL_GPS.msgid: "HIL_GPS"})
         self.ignored: Counter = Counter()      # messages of the other protocol, by name
+        self.health = SensorHealth() if self.sensors else None   # what the INS notices of failed sensors
         self.period_us = sc.period_us
         self.period_s = sc.period_us * 1e-6
         self.lockstep = lockstep
@@ -208,8 +208,11 @@ class AutopilotCore:
         code, t_us, _ = hil.decode_state(data, self.sim_sysid, self.sim_compid)
         return t_us if code == hil.OK else None
 
+    def to_simulator(self, frame: bytes) -> None:   # a forwarded MAV_CMD_INJECT_FAILURE
+        self._out.append(frame)
+
     def datagrams_to_send(self) -> list[bytes]:
-        """Frames for the simulator other than the replies (TIMESYNC requests); drains."""
+        """Frames for the simulator other than the replies (TIMESYNC requests, forwarded commands); drains."""
         out, self._out = self._out, []
         return out
 
@@ -255,6 +258,7 @@ class AutopilotCore:
             self._on_gps(int(time_usec), v)
             return None
         reset = bool(int(v[hil.IMU_FIELDS]) & hil.UPDATED_RESET) and self.last_time_usec >= 0
+        v = self.health.on_sample(int(time_usec), v, self.estimator.s_ins, self.law.pc[O_INS:O_LAW])
         return self._on_sample(time_usec, v, now, reset and time_usec != self.last_time_usec)
 
     def _not_a_sample(self, code: int, data: bytes, v: np.ndarray, now: float | None) -> None:
@@ -281,6 +285,8 @@ class AutopilotCore:
             return
         self.estimator.gps_time_usec = time_usec
         self.estimator.gps_last = v
+        if not self.health.on_gps(time_usec, v, self.estimator.s_ins, self.law.pc[O_INS:O_LAW], self.period_s):
+            return                                  # not fused: stuck, or beyond the innovation gate
         self.estimator.s_ins = ins.ins_gps(self.law.pc[O_INS:O_LAW], self.estimator.s_ins, v, self.period_s)
         self.estimator.gps_fixes += 1
 
@@ -481,19 +487,19 @@ class AutopilotCore:
         h_cmd = self.law.h_cmd_override if self.law.h_cmd_override is not None else \
             float(command_at(self.law.cmds, max(t_us, 0) * 1e-6, self.law.h0))
         silent = math.inf if now is None or self.failsafe.last_rx_s is None else now - self.failsafe.last_rx_s
-        rejected = sum(self.rejected.values())
+        rejected, health = sum(self.rejected.values()), (-1 if self.health is None else self.health.health_bits())
         cmap = self.cmap
         channels = tuple(int(cmap[c]) for c in (hil.CM_ELEVATOR, hil.CM_TAILERON, hil.CM_RUDDER, hil.CM_THROTTLE))
         if not self.rows or self.estimator.v_last is None:
             return Snapshot(-1, 0, None, None, _NO_CONTROLS, channels, h_cmd, None, silent, self.failsafe.stale,
-                            self.law.kind, rejected)
+                            self.law.kind, rejected, health)
         state = self._ins_state(t_us) if self.sensors else self._received_state(t_us)
         row = self.rows[-1]
         observer_error = self.law.law.observer_error
         err = None if observer_error is None else observer_error(self.law.s_ctrl)
         return Snapshot(t_us, len(self.rows), state, tuple(row.tolist()),
                         tuple(self._cmd_controls(row[sig.DELTA1]).tolist()), channels, h_cmd, err, silent,
-                        self.failsafe.stale, self.law.kind, rejected)
+                        self.failsafe.stale, self.law.kind, rejected, health)
 
     def _received_state(self, t_us: int) -> VehicleState:
         """State mode: the HIL_STATE answered, from its wire units to SI (as the compiled step
@@ -552,6 +558,8 @@ class AutopilotCore:
     def pop_events(self) -> list[str]:
         """Failsafe events since the last call, one line each (the shell logs them)."""
         ev, self.failsafe.events = self.failsafe.events, []
+        if self.health is not None:
+            ev, self.health.pending = ev + self.health.pending, []
         return ev
 
     def failsafe_report(self) -> dict:

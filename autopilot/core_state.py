@@ -132,6 +132,7 @@ class Snapshot(NamedTuple):
     stale: bool                    # the stale-stream failsafe is in force (:meth:`AutopilotCore.handle_timer`)
     kind: int                      # ControllerKind flying
     hil_rejected: int              # HIL datagrams refused
+    sensors_health: int = -1       # SYS_STATUS health bits of the sensor units (sensors mode), -1 state mode
 
 
 

@@ -222,6 +222,9 @@ def run_cli(args) -> int:
     from sitl.flight import in_process
 
     sc = load_scenario(args)
+    if sc.failures and (args.protocol != "sensors" or args.autopilot == "px4"):
+        raise UsageError("the scenario's [[failures]] act on our sensor models: fly with --protocol sensors "
+                         "(and our autopilot)")
     if args.autopilot == "px4":
         return run_px4(args, sc)
     params = controller_params(args, sc)
@@ -251,6 +254,11 @@ def run_cli(args) -> int:
 
             rundir.write(args.out, res.sim, res.ap, summary, {"scenario": sc, "controller": params,
                                                                "scenario_file": args.scenario})
+            if res.failures is not None:
+                import json
+                from pathlib import Path
+
+                (Path(args.out) / "failures.json").write_text(json.dumps(res.failures, indent=2) + "\n")
         mode = "in-process (MAVLink frames in memory)"
     else:
         from sitl.flight import launcher

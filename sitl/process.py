@@ -487,6 +487,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     if shell.tlog is not None:
         shell.tlog.close()
     report = shell.report()
+    if core.failures is not None:
+        report["failures"] = core.failures.report()    # the run directory's failures.json: injected
     if out_dir:
         shell.stream_history(final=True)
         shell.hist.close()      # complete: the report next, then the Parquet file (a long one

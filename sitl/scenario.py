@@ -6,7 +6,9 @@ per-sensor overrides of :mod:`sitl.sensors`' blocks in ``[sensors.imu]``, ``[sen
 the air of :mod:`sitl.turbulence`: ``[turbulence]`` (``intensity`` = off | light | moderate |
 severe, ``seed``, overrides ``altitude_m``, ``sigma_u_m_s``, ``sigma_w_m_s``, ``L_u_m``,
 ``L_w_m``, ``span_m``), ``[wind]`` (steady ``along_track_m_s``, + = tailwind, and ``up_m_s``)
-and ``[[gust]]`` (``t_s``, ``length_m``, ``u_m_s``, ``up_m_s``, ``hold_s``).
+and ``[[gust]]`` (``t_s``, ``length_m``, ``u_m_s``, ``up_m_s``, ``hold_s``); sensor failures
+on a timeline, ``[[failures]]`` (``t_s``, ``unit``, ``type``, ``duration_s``, ``instance``, ...:
+:func:`sitl.sensor_failures.parse_failures`; sensors mode only).
 The paper's Section 5 is the shipped default (``sitl/scenarios/paper_section5.toml``).
 Loading validates everything and raises :class:`ScenarioError` with a message that names
 the offending key.
@@ -29,6 +31,7 @@ from sitl.aircraft import ALPHA0_RAD, COEFFICIENTS, DEG, AircraftParams
 from sitl.disturbances import DampedSine, Disturbances
 from sitl.geodesy import Geodesy
 from sitl.parameters import ParameterError
+from sitl.sensor_failures import Failure, parse_failures
 from sitl.sensors import SensorParams
 from sitl.turbulence import INTENSITIES, Gust, Wind
 
@@ -78,6 +81,7 @@ class Scenario:
     geodesy: Geodesy = field(default_factory=Geodesy)
     sensors: SensorParams = field(default_factory=SensorParams)   # sensor-level HIL only
     wind: Wind = field(default_factory=Wind)      # steady wind, turbulence, discrete gusts
+    failures: tuple[Failure, ...] = ()           # [[failures]]: sensor failures (sensors mode)
     source: str = "<built-in>"
     controller: str = ""      # [scenario] controller: the law unless --controller says (eso, acfb, pid, pkg.mod:Name)
 
@@ -204,7 +208,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
     if not isinstance(doc, dict):
         raise ScenarioError(f"{source}: a scenario is a TOML table")
     _check_keys(doc, {"scenario", "initial", "aircraft", "nominal", "uncertainty", "disturbance",
-                      "commands", "effectors", "geodesy", "sensors", "turbulence", "wind", "gust"}, source)
+                      "commands", "effectors", "geodesy", "sensors", "turbulence", "wind", "gust", "failures"}, source)
     for key in ("scenario", "initial", "aircraft", "nominal", "uncertainty", "disturbance", "effectors", "geodesy"):
         _table(doc, key)
     fields = {f.name for f in dataclasses.fields(AircraftParams)}
@@ -274,6 +278,10 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         raise ScenarioError(str(exc)) from None
     sensors = _sensors(_table(doc, "sensors"))
     wind = _wind(doc)
+    try:
+        failures = parse_failures(doc.get("failures", []))
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
     d = _DEFAULT
     s = Scenario(
         name=_get(sc, "name", d.name, "scenario", str),
@@ -288,7 +296,7 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         delta2_rad=_angle(eff, "delta2_deg", d.delta2_rad, "effectors"),
         delta3_rad=_angle(eff, "delta3_deg", d.delta3_rad, "effectors"),
         throttle=_get(eff, "throttle", d.throttle, "effectors"), geodesy=geodesy, sensors=sensors,
-        wind=wind, source=source, controller=_get(sc, "controller", d.controller, "scenario", str))
+        wind=wind, failures=failures, source=source, controller=_get(sc, "controller", d.controller, "scenario", str))
     if not 0.0 < s.duration_s <= 1e6:
         raise ScenarioError(f"scenario.duration_s must be in (0, 1e6], got {s.duration_s}")
     try:

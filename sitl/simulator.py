@@ -28,6 +28,7 @@ from sitl import history as hc
 from sitl import sensors
 from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
 from sitl.link import hil
+from sitl.link.failure_command import decode_inject
 from sitl.pacing import Pacer, Pacing
 from sitl.plant import (
     H_MAX_S,
@@ -45,6 +46,7 @@ from sitl.plant import (
     truth,
 )
 from sitl.scenario import Scenario
+from sitl.sensor_failures import SensorFailures, sense_failing
 from sitl.sensors import SensorParams, SensorSuite
 
 #: A flight is declared diverged (and stopped) beyond these bounds.
@@ -281,9 +283,12 @@ class SimulatorCore:
         # state, so 0 without a write per step; real time: NaN until an actuator is flown
         self.control_age_us = np.zeros(self.steps) if lockstep else np.full(self.steps, np.nan)
         self.suite: SensorSuite | None = None   # sensors mode: the sensor models, their state
+        self.failures: SensorFailures | None = None
         if self.protocol is hil.Protocol.SENSORS:
             self.suite = SensorSuite(sensors if sensors is not None else sc.sensors, self.period_us,
                                      self.geo, self.x)
+            # failures (sitl.sensor_failures): a step with one in force is sensed in Python
+            self.failures = SensorFailures(sc.failures, self.suite.params.seed)
             self._buf_gps = np.empty(hil.FRAME_MAX, np.uint8)
             self._gps_frame: bytes | None = None   # the current step's HIL_GPS, if one was due
             self.frames_framed = 0                  # sequence number of the next frame
@@ -317,6 +322,8 @@ class SimulatorCore:
         step 0)."""
         su = self.suite
         z, zg, due = su.draws(self.t_us)
+        if self.failures.engaged(self.t_us):
+            return self._sensed(*sense_failing(self, self.t_us, self.k, z, zg, due))
         n, n_gps = sim_sense_sensors(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, su.ps,
                                      su.state, su.ring, z, zg, self.k, due, su.latency_steps,
                                      self.period_us * 1e-6, self._buf, self._buf_gps, self.frames_framed,
@@ -422,6 +429,12 @@ class SimulatorCore:
         code, time_usec, controls = hil.decode_controls(data, self.autopilot_sysid,
                                                         self.autopilot_compid)
         if code:
+            if code == hil.C_UNKNOWN_MSG and self.failures is not None:
+                cmd = decode_inject(data, self.autopilot_sysid, self.autopilot_compid)
+                if cmd is not None:      # MAV_CMD_INJECT_FAILURE forwarded by the autopilot
+                    self.failures.inject(*cmd)
+                    self.last_drop = None
+                    return False
             if code == hil.TIMESYNC_CODE:
                 self._timesync(data, now_sim_ns)
             if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
@@ -441,6 +454,9 @@ class SimulatorCore:
         if self.lockstep and self.suite is not None:
             su = self.suite
             z, zg, due = su.draws(self.t_us + self.period_us)
+            if self.failures.engaged(self.t_us + self.period_us):
+                self.u[:] = hil.controls_to_actuators(controls, self.cmap)
+                return self._fly_failing(z, zg, due)
             n, n_gps, bad = sim_take_and_fly_sensors(
                 self.x, self.u, controls, self.cmap, self.p, self.w, self.pn, self.geo, self.period_us,
                 self.h_max_s, self.history[self.k], su.ps, su.state, su.ring, z, zg, due, su.latency_steps,
@@ -511,6 +527,9 @@ class SimulatorCore:
         if self.suite is not None:
             su = self.suite
             z, zg, due = su.draws(self.t_us + self.period_us)
+            if self.failures.engaged(self.t_us + self.period_us):
+                self._fly_failing(z, zg, due)
+                return
             n, n_gps, bad = sim_period_sensors(
                 self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, self.period_us, self.h_max_s,
                 self.history[self.k], su.ps, su.state, su.ring, z, zg, due, su.latency_steps, self._buf,
@@ -529,6 +548,14 @@ class SimulatorCore:
         self.seq += 1
         if bad:
             self.diverged = True
+
+    def _fly_failing(self, z: np.ndarray, zg: np.ndarray, due: bool) -> bool:
+        """Sensors mode, a failure in force at the next step: the period flown by the same
+        kernel, the readings made by :func:`sitl.sensor_failures.sense_failing`."""
+        bad = _fly_period(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.period_us, self.h_max_s,
+                          self.history[self.k])
+        self._stepped_sensors(*sense_failing(self, self.t_us + self.period_us, self.k + 1, z, zg, due), bad)
+        return True
 
     def _stepped_sensors(self, n: int, n_gps: int, bad: bool) -> None:
         """Sensors mode: the period is flown and the next step's readings are framed."""

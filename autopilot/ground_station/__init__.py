@@ -77,6 +77,8 @@ Wire contract (sysid/compid of the autopilot, default 1/1 = MAV_COMP_ID_AUTOPILO
   (``rejected_<kind>``), logged and announced by STATUSTEXT once per burst, and has no effect
   at all: no ACK (as ArduPilot), no liveness, no peer learnt. SETUP_SIGNING is ignored
   (with a STATUSTEXT). Without a key, signed frames are accepted unchecked, as pymavlink does.
+* Sensor failures (sensors mode): MAV_CMD_INJECT_FAILURE is ACKed and forwarded to the
+  simulator (:mod:`.failures`); SYS_STATUS carries the INS's sensor health, a STATUSTEXT each change.
 * Mission: an altitude profile of NAV_WAYPOINT items flown in order (acceptance radius
   param2, default 2 m; hold param1 [s of sim time]) after MAV_CMD_MISSION_START; fence and
   rally lists are empty (uploads refused) so clients do not time out.
@@ -113,6 +115,7 @@ from autopilot.ground_station.events import (
     ParamsChanged,
     StoreParams,
 )
+from autopilot.ground_station.failures import InjectFailure
 from autopilot.ground_station.ftp import FTP_ERR_FAIL, FTP_ERR_FILE_NOT_FOUND, FTP_ERR_UNKNOWN_COMMAND, FTP_NAK
 from autopilot.ground_station.link import DROP_LOG_S, HANDLERS, HEARTBEAT_S, GroundStation
 from autopilot.ground_station.missions import (
@@ -130,7 +133,7 @@ from autopilot.ground_station.wire import REAL32, f32
 VehicleSnapshot = Snapshot
 
 __all__ = ["GroundStation", "GcsConfig", "ALT_MIN_M", "ALT_MAX_M", "VehicleSnapshot", "ParamsChanged",
-           "AltitudeTarget", "StoreParams",
+           "AltitudeTarget", "StoreParams", "InjectFailure",
            "LoadParams", "format_param_file", "parse_param_file", "apply_param_file", "STREAM_DEFAULT_HZ",
            "HANDLERS", "mav", "NAMED_VALUES", "REAL32", "f32", "DROP_LOG_S", "HEARTBEAT_S", "PARAM_LIST_MIN_S",
            "TEXT_BURST", "TEXT_RATE_HZ", "FTP_NAK", "FTP_ERR_FAIL", "FTP_ERR_UNKNOWN_COMMAND",

@@ -7,7 +7,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mav
 
-from autopilot.ground_station import missions, modes, params, streams
+from autopilot.ground_station import failures, missions, modes, params, streams
 from autopilot.ground_station.events import Rx
 from autopilot.ground_station.targets import target_in_frame
 
@@ -15,7 +15,8 @@ from autopilot.ground_station.targets import target_in_frame
 INT_PARAMS: dict[int, tuple[int, ...]] = {
     mav.MAV_CMD_REQUEST_MESSAGE: (0,), mav.MAV_CMD_SET_MESSAGE_INTERVAL: (0,),
     mav.MAV_CMD_GET_MESSAGE_INTERVAL: (0,), mav.MAV_CMD_DO_CHANGE_ALTITUDE: (1,),
-    mav.MAV_CMD_DO_SET_MODE: (1, 2), mav.MAV_CMD_PREFLIGHT_STORAGE: (0,), mav.MAV_CMD_DO_SET_MISSION_CURRENT: (0,)}
+    mav.MAV_CMD_DO_SET_MODE: (1, 2), mav.MAV_CMD_PREFLIGHT_STORAGE: (0,), mav.MAV_CMD_DO_SET_MISSION_CURRENT: (0,),
+    mav.MAV_CMD_INJECT_FAILURE: (0, 1, 2)}
 
 
 def whole(v: float) -> float | None:
@@ -82,6 +83,8 @@ def command(rx: Rx, cmd: int, p: tuple, frame: int | None) -> None:
         result = missions.start(gcs, int(p[0]) if math.isfinite(p[0]) and 0 < p[0] < 2**31 else 0)
     elif cmd == mav.MAV_CMD_DO_SET_MISSION_CURRENT:
         result = missions.set_current(gcs, int(p[0]))
+    elif cmd == mav.MAV_CMD_INJECT_FAILURE:
+        result = failures.inject(gcs, p, snap)
     if result != mav.MAV_RESULT_ACCEPTED:
         gcs.stats["command_refused"] += 1
     rx.reply(mav.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]))

@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mav
 from autopilot.controller import CUSTOM_KIND, ControllerKind, ControllerParams
 from autopilot.core import Snapshot
 from autopilot.gcs_filter import GcsDrop, classify
-from autopilot.ground_station import commands, ftp, missions, params, streams, targets
+from autopilot.ground_station import commands, failures, ftp, missions, params, streams, targets
 from autopilot.ground_station.events import GcsConfig, Rx
 from autopilot.ground_station.statustext import TextLimiter
 from autopilot.ground_station.targets import NavMode
@@ -326,6 +326,7 @@ class GroundStation:
             elif snap.time_usec - self._eso_inside_since >= ESO_DWELL_US:
                 self._eso_announced = True
                 self.text(mav.MAV_SEVERITY_INFO, f"ESO converged at t={snap.time_usec * 1e-6:.2f} s")
+        failures.observe(self, snap)
         if self.mission_active and snap.out is not None:
             missions.progress(self, snap)
 

@@ -13,6 +13,7 @@ from autopilot import signals as sig
 from autopilot.ground_station import modes
 from autopilot.ground_station.missions import mission_current
 from autopilot.ground_station.wire import clamp_i32
+from autopilot.sensor_health import ALL_BITS
 from sitl.aircraft import R2D as DEG_PER_RAD
 from sitl.link.hil import I16, I32, round_wire
 
@@ -145,12 +146,17 @@ def home(gcs):
 
 
 def sys_status(gcs, snap):
-    healthy = SENSORS | mav.MAV_SYS_STATUS_GEOFENCE   # no fence: never breached
+    """SYS_STATUS; in sensors mode the sensor units' health bits are the INS's
+    (:mod:`autopilot.sensor_health`) and mag, baro and airspeed are present too."""
+    present = SENSORS if snap.sensors_health < 0 else SENSORS | ALL_BITS
+    healthy = present | mav.MAV_SYS_STATUS_GEOFENCE   # no fence: never breached
+    if snap.sensors_health >= 0:
+        healthy &= ~ALL_BITS | snap.sensors_health
     if gcs.failsafe:
         healthy &= ~(mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_AHRS
                      | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL)
     errors = sum(ln.stats["rx_errors"] for ln in gcs.links)
-    return mav.MAVLink_sys_status_message(SENSORS, SENSORS, healthy, 0, 65535, -1, -1, 0,
+    return mav.MAVLink_sys_status_message(present, present, healthy, 0, 65535, -1, -1, 0,
                                           min(errors, 65535), min(snap.hil_rejected, 65535), 0, 0, 0)
 
 

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from autopilot import ground_station as gs
+from sitl.link.failure_command import FailureType, FailureUnit, encode_inject
 from telemetry import rundir
 
 
@@ -36,6 +37,15 @@ class EventApplication:
             if self.journal is not None:
                 self.journal.altitude(entry["wall_s"], ev.alt_m)
             self.events.append(entry | {"event": "altitude", "alt_m": ev.alt_m, "source": ev.source})
+        elif isinstance(ev, gs.InjectFailure):      # to the simulator, on the HIL link (signed if it is)
+            core.to_simulator(encode_inject(ev.unit, ev.type, ev.instance, core.seq, core.sysid, core.compid,
+                                            core.sim_sysid, core.sim_compid))
+            for frame in core.datagrams_to_send() if self.hil_peer is not None else ():
+                self._send_hil(frame, self.hil_peer)   # now: in lockstep nothing else drains it
+                if self.journal is not None:
+                    self.journal.sent(frame)
+            self.events.append(entry | {"event": "inject_failure", "unit": FailureUnit(ev.unit).key,
+                                        "type": FailureType(ev.type).key, "instance": ev.instance})
         elif isinstance(ev, gs.StoreParams):
             try:
                 self.param_file.write_text(ev.text)

@@ -148,6 +148,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
             if shell.gcs_tlog is not None:
                 report["gcs"]["tlog"] = shell.gcs_tlog.stats()
             (d / "gcs_events.json").write_text(json.dumps(shell.events, indent=2) + "\n")
+        if core.health is not None:
+            report["sensor_health"] = core.health.report()   # failures.json: what the INS detected
         (d / "autopilot_report.json").write_text(json.dumps(report, indent=2) + "\n")
         rundir.finish_stream(shell.hist)   # a long history may outlast a stop's grace: the stream stays
     lat = shell.reply_latency.summary()

@@ -53,6 +53,7 @@ class FlightResult:
     metrics: dict
     wall_seconds: float
     protocol: str = hil.Protocol.STATE.value   # what the autopilot flew from
+    failures: dict | None = None   # sensors mode: failures injected and what the INS detected (failures.json)
 
     def summary(self) -> dict:
         m = dict(self.metrics)
@@ -145,7 +146,8 @@ def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H
     hist, aph = sim.flown(), ap.history()
     is_diverged = is_diverged or sim.diverged
     metrics = tm.compute(hist, aph, is_diverged, sc.duration_s, sc.disturbances.pulse_start_s)
-    return FlightResult(sc, params, hist, aph, metrics, wall, protocol.value)
+    failures = {"injected": sim.failures.report(), "detected": ap.health.report()} if from_sensors else None
+    return FlightResult(sc, params, hist, aph, metrics, wall, protocol.value, failures)
 
 
 def reference_run(sc: Scenario, params: ControllerParams | None = None,

@@ -479,6 +479,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     ap_report = out / "autopilot_report.json"
     if ap_report.exists():
         rep = json.loads(ap_report.read_text())
+        if "sensor_health" in rep:
+            (out / "failures.json").write_text(json.dumps(
+                {"injected": sim_report.get("failures"), "detected": rep["sensor_health"]}, indent=2) + "\n")
         summary["autopilot_reply_latency_ms"] = rep.get("reply_latency_ms")
         summary["autopilot_superseded"] = rep.get("superseded")
         summary["autopilot_link"] = rep.get("link")
