@@ -363,34 +363,42 @@ def test_gps_off_injected_live_from_pymavlink_in_a_real_time_flight(tmp_path, pr
         assert gcs.wait_heartbeat(timeout=30) is not None
         time.sleep(max(0.0, t0 + 4.0 - time.monotonic()))
 
+        texts: list[str] = []  # every STATUSTEXT seen
+
+        def recv(types, timeout):
+            m = gcs.recv_match(type=[*types, "STATUSTEXT"], blocking=True, timeout=timeout)
+            if m is not None and m.get_type() == "STATUSTEXT":
+                texts.append(m.text)
+            return m
+
         def command(unit, ftype):
             gcs.mav.command_long_send(1, 1, mav.MAV_CMD_INJECT_FAILURE, 0, unit, ftype, 0, 0, 0, 0, 0)
-            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10, condition="COMMAND_ACK.command == 420")
-            assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
-
-        def until(pred, timeout=15.0):
-            end = time.monotonic() + timeout
-            texts = []
+            end = time.monotonic() + 10
             while time.monotonic() < end:
-                m = gcs.recv_match(type=["STATUSTEXT", "SYS_STATUS"], blocking=True, timeout=1)
-                if m is not None and m.get_type() == "STATUSTEXT":
-                    texts.append(m.text)
-                if m is not None and pred(m):
-                    return texts
-            raise AssertionError(f"not seen; texts: {texts}")
+                m = recv(["COMMAND_ACK"], 1)
+                if m is not None and m.get_type() == "COMMAND_ACK" and m.command == 420:
+                    assert m.result == mav.MAV_RESULT_ACCEPTED
+                    return
+            raise AssertionError("no COMMAND_ACK")
+
+        def until_gps_health(healthy: bool, timeout=15.0):
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                m = recv(["SYS_STATUS"], 1)
+                if (
+                    m is not None
+                    and m.get_type() == "SYS_STATUS"
+                    and bool(m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_GPS) == healthy
+                ):
+                    return
+            raise AssertionError(f"SYS_STATUS GPS health {healthy} not seen; texts: {texts}")
 
         command(FailureUnit.GPS, FailureType.OFF)
-        texts = until(
-            lambda m: (
-                m.get_type() == "SYS_STATUS" and not m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_GPS
-            )
-        )
-        texts += until(lambda m: m.get_type() == "STATUSTEXT" and "gps unhealthy" in m.text, 5)
+        until_gps_health(False)
         command(FailureUnit.GPS, FailureType.OK)
-        until(
-            lambda m: m.get_type() == "SYS_STATUS" and m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_GPS
-        )
+        until_gps_health(True)
         assert any("failure injected: gps off" in t for t in texts), texts
+        assert any(t.startswith("gps unhealthy at t=") for t in texts), texts
     finally:
         gcs.close()
     stdout, _ = fly_p.communicate(timeout=duration + 120)
@@ -399,7 +407,7 @@ def test_gps_off_injected_live_from_pymavlink_in_a_real_time_flight(tmp_path, pr
     assert not summary["diverged"] and summary["max_abs_error_after_20s_m"] < 0.2
     failures = json.loads((out / "failures.json").read_text())
     inj = [(e["unit"], e["type"], e["event"], e["source"]) for e in failures["injected"]["events"]]
-    assert inj == [("gps", "off", "start", "command"), ("gps", "ok", "ok", "command")]
+    assert inj == [("gps", "off", "start", "command"), ("gps", "off", "end", "command"), ("gps", "ok", "ok", "command")]
     det = [(e["unit"], e["healthy"]) for e in failures["detected"]["events"]]
     assert det == [("gps", False), ("gps", True)]
     t_off = failures["injected"]["events"][0]["t_s"]
