@@ -9,7 +9,10 @@ EKF2_GPS_P_GATE, EKF2_GPS_V_GATE: 5 σ):
 * timeout: no new sample of a unit (its ``fields_updated`` bits clear) for
   :data:`TIMEOUT_S`, no HIL_GPS fix for GPS_TIMEOUT_S → "off";
 * stuck: the unit's fields bit-for-bit equal for :data:`STUCK_SAMPLES` samples in a row
-  (3 fixes for GPS): real sensors have noise → "stuck";
+  (3 fixes for GPS) in a sensor that has shown its noise: real sensors have noise → "stuck".
+  The check arms once the sample-to-sample change of the first field has flipped sign in
+  more than :data:`NOISY_FLIPS` of the samples (an exponential average over ~100): a
+  noiseless simulated sensor changes smoothly or not at all and is never called stuck;
 * implausible: |specific force| beyond :data:`ACCEL_MAX_M_S2` or |rate| beyond
   :data:`GYRO_MAX_RAD_S` on any axis (this airframe flies within 2 g and 60 °/s) → "implausible";
 * innovation: a barometer sample with |z − ĥ − b̂| > GATE_SIGMA √(P + R) is not fused (the
@@ -53,6 +56,7 @@ _IMU = {
 TIMEOUT_S = 0.2
 GPS_TIMEOUT_S = 0.5  # 5 fixes at 10 Hz
 STUCK_SAMPLES = 100  # PX4 DataValidator VALUE_EQUAL_COUNT_DEFAULT
+NOISY_FLIPS = 0.3  # white noise flips the sign of its differences 2 samples in 3
 GPS_STUCK_FIXES = 3
 ACCEL_MAX_M_S2 = 6.0 * hil.G0_M_S2
 GYRO_MAX_RAD_S = 5.0
@@ -69,6 +73,9 @@ class SensorHealth:
         self.last_new_us = dict.fromkeys(UNITS, -1)
         self.last: dict[str, tuple | None] = dict.fromkeys(UNITS)
         self.same = dict.fromkeys(UNITS, 0)
+        self.diff = dict.fromkeys(UNITS, 0.0)  # last change of the first field
+        self.flips = dict.fromkeys(UNITS, 0.0)  # average rate of sign flips of that change
+        self.noisy = dict.fromkeys(UNITS, False)  # the stuck check is armed
         self.rejects = dict.fromkeys(UNITS, 0)
         self.good_since_us: dict[str, int | None] = dict.fromkeys(UNITS)
         self.events: list[dict] = []  # every change: t_s, unit, healthy, reason
@@ -118,9 +125,15 @@ class SensorHealth:
                 self.last_new_us[unit] = t_us
                 vals = tuple(v[i0 : i0 + n].tolist())
                 self.same[unit] = self.same[unit] + 1 if vals == self.last[unit] else 0
+                last = self.last[unit]
+                if last is not None and not self.noisy[unit]:
+                    d = vals[0] - last[0]
+                    self.flips[unit] = 0.99 * self.flips[unit] + (0.01 if d * self.diff[unit] < 0.0 else 0.0)
+                    self.diff[unit] = d if d != 0.0 else self.diff[unit]
+                    self.noisy[unit] = self.flips[unit] > NOISY_FLIPS
                 self.last[unit] = vals
                 reason = None
-                if self.same[unit] >= STUCK_SAMPLES:
+                if self.same[unit] >= STUCK_SAMPLES and self.noisy[unit]:
                     reason = "stuck"
                 elif unit == "accel" and max(abs(x) for x in vals) > ACCEL_MAX_M_S2:
                     reason = "implausible"

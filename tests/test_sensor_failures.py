@@ -30,7 +30,11 @@ T_US = 1000  # 1 kHz
 
 def _imu(k: int) -> np.ndarray:
     """A HIL_SENSOR vector that changes every sample (k-dependent), every field new."""
-    v = 0.1 * np.arange(hil.N_IMU, dtype=np.float64) + 0.001 * k
+    v = (
+        0.1 * np.arange(hil.N_IMU, dtype=np.float64)
+        + 0.001 * k
+        + 1e-2 * np.random.default_rng(k).standard_normal(hil.N_IMU)
+    )
     v[hil.IMU_P_ABS_PA] = 97000.0 + 0.01 * k
     v[hil.IMU_FIELDS] = hil.UPDATED_ALL
     return v
@@ -212,15 +216,16 @@ def test_health_monitor_times_out_detects_stuck_and_recovers():
     p = np.zeros(17)
     for k in range(400):
         v = _imu(k)
+        v[hil.IMU_FIELDS] = hil.UPDATED_ALL
         if k >= 100:
             v[hil.IMU_FIELDS] = hil.UPDATED_ALL & ~hil.UPDATED_DIFF_PRESSURE  # airspeed off at 0.1 s
-        if k >= 50:
-            v[hil.IMU_GX : hil.IMU_GX + 3] = 1.0  # gyro stuck at 0.05 s
+        if k >= 200:
+            v[hil.IMU_GX : hil.IMU_GX + 3] = 1.0  # gyro stuck at 0.2 s (its noise seen before)
         h.on_sample(k * T_US, v, s, p)
     assert h.reason["airspeed"] == "off" and h.reason["gyro"] == "stuck"
     assert h.health_bits() == ALL_BITS & ~SENSOR_BIT["airspeed"] & ~SENSOR_BIT["gyro"]
     assert [e["unit"] for e in h.events] == ["gyro", "airspeed"]
-    assert abs(h.events[0]["t_s"] - 0.150) < 1e-9  # 100 equal samples after the first
+    assert abs(h.events[0]["t_s"] - 0.300) < 1e-9  # 100 equal samples after the first
     for k in range(400, 1500):
         h.on_sample(k * T_US, _imu(k), s, p)
     assert h.health_bits() == ALL_BITS and [e["healthy"] for e in h.events[2:]] == [True, True]
