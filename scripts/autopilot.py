@@ -46,6 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="highest altitude target a ground station may command [m AMSL]")
     p.add_argument("--gcs-link-timeout", type=positive(float), default=5.0, metavar="S",
                    help="forget a udpin client silent this long [s, wall clock]")
+    p.add_argument("--crash-at", type=float, metavar="T",
+                   help="fault injection: the process kills itself with SIGKILL on the first state at or after "
+                        "T s of simulated time, as a crash or the OOM killer would (nothing written after it)")
+    p.add_argument("--standby-fd", type=int, metavar="FD",
+                   help="a warm spare started by fly --autopilot-standby: warm up, then wait for one byte on "
+                        "this inherited pipe before opening the HIL link (end of file: exit 0)")
     p.add_argument("--param-file", metavar="FILE",
                    help="parameter file (NAME VALUE lines): loaded at start if it exists, written on "
                         "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
@@ -65,7 +71,9 @@ def run_cli(args) -> int:
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,
-                         tlog=not args.no_tlog, journal=not args.no_journal, **gcs_options(args))
+                         tlog=not args.no_tlog, journal=not args.no_journal, crash_at_s=args.crash_at,
+                         standby_fd=args.standby_fd,
+                         **gcs_options(args))
 
 
 def gcs_options(args) -> dict:

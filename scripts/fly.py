@@ -52,6 +52,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=positive(float), default=1.0,
                    help="real-time speed factor (like PX4_SIM_SPEED_FACTOR)")
     p.add_argument("--timeout", type=positive(float), default=10.0, help="lockstep stall timeout [s]")
+    p.add_argument("--peer-timeout", type=positive(float), metavar="S",
+                   help="real time: the simulator flies on held controls this long without the autopilot, "
+                        "then ends the flight with status 1 [s; default 10, as PX4's COM_DL_LOSS_T]")
+    p.add_argument("--restart-autopilot", type=_count, metavar="N",
+                   help="start the autopilot again when it dies mid-flight, up to N times (same HIL port and "
+                        "key; the simulator flies on held controls meanwhile); beyond N the simulator's peer "
+                        "timeout ends the flight (default: an autopilot that dies stops the flight)")
+    p.add_argument("--autopilot-standby", action="store_true",
+                   help="with --restart-autopilot: keep the next autopilot warm (imported, kernels loaded, "
+                        "warmed up) and let it fly when the last one dies: a gap of milliseconds instead of "
+                        "a process start (seconds)")
+    p.add_argument("--replug-serial-at", type=float, metavar="T",
+                   help="--link pty, fault injection: the simulator's serial device is unplugged at about T s "
+                        "of the flight and plugged back --replug-down later (a USB replug; the relay does it)")
+    p.add_argument("--replug-down", type=positive(float), default=1.0, metavar="S",
+                   help="--replug-serial-at: how long the device is away [s] (default 1)")
+    p.add_argument("--kill-autopilot-at", type=float, metavar="T",
+                   help="fault injection: the autopilot kills itself with SIGKILL at T s of simulated time "
+                        "(autopilot --crash-at; a restarted one does not)")
     p.add_argument("--pin-cpu", type=_pin_cpu, default="auto", metavar="CPU|auto|none",
                    help="both processes on one CPU: auto (default) pins a lockstep run to the idlest "
                         "CPU (faster: measured by saucer-sitl bench) and leaves real time to the "
@@ -79,6 +98,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     allow_remote_arg(p)
     signing_args(p)
     telemetry_args(p)
+
+
+def _count(s: str) -> int:
+    """``--restart-autopilot``: a count >= 0."""
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected a whole number of restarts") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n}: restarts are >= 0")
+    return n
+
+
+def gaps_line(m: dict) -> str:
+    """The autopilot's silences the simulator flew through, and the error after each."""
+    parts = [f"t = {g['start_s']:.3f}-{g['end_s']:.3f} s ({g['duration_s']:.3f} s, {g['held_steps']} held), "
+             f"max |h - h_d| after {g['max_abs_error_after_m']:.4f} m" for g in m.get("peer_gaps", [])]
+    parts += [f"t = {g['start_s']:.3f} s to the end, never back" for g in m.get("peer_gaps_open", [])]
+    return "; ".join(parts)
 
 
 def _nice(s: str):
@@ -160,6 +198,11 @@ def metrics_table(m: dict) -> str:
               if (lat := m.get("autopilot_reply_latency_ms")) else []),
             *([("link", link_line(m["autopilot_link"], m.get("sim_report", {})))]
               if m.get("mode") == "realtime" and m.get("autopilot_link") else []),
+            *([("autopilot gaps flown through", gaps_line(m))]
+              if m.get("peer_gaps") or m.get("peer_gaps_open") else []),
+            *([("autopilot lives", ", ".join(f"{life['ended']}" + (" (restarted)" if life["restarted"] else "")
+                                             for life in m["autopilot_lives"]))] if m.get("autopilot_lives") else []),
+            *([("simulator ended", m["sim_error"])] if m.get("sim_error") else []),
             ("simulated / wall", f"{m['sim_seconds']:.1f} s / {m['wall_seconds']:.2f} s "
                                   f"(real-time factor {m['real_time_factor']:.1f})")]
     w = max(len(r[0]) for r in rows)
@@ -191,7 +234,9 @@ def run_px4(args, sc) -> int:
     from sitl.px4 import instance as px4i
 
     for flag, bad in (("--in-process", args.in_process), ("--link pty", args.link != "udp"),
-                      ("--rerun", getattr(args, "rerun", "off") != "off")):
+                      ("--rerun", getattr(args, "rerun", "off") != "off"),
+                      ("--restart-autopilot", args.restart_autopilot is not None),
+                      ("--kill-autopilot-at", args.kill_autopilot_at is not None)):
         if bad:
             raise UsageError(f"--autopilot px4: {flag} is not supported (PX4 is its own process)")
     try:
@@ -232,6 +277,8 @@ def run_cli(args) -> int:
             raise UsageError("--signing-key-file needs the two-process run (no ground-station link in-process)")
         if args.link != "udp":
             raise UsageError("--link pty needs the two-process run (drop --in-process)")
+        if args.restart_autopilot is not None or args.kill_autopilot_at is not None:
+            raise UsageError("--restart-autopilot and --kill-autopilot-at need the two-process run (drop --in-process)")
 
         from telemetry.progress import Progress
 
@@ -256,6 +303,13 @@ def run_cli(args) -> int:
         from sitl.flight import launcher
         from sitl.link import endpoints
 
+        if args.replug_serial_at is not None and args.link != "pty":
+            raise UsageError("--replug-serial-at needs --link pty (a serial line to unplug)")
+        if args.autopilot_standby and not args.restart_autopilot:
+            raise UsageError("--autopilot-standby needs --restart-autopilot N (N >= 1)")
+        if args.peer_timeout is not None and not args.real_time:
+            raise UsageError("--peer-timeout is for real time (--real-time); lockstep gives up after --timeout")
+
         if (isinstance(args.pin_cpu, int) and hasattr(os, "sched_getaffinity")
                 and args.pin_cpu not in os.sched_getaffinity(0)):
             raise UsageError(f"--pin-cpu {args.pin_cpu}: not one of the CPUs this process may use "
@@ -277,7 +331,10 @@ def run_cli(args) -> int:
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice,
             child_args=telemetry_passthrough(args) + protocol_args + (["--no-tlog"] if args.no_tlog else []),
             autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
-            reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms)
+            reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms,
+            restart_autopilot=args.restart_autopilot, kill_autopilot_at_s=args.kill_autopilot_at,
+            peer_timeout_s=args.peer_timeout, autopilot_standby=args.autopilot_standby,
+            replug_serial=None if args.replug_serial_at is None else (args.replug_serial_at, args.replug_down))
         summary["run_dir"] = str(out)
         if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
             emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "

@@ -33,6 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=positive(float), default=10.0, help="give up after this long without a reply [s]")
     p.add_argument("--startup-timeout", type=positive(float), default=120.0,
                    help="how long to wait for the first reply (the autopilot may still be compiling) [s]")
+    p.add_argument("--peer-timeout", type=positive(float), default=10.0, metavar="S",
+                   help="real time: fly on held controls this long without a reply (an autopilot restarting, "
+                        "a serial device replugged), then end the flight with status 1 [s; default 10, as "
+                        "PX4's COM_DL_LOSS_T]")
     p.add_argument("--max-catchup", type=positive(float), default=0.02, metavar="S",
                    help="real time: fly ticks missed in a stall up to this long back to back to keep "
                         "sim time on the wall clock; a longer stall re-bases the clock (a counted slip) [s]")
@@ -173,4 +177,4 @@ def run_cli(args) -> int:
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
                          local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate,
-                         tlog=not args.no_tlog)
+                         tlog=not args.no_tlog, peer_timeout_s=args.peer_timeout)

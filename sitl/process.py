@@ -59,6 +59,7 @@ from sitl.link.ratelimit import BurstLog
 from sitl.link.serial_link import check_serial_rate
 from sitl.link.signing import Signing
 from sitl.pacing import Pacing
+from sitl.reconnect import PEER_TIMEOUT_S, REBIND_AFTER_S, Reconnect
 from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
@@ -71,21 +72,32 @@ _clock = time.perf_counter
 #: Before the first reply, how often the simulator says it is still waiting [s].
 STARTUP_NOTE_S = 10.0
 
-
 class SimulationFailed(RuntimeError):
     """The flight could not be completed (peer silent, …); exit status 1."""
 
 
-class SimulatorShell:
+class SimulatorShell(Reconnect):
+    failure = SimulationFailed   # what ends a flight with status 1 (sitl.reconnect raises it too)
+
     def __init__(self, core: SimulatorCore, ep: endpoints.Endpoint, *, timeout_s: float = 10.0,
                  progress_s: float = 10.0, startup_timeout_s: float = 120.0, taps=(),
-                 guard: HilLinkGuard | None = None, local_port: int = 0) -> None:
+                 guard: HilLinkGuard | None = None, local_port: int = 0,
+                 peer_timeout_s: float = PEER_TIMEOUT_S) -> None:
         """``core``: lockstep or real time, its pacing (:class:`sitl.pacing.Pacing`: speed,
         catch-up, re-send period) its own; ``guard``: peer binding and signing of the HIL link
         (default: unsigned; bound to the udpout target, or to the first peer a udpin simulator
         hears); ``local_port``: udpout binds it (the launcher chose it and told the autopilot)
-        instead of an ephemeral one."""
+        instead of an ephemeral one; ``peer_timeout_s``: real time, how long the plant flies on
+        held controls without an actuator before the flight ends (lockstep: ``timeout_s``)."""
         self.guard = guard if guard is not None else HilLinkGuard()
+        self.peer_timeout_s = peer_timeout_s
+        self.gaps_seen = 0        # gaps the core had recorded when the last one was logged
+        self.rebinds_seen = 0     # peers the guard had re-bound to when the last one was logged
+        self.silence_logged = False   # real time: the current silence of the peer was logged
+        self.error: str | None = None   # why the flight ended early (status 1), for the report
+        self.link_downs = 0       # serial: times the device went away (and was waited for)
+        self.down_report: dict = {}   # serial: the device's counts when it went away
+        self._reopener: asyncio.Future | None = None   # serial: the task waiting for the device
         self.local_port = local_port
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
@@ -186,15 +198,11 @@ class SimulatorShell:
             if not (self.stream and self.sock.pending):
                 return
 
-    def _hang_up(self, exc: Exception) -> None:
-        """The serial device went away: stop reading it and end the flight with an error."""
-        asyncio.get_running_loop().remove_reader(self.sock.fileno())
-        print(f"sim: {exc}; stopping", file=sys.stderr, flush=True)
-        self._finish(SimulationFailed(f"HIL link lost: {exc}"))
-
     def on_datagram(self, data: bytes, addr) -> None:
         core = self.core
         frame = self.guard.accept(data, addr, time.monotonic())   # peer and signature, before the core
+        if len(self.guard.rebinds) != self.rebinds_seen:
+            self._rebound()
         if frame is None:
             if self.tlog is not None:
                 self.tlog.write_dropped(data)
@@ -228,6 +236,8 @@ class SimulatorShell:
             return
         self._bound(addr, "first actuator taken")
         self.last_progress_wall = time.monotonic()
+        if core.gaps.count != self.gaps_seen:
+            self._peer_back()
         self._stepped(k)
         self._send_due()
         if core.done:
@@ -270,8 +280,12 @@ class SimulatorShell:
             if self.finished.done():
                 break
             limit = self.startup_timeout_s if self.core.k == 0 else self.timeout_s
+            if self.realtime and self.core.pacer.started:   # the peer timeout (sitl.reconnect)
+                if self._peer_timed_out(idle):
+                    break
+                limit = math.inf
             if idle >= limit:
-                who = f"autopilot at {self.peer[0]}:{self.peer[1]}" if self.peer else f"an autopilot on {self.ep}"
+                who = f"autopilot at {self._peer_name()}" if self.peer else f"an autopilot on {self.ep}"
                 self._finish(SimulationFailed(
                     f"simulator gave up: waited {idle:.1f} s for HIL_ACTUATOR_CONTROLS "
                     f"time_usec={self.core.t_us} (step {self.core.k}) from {who}; "
@@ -375,13 +389,14 @@ class SimulatorShell:
         try:
             await self.finished
         finally:
-            for t in tasks:
+            for t in tasks + ([self._reopener] if self._reopener is not None else []):
                 t.cancel()
             now = time.monotonic()
             for line in self.burst.flush(now, force=True) + self.tx_burst.flush(now, force=True):
                 print(line, file=sys.stderr, flush=True)
-            loop.remove_reader(self.sock.fileno())
-            self.sock.close()
+            if self.sock is not None:
+                loop.remove_reader(self.sock.fileno())
+                self.sock.close()
             if not self.realtime:
                 # the flight's wall time: from sending the state that the first reply answered
                 # (an autopilot still starting is not the loop's speed; that wait is reported
@@ -408,15 +423,19 @@ class SimulatorShell:
              "send_errors": self.send_errors, "wall_seconds": self.wall_s,
              "core_seconds": self.core_s, "startup_wait_seconds": self.startup_wait_s,
              "timesync_answered": self.core.timesync_answered,
-             "mode": "realtime" if self.realtime else "lockstep", "protocol": self.core.protocol.value}
+             "mode": "realtime" if self.realtime else "lockstep", "protocol": self.core.protocol.value,
+             "error": self.error}
         if self.core.suite is not None:
             su = self.core.suite
             r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": 1e6 / su.gps_period_us,
                             "gps_latency_steps": su.latency_steps, "seed": su.params.seed,
                             "frames_framed": self.core.frames_framed}
         r.update(self.core.control_age_report())
-        if self.stream and self.sock is not None:
-            r["serial"] = self.sock.report()
+        if self.stream:
+            r["serial"] = (self.sock.report() if self.sock is not None else dict(self.down_report, down=True)) | {
+                "hung_up_times": self.link_downs}
+        if self.realtime:
+            r.update(self.core.gaps.report(self.core.k, self.core.held), peer_timeout_s=self.peer_timeout_s)
         if self.tlog is not None:
             r["tlog"] = self.tlog.stats()
         if self.realtime and self.core.pacer.lateness_s:
@@ -431,7 +450,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   taps_factory=None, allow_remote: bool = False, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None, local_port: int = 0,
                   protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
-                  tlog: bool = True) -> int:
+                  tlog: bool = True, peer_timeout_s: float = PEER_TIMEOUT_S) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -441,7 +460,9 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     (:mod:`sitl.link.hil_link`); ``local_port``: the port a udpout simulator sends from;
     ``protocol``: HIL_STATE or sensor-level HIL (:class:`sitl.link.hil.Protocol`), ``gps_rate_hz``
     the HIL_GPS rate of the latter (default: the scenario's ``[sensors.gps] rate_hz``);
-    ``tlog`` False: no hil.tlog in ``out_dir`` (the history is written all the same)."""
+    ``tlog`` False: no hil.tlog in ``out_dir`` (the history is written all the same);
+    ``peer_timeout_s``: real time, the flight ends (status 1) after this long without an
+    actuator, flying on held controls meanwhile."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -458,9 +479,10 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     warm_up(sc, protocol)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
-                         Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID)
+                         Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID,
+                         rebind_after_s=REBIND_AFTER_S)
     shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
-                           guard=guard, local_port=local_port)
+                           guard=guard, local_port=local_port, peer_timeout_s=peer_timeout_s)
     shell.sock = link
     if out_dir:
         from telemetry.tlog import TlogWriter
@@ -478,6 +500,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         asyncio.run(_run_with_signals(shell))
     except SimulationFailed as exc:
         print(f"sim: ERROR: {exc}", file=sys.stderr, flush=True)
+        shell.error = str(exc)
         status = 1
     except KeyboardInterrupt:
         print("sim: interrupted", file=sys.stderr)

@@ -29,6 +29,7 @@ from sitl import sensors
 from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
 from sitl.link import hil
 from sitl.pacing import Pacer, Pacing
+from sitl.peer_gaps import PeerGaps
 from sitl.plant import (
     H_MAX_S,
     TRUTH_D_MU,
@@ -277,6 +278,7 @@ class SimulatorCore:
         self._outbox: list[bytes] = []   # TIMESYNC answers the shell has not sent yet
         self._send_due = False           # the current step's frames are to be sent (drained)
         self.pacer = Pacer(self.period_us, pacing or Pacing(), lockstep)   # when to wake (sitl.pacing)
+        self.gaps = PeerGaps(self.period_us)   # real time: silences of the autopilot flown through
         # age of the actuator flown over each period [µs]; lockstep flies the reply to its own
         # state, so 0 without a write per step; real time: NaN until an actuator is flown
         self.control_age_us = np.zeros(self.steps) if lockstep else np.full(self.steps, np.nan)
@@ -458,6 +460,7 @@ class SimulatorCore:
             if time_usec < self.t_us:
                 self.late += 1
             self._fresh = True
+            self.gaps.taken(self.k, self.held)
         return True
 
     def apply_controls(self, controls: np.ndarray) -> None:
@@ -470,6 +473,7 @@ class SimulatorCore:
         self._taken_us = self.t_us
         self.replies += 1
         self._fresh = True
+        self.gaps.taken(self.k, self.held)
 
     def _timesync(self, data: bytes, now_sim_ns: int | None) -> None:
         """Answer a TIMESYNC request (tc1 = 0) from the autopilot; an answer (tc1 ≠ 0) is ignored.

@@ -10,6 +10,8 @@ the ground stations about drops (:meth:`hil_drop_line`)."""
 from __future__ import annotations
 
 import math
+import os
+import signal
 import sys
 import time
 
@@ -55,17 +57,33 @@ class HilReader:
         self.last_state_wall = 0.0
         self.progress_us = 10_000_000     # a progress line every 10 s of sim time, as the simulator
         self.next_progress_us = self.progress_us
+        self.crash_at_us = math.inf       # fault injection: SIGKILL itself at this state time (crash_at)
         self.hil_sock = None     # the HIL socket (non-blocking; read from loop.add_reader)
         self.stream = ep.mode == "serial"   # a byte stream: frames come through a parser
         self.hil_hung_up = False         # the serial device went away
         self.hil_send_errors = 0
         self.core_s = 0.0        # wall time spent in core.receive for HIL datagrams [s]
 
+    def crash_at(self, t_s: float) -> None:
+        """Fault injection (issue 24): on the first state at or after ``t_s`` [s of simulated
+        time], after answering it, the process kills itself with SIGKILL, as a crash or the OOM
+        killer would: nothing is flushed or written after it. Checked where the progress line is
+        (one comparison a state, already there)."""
+        self.crash_at_us = int(round(t_s * 1e6))
+        self.next_progress_us = min(self.next_progress_us, self.crash_at_us)
+
     def progress_line(self) -> None:
         """``autopilot t=… s  h_d=… m  err=… m``: err is the autopilot's own view of the
-        tracking error, ĥ − h_d (estimate minus reference); the launcher's bar shows it."""
+        tracking error, ĥ − h_d (estimate minus reference); the launcher's bar shows it.
+        A crash injected by :meth:`crash_at` happens here."""
         core = self.core
+        if core.last_time_usec >= self.crash_at_us:
+            print(f"autopilot: fault injection: killing itself with SIGKILL at t = {core.last_time_usec * 1e-6:.3f} s",
+                  file=sys.stderr, flush=True)
+            os.kill(os.getpid(), signal.SIGKILL)
         self.next_progress_us = (core.last_time_usec // self.progress_us + 1) * self.progress_us
+        if core.last_time_usec < self.crash_at_us:
+            self.next_progress_us = min(self.next_progress_us, self.crash_at_us)
         row = core.rows[-1]
         print(f"autopilot t={core.last_time_usec * 1e-6:7.1f} s  h_d={row[sig.H_D]:8.3f} m  "
               f"err={row[sig.H_EST] - row[sig.H_D]:+.4f} m", file=sys.stderr, flush=True)

@@ -39,7 +39,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   param_file: str | None = None, allow_remote: bool = False,
                   signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE,
-                  tlog: bool = True, journal: bool = True) -> int:
+                  tlog: bool = True, journal: bool = True, crash_at_s: float | None = None,
+                  standby_fd: int | None = None) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
     ``protocol``: what the HIL link carries (sensors: HIL_SENSOR answered through the INS,
@@ -54,6 +55,11 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     taken from (None: the first whose state is answered); ``hil_key``: sign and require
     signatures on the HIL link (:mod:`sitl.hil_link`). ``tlog`` / ``journal`` False: no
     gcs.tlog / autopilot_journal.bin in ``out_dir`` (the history is written all the same).
+    ``crash_at_s``: fault injection, SIGKILL itself on the first state at or after this
+    simulated time (:meth:`autopilot.process.hil_reader.HilReader.progress_line`).
+    ``standby_fd``: a warm spare (``fly --autopilot-standby``): imports, kernels and warm-up
+    done, it waits for one byte on this inherited pipe before it opens any file or socket,
+    then flies as a restarted autopilot; end of file instead (the launcher is done): exit 0.
     """
     ep = endpoints.parse(hil_spec)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
@@ -85,6 +91,19 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
                            newest_only=not lockstep, expected_states=sc.steps, guard=guard)
     shell.hil_sock = link
+    if crash_at_s is not None:
+        shell.crash_at(crash_at_s)
+    t_warm = _clock()
+    warm = (sc, params, station.config if station is not None else None)
+    signed_gcs = station is not None and station.signing is not None
+    if standby_fd is not None:   # a warm spare: the slow part now, the files and sockets on the go
+        warm_up(*warm, signing=signed_gcs)
+        print(f"autopilot: standby, warmed up in {_clock() - t_warm:.2f} s; waiting for the launcher's go",
+              file=sys.stderr, flush=True)
+        if not _wait_for_go(standby_fd):
+            return 0
+        print("autopilot: standby: go (the flying autopilot is gone)", file=sys.stderr, flush=True)
+        t_warm = _clock()   # the line below: from the go
     if out_dir and station is not None and tlog:
         from telemetry.tlog import TlogWriter
 
@@ -101,9 +120,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     if out_dir:   # the history goes to disk a chunk at a time (telemetry.history_stream)
         shell.hist = rundir.open_stream(out_dir, "autopilot")
         shell.hist_chunk_us = shell.hist_next_us = rundir.chunk_rows(sc.period_us) * sc.period_us
-    t_warm = _clock()
-    warm_up(sc, params, station.config if station is not None else None, signing=station is not None
-            and station.signing is not None)
+    if standby_fd is None:
+        warm_up(*warm, signing=signed_gcs)
     ready = numba_overloads()
     gc_watch = GcWatch()
     gc.callbacks.append(gc_watch)
@@ -160,3 +178,15 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
 
 
 __all__ = ["DEFAULT_GCS", "run_autopilot"]
+
+
+def _wait_for_go(fd: int) -> bool:
+    """Block until the launcher writes a byte on ``fd`` (True) or closes it (False)."""
+    import os
+
+    try:
+        return bool(os.read(fd, 1))
+    except OSError:
+        return False
+    finally:
+        os.close(fd)

@@ -275,7 +275,10 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     relay: dict | None = None, hil_signing: bool = True,
                     reraise: bool = True, link: str = "udp", baud: int = 921600,
                     usb_frame_ms: float = 0.0, stop_grace_s: float = STOP_GRACE_S,
-                    stop_event=None) -> tuple[dict, Path, int]:
+                    stop_event=None, restart_autopilot: int | None = None,
+                    kill_autopilot_at_s: float | None = None,
+                    peer_timeout_s: float | None = None, autopilot_standby: bool = False,
+                    replug_serial: tuple[float, float] | None = None) -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -302,6 +305,18 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     caller that discards a stopped flight's run directory, as a campaign does).
     ``stop_event`` (``is_set()``: a threading or multiprocessing Event): once set, the flight
     stops as on SIGTERM (a campaign's worker, which the runner does not signal).
+    ``restart_autopilot``: an autopilot child that ends before the simulator is started again
+    (same command line and HIL port, the flight's key through a new pipe) up to this many
+    times, and one beyond them is left to the simulator's peer timeout; None: it stops the
+    flight (:mod:`sitl.flight.restarts`). ``kill_autopilot_at_s``: fault injection, the first
+    autopilot SIGKILLs itself at this simulated time (``autopilot --crash-at``).
+    ``peer_timeout_s``: the real-time simulator's ``--peer-timeout``. ``autopilot_standby``
+    (with restarts): the next life is started ahead as a warm spare (``autopilot
+    --standby-fd``: imported, kernels loaded, warmed up) and told to fly when the last one dies,
+    so the gap is the launcher's poll and the spare's socket, not a process start.
+    ``replug_serial`` (at_s, down_s), ``link`` "pty": the relay unplugs the simulator's end
+    at about ``at_s`` of the flight and plugs a new pty in ``down_s`` later (a USB replug); the
+    simulator's device is then ``RUN_DIR/sim-serial``, a symlink the relay keeps current.
     """
     if link not in ("udp", "pty"):
         raise ValueError(f"link {link!r}: udp or pty")
@@ -334,6 +349,13 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                           "--usb-frame-ms", repr(usb_frame_ms), "--jitter-order", "fifo",
                           "--report", str(out / "relay_report.json")] + relay_opts
         ap_hil, sim_hil = f"{pb},{baud}", f"{pa},{baud}"
+        if replug_serial is not None:     # a stable name for the simulator's end, as /dev/serial/by-id/…
+            link_path = out / "sim-serial"
+            link_path.unlink(missing_ok=True)
+            link_path.symlink_to(pa)
+            relay_cmd += ["--replug-at", repr(replug_serial[0]), "--replug-down", repr(replug_serial[1]),
+                          "--replug-link", str(link_path)]
+            sim_hil = f"{link_path},{baud}"
         ap_peer = None                    # a serial line has one other end: each side binds it
     elif relay is not None:
         rport, ap_peer = free_udp_port(), free_udp_port()   # the relay's listen and upstream ports
@@ -353,6 +375,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     if realtime:
         sim_cmd += ["--real-time", "--speed", repr(speed)]
         ap_cmd += ["--no-lockstep-flag"]
+    if peer_timeout_s is not None:
+        sim_cmd += ["--peer-timeout", repr(peer_timeout_s)]
+    first_ap_cmd = ap_cmd + (["--crash-at", repr(kill_autopilot_at_s)] if kill_autopilot_at_s is not None else [])
     env = dict(os.environ, **(extra_env or {}))
     others_env = {k: v for k, v in env.items() if k != KEY_ENV}   # the signing key is the autopilot's only
     cpu, pinning = resolve_pin(pin_cpu, realtime)
@@ -399,8 +424,17 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         print(f"launcher: first run of this code: the numba kernels compile once (a minute or two on 2 cores) "
               f"and are cached in {os.environ['NUMBA_CACHE_DIR']}; later flights start in seconds",
               file=sys.stderr, flush=True)
+    lives = None
+    if restart_autopilot is not None:
+        from sitl.flight.restarts import AutopilotLives
+
+        lives = AutopilotLives(out, restart_autopilot, autopilot_standby,
+                               lambda name, fds=(): start(name, ap_cmd + (["--standby-fd", str(fds[0])] if fds else []),
+                                                          env, keep_fds=fds),
+                               (lambda p: followers.append(follow_lines(p.stderr, bar))) if bar else None,
+                               names, cold=numba_cache.is_cold())
     try:
-        start("autopilot", ap_cmd, env)
+        start("autopilot", first_ap_cmd, env)
         if relay_cmd:
             start("relay", relay_cmd, others_env, signed=False, keep_fds=tuple(pty_fds[0::2]))
         sim = start("simulator", sim_cmd, others_env)
@@ -410,6 +444,11 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
             if stop_event is not None and stop_event.is_set():
                 raise Interrupted(signal.SIGTERM)
             early = next((p for p in procs if p is not sim and p.poll() is not None), None)
+            if lives is not None and early is not None and lives.ended(early, procs, time.perf_counter() - t0):
+                early = None   # an autopilot life or its spare ended: restarted, or left to the peer timeout
+                continue
+            if lives is not None:
+                lives.poll()
             if early is not None:
                 if early.returncode >= 0:   # killed by a signal: the stop's one line says so
                     print(f"launcher: {names[early.pid]} ended early ({exit_reason(early.returncode)}) while "
@@ -431,6 +470,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         status = 128 + signum
     finally:
         _ignore_stop_signals(handlers)     # a second Ctrl-C must not cut the clean-up short
+        if lives is not None:
+            lives.close()                  # end of file on the spare's go pipe: it exits 0
         try:
             if status != 0:
                 forced = stop_children(procs, stop_grace_s)   # at once: nobody waits for the other side's timeout
@@ -458,7 +499,12 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
             raise Interrupted(status - 128)
         return summary, out, status or 1
     _, simh = rundir.read_sim(out)
-    _, aph, ap_t = rundir.read_autopilot(out)
+    if lives is not None and lives.lives:
+        from sitl.flight.restarts import joined_autopilot
+
+        aph, ap_t = joined_autopilot(out, lives.archived)
+    else:
+        _, aph, ap_t = rundir.read_autopilot(out)
     # real time: a lost state is a step the autopilot never answered, so only the simulator's
     # history must be complete; rows are paired on the time of the state each row answers
     i_sim, i_ap = hc.pair_rows(len(simh), len(aph), ap_t, sc.period_us)
@@ -483,11 +529,22 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         summary["autopilot_superseded"] = rep.get("superseded")
         summary["autopilot_link"] = rep.get("link")
     summary["link"] = {"kind": link} | ({"baud": baud, "usb_frame_ms": usb_frame_ms} if link == "pty" else {})
+    if realtime:   # what the simulator flew through without its peer (sitl.peer_gaps)
+        from sitl.flight.restarts import reconnections
+
+        summary["peer_gaps"] = reconnections(sim_report.get("peer_gaps", []), simh[i_sim], aph[i_ap])
+        summary["peer_gaps_open"] = [g for g in sim_report.get("peer_gaps", []) if g.get("open")]
+        after = [g["max_abs_error_after_m"] for g in summary["peer_gaps"]]
+        summary["max_abs_error_after_reconnect_m"] = max(after) if after else None
+        if sim_report.get("error"):
+            summary["sim_error"] = sim_report["error"]
+    if restart_autopilot is not None:
+        summary["autopilot_lives"] = lives.lives
     if (relay is not None or link == "pty") and (out / "relay_report.json").exists():
         summary["relay_report"] = json.loads((out / "relay_report.json").read_text())
     # every row paired (pair_rows keeps rows in order), both files consolidated by the children
     whole = (len(i_sim) == len(simh) and len(i_ap) == len(aph) and (out / rundir.SIM_FILE).is_file()
-             and (out / rundir.AP_FILE).is_file())
+             and (out / rundir.AP_FILE).is_file() and not (lives and lives.lives))
     if whole:              # the children's files are the histories already: not written again
         rundir.write_facts(out, summary, config)
     else:

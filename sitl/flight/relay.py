@@ -196,9 +196,19 @@ class PtyRelay(Relay):
     a process that closes its end and reopens it finds the line still there.
     """
 
-    def __init__(self, core: RelayCore, masters: tuple[int, int], names: tuple[str, str] = ("A", "B")) -> None:
+    def __init__(self, core: RelayCore, masters: tuple[int, int], names: tuple[str, str] = ("A", "B"),
+                 replug: tuple[float, float, str] | None = None) -> None:
+        """``replug`` (at_s, down_s, link): a USB replug of the simulator's end (issue 24):
+        ``at_s`` after the autopilot's first byte (its first reply: about simulated time in real
+        time) master A is closed and the symlink ``link`` (the simulator's device, a stable name
+        such as /dev/serial/by-id/…) removed; ``down_s`` later a new pty pair takes its place and
+        ``link`` points at its slave. Bytes meanwhile are lost, as on a cable pulled out."""
         super().__init__(core, ("pty", 0), ("pty", 0))
-        self.masters = masters
+        self.masters = list(masters)
+        self.replug = replug
+        self.replugs: list[dict] = []    # what was done, for the report
+        self._first_down: float | None = None
+        self._spare_slave: int | None = None   # the new pair's slave, held open as the launcher's are
         self.names = names
         self.client = names[0]
         for fd in masters:
@@ -225,6 +235,8 @@ class PtyRelay(Relay):
         heap = self._heap
         while not self._stop.is_set():
             now = time.perf_counter()
+            if self.replug is not None and self._first_down is not None:
+                self._replug_step(fds, now)
             while heap and heap[0][0] <= now:
                 _, _, direction, data, arrived = heapq.heappop(heap)
                 self._send(direction, data, arrived)
@@ -245,6 +257,8 @@ class PtyRelay(Relay):
                     continue
                 direction = fds[fd]
                 now = time.perf_counter()
+                if direction == DOWN and self._first_down is None:
+                    self._first_down = now
                 for t in self.core.plan(direction, now, len(data)):
                     if t > now:
                         heapq.heappush(heap, (t, self._seq, direction, data, now))
@@ -252,8 +266,36 @@ class PtyRelay(Relay):
                     else:
                         self._send(direction, data, now)
 
+    def _replug_step(self, fds: dict, now: float) -> None:
+        """Unplug master A at ``at_s``, plug a new pair in ``down_s`` later (``replug``)."""
+        at_s, down_s, link = self.replug
+        t = now - self._first_down
+        if not self.replugs and t >= at_s:
+            del fds[self.masters[0]]
+            os.close(self.masters[0])
+            self.masters[0] = -1
+            try:
+                os.unlink(link)
+            except FileNotFoundError:
+                pass
+            self.replugs.append({"unplugged_s": t})
+            print(f"relay: replug: {link} unplugged", file=sys.stderr, flush=True)
+        elif len(self.replugs) == 1 and "plugged_s" not in self.replugs[0] and t >= at_s + down_s:
+            master, slave, path = open_pty_pair()
+            os.set_blocking(master, False)
+            self.masters[0], self._spare_slave = master, slave
+            fds[master] = UP
+            tmp = f"{link}.new"
+            os.symlink(path, tmp)
+            os.replace(tmp, link)
+            self.replugs[0].update(plugged_s=t, device=path)
+            print(f"relay: replug: {link} back ({path})", file=sys.stderr, flush=True)
+
     def _send(self, direction: str, data: bytes, arrived: float) -> None:
         fd = self.masters[1] if direction == UP else self.masters[0]
+        if fd < 0:                 # unplugged: the bytes fall on the floor
+            self.overflowed_bytes[direction] += len(data)
+            return
         try:
             n = os.write(fd, data)
         except (BlockingIOError, OSError):   # the reader's input queue is full: bytes lost
@@ -269,6 +311,8 @@ class PtyRelay(Relay):
         r = super().report()
         r["listen"], r["target"] = self.names
         r["overflowed_bytes"] = self.overflowed_bytes
+        if self.replug is not None:
+            r["replugs"] = self.replugs
         return r
 
 
@@ -284,25 +328,29 @@ def open_pty_pair() -> tuple[int, int, str]:
 
 def run_pty_relay(up: LinkFaults, down: LinkFaults | None = None, seed: int = 0,
                   report_path: str | None = None, duration_s: float | None = None,
-                  masters: tuple[int, int] | None = None) -> dict:
+                  masters: tuple[int, int] | None = None, replug: tuple[float, float, str] | None = None) -> dict:
     """Relay between two ptys until SIGTERM/SIGINT (or ``duration_s``). ``masters``: inherited
     master fds (the launcher made the pairs and holds the slaves); without, make two pairs and
-    print their slave paths."""
+    print their slave paths. ``replug``: :class:`PtyRelay`'s."""
     slaves = ()
     if masters is None:
         (ma, sa, pa), (mb, sb, pb) = open_pty_pair(), open_pty_pair()
         masters, slaves, names = (ma, mb), (sa, sb), (pa, pb)
+        if replug is not None:   # the simulator's stable name for its end (what a USB replug keeps)
+            os.symlink(pa, replug[2])
+            pa = f"{replug[2]} ({pa})"
         print(f"relay: serial ends {pa} (simulator) and {pb} (autopilot)", file=sys.stderr, flush=True)
     else:
         names = ("pty A", "pty B")
-    relay = PtyRelay(RelayCore(up, down, seed), masters, names)
+    relay = PtyRelay(RelayCore(up, down, seed), masters, names, replug)
     stop = _stop_on_signals()
     relay.start()
     print(f"relay: {names[0]} <-> {names[1]}, seed {seed}, up {relay.core.faults[UP]}, "
           f"down {relay.core.faults[DOWN]}", file=sys.stderr, flush=True)
     rep = _serve(relay, stop, duration_s, report_path)
-    for fd in (*masters, *slaves):
-        os.close(fd)
+    for fd in (*relay.masters, *slaves, *([relay._spare_slave] if relay._spare_slave is not None else [])):
+        if fd >= 0:
+            os.close(fd)
     return rep
 
 

@@ -23,6 +23,15 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
 
 The address is checked before the signature: a stranger's datagram costs a tuple compare,
 not a SHA-256.
+
+* **A peer that comes back from another address** (an autopilot restarted by hand on an
+  ephemeral port, issue 24): a peer bound by the handshake (never one the launcher chose)
+  that has been silent for ``rebind_after_s`` may be replaced by a sender whose frame is
+  signed with the flight's key and passes the stream rules above (newer than the last
+  timestamp of its (link, sysid, compid) stream: a restarted peer signs with its wall clock,
+  so its timestamps continue the dead one's; a replayed frame does not). Unsigned links never
+  rebind: nothing tells a returning peer from a spoofer there. While the peer is silent a
+  stranger's datagram costs a SHA-256; never otherwise.
 """
 
 from __future__ import annotations
@@ -61,9 +70,12 @@ class HilLinkGuard:
     of what this side sends."""
 
     def __init__(self, peer: tuple[str, int] | None = None, signing: Signing | None = None,
-                 link_id: int = 0) -> None:
+                 link_id: int = 0, rebind_after_s: float | None = None) -> None:
         self.peer = None if peer is None else _address(peer)
         self.bound_by = None if peer is None else "launcher"
+        self.rebind_after_s = rebind_after_s   # signed, handshake-bound: re-bind after this silence [s]
+        self.last_heard = -float("inf")        # ``now`` of the last frame accepted from the peer
+        self.rebinds: list[tuple[str, int]] = []   # addresses re-bound to (the report; the shell logs)
         self.signing = signing
         self.link_id = link_id
         self.rejected: Counter = Counter()
@@ -73,17 +85,30 @@ class HilLinkGuard:
     def accept(self, data: bytes, addr, now: float) -> bytes | None:
         """The frame for the core, or None (refused: counted, ``last_drop`` says why)."""
         if self.peer is not None and (addr[0] != self.peer[0] or addr[1] != self.peer[1]):
+            if self._may_rebind(now) and self.signing.check(data, now) is Verdict.OK:
+                self.peer = _address(addr)       # the peer came back from another address
+                self.rebinds.append(self.peer)
+                self.last_heard = now
+                self.last_drop = None
+                return hil.without_signature(data)
             if self.first_wrong_peer is None:
                 self.first_wrong_peer = _address(addr)
             return self._refuse(LinkDrop.WRONG_PEER)
         if self.signing is None:
             self.last_drop = None
+            self.last_heard = now
             return data
         verdict = self.signing.check(data, now)
         if verdict is not Verdict.OK:
             return self._refuse(_DROP_OF_VERDICT[verdict])
         self.last_drop = None
+        self.last_heard = now
         return hil.without_signature(data)
+
+    def _may_rebind(self, now: float) -> bool:
+        """A signed link's handshake-bound peer silent for ``rebind_after_s`` (module docstring)."""
+        return (self.rebind_after_s is not None and self.signing is not None and self.bound_by == "handshake"
+                and now - self.last_heard >= self.rebind_after_s)
 
     def handshake(self, addr) -> bool:
         """The peer ``addr`` completed the handshake: bind it if none is bound; True if it was now."""
@@ -112,6 +137,6 @@ class HilLinkGuard:
         return {"peer": None if self.peer is None else f"{self.peer[0]}:{self.peer[1]}",
                 "bound_by": self.bound_by, "signed": self.signing is not None,
                 "key_fingerprint": None if self.signing is None else self.signing.fingerprint,
-                "rejected": self.counts(),
+                "rejected": self.counts(), "rebound_to": [f"{h}:{p}" for h, p in self.rebinds],
                 "first_wrong_peer": None if self.first_wrong_peer is None else
                 f"{self.first_wrong_peer[0]}:{self.first_wrong_peer[1]}"}

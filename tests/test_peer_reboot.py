@@ -1,0 +1,175 @@
+"""A peer that reboots (issue 24, item 4): the real-time simulator flies through an autopilot's
+silence and reports it (sitl/peer_gaps.py), a signed peer that comes back from another
+address is re-bound only with the flight's key (sitl/link/hil_link.py), and end to end
+(e2e): an autopilot killed mid-flight and restarted by the launcher, and one that never
+comes back, which the simulator's peer timeout ends."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.controller import ControllerParams
+from autopilot.core import AutopilotCore
+from sitl import scenario
+from sitl.link.hil_link import HilLinkGuard, LinkDrop
+from sitl.link.signing import Signing
+from sitl.peer_gaps import GAP_MIN_S, PeerGaps
+from sitl.simulator import SimulatorCore
+
+ROOT = Path(__file__).resolve().parent.parent
+KEY = hashlib.sha256(b"reboot-test").digest()
+OFFSET = 1_750_000_000.0
+AP, AP_AGAIN, SPOOF = ("127.0.0.1", 40002), ("127.0.0.1", 40102), ("127.0.0.1", 40999)
+
+
+def _sc(duration_s: float):
+    return dataclasses.replace(scenario.load(), duration_s=duration_s)
+
+
+def test_peer_gaps_record_silences_longer_than_the_minimum_and_one_left_open():
+    g = PeerGaps(1000)                       # 1 kHz: a gap is >= 100 periods between actuators taken
+    assert g.min_steps == round(GAP_MIN_S * 1000)
+    for k in range(50):                      # every period answered
+        g.taken(k, 0)
+    g.taken(148, 98)                         # 99 periods on: not a gap
+    g.taken(400, 349)                        # 252 periods on, 251 of them held: a gap
+    rep = g.report(401, 349)
+    assert rep["peer_gaps_count"] == 1
+    (gap,) = rep["peer_gaps"]
+    assert gap == {"start_s": 0.148, "end_s": 0.4, "duration_s": pytest.approx(0.252), "held_steps": 251,
+                   "open": False}
+    rep = g.report(900, 848)                 # silent since step 400 when the flight ended
+    assert rep["peer_gaps_count"] == 2 and rep["peer_gaps"][-1]["open"] is True
+    assert rep["peer_gaps"][-1]["held_steps"] == 499
+
+
+def test_the_real_time_core_flies_held_controls_through_a_silence_and_reports_the_gap():
+    """Fake clock: the autopilot core answers every tick, then nothing for 0.3 s, then a fresh
+    autopilot core (a restart) answers again; the simulator flew every tick, held 0.3 s of them,
+    and reports one gap from the last actuator before to the first after."""
+    sc = _sc(0.6)
+    T = sc.period_us * 1e-6
+    sim = SimulatorCore(sc, lockstep=False)
+    ap = AutopilotCore(ControllerParams(), sc, lockstep=False)
+    sim.start(0.0)
+    now = 0.0
+    for frame in sim.datagrams_to_send():
+        sim.receive(ap.receive(frame, now), now)
+    restarted = False
+    while not sim.done:
+        now = sim.get_timer()
+        sim.handle_timer(now)
+        silent = 0.2 <= sim.k * T < 0.5
+        if sim.k * T >= 0.5 and not restarted:   # restarted: a fresh autopilot core
+            ap, restarted = AutopilotCore(ControllerParams(), sc, lockstep=False), True
+        for frame in sim.datagrams_to_send():    # the states (no TIMESYNC requests routed here)
+            reply = None if silent else ap.receive(frame, now)
+            if reply:
+                sim.receive(reply, now)
+    rep = sim.gaps.report(sim.k, sim.held)
+    assert sim.k == sc.steps and not sim.diverged
+    (gap,) = rep["peer_gaps"]
+    assert gap["start_s"] == pytest.approx(0.199, abs=2 * T) and gap["end_s"] == pytest.approx(0.5, abs=2 * T)
+    assert gap["held_steps"] >= 299 and not gap["open"]
+    assert rep["peer_gaps_count"] == 1
+
+
+def _guard(**kw) -> HilLinkGuard:
+    return HilLinkGuard(signing=Signing(KEY, unix_offset_s=OFFSET), **kw)
+
+
+def test_a_signed_peer_that_comes_back_from_another_address_is_re_bound_and_nothing_else_is():
+    sim = _guard(rebind_after_s=1.0)
+    ap1 = Signing(KEY, unix_offset_s=OFFSET)
+    frame = a_reply()
+    captured = ap1.sign_frame(with_flag(frame), 100.0, 1)
+    assert sim.accept(captured, AP, 100.0) == frame
+    assert sim.handshake(AP)
+    # the peer dies at t = 100; a restarted one signs with the same key and its own (wall) clock
+    ap2 = Signing(KEY, unix_offset_s=OFFSET)
+    early = ap2.sign_frame(with_flag(frame), 100.5, 1)
+    assert sim.accept(early, AP_AGAIN, 100.5) is None and sim.last_drop is LinkDrop.WRONG_PEER   # not silent long
+    stranger = Signing(hashlib.sha256(b"other").digest(), unix_offset_s=OFFSET).sign_frame(with_flag(frame), 101.5, 1)
+    assert sim.accept(stranger, SPOOF, 101.5) is None and sim.last_drop is LinkDrop.WRONG_PEER   # another key
+    assert sim.accept(frame, SPOOF, 101.6) is None and sim.peer == AP                           # unsigned
+    assert sim.accept(captured, SPOOF, 101.7) is None and sim.peer == AP   # a capture replayed: not newer
+    back = ap2.sign_frame(with_flag(frame), 101.8, 1)
+    assert sim.accept(back, AP_AGAIN, 101.8) == frame and sim.peer == AP_AGAIN
+    assert sim.accept(ap1.sign_frame(with_flag(frame), 101.9, 1), AP, 101.9) is None   # the old address now
+    assert sim.report()["rebound_to"] == ["127.0.0.1:40102"]
+    # a launcher-chosen peer, or an unsigned link, never re-binds
+    fixed = _guard(peer=AP, rebind_after_s=1.0)
+    signed_anew = Signing(KEY, unix_offset_s=OFFSET).sign_frame(with_flag(frame), 50.0, 1)
+    assert fixed.accept(signed_anew, AP_AGAIN, 50.0) is None
+    plain = HilLinkGuard(rebind_after_s=1.0)
+    plain.handshake(AP)
+    assert plain.accept(frame, AP_AGAIN, 50.0) is None and plain.peer == AP
+
+
+def a_reply() -> bytes:
+    sc = _sc(0.01)
+    sim = SimulatorCore(sc, lockstep=False)
+    return AutopilotCore(ControllerParams(), sc, lockstep=False).receive(sim.state_frame(), 0.0)
+
+
+def with_flag(frame: bytes) -> bytes:
+    from sitl.link import hil
+
+    return hil.with_signed_flag(frame)
+
+
+# -- end to end: real processes, real UDP ----------------------------------------------------------
+
+def _fly(tmp_path: Path, *args: str, timeout: float = 240.0) -> tuple[int, dict, str]:
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "scripts.cli", "fly", "--real-time", "--no-gcs", "--json", "--quiet",
+           "--out", str(out), *args]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    return p.returncode, json.loads(p.stdout), p.stderr
+
+
+@pytest.mark.e2e
+def test_an_autopilot_killed_mid_flight_and_restarted_by_the_launcher_re_engages(tmp_path):
+    """Killed (SIGKILL) at t = 6 s of a 16 s real-time flight, its warm standby flies on: the
+    flight reaches its end, the simulator reports the gap, the restarted autopilot re-engages
+    (its rows resume) and stays in the paper's band (0.2 m) after reconnection."""
+    status, s, err = _fly(tmp_path, "--duration", "16", "--kill-autopilot-at", "6", "--restart-autopilot", "1",
+                          "--autopilot-standby")
+    assert "fault injection: killing itself with SIGKILL" in err and "autopilot back after" in err
+    assert s["autopilot_lives"][0]["ended"] == "killed by SIGKILL" and s["autopilot_lives"][0]["restarted"]
+    (gap,) = s["peer_gaps"]
+    assert gap["start_s"] == pytest.approx(6.0, abs=0.01) and gap["duration_s"] > 0 and gap["held_steps"] > 0
+    assert s["sim_seconds"] == pytest.approx(16.0)
+    assert gap["max_abs_error_after_m"] < 0.2, (gap, err[-3000:])
+    assert status == 0 and not s["diverged"], err[-3000:]
+    run = tmp_path / "run"
+    assert (run / "autopilot-life-1" / "autopilot_report.json").exists() is False   # killed: no report
+    assert (run / "autopilot-life-1" / "autopilot.arrows").exists()                   # what it flew
+    rep = json.loads((run / "sim_report.json").read_text())
+    assert rep["peer_gaps"][0]["held_steps"] == gap["held_steps"]
+
+
+@pytest.mark.e2e
+def test_an_autopilot_that_never_comes_back_ends_the_flight_after_the_peer_timeout(tmp_path):
+    status, s, err = _fly(tmp_path, "--duration", "30", "--kill-autopilot-at", "4", "--restart-autopilot", "0",
+                          "--peer-timeout", "2")
+    assert status == 1
+    assert "no restart left" in err and "peer timeout: no HIL_ACTUATOR_CONTROLS" in err
+    assert "Traceback" not in err
+    assert "peer timeout" in s["sim_error"]
+    (gap,) = s["peer_gaps_open"]
+    assert gap["start_s"] == pytest.approx(4.0, abs=0.01)
+    # flown on held controls for the timeout (wall clock) and no longer: well short of 30 s
+    assert 5.0 <= s["sim_seconds"] < 12.0
+    assert gap["end_s"] == pytest.approx(s["sim_seconds"], abs=0.01)
+    assert np.isfinite(s["max_abs_error_m"])
