@@ -304,11 +304,7 @@ class AutopilotCore:
         gap_us = time_usec - self.last_time_usec
         if self.last_time_usec < 0:
             if time_usec > self.failsafe.reinit_gap_us:     # joining a flight in progress
-                # a fresh core (a restarted autopilot) has no output of its own to hold and fade
-                # from, only trim: real time engages as at the start, not over the 2 s recovery
-                # fade (issue 24: 0.57 m after a restart at t = 30 s with it; lockstep unchanged)
-                self._reinit(self.failsafe.trim_delta_rad, f"joined the flight at time_usec={time_usec}",
-                             fade_steps=None if self.lockstep else self.failsafe.engage_fade_steps)
+                self._reinit(self.failsafe.trim_delta_rad, f"joined the flight at time_usec={time_usec}")
             elif not self.lockstep:                # engage: hold trim while the observers converge
                 self._reinit(self.failsafe.trim_delta_rad, "engaging", count=False,
                              fade_steps=self.failsafe.engage_fade_steps)

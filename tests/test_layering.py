@@ -44,8 +44,9 @@ SHELLS = ("sitl.process", "autopilot.process", "sitl.board_process", "sitl.board
 #: The PX4 SITL link's sans-IO cores inside the PX4 harness package (their shell is in SHELLS):
 #: the link, the airframe's channel map, and the ground station PX4 needs with its lockstep turns.
 PX4_CORES = ("sitl.px4.sim_link", "sitl.px4.airframe", "sitl.px4.gcs", "sitl.px4.gcs_turns")
-#: What the simulator shells share (ending a run, the warm-up): shells import it, cores not.
-SHELL_SHARED = ("sitl.shell",)
+#: What the simulator shells share (ending a run, the warm-up; the shell's side of a peer that
+#: goes away and comes back, sitl.reconnect): shells import it, cores not.
+SHELL_SHARED = ("sitl.shell", "sitl.reconnect")
 #: The link's I/O: UDP endpoints and serial devices (imported by shells and the harness).
 LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link", "sitl.link.tcp_link")
 #: What the autopilot may import from sitl (the module docstring).

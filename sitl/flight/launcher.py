@@ -437,6 +437,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         start("autopilot", first_ap_cmd, env)
         if relay_cmd:
             start("relay", relay_cmd, others_env, signed=False, keep_fds=tuple(pty_fds[0::2]))
+            if replug_serial is not None:   # the relay's master A must be the only one: closing it unplugs
+                os.close(pty_fds.pop(0))
         sim = start("simulator", sim_cmd, others_env)
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
         priority = _priority_note(want_nice, procs)
