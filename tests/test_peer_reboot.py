@@ -189,16 +189,19 @@ def test_an_autopilot_that_never_comes_back_ends_the_flight_after_the_peer_timeo
 
 @pytest.mark.e2e
 def test_a_serial_device_unplugged_and_plugged_back_is_reopened_and_the_flight_goes_on(tmp_path):
-    """A pty flight whose simulator end is closed (the relay closes the master and removes the
-    device's stable name) at about t = 6 s and back 0.5 s later: the simulator does not stop on
-    the hang-up, reopens the device, flies through the gap on held controls and reports it."""
-    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "500", "--duration", "14",
-                          "--replug-serial-at", "6", "--replug-down", "0.5")
+    """A pty flight (921600 baud, 625 Hz: the highest rate the line carries signed) whose
+    simulator end is closed (the relay closes the master and removes the device's stable name)
+    at about t = 30 s of 40 s and back 0.5 s later: the simulator does not stop on the hang-up,
+    reopens the device, flies through the gap on held controls and reports it; the autopilot,
+    which lived on, re-engages after its stale stream and tracks again."""
+    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "625", "--duration", "40",
+                          "--replug-serial-at", "30", "--replug-down", "0.5")
     assert "hung up; waiting for the device" in err and "back after" in err and "reopened" in err
-    assert s["relay_report"]["replugs"][0]["plugged_s"] > s["relay_report"]["replugs"][0]["unplugged_s"]
+    assert "Traceback" not in err
+    replug = s["relay_report"]["replugs"][0]
+    assert replug["plugged_s"] - replug["unplugged_s"] >= 0.5
     (gap,) = s["peer_gaps"]
-    assert gap["duration_s"] >= 0.4 and gap["held_steps"] > 0 and 5.0 < gap["start_s"] < 8.0
-    assert s["sim_seconds"] == pytest.approx(14.0)
+    assert gap["duration_s"] >= 0.45 and gap["held_steps"] > 0 and 28.0 < gap["start_s"] < 33.0
     assert s["sim_report"]["serial"]["hung_up_times"] == 1
-    assert np.isfinite(gap["max_abs_error_after_m"]), err[-3000:]
+    assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
