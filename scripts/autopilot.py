@@ -17,6 +17,7 @@ from scripts.common import (
     signing_key,
     telemetry_args,
     telemetry_factory,
+    wait_arg,
 )
 
 
@@ -50,6 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="parameter file (NAME VALUE lines): loaded at start if it exists, written on "
                         "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
     hil_link_args(p, "states")
+    wait_arg(p)
     allow_remote_arg(p)
     signing_args(p)
     telemetry_args(p)
@@ -65,7 +67,7 @@ def run_cli(args) -> int:
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,
-                         tlog=not args.no_tlog, journal=not args.no_journal, **gcs_options(args))
+                         tlog=not args.no_tlog, journal=not args.no_journal, wait=args.wait, **gcs_options(args))
 
 
 def gcs_options(args) -> dict:

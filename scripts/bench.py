@@ -40,19 +40,28 @@ def _scenario(args):
 
 
 def _floor_ratios(res: dict) -> list[str]:
-    """Each two-process figure over the floor measured in this run (same placement where there
-    is one: ``fly``'s default pins both processes to one CPU)."""
+    """Each two-process figure over the floor measured in this run: at the same placement
+    (both on one CPU, one on each of two, or the scheduler's: ``floor_placement``), over the
+    blocking one-CPU floor (issue 20's "C floor"), and, with ``breakdown`` in the run, over
+    that floor plus both cores' step in memory (issue 20's acceptance: within 2x, and within
+    6x of the floor alone)."""
     floor = res["floor"][res["floor"]["kind"]]
     one = floor.get("one CPU", floor["scheduler"])["us_per_round_trip"]
+    cores = res.get("breakdown", {}).get("cores_step_us")
     out, ratios = [], res.setdefault("floor_ratios", {})
-    for name, v in res.get("udp", {}).items():
-        ref = one if v["placement"].startswith("pinned") else floor["scheduler"]["us_per_round_trip"]
-        ratios[f"udp {name}"] = v["us_per_step"] / ref
-    for name, v in res.get("transport", {}).items():
-        ref = one if v["placement"].startswith("pinned") else floor["scheduler"]["us_per_round_trip"]
-        ratios[f"transport {name}"] = v["us_per_round_trip"] / ref
-    for k, x in ratios.items():
-        out.append(f"  {k} / floor (same placement): {x:.1f}x")
+    for section, key in (("udp", "us_per_step"), ("transport", "us_per_round_trip")):
+        for name, v in res.get(section, {}).items():
+            same = floor.get(v.get("floor_placement", "one CPU" if v["placement"].startswith("pinned") else
+                                   "scheduler"), floor["scheduler"])["us_per_round_trip"]
+            ratios[f"{section} {name}"] = v[key] / same
+            r = {"same_placement": v[key] / same, "one_cpu_floor": v[key] / one}
+            line = (f"  {section} {name} [{v.get('wait_policy', 'block')}]: {r['same_placement']:.1f}x the floor "
+                    f"at the same placement, {r['one_cpu_floor']:.1f}x the blocking one-CPU floor")
+            if cores is not None and section == "udp":
+                r["floor_plus_cores"] = v[key] / (one + cores)
+                line += f", {r['floor_plus_cores']:.2f}x (that floor + both cores in memory, {one + cores:.1f} µs)"
+            res.setdefault("floor_ratios_detail", {})[f"{section} {name}"] = r
+            out.append(line)
     return out
 
 
@@ -71,7 +80,8 @@ def run_cli(args) -> int:
         from sitl.link.framing import SIGNATURE_LEN
 
         state, reply = _wire_frames()            # signed, as fly sends them by default
-        r = res["floor"] = bench_floor(len(state) + SIGNATURE_LEN, len(reply) + SIGNATURE_LEN, args.repeat)
+        r = res["floor"] = bench_floor(len(state) + SIGNATURE_LEN, len(reply) + SIGNATURE_LEN, args.repeat,
+                                       n=max(3000, min(50_000, sc.steps)))   # as many as a flight's steps
         for name, v in r[r["kind"]].items():
             lines.append(f"  floor ({r['kind'].upper()} blocking UDP ping-pong, two processes, "
                          f"{r['frame_bytes'][0]}/{r['frame_bytes'][1]} B), {name}: "
@@ -81,7 +91,7 @@ def run_cli(args) -> int:
         lines.append(f"  in-process, MAVLink frames in memory: RTF {r['mavlink_frames_rtf']:.1f} "
                      f"({r['frames_us_per_step']:.1f} µs/step); compiled loop: RTF {r['compiled_rtf']:.1f}; "
                      f"frames/compiled wall ratio {r['frames_over_compiled']:.2f}")
-    placements = PLACEMENTS + ((("pinned_cpu0", 0),) if args.pin else ())
+    placements = PLACEMENTS + ((("pinned_cpu0", 0, "block"),) if args.pin else ())
     if "breakdown" in what:
         r = res["breakdown"] = bench_breakdown(sc)
         parts = ("codec_us", "wire_conversions_us", "controller_us", "plant_us")
@@ -116,7 +126,8 @@ def run_cli(args) -> int:
             lines.append(f"  two processes over UDP, lockstep, {name}: RTF {v['rtf']:.1f}, "
                          f"{v['steps_per_s']:.0f} steps/s, {v['us_per_step']:.1f} µs/step = sim core "
                          f"{v['sim_core_us']:.1f} + autopilot core {v['autopilot_core_us']:.1f} + shells, "
-                         f"transport, scheduling {v['shell_transport_us']:.1f} [{v['placement']}]")
+                         f"transport, scheduling {v['shell_transport_us']:.1f} [{v['wait_policy']}, "
+                         f"{v['placement']}]")
         if "inprocess" in res:
             ratio = res["inprocess"]["mavlink_frames_rtf"] / r["default (auto)"]["rtf"]
             lines.append(f"  UDP (default placement)/in-process wall ratio: {ratio:.2f}")
@@ -134,7 +145,7 @@ def run_cli(args) -> int:
         for name, v in r.items():
             lines.append(f"  transport alone (both shells, echo cores, same frame sizes), {name}: "
                          f"{v['us_per_round_trip']:.1f} µs/round trip, {v['round_trips_per_s']:.0f}/s "
-                         f"[{v['placement']}]")
+                         f"[{v['wait_policy']}, {v['placement']}]")
     if "telemetry" in what:
         r = res["telemetry"] = bench_telemetry(sc, args.repeat)
         lines.append(f"  telemetry (rerun .rrd) off RTF {r['off_rtf']:.1f}, on RTF {r['on_rtf']:.1f}, "

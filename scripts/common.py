@@ -81,6 +81,19 @@ def signing_args(p: argparse.ArgumentParser) -> None:
                         "or set $SAUCER_SITL_SIGNING_KEY. Unsigned or wrongly signed messages are dropped")
 
 
+def wait_arg(p: argparse.ArgumentParser, launcher: bool = False) -> None:
+    """``--wait block|spin|auto``: how a lockstep process waits for the other side's datagram
+    (sitl/link/wait.py; docs/performance.md)."""
+    auto = ("auto: a short ping-pong of the real frames at start-up with each, the faster flies (said on "
+            "stderr and as wait_policy in --json)" if launcher else
+            "auto: spin for the first 1000 waits and keep spinning only if most found their datagram")
+    p.add_argument("--wait", choices=("block", "spin", "auto"), default="block",
+                   help="lockstep: block (default) sleeps in the event loop until the next datagram; spin "
+                        "polls the socket up to 200 µs first (pays with the other process on another CPU"
+                        + (": both are then placed on two CPUs when two may be used" if launcher else "")
+                        + f"); {auto}. Real time always blocks")
+
+
 def host_port(s: str) -> tuple[str, int]:
     host, sep, port = s.rpartition(":")
     try:

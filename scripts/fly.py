@@ -20,6 +20,7 @@ from scripts.common import (
     signing_key,
     telemetry_args,
     telemetry_factory,
+    wait_arg,
 )
 
 
@@ -56,6 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="both processes on one CPU: auto (default) pins a lockstep run to the idlest "
                         "CPU (faster: measured by saucer-sitl bench) and leaves real time to the "
                         "scheduler; none never pins")
+    wait_arg(p, launcher=True)
     p.add_argument("--nice", type=_nice, default="auto", metavar="N|auto|none",
                    help="niceness of both processes: auto (default) runs a real-time flight at -10, ahead "
                         "of other work on the machine (needs root or CAP_SYS_NICE; without, the headline "
@@ -277,14 +279,15 @@ def run_cli(args) -> int:
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice,
             child_args=telemetry_passthrough(args) + protocol_args + (["--no-tlog"] if args.no_tlog else []),
             autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
-            reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms)
+            reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms, wait=args.wait)
         summary["run_dir"] = str(out)
         if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
             emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "
                                       f"of {sc.duration_s:g} s; run dir {out}")
             return status
         over = "UDP" if args.link == "udp" else f"a pty serial line at {args.baud} baud"
-        mode = (f"two processes over {over} ({summary['mode']}, {summary['cpu_pinning']}, "
+        waiting = "waiting: spin, " if summary["wait_policy"] == "spin" else ""
+        mode = (f"two processes over {over} ({summary['mode']}, {waiting}{summary['cpu_pinning']}, "
                 f"{summary['process_priority']}), run dir {out}")
     human = (f"saucer-sitl fly: {sc.name}, controller {params.controller}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))

@@ -14,6 +14,7 @@ from scripts.common import (
     scenario_args,
     telemetry_args,
     telemetry_factory,
+    wait_arg,
 )
 
 DEFAULT_HIL = "udpout:127.0.0.1:14560"
@@ -45,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="udpout: send from this local port (default: an ephemeral one), so that the "
                         "autopilot can be told to accept this simulator only (--hil-peer)")
     hil_link_args(p, "actuators")
+    wait_arg(p)
     allow_remote_arg(p)
     telemetry_args(p)
     board_args(p)
@@ -173,4 +175,4 @@ def run_cli(args) -> int:
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
                          local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate,
-                         tlog=not args.no_tlog)
+                         tlog=not args.no_tlog, wait=args.wait)

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import logging
 import math
 import signal
@@ -58,6 +59,7 @@ from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
 from sitl.link.serial_link import check_serial_rate
 from sitl.link.signing import Signing
+from sitl.link.wait import Spinner, Wait
 from sitl.pacing import Pacing
 from sitl.scenario import Scenario
 from sitl.shell import held_controls_reply, settle, warm_up_exchange
@@ -79,12 +81,13 @@ class SimulationFailed(RuntimeError):
 class SimulatorShell:
     def __init__(self, core: SimulatorCore, ep: endpoints.Endpoint, *, timeout_s: float = 10.0,
                  progress_s: float = 10.0, startup_timeout_s: float = 120.0, taps=(),
-                 guard: HilLinkGuard | None = None, local_port: int = 0) -> None:
+                 guard: HilLinkGuard | None = None, local_port: int = 0, wait: Wait = Wait.BLOCK) -> None:
         """``core``: lockstep or real time, its pacing (:class:`sitl.pacing.Pacing`: speed,
         catch-up, re-send period) its own; ``guard``: peer binding and signing of the HIL link
         (default: unsigned; bound to the udpout target, or to the first peer a udpin simulator
         hears); ``local_port``: udpout binds it (the launcher chose it and told the autopilot)
-        instead of an ephemeral one."""
+        instead of an ephemeral one; ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`;
+        real time always blocks)."""
         self.guard = guard if guard is not None else HilLinkGuard()
         self.local_port = local_port
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
@@ -96,6 +99,8 @@ class SimulatorShell:
         self.core = core
         self.ep = ep
         self.realtime = not core.lockstep
+        self.wait = Wait.BLOCK if self.realtime else wait
+        self.spinner: Spinner | None = None   # lockstep ``spin``: polls for the reply (run())
         self.timeout_s = timeout_s
         self.resend_s = core.pacer.pacing.resend_s   # the watchdog's period (give-up, log lines)
         self.progress_every = max(1, int(round(progress_s * 1e6 / core.period_us)))
@@ -168,10 +173,16 @@ class SimulatorShell:
         A plain ``recvfrom`` from ``loop.add_reader`` instead of a DatagramProtocol: in
         lockstep this process only sends a state and waits for its reply, and the transport
         machinery around each datagram was a measurable share of the step (sitl/flight/bench.py).
+        ``spin``: after each reply the next state is out; the reply to it is polled for here
+        (bounded, :class:`sitl.link.wait.Spinner`) rather than waited for in the loop.
         """
+        spin = self.spinner
+        read = self.sock.recvfrom
+        if spin is not None:
+            spin.begin()
         while True:
             try:
-                data, addr = self.sock.recvfrom(RECV_SIZE)
+                data, addr = read(RECV_SIZE)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionError as exc:   # a serial device gone (cable pulled, pty closed)
@@ -184,7 +195,9 @@ class SimulatorShell:
             # UDP: one datagram per call (the loop calls again while more wait); a serial
             # read may have brought several frames, and the loop only calls on new bytes
             if not (self.stream and self.sock.pending):
-                return
+                if spin is None or self.finished.done():
+                    return
+                read = functools.partial(spin.recvfrom, self.sock)   # the next reads spin
 
     def _hang_up(self, exc: Exception) -> None:
         """The serial device went away: stop reading it and end the flight with an error."""
@@ -356,6 +369,8 @@ class SimulatorShell:
         if self.sock is None:     # a serial device is opened before the warm-up (fails fast)
             self.sock = endpoints.open_link(self.ep, local_port=self.local_port)
         self.stream = self.ep.mode == "serial"
+        if self.wait is not Wait.BLOCK:
+            self.spinner = Spinner(adaptive=self.wait is Wait.AUTO)
         loop.add_reader(self.sock.fileno(), self._on_readable)
         self.local = self.sock.getsockname()
         where, exposure = endpoints.describe(self.ep, self.sock)
@@ -364,6 +379,7 @@ class SimulatorShell:
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first heartbeat'}, "
               f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}, "
               f"{'real time x' + str(self.core.pacer.pacing.speed) if self.realtime else 'lockstep'}, "
+              f"{'' if self.realtime else f'waiting: {self.wait.value}, '}"
               f"{self._protocol_line()}"
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
         if not self.stream and (line := endpoints.warning("sim", f"HIL link {self.ep}", self.local[0])):
@@ -408,7 +424,8 @@ class SimulatorShell:
              "send_errors": self.send_errors, "wall_seconds": self.wall_s,
              "core_seconds": self.core_s, "startup_wait_seconds": self.startup_wait_s,
              "timesync_answered": self.core.timesync_answered,
-             "mode": "realtime" if self.realtime else "lockstep", "protocol": self.core.protocol.value}
+             "mode": "realtime" if self.realtime else "lockstep", "protocol": self.core.protocol.value,
+             "wait": {"policy": self.wait.value} | (self.spinner.report() if self.spinner else {})}
         if self.core.suite is not None:
             su = self.core.suite
             r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": 1e6 / su.gps_period_us,
@@ -431,7 +448,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   taps_factory=None, allow_remote: bool = False, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None, local_port: int = 0,
                   protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
-                  tlog: bool = True) -> int:
+                  tlog: bool = True, wait: Wait | str = Wait.BLOCK) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -441,7 +458,9 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     (:mod:`sitl.link.hil_link`); ``local_port``: the port a udpout simulator sends from;
     ``protocol``: HIL_STATE or sensor-level HIL (:class:`sitl.link.hil.Protocol`), ``gps_rate_hz``
     the HIL_GPS rate of the latter (default: the scenario's ``[sensors.gps] rate_hz``);
-    ``tlog`` False: no hil.tlog in ``out_dir`` (the history is written all the same)."""
+    ``tlog`` False: no hil.tlog in ``out_dir`` (the history is written all the same);
+    ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; ``auto`` on its own: spin while
+    it finds the replies, :class:`sitl.link.wait.Spinner`)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -460,7 +479,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID)
     shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
-                           guard=guard, local_port=local_port)
+                           guard=guard, local_port=local_port, wait=Wait(wait))
     shell.sock = link
     if out_dir:
         from telemetry.tlog import TlogWriter

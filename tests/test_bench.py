@@ -14,7 +14,7 @@ from sitl.flight.bench import bench_transport
 
 @pytest.mark.e2e
 def test_transport_pingpong_runs_through_both_real_shells():
-    out = bench_transport(steps=300, repeat=1, placements=[("scheduler", None)])
+    out = bench_transport(steps=300, repeat=1, placements=[("scheduler", None, "block")])
     r = out["scheduler"]
     assert r["round_trips_per_s"] > 0
     assert r["us_per_round_trip"] > 0
@@ -29,7 +29,7 @@ def test_floor_is_a_real_two_process_ping_pong_in_c_and_in_python(monkeypatch):
     kinds = ["c", "python"] if shutil.which("cc") or shutil.which("gcc") else ["python"]
     assert out["kind"] == kinds[0] and out["round_trips"] == 2000 and out["frame_bytes"] == [81, 106]
     for kind in kinds:
-        names = {p[0] for p in bf.placements()}
+        names = {p[0] for p in bf.placements() if kind == "c" or "spin" not in p[0]}   # spin: C only
         assert set(out[kind]) == names and "scheduler" in names
         for v in out[kind].values():   # each a measured figure: µs and rate agree, nothing left at 0
             assert v["us_per_round_trip"] > 0
@@ -42,9 +42,54 @@ def test_bench_cli_prints_each_figure_over_the_floor(capsys):
     from scripts import bench
 
     res = {"floor": {"kind": "c", "c": {"one CPU": {"us_per_round_trip": 10.0},
+                                        "two CPUs, spin": {"us_per_round_trip": 5.0},
                                         "scheduler": {"us_per_round_trip": 20.0}}},
+           "breakdown": {"cores_step_us": 40.0},
            "udp": {"default (auto)": {"us_per_step": 150.0, "placement": "pinned to CPU 0 (auto)"},
-                   "scheduler": {"us_per_step": 200.0, "placement": "not pinned"}}}
+                   "scheduler": {"us_per_step": 200.0, "placement": "not pinned"},
+                   "spin, two CPUs": {"us_per_step": 75.0, "placement": "simulator on CPU 0, autopilot on CPU 1",
+                                      "floor_placement": "two CPUs, spin", "wait_policy": "spin"}}}
     lines = bench._floor_ratios(res)
-    assert res["floor_ratios"] == {"udp default (auto)": 15.0, "udp scheduler": 10.0}
-    assert len(lines) == 2 and "15.0x" in lines[0]
+    assert res["floor_ratios"] == {"udp default (auto)": 15.0, "udp scheduler": 10.0, "udp spin, two CPUs": 15.0}
+    spin = res["floor_ratios_detail"]["udp spin, two CPUs"]   # issue 20's acceptance figures
+    assert spin == {"same_placement": 15.0, "one_cpu_floor": 7.5, "floor_plus_cores": 1.5}
+    assert len(lines) == 3 and "15.0x" in lines[0] and "[spin]" in lines[2]
+
+
+#: Each ``bench --what`` section's key in the JSON (the section's name, but for the floor's ratios).
+SECTIONS = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws")
+
+
+def test_every_bench_section_is_tested():
+    from sitl.flight.bench import WHAT
+
+    assert set(WHAT) == set(SECTIONS)
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("what", SECTIONS)
+def test_each_bench_section_runs_to_the_end(what, tmp_path):
+    """``saucer-sitl bench --what X`` for every X, as a user runs it (a subprocess, short
+    flights): exit 0, one JSON object with the section's figures, each a positive number."""
+    import json
+    import subprocess
+    import sys
+
+    extra = ["--pin"] if what in ("udp", "transport") else []
+    r = subprocess.run([sys.executable, "-m", "scripts.cli", "bench", "--what", what, "--duration", "0.3",
+                        "--repeat", "1", "--json", *extra], capture_output=True, text=True, timeout=600,
+                       cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout)
+    assert res[what], res
+
+    def numbers(x):
+        if isinstance(x, dict):
+            for v in x.values():
+                yield from numbers(v)
+        elif isinstance(x, (int, float)) and not isinstance(x, bool):
+            yield x
+    assert all(v == v for v in numbers(res[what]))      # no NaN left in a section
+    if what in ("udp", "transport"):                    # every placement and waiting policy ran
+        assert set(res[what]) == {"default (auto)", "scheduler", "spin, two CPUs", "wait auto", "pinned_cpu0"}
+        assert {v["wait_policy"] for v in res[what].values()} <= {"block", "spin"}

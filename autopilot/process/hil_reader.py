@@ -9,6 +9,7 @@ the ground stations about drops (:meth:`hil_drop_line`)."""
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -22,6 +23,7 @@ from sitl.link import endpoints
 from sitl.link.endpoints import RECV_SIZE
 from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
+from sitl.link.wait import Spinner, Wait
 
 _clock = time.perf_counter
 
@@ -37,8 +39,10 @@ class HilReader:
     """Reads, answers and times the HIL link (a mixin of the shell)."""
 
     def _init_hil_reader(self, core, ep: endpoints.Endpoint, newest_only: bool, expected_states: int,
-                         guard: HilLinkGuard | None) -> None:
+                         guard: HilLinkGuard | None, wait: Wait = Wait.BLOCK) -> None:
         self.core = core
+        self.wait = Wait.BLOCK if newest_only else wait   # real time blocks (sitl/link/wait.py)
+        self.spinner: Spinner | None = None               # lockstep ``spin``: _start_spinner
         self.guard = guard if guard is not None else HilLinkGuard()
         self.newest_only = newest_only
         self.superseded = 0      # real time: sound states skipped for a newer one of the same wake-up
@@ -89,10 +93,14 @@ class HilReader:
         if self.newest_only:
             self._drain_hil()
             return
+        spin = self.spinner
+        read, spun = self.hil_sock.recvfrom, False
         t_wake = _clock()
+        if spin is not None:
+            spin.begin()
         while True:
             try:
-                data, addr = self.hil_sock.recvfrom(RECV_SIZE)
+                data, addr = read(RECV_SIZE)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionError as exc:   # a serial device gone (cable pulled, pty closed)
@@ -101,6 +109,8 @@ class HilReader:
             except OSError:           # e.g. ICMP port unreachable from an earlier send
                 self.hil_send_errors += 1
                 return
+            if spun:
+                t_wake = _clock()   # a spun datagram's reply is timed from when it was read
             now = time.monotonic()
             data = self.guard.accept(data, addr, now)   # peer and signature, before the core
             if data is None:
@@ -110,7 +120,20 @@ class HilReader:
             # UDP: one datagram per call (the loop calls again while more wait); a serial
             # read may have brought several frames, and the loop only calls on new bytes
             if not (self.stream and self.hil_sock.pending):
-                return
+                # spin: poll for the next state, unless ground-station work waits for a turn
+                if spin is None or self._gcs_in or (self.stop is not None and self.stop.is_set()):
+                    return
+                if not spun:
+                    read, spun = functools.partial(spin.recvfrom, self.hil_sock), True
+
+    def _start_spinner(self) -> None:
+        """Lockstep ``spin`` (or ``auto`` on its own: spin while it pays): the reader polls for
+        the next state after each reply (:class:`sitl.link.wait.Spinner`)."""
+        if self.wait is not Wait.BLOCK:
+            self.spinner = Spinner(adaptive=self.wait is Wait.AUTO)
+
+    def wait_report(self) -> dict:
+        return {"policy": self.wait.value} | (self.spinner.report() if self.spinner else {})
 
     def _guard_drop(self, now: float) -> None:
         if line := self.burst.note(self.guard.last_drop.value, now):

@@ -23,6 +23,7 @@ from autopilot.process.hil_reader import HilReader
 from sitl.link import endpoints
 from sitl.link.endpoints import prepare_hil_guard
 from sitl.link.hil_link import HilLinkGuard
+from sitl.link.wait import Wait
 
 
 class AutopilotShell(HilReader, GcsTurns, EventApplication):
@@ -30,12 +31,13 @@ class AutopilotShell(HilReader, GcsTurns, EventApplication):
                  taps=(), gcs: gs.GroundStation | None = None,
                  gcs_endpoints: Sequence[endpoints.Endpoint] = (), param_file: Path | None = None,
                  newest_only: bool = False, expected_states: int = 1 << 16,
-                 guard: HilLinkGuard | None = None) -> None:
+                 guard: HilLinkGuard | None = None, wait: Wait = Wait.BLOCK) -> None:
         """``newest_only``: real time, drain the HIL socket and answer the newest state only
         (package docstring); ``expected_states``: room preallocated for reply latencies;
         ``guard``: peer binding and signing of the HIL link (default: unbound until the first
-        state answered, unsigned)."""
-        self._init_hil_reader(core, ep, newest_only, expected_states, guard)
+        state answered, unsigned); ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`;
+        real time blocks)."""
+        self._init_hil_reader(core, ep, newest_only, expected_states, guard, wait)
         self._init_gcs_turns(gcs, gcs_endpoints)
         self._init_event_application(param_file)
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each reply; tap.close()
@@ -55,6 +57,7 @@ class AutopilotShell(HilReader, GcsTurns, EventApplication):
         prepare_hil_guard(self.guard, self.ep)   # signing's Unix clock; a serial device's one peer
         if self.hil_sock is None:     # a serial device is opened before the warm-up (fails fast)
             self.hil_sock = endpoints.open_link(self.ep)
+        self._start_spinner()
         loop.add_reader(self.hil_sock.fileno(), self.on_hil_readable)
         local = self.hil_sock.getsockname()
         where, exposure = endpoints.describe(self.ep, self.hil_sock)
@@ -62,8 +65,8 @@ class AutopilotShell(HilReader, GcsTurns, EventApplication):
         print(f"autopilot: HIL link {self.ep} on {where} ({exposure}), "
               f"controller {self.core.params.controller}, period {self.core.period_us} µs; peer "
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first state answered'}, "
-              f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}",
-              file=sys.stderr, flush=True)
+              f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}"
+              f"{'' if self.newest_only else f', waiting: {self.wait.value}'}", file=sys.stderr, flush=True)
         warnings = [None if self.stream else endpoints.warning("autopilot", f"HIL link {self.ep}", local[0])]
         if self.gcs is not None:
             names = []

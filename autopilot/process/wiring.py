@@ -23,6 +23,7 @@ from autopilot.process.warmup import warm_up
 from sitl.link import endpoints, hil
 from sitl.link import signing as sgn
 from sitl.link.hil_link import HilLinkGuard
+from sitl.link.wait import Wait
 from sitl.scenario import Scenario
 from telemetry import rundir
 
@@ -39,7 +40,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   param_file: str | None = None, allow_remote: bool = False,
                   signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE,
-                  tlog: bool = True, journal: bool = True) -> int:
+                  tlog: bool = True, journal: bool = True, wait: Wait | str = Wait.BLOCK) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
     ``protocol``: what the HIL link carries (sensors: HIL_SENSOR answered through the INS,
@@ -54,6 +55,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     taken from (None: the first whose state is answered); ``hil_key``: sign and require
     signatures on the HIL link (:mod:`sitl.hil_link`). ``tlog`` / ``journal`` False: no
     gcs.tlog / autopilot_journal.bin in ``out_dir`` (the history is written all the same).
+    ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; real time blocks).
     """
     ep = endpoints.parse(hil_spec)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
@@ -83,7 +85,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          sgn.Signing(hil_key) if hil_key is not None else None, link_id=hil.AUTOPILOT_COMPID)
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
-                           newest_only=not lockstep, expected_states=sc.steps, guard=guard)
+                           newest_only=not lockstep, expected_states=sc.steps, guard=guard,
+                           wait=Wait(wait))
     shell.hil_sock = link
     if out_dir and station is not None and tlog:
         from telemetry.tlog import TlogWriter
@@ -132,7 +135,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   "hil_send_errors": shell.hil_send_errors, "core_seconds": shell.core_s,
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
                   "compiled_after_ready": late, "gc": gc_watch.report(),
-                  "failsafe": core.failsafe_report(), "link": core.link_report()}
+                  "failsafe": core.failsafe_report(), "link": core.link_report(), "wait": shell.wait_report()}
         if shell.stream and shell.hil_sock is not None:
             report["serial"] = shell.hil_sock.report()
         if shell.journal is not None:

@@ -34,8 +34,11 @@ from pathlib import Path
 import numpy as np
 
 WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws")
-#: CPU placements of the two processes compared side by side (name, launcher ``pin_cpu``).
-PLACEMENTS = (("default (auto)", "auto"), ("scheduler", None))
+#: CPU placements and waiting policies of the two processes compared side by side (name,
+#: launcher ``pin_cpu``, ``wait``): fly's default (blocking, both on the idlest CPU), left to the
+#: scheduler, spinning on two CPUs, and ``--wait auto``'s choice (sitl/flight/wait_probe.py).
+PLACEMENTS = (("default (auto)", "auto", "block"), ("scheduler", None, "block"),
+              ("spin, two CPUs", "auto", "spin"), ("wait auto", "auto", "auto"))
 
 
 def bench_inprocess(sc, repeat: int) -> dict:
@@ -238,27 +241,38 @@ def bench_udp(sc, repeat: int, placements) -> dict:
     from autopilot.controller import ControllerParams
     from sitl.flight.launcher import fly_two_process
 
-    runs = {name: [] for name, _ in placements}
+    runs = {name: [] for name, *_ in placements}
     for _ in range(repeat):                             # interleaved: same machine state
-        for name, pin in placements:
+        for name, pin, wait in placements:
             with tempfile.TemporaryDirectory() as d:
-                summary, _, status = fly_two_process(sc, ControllerParams(), None, d, pin_cpu=pin)
+                summary, _, status = fly_two_process(sc, ControllerParams(), None, d, pin_cpu=pin, wait=wait)
                 ap_rep = json.loads((Path(d) / "autopilot_report.json").read_text())
             if status != 0:
                 raise RuntimeError(f"two-process run failed ({name})")
             runs[name].append((summary["wall_seconds"], summary["sim_report"]["core_seconds"],
-                               ap_rep["core_seconds"], summary["cpu_pinning"]))
+                               ap_rep["core_seconds"], summary["cpu_pinning"], summary["wait_policy"],
+                               summary["wait"]["cpus"]))
     out = {}
     for name, rs in runs.items():
-        walls, sim_core, ap_core, pinnings = zip(*rs, strict=True)
-        pinning = pinnings[-1]
+        walls, sim_core, ap_core, pinnings, policies, cpus = zip(*rs, strict=True)
         w = statistics.median(walls)
         us = 1e6 / sc.steps
         sc_us, ac_us = statistics.median(sim_core) * us, statistics.median(ap_core) * us
         out[name] = {"wall_s": w, "rtf": sc.duration_s / w, "steps_per_s": sc.steps / w,
                      "us_per_step": w * us, "sim_core_us": sc_us, "autopilot_core_us": ac_us,
-                     "shell_transport_us": w * us - sc_us - ac_us, "placement": pinning}
+                     "shell_transport_us": w * us - sc_us - ac_us, "placement": pinnings[-1],
+                     "wait_policy": "/".join(sorted(set(policies))),
+                     "floor_placement": floor_placement(cpus[-1], policies[-1])}
     return out
+
+
+def floor_placement(cpus: dict, policy: str = "block") -> str:
+    """The floor's placement (sitl/flight/bench_floor.py) a two-process run is compared with:
+    both on one CPU, one on each of two (blocking, or both spinning), or the scheduler's."""
+    a, b = cpus["simulator"], cpus["autopilot"]
+    if a is None or b is None:
+        return "scheduler"
+    return "one CPU" if a == b else ("two CPUs, spin" if policy == "spin" else "two CPUs")
 
 
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
@@ -362,11 +376,12 @@ def _wire_frames() -> tuple[bytes, bytes]:
                                              0, hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID))
 
 
-def pingpong_child(role: str, port: int, steps: int) -> None:
+def pingpong_child(role: str, port: int, steps: int, wait: str = "block") -> None:
     """One side of the transport ping-pong: the real process shell around an echo core."""
     import asyncio
 
     from sitl.link import endpoints
+    from sitl.link.wait import Wait
 
     endpoints.install_event_loop_policy()
     state, reply = _wire_frames()
@@ -374,13 +389,13 @@ def pingpong_child(role: str, port: int, steps: int) -> None:
         from sitl.process import SimulatorShell
 
         shell = SimulatorShell(_echo_sim_core(state, steps), endpoints.parse(f"udpout:127.0.0.1:{port}"),
-                               timeout_s=10.0, progress_s=1e9)
+                               timeout_s=10.0, progress_s=1e9, wait=Wait(wait))
         asyncio.run(shell.run())
         print(f"{shell.wall_s!r}", flush=True)
     else:
         from autopilot.process import AutopilotShell
 
-        shell = AutopilotShell(_EchoAutopilotCore(reply), endpoints.parse(f"udpin:127.0.0.1:{port}"))
+        shell = AutopilotShell(_EchoAutopilotCore(reply), endpoints.parse(f"udpin:127.0.0.1:{port}"), wait=Wait(wait))
         asyncio.run(shell.run())
 
 
@@ -391,32 +406,40 @@ def bench_transport(steps: int, repeat: int, placements) -> dict:
     import signal
     import subprocess
 
-    from sitl.flight.launcher import free_udp_port, resolve_pin
+    from sitl.flight.launcher import free_udp_port
+    from sitl.flight.wait_probe import resolve_wait
 
-    runs = {name: [] for name, _ in placements}
+    state, reply = _wire_frames()
+    runs = {name: [] for name, *_ in placements}
     for _ in range(repeat):                             # interleaved: same machine state
-        for name, pin in placements:
-            cpu, pinning = resolve_pin(pin, False)
-            pre = (lambda c=cpu: os.sched_setaffinity(0, {c})) if cpu is not None else None
+        for name, pin, wait in placements:
+            plan = resolve_wait(wait, pin, False, (len(state), len(reply)))
+            pinning = plan.pinning
+
+            def pre_on(c):
+                return (lambda: os.sched_setaffinity(0, {c})) if c is not None else None
             port = free_udp_port()
-            code = "import sys; from sitl.flight.bench import pingpong_child; pingpong_child(sys.argv[1], {}, {})"
-            ap = subprocess.Popen([sys.executable, "-c", code.format(port, steps), "autopilot"],
-                                  stderr=subprocess.DEVNULL, preexec_fn=pre)
+            code = ("import sys; from sitl.flight.bench import pingpong_child; "
+                    "pingpong_child(sys.argv[1], {}, {}, {!r})")
+            ap = subprocess.Popen([sys.executable, "-c", code.format(port, steps, plan.policy.value), "autopilot"],
+                                  stderr=subprocess.DEVNULL, preexec_fn=pre_on(plan.ap_cpu))
             try:
-                r = subprocess.run([sys.executable, "-c", code.format(port, steps), "sim"], capture_output=True,
-                                   text=True, preexec_fn=pre, timeout=120)
+                r = subprocess.run([sys.executable, "-c", code.format(port, steps, plan.policy.value), "sim"],
+                                   capture_output=True, text=True, preexec_fn=pre_on(plan.sim_cpu), timeout=120)
             finally:
                 ap.send_signal(signal.SIGTERM)
                 ap.wait(timeout=30)
             if r.returncode != 0:
                 raise RuntimeError(f"ping-pong failed ({name}): {r.stderr[-500:]}")
-            runs[name].append((float(r.stdout.strip().splitlines()[-1]), pinning))
+            runs[name].append((float(r.stdout.strip().splitlines()[-1]), pinning, plan))
     out = {}
     for name, rs in runs.items():
-        walls, pinnings = zip(*rs, strict=True)
-        pinning = pinnings[-1]
+        walls, pinnings, plans = zip(*rs, strict=True)
         w = statistics.median(walls)
-        out[name] = {"us_per_round_trip": w / steps * 1e6, "round_trips_per_s": steps / w, "placement": pinning}
+        out[name] = {"us_per_round_trip": w / steps * 1e6, "round_trips_per_s": steps / w, "placement": pinnings[-1],
+                     "wait_policy": "/".join(sorted({p.policy.value for p in plans})),
+                     "floor_placement": floor_placement({"simulator": plans[-1].sim_cpu,
+                                                         "autopilot": plans[-1].ap_cpu}, plans[-1].policy.value)}
     return out
 
 

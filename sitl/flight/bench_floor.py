@@ -28,6 +28,7 @@ from pathlib import Path
 C_SOURCE = r"""
 #define _GNU_SOURCE
 #include <arpa/inet.h>
+#include <errno.h>
 #include <sched.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -37,6 +38,14 @@ C_SOURCE = r"""
 #include <time.h>
 #include <unistd.h>
 
+static int flags;   /* MSG_DONTWAIT: spin on the socket instead of blocking in recv */
+
+static ssize_t rx(int fd, char *buf, size_t len) {
+    ssize_t r;
+    while ((r = recv(fd, buf, len, flags)) < 0 && errno == EAGAIN) {}
+    return r;
+}
+
 static void pin(int cpu) {
     if (cpu < 0) return;
     cpu_set_t s; CPU_ZERO(&s); CPU_SET(cpu, &s);
@@ -44,9 +53,10 @@ static void pin(int cpu) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 6) { fprintf(stderr, "usage: floor N SIZE_AB SIZE_BA CPU_A CPU_B\n"); return 2; }
+    if (argc != 7) { fprintf(stderr, "usage: floor N SIZE_AB SIZE_BA CPU_A CPU_B SPIN\n"); return 2; }
     long n = atol(argv[1]); int sab = atoi(argv[2]), sba = atoi(argv[3]);
     int ca = atoi(argv[4]), cb = atoi(argv[5]);
+    flags = atoi(argv[6]) ? MSG_DONTWAIT : 0;
     int a = socket(AF_INET, SOCK_DGRAM, 0), b = socket(AF_INET, SOCK_DGRAM, 0);
     struct sockaddr_in sa = {0}, sb = {0}; socklen_t l = sizeof sa;
     sa.sin_family = sb.sin_family = AF_INET;
@@ -58,13 +68,13 @@ int main(int argc, char **argv) {
     pid_t pid = fork();
     if (pid == 0) {
         pin(cb);
-        for (long i = 0; i < n; i++) { if (recv(b, buf, sizeof buf, 0) < 0) _exit(1); send(b, buf, sba, 0); }
+        for (long i = 0; i < n; i++) { if (rx(b, buf, sizeof buf) < 0) _exit(1); send(b, buf, sba, 0); }
         _exit(0);
     }
     pin(ca);
-    for (int i = 0; i < 1000; i++) { send(a, buf, sab, 0); recv(a, buf, sizeof buf, 0); }   /* warm */
+    for (int i = 0; i < 1000; i++) { send(a, buf, sab, 0); rx(a, buf, sizeof buf); }   /* warm */
     struct timespec t0, t1; clock_gettime(CLOCK_MONOTONIC, &t0);
-    for (long i = 0; i < n - 1000; i++) { send(a, buf, sab, 0); if (recv(a, buf, sizeof buf, 0) < 0) return 1; }
+    for (long i = 0; i < n - 1000; i++) { send(a, buf, sab, 0); if (rx(a, buf, sizeof buf) < 0) return 1; }
     clock_gettime(CLOCK_MONOTONIC, &t1);
     int st; waitpid(pid, &st, 0);
     printf("%.9f\n", (t1.tv_sec - t0.tv_sec) + 1e-9 * (t1.tv_nsec - t0.tv_nsec));
@@ -125,11 +135,12 @@ def _python_pingpong(n: int, size_ab: int, size_ba: int, cpu_a: int, cpu_b: int)
 
 
 def placements() -> list[tuple[str, int, int]]:
-    """(name, parent CPU, child CPU) compared, -1 = not pinned."""
+    """(name, parent CPU, child CPU) compared, -1 = not pinned; "spin" in a name: both poll
+    a non-blocking socket instead of blocking (``--wait spin``'s floor; C only)."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     out = [("one CPU", cpus[0], cpus[0])] if cpus else []
     if len(cpus) >= 2:
-        out.append(("two CPUs", cpus[0], cpus[1]))
+        out += [("two CPUs", cpus[0], cpus[1]), ("two CPUs, spin", cpus[0], cpus[1])]
     return out + [("scheduler", -1, -1)]
 
 
@@ -144,8 +155,11 @@ def bench_floor(size_ab: int, size_ba: int, repeat: int, n: int = 50_000, python
         for _ in range(repeat):
             for kind in kinds:
                 for name, ca, cb in placements():
+                    if kind == "python" and "spin" in name:
+                        continue
                     if kind == "c":
-                        r = subprocess.run([str(exe), str(n), str(size_ab), str(size_ba), str(ca), str(cb)],
+                        r = subprocess.run([str(exe), str(n), str(size_ab), str(size_ba), str(ca), str(cb),
+                                            str(int("spin" in name))],
                                            capture_output=True, text=True, timeout=120)
                         if r.returncode != 0:
                             raise RuntimeError(f"C floor failed ({name}): {r.stderr[-300:]}")

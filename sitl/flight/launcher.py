@@ -39,7 +39,10 @@ from pathlib import Path
 from autopilot.controller import ControllerParams
 from sitl import numba_cache
 from sitl.flight.stopped import exit_reason, stopped_summary
+from sitl.flight.wait_probe import resolve_wait
+from sitl.link.serial_link import hil_step_bytes
 from sitl.link.signing import KEY_ENV
+from sitl.link.wait import Wait
 from sitl.scenario import Scenario
 from telemetry import history as hc
 from telemetry import metrics as tm
@@ -275,13 +278,15 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     relay: dict | None = None, hil_signing: bool = True,
                     reraise: bool = True, link: str = "udp", baud: int = 921600,
                     usb_frame_ms: float = 0.0, stop_grace_s: float = STOP_GRACE_S,
-                    stop_event=None) -> tuple[dict, Path, int]:
+                    stop_event=None, wait: str = "block") -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
     not pinned) or None / ``"none"`` (left to the scheduler); see :func:`resolve_pin`. The
     choice is in the summary (``cpu_pinning``). ``nice``: niceness of every child, ``"auto"``
     (:func:`resolve_nice`) or None; what they got is in the summary (``process_priority``).
+    ``wait``: lockstep's waiting policy, block, spin or auto (:func:`sitl.flight.wait_probe.resolve_wait`
+    decides it with the placement; the summary's ``wait_policy`` and ``wait`` say what flew and why).
 
     ``child_args`` go to both children as given, ``autopilot_args`` to the autopilot only (e.g.
     ``--gcs URL``, ``--signing-key-file PATH``); ``$SAUCER_SITL_SIGNING_KEY`` reaches the
@@ -355,18 +360,27 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         ap_cmd += ["--no-lockstep-flag"]
     env = dict(os.environ, **(extra_env or {}))
     others_env = {k: v for k, v in env.items() if k != KEY_ENV}   # the signing key is the autopilot's only
-    cpu, pinning = resolve_pin(pin_cpu, realtime)
+    sizes = hil_step_bytes(hil_signing)
+    plan = resolve_wait(wait, pin_cpu, realtime, (sizes["state"], sizes["controls"]))
+    if plan.policy is Wait.SPIN:        # block is the children's default: their command lines stay
+        sim_cmd += ["--wait", "spin"]
+        ap_cmd += ["--wait", "spin"]
+    if Wait(wait) is not Wait.BLOCK:
+        print(f"launcher: --wait {Wait(wait).value}: {plan.note}; {plan.pinning}", file=sys.stderr, flush=True)
+    cpu, pinning = (plan.sim_cpu if plan.sim_cpu == plan.ap_cpu else None), plan.pinning
     want_nice = resolve_nice(nice, realtime) if hasattr(os, "setpriority") else None
-    pin = cpu is not None and hasattr(os, "sched_setaffinity")
+    can_pin = hasattr(os, "sched_setaffinity")
 
     key_hex = os.urandom(32).hex().encode() if hil_signing else None
 
-    def pre():  # runs in the child before exec
-        _die_with_parent()
-        if pin:
-            os.sched_setaffinity(0, {cpu})
-        if want_nice is not None:
-            _set_nice(want_nice)
+    def pre_on(cpu_: int | None):
+        def pre():  # runs in the child before exec
+            _die_with_parent()
+            if can_pin and cpu_ is not None:
+                os.sched_setaffinity(0, {cpu_})
+            if want_nice is not None:
+                _set_nice(want_nice)
+        return pre
     procs: list[subprocess.Popen] = []
     names: dict[int, str] = {}
     priority = "nice ?"
@@ -381,13 +395,13 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     handlers = _catch_stop_signals()
 
     def start(name: str, cmd: list[str], env_: dict, signed: bool = True,
-              keep_fds: tuple[int, ...] = ()) -> subprocess.Popen:
+              keep_fds: tuple[int, ...] = (), cpu_: int | None = None) -> subprocess.Popen:
         fds: tuple[int, ...] = ()
         if key_hex is not None and signed:
             fds = (_key_pipe(key_hex),)
             cmd = [*cmd, "--hil-key-fd", str(fds[0])]
         try:
-            p = subprocess.Popen(cmd, env=env_, preexec_fn=pre, process_group=0, pass_fds=fds + keep_fds,
+            p = subprocess.Popen(cmd, env=env_, preexec_fn=pre_on(cpu_), process_group=0, pass_fds=fds + keep_fds,
                                  **pipe)
         finally:
             for fd in fds:
@@ -400,10 +414,10 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
               f"and are cached in {os.environ['NUMBA_CACHE_DIR']}; later flights start in seconds",
               file=sys.stderr, flush=True)
     try:
-        start("autopilot", ap_cmd, env)
+        start("autopilot", ap_cmd, env, cpu_=plan.ap_cpu)
         if relay_cmd:
-            start("relay", relay_cmd, others_env, signed=False, keep_fds=tuple(pty_fds[0::2]))
-        sim = start("simulator", sim_cmd, others_env)
+            start("relay", relay_cmd, others_env, signed=False, keep_fds=tuple(pty_fds[0::2]), cpu_=plan.sim_cpu)
+        sim = start("simulator", sim_cmd, others_env, cpu_=plan.sim_cpu)
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
         priority = _priority_note(want_nice, procs)
         while sim.poll() is None:
@@ -474,7 +488,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                    real_time_factor=metrics["sim_seconds"] / flight_wall if flight_wall else float("inf"),
                    controller=params.controller, rate_hz=sc.rate_hz, scenario=sc.name,
                    mode="realtime" if realtime else "lockstep", processes=2, sim_report=sim_report,
-                   cpu_pinning=pinning, pinned_cpu=cpu, process_priority=priority,
+                   cpu_pinning=pinning, pinned_cpu=cpu, process_priority=priority, wait_policy=plan.policy.value,
+                   wait=plan.report(Wait(wait)),
                    hil_signed=key_hex is not None, interrupted=interrupted)
     ap_report = out / "autopilot_report.json"
     if ap_report.exists():
