@@ -93,7 +93,7 @@ def run_cli(args) -> int:
                      f"frames/compiled wall ratio {r['frames_over_compiled']:.2f}")
     placements = PLACEMENTS + ((("pinned_cpu0", 0, "block"),) if args.pin else ())
     if "breakdown" in what:
-        r = res["breakdown"] = bench_breakdown(sc)
+        r = res["breakdown"] = bench_breakdown(sc, n=max(2000, min(20000, sc.steps)))
         parts = ("codec_us", "wire_conversions_us", "controller_us", "plant_us")
         lines.append("  per step in memory [µs], parts as separate calls: "
                      + ", ".join(f"{k[:-3]} {r[k]:.2f}" for k in parts))
@@ -146,6 +146,13 @@ def run_cli(args) -> int:
             lines.append(f"  transport alone (both shells, echo cores, same frame sizes), {name}: "
                          f"{v['us_per_round_trip']:.1f} µs/round trip, {v['round_trips_per_s']:.0f}/s "
                          f"[{v['wait_policy']}, {v['placement']}]")
+    if "cache" in what:
+        from sitl.flight.bench_cache import bench_cache
+
+        r = res["cache"] = bench_cache(sc, args.repeat, steps=max(500, min(3000, sc.steps)))
+        lines.append("  both cores in memory, per call, with what a hand-over puts between two calls [µs, wall / CPU]: "
+                     + "; ".join(f"{k} {v['both_us']:.1f} / {v['both_cpu_us']:.1f} ({v['cpu_over_warm']:.2f}x)"
+                                 for k, v in r.items()))
     if "telemetry" in what:
         r = res["telemetry"] = bench_telemetry(sc, args.repeat)
         lines.append(f"  telemetry (rerun .rrd) off RTF {r['off_rtf']:.1f}, on RTF {r['on_rtf']:.1f}, "

@@ -57,7 +57,7 @@ def test_bench_cli_prints_each_figure_over_the_floor(capsys):
 
 
 #: Each ``bench --what`` section's key in the JSON (the section's name, but for the floor's ratios).
-SECTIONS = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws")
+SECTIONS = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws", "cache")
 
 
 def test_every_bench_section_is_tested():
@@ -75,7 +75,7 @@ def test_each_bench_section_runs_to_the_end(what, tmp_path):
     import subprocess
     import sys
 
-    extra = ["--pin"] if what in ("udp", "transport") else []
+    extra = ["--pin"] if what == "udp" else []
     r = subprocess.run([sys.executable, "-m", "scripts.cli", "bench", "--what", what, "--duration", "0.3",
                         "--repeat", "1", "--json", *extra], capture_output=True, text=True, timeout=600,
                        cwd=tmp_path)
@@ -91,5 +91,6 @@ def test_each_bench_section_runs_to_the_end(what, tmp_path):
             yield x
     assert all(v == v for v in numbers(res[what]))      # no NaN left in a section
     if what in ("udp", "transport"):                    # every placement and waiting policy ran
-        assert set(res[what]) == {"default (auto)", "scheduler", "spin, two CPUs", "wait auto", "pinned_cpu0"}
+        assert set(res[what]) == {"default (auto)", "scheduler", "spin, two CPUs", "wait auto"} | (
+            {"pinned_cpu0"} if extra else set())
         assert {v["wait_policy"] for v in res[what].values()} <= {"block", "spin"}

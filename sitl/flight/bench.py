@@ -12,6 +12,8 @@
                                           default) and unsigned, interleaved, and the cost of
                                           signing and verifying one frame
 
+    saucer-sitl bench --what cache        the cores in memory with a hand-over's disturbance
+                                          between two calls (sitl/flight/bench_cache.py)
     saucer-sitl bench --what floor        the floor: a C blocking UDP ping-pong of two processes
                                           (sitl/flight/bench_floor.py); with udp / transport,
                                           each figure over it
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws")
+WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws", "cache")
 #: CPU placements and waiting policies of the two processes compared side by side (name,
 #: launcher ``pin_cpu``, ``wait``): fly's default (blocking, both on the idlest CPU), left to the
 #: scheduler, spinning on two CPUs, and ``--wait auto``'s choice (sitl/flight/wait_probe.py).
