@@ -355,6 +355,10 @@ class _EchoAutopilotCore:
 
         self.reply, self.params, self.period_us, self.last_drop = reply, ControllerParams(), 1000, None
         self.last_time_usec = -1     # the shell's progress line reads it (never due here)
+        # the reader asks after each reply (TIMESYNC in real time): without it every reply raised
+        # AttributeError after its sendto, and the loop logged a traceback per round trip (~0.5 ms
+        # of each round trip, measured: 590 -> 95 µs at load 7)
+        self.lockstep = True
 
     def receive(self, data: bytes, now=None) -> bytes:
         return self.reply
@@ -423,16 +427,22 @@ def bench_transport(steps: int, repeat: int, placements) -> dict:
             port = free_udp_port()
             code = ("import sys; from sitl.flight.bench import pingpong_child; "
                     "pingpong_child(sys.argv[1], {}, {}, {!r})")
+            ap_err = tempfile.TemporaryFile()
             ap = subprocess.Popen([sys.executable, "-c", code.format(port, steps, plan.policy.value), "autopilot"],
-                                  stderr=subprocess.DEVNULL, preexec_fn=pre_on(plan.ap_cpu))
+                                  stderr=ap_err, preexec_fn=pre_on(plan.ap_cpu))
             try:
                 r = subprocess.run([sys.executable, "-c", code.format(port, steps, plan.policy.value), "sim"],
                                    capture_output=True, text=True, preexec_fn=pre_on(plan.sim_cpu), timeout=120)
             finally:
                 ap.send_signal(signal.SIGTERM)
                 ap.wait(timeout=30)
+                ap_err.seek(0)
+                ap_log = ap_err.read().decode(errors="replace")
+                ap_err.close()
             if r.returncode != 0:
                 raise RuntimeError(f"ping-pong failed ({name}): {r.stderr[-500:]}")
+            if "Traceback" in ap_log or "Traceback" in r.stderr:   # a stand-in core drifted from the shell
+                raise RuntimeError(f"ping-pong raised in a shell ({name}): {(ap_log + r.stderr)[-800:]}")
             runs[name].append((float(r.stdout.strip().splitlines()[-1]), pinning, plan))
     out = {}
     for name, rs in runs.items():
