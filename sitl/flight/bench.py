@@ -2,9 +2,10 @@
 
     saucer-sitl bench                     in-process byte path vs compiled loop, per-step
                                           breakdown, two-process lockstep over UDP (default
-                                          placement: pinned to one CPU; and left to the
-                                          scheduler) with each core's share, and the
-                                          transport alone (ping-pong through both shells)
+                                          placement: pinned to one CPU, blocking; left to the
+                                          scheduler; spinning on two CPUs; --wait auto's
+                                          choice) with each core's share, and the transport
+                                          alone (ping-pong through both shells), the same way
     saucer-sitl bench --what udp --pin    also with both processes pinned to CPU 0
     saucer-sitl bench --what stream       the byte-stream receive path (serial links: parser,
                                           then the core) beside the UDP path (the core alone)
