@@ -66,6 +66,8 @@ def test_placement_of_each_policy(monkeypatch):
     assert rt.policy is Wait.BLOCK and "real time" in rt.note and rt.sim_cpu is None
     one = resolve_wait("spin", 0, False, (81, 106))      # both on CPU 0: spinning would hold it
     assert one.policy is Wait.BLOCK and one.sim_cpu == one.ap_cpu == 0 and "blocking" in one.note
+    relayed = resolve_wait("spin", "auto", False, (81, 106), relayed=True)   # a relay shares the sim's CPU
+    assert relayed.policy is Wait.BLOCK and "relay" in relayed.note
     free = resolve_wait("spin", "none", False, (81, 106))
     assert free.policy is Wait.SPIN and free.sim_cpu is None is free.ap_cpu
     spin = resolve_wait("spin", "auto", False, (81, 106))

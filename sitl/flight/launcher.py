@@ -361,7 +361,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     env = dict(os.environ, **(extra_env or {}))
     others_env = {k: v for k, v in env.items() if k != KEY_ENV}   # the signing key is the autopilot's only
     sizes = hil_step_bytes(hil_signing)
-    plan = resolve_wait(wait, pin_cpu, realtime, (sizes["state"], sizes["controls"]))
+    plan = resolve_wait(wait, pin_cpu, realtime, (sizes["state"], sizes["controls"]), relayed=relay_cmd is not None)
     if plan.policy is Wait.SPIN:        # block is the children's default: their command lines stay
         sim_cmd += ["--wait", "spin"]
         ap_cmd += ["--wait", "spin"]

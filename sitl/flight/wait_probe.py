@@ -155,7 +155,12 @@ def _two_idlest(sample_s: float = 0.1) -> tuple[list[int], dict[int, float]]:
 
 
 def resolve_wait(
-    wait: Wait | str, pin_cpu: int | str | None, realtime: bool, frame_bytes: tuple[int, int], probe=choose
+    wait: Wait | str,
+    pin_cpu: int | str | None,
+    realtime: bool,
+    frame_bytes: tuple[int, int],
+    probe=choose,
+    relayed: bool = False,
 ) -> WaitPlan:
     """The waiting policy and placement of a two-process flight for ``--wait`` and ``--pin-cpu``.
 
@@ -165,15 +170,19 @@ def resolve_wait(
     with one CPU to use, or ``--pin-cpu N`` (both on one CPU: a spinning side would only hold
     the CPU the other needs), it blocks, and says so; with ``--pin-cpu none`` it spins where
     the scheduler puts them. ``auto``: :func:`choose` between block in block's placement and
-    spin in spin's (``probe``: the measurement, replaceable in tests); the faster flies."""
+    spin in spin's (``probe``: the measurement, replaceable in tests); the faster flies.
+    ``relayed``: a relay process carries each datagram (a fault-injecting relay, a pty line):
+    it shares the simulator's CPU, which a spinning simulator would hold, so it blocks."""
     from sitl.flight.launcher import resolve_pin
 
     wait = Wait(wait)
-    if realtime or wait is Wait.BLOCK or not hasattr(os, "sched_getaffinity") or isinstance(pin_cpu, int):
+    if realtime or relayed or wait is Wait.BLOCK or not hasattr(os, "sched_getaffinity") or isinstance(pin_cpu, int):
         cpu, pinning = resolve_pin(pin_cpu, realtime)
         note = "block"
         if realtime and wait is not Wait.BLOCK:
             note = "real time always blocks (spinning only burns a CPU between ticks)"
+        elif relayed and wait is not Wait.BLOCK:
+            note = "a relay carries each datagram on the simulator's CPU, which spinning would hold: blocking"
         elif isinstance(pin_cpu, int) and wait is not Wait.BLOCK:
             note = (
                 f"--pin-cpu {pin_cpu} puts both on one CPU, where spinning holds the CPU the other side needs: blocking"
