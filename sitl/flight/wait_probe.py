@@ -25,6 +25,8 @@ from sitl.link.wait import Spinner, Wait
 ROUND_TRIPS = 1500
 ROUNDS = 2
 WARM = 200
+#: A side that hears nothing this long gives up (the probe never hangs a launch) [s].
+TIMEOUT_S = 2.0
 
 
 def _recv(sock: socket.socket, ep, spinner: Spinner | None) -> bytes:
@@ -34,7 +36,8 @@ def _recv(sock: socket.socket, ep, spinner: Spinner | None) -> bytes:
         except BlockingIOError:
             pass
     while True:
-        ep.poll()
+        if not ep.poll(TIMEOUT_S):
+            raise TimeoutError("wait probe: the other side went silent")
         if spinner is not None:
             spinner.begin()  # a wake-up through the loop: a new turn, as the shells do
         try:
@@ -191,7 +194,10 @@ def resolve_wait(
     if pin_cpu is None or pin_cpu == "none":
         if wait is Wait.SPIN:
             return WaitPlan(Wait.SPIN, None, None, "not pinned", "spin (not pinned: where the scheduler puts them)")
-        r = probe((-1, -1), (-1, -1), *frame_bytes)
+        try:
+            r = probe((-1, -1), (-1, -1), *frame_bytes)
+        except (OSError, TimeoutError) as exc:
+            return WaitPlan(Wait.BLOCK, None, None, "not pinned", f"block (the probe failed: {exc})")
         w = Wait(r["chose"])
         return WaitPlan(w, None, None, "not pinned", f"{w.value} ({_figures(r)}; not pinned)", r)
     order, idle = _two_idlest()
@@ -203,7 +209,10 @@ def resolve_wait(
     if wait is Wait.SPIN:
         busy = "" if idle.get(b, 0.0) >= 0.5 else f"; CPU {b} is busy ({idle.get(b, 0):.0%} idle): spinning competes"
         return WaitPlan(Wait.SPIN, a, b, two, f"spin{busy}")
-    r = probe((a, a), (a, b), *frame_bytes)
+    try:
+        r = probe((a, a), (a, b), *frame_bytes)
+    except (OSError, TimeoutError) as exc:  # no fork, no sockets, a side silent: today's policy
+        return WaitPlan(Wait.BLOCK, a, a, one, f"block (the probe failed: {exc})")
     if r["chose"] == "spin":
         return WaitPlan(Wait.SPIN, a, b, two, f"spin ({_figures(r)})", r)
     return WaitPlan(Wait.BLOCK, a, a, one, f"block ({_figures(r)})", r)
