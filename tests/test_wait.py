@@ -90,6 +90,11 @@ def test_placement_of_each_policy(monkeypatch):
         (bc, sc, sizes), _ = seen            # block measured on one CPU, spin on two, the link's frames
         assert bc[0] == bc[1] and sc[0] != sc[1] and sizes == (81, 106)
 
+    def silent(*_args):
+        raise TimeoutError("wait probe: the other side went silent")
+    failed = resolve_wait("auto", "auto", False, (81, 106), probe=silent)   # never hangs a launch: today's policy
+    assert failed.policy is Wait.BLOCK and "probe failed" in failed.note or len(os.sched_getaffinity(0)) < 2
+
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="the probe forks")
 def test_auto_probe_measures_both_policies_with_real_sockets():
