@@ -46,15 +46,15 @@ def bench_cache(sc, repeat: int, steps: int = 3000, sweep_kib=SWEEP_KIB, sleep_s
 
     long = dataclasses.replace(sc, duration_s=(steps + 400) * sc.period_us * 1e-6)
     buf = np.zeros(max(sweep_kib, default=0) * 1024 // 8)
-    clock, cpu = time.perf_counter, time.thread_time   # wall, and this thread's CPU time
+    clock, cpu = time.perf_counter, time.thread_time  # wall, and this thread's CPU time
 
     def between(kind: str, kib: int) -> None:
         if kind == "sweep":
             v = buf[: kib * 1024 // 8 : LINE // 8]
-            v += 1.0                                        # read and write each line
+            v += 1.0  # read and write each line
         elif kind == "sleep":
             select.select([], [], [], sleep_s)
-        elif kind == "busy":                                # as long, without leaving the CPU
+        elif kind == "busy":  # as long, without leaving the CPU
             end = clock() + sleep_s
             while clock() < end:
                 pass
@@ -81,8 +81,11 @@ def bench_cache(sc, repeat: int, steps: int = 3000, sweep_kib=SWEEP_KIB, sleep_s
             c_ap += c1 - c0
         return tuple(x / steps * 1e6 for x in (t_sim, t_ap, c_sim, c_ap))
 
-    variants = [("warm", "warm", 0)] + [(f"sweep {k} KiB", "sweep", k) for k in sweep_kib] + [
-        (f"busy {sleep_s * 1e6:g} us", "busy", 0), (f"sleep {sleep_s * 1e6:g} us", "sleep", 0)]
+    variants = (
+        [("warm", "warm", 0)]
+        + [(f"sweep {k} KiB", "sweep", k) for k in sweep_kib]
+        + [(f"busy {sleep_s * 1e6:g} us", "busy", 0), (f"sleep {sleep_s * 1e6:g} us", "sleep", 0)]
+    )
     runs: dict[str, list] = {name: [] for name, *_ in variants}
     for _ in range(repeat):
         for name, kind, kib in variants:
