@@ -254,6 +254,8 @@ def run_cli(args) -> int:
 
             rundir.write(args.out, res.sim, res.ap, summary, {"scenario": sc, "controller": params,
                                                                "scenario_file": args.scenario})
+            if res.sensors is not None:
+                rundir.write_sensors(args.out, res.sensors)
             if res.failures is not None:
                 import json
                 from pathlib import Path

@@ -280,6 +280,7 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
     rates = BoardRates(sensor_hz=sensor_rate_hz, gps_hz=sensors.gps.rate_hz)
     check_line(ep.baud, rates)
     sc = sc.with_rate(sensor_rate_hz)      # one HIL_SENSOR per plant step (the sensors mode)
+    sensors = sensors.every_step(sc.rate_hz)   # PX4: every sensor every step, as before (sitl.sensors)
     serial = endpoints.open_link(ep)       # a wrong device: exit 2 now
     endpoints.install_event_loop_policy()
     channel_map = channel_map or PX4_FW_CHANNEL_MAP

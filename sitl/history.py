@@ -51,3 +51,23 @@ class RowStore:
             self._map.madvise(mmap.MADV_DONTNEED, self._freed, b - self._freed)
             self._freed = b
         self.released = max(self.released, upto)
+
+
+#: (name, unit) of each column of the sensors history (sensors mode: one row per HIL_SENSOR
+#: sent, steps 0 to the last; :func:`sitl.sensors.sensor_row_into`): what the simulator sent,
+#: after failures, in SI (barometer temperature in °C as HIL_SENSOR carries it). A sensor
+#: slower than the step holds its last value in the rows it is not new in; ``fields_updated``
+#: (HIL_SENSOR_UPDATED_FLAGS, exact in float64) says which are new. ``gps_new`` is 1 in the
+#: rows a HIL_GPS went out with; the ``gps_*`` columns hold the last fix sent (NaN before the
+#: first).
+SENSOR_TABLE = (("t_s", "s"), ("xacc_m_s2", "m/s^2"), ("yacc_m_s2", "m/s^2"), ("zacc_m_s2", "m/s^2"),
+                ("xgyro_rad_s", "rad/s"), ("ygyro_rad_s", "rad/s"), ("zgyro_rad_s", "rad/s"),
+                ("xmag_gauss", "gauss"), ("ymag_gauss", "gauss"), ("zmag_gauss", "gauss"),
+                ("abs_pressure_pa", "Pa"), ("diff_pressure_pa", "Pa"), ("pressure_alt_m", "m"),
+                ("temperature_degc", "degC"), ("fields_updated", "1"), ("gps_new", "1"),
+                ("gps_lat_deg", "degree"), ("gps_lon_deg", "degree"), ("gps_alt_m", "m"),
+                ("gps_vn_m_s", "m/s"), ("gps_ve_m_s", "m/s"), ("gps_vd_m_s", "m/s"), ("gps_eph_m", "m"),
+                ("gps_epv_m", "m"), ("gps_fix_type", "1"), ("gps_satellites", "1"))
+SENSOR_COLUMNS = tuple(n for n, _ in SENSOR_TABLE)
+SENSOR_UNITS = dict(SENSOR_TABLE)
+N_SENSOR_COLUMNS = len(SENSOR_COLUMNS)

@@ -90,6 +90,7 @@ class SimulatorShell:
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
         self.hist = None         # telemetry.history_stream.HistoryStream: the history, chunk by chunk
+        self.sensors_hist = None  # sensors mode: the sensors history (sensors.parquet), alongside
         self.hist_chunk = 0      # rows per chunk written to it
         self.hist_next = math.inf   # core.k at which the next chunk is due (the hot path's one comparison)
         self.startup_timeout_s = max(startup_timeout_s, timeout_s)
@@ -246,6 +247,12 @@ class SimulatorShell:
         done = self.hist.rows_written
         if upto > done:
             self.hist.write(core.history[done:upto])
+        if self.sensors_hist is not None:     # sensors mode: row k is the step's HIL_SENSOR
+            upto_s = core.k + 1 if final else upto
+            done_s = self.sensors_hist.rows_written
+            if upto_s > done_s:
+                self.sensors_hist.write(core.sensor_rows[done_s:upto_s])
+        if upto > done:
             core.release(upto - 1)
         self.hist_next = core.k + self.hist_chunk
 
@@ -471,6 +478,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         # the history goes to disk a chunk at a time (telemetry.history_stream): flat memory,
         # and a process killed outright leaves every chunk written
         shell.hist = rundir.open_stream(out_dir, "sim")
+        if core.suite is not None:
+            shell.sensors_hist = rundir.open_stream(out_dir, "sensors")
         shell.hist_chunk = rundir.chunk_rows(core.period_us)
         shell.hist_next = shell.hist_chunk
     status = 0
@@ -494,6 +503,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         shell.hist.close()      # complete: the report next, then the Parquet file (a long one
         rundir.write_simulator_report(out_dir, report)   # may outlast a stop's grace)
         rundir.finish_stream(shell.hist)
+        if shell.sensors_hist is not None:
+            rundir.finish_stream(shell.sensors_hist)
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"
              if 'drift_ms' in report else "")

@@ -1,7 +1,8 @@
 """Scenario files (TOML): initial state, true-vs-nominal aircraft, disturbances, command
 schedule, control rate and duration, and the sensor models of sensor-level HIL
 (``[sensors]``: ``seed``, ``noiseless = true`` for every noise, bias and lag at zero, then
-per-sensor overrides of :mod:`sitl.sensors`' blocks in ``[sensors.imu]``, ``[sensors.baro]``,
+the rates ``baro_rate_hz``, ``mag_rate_hz``, ``airspeed_rate_hz``, ``gps_rate_hz`` (each at most
+``rate_hz``), per-sensor overrides of :mod:`sitl.sensors`' blocks in ``[sensors.imu]``, ``[sensors.baro]``,
 ``[sensors.mag]``, ``[sensors.gps]``, ``[sensors.airspeed]``, applied after ``noiseless``), and
 the air of :mod:`sitl.turbulence`: ``[turbulence]`` (``intensity`` = off | light | moderate |
 severe, ``seed``, overrides ``altitude_m``, ``sigma_u_m_s``, ``sigma_w_m_s``, ``L_u_m``,
@@ -32,7 +33,7 @@ from sitl.disturbances import DampedSine, Disturbances
 from sitl.geodesy import Geodesy
 from sitl.parameters import ParameterError
 from sitl.sensor_failures import Failure, parse_failures
-from sitl.sensors import SensorParams
+from sitl.sensors import SensorParams, check_rates
 from sitl.turbulence import INTENSITIES, Gust, Wind
 
 if sys.version_info >= (3, 11):
@@ -305,6 +306,10 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         raise ScenarioError(f"scenario.rate_hz: {exc}") from None
     if not 0.0 <= s.throttle <= 1.0:
         raise ScenarioError("effectors.throttle must be within 0..1")
+    try:
+        check_rates(s.sensors, s.rate_hz)
+    except ParameterError as exc:
+        raise ScenarioError(str(exc)) from None
     return s
 
 
@@ -350,11 +355,23 @@ def _wind(doc: dict) -> Wind:
 
 
 _SENSOR_BLOCKS = ("imu", "baro", "mag", "gps", "airspeed")
+#: ``[sensors] baro_rate_hz = 50`` and the like: ``[sensors.baro] rate_hz`` by a shorter name.
+_RATE_KEYS = {f"{name}_rate_hz": name for name in ("baro", "mag", "airspeed", "gps")}
 
 
 def _sensors(doc: dict) -> SensorParams:
-    """``[sensors]``: seed, noiseless, then one table of overrides per sensor block."""
-    _check_keys(doc, {"seed", "noiseless", *_SENSOR_BLOCKS}, "sensors")
+    """``[sensors]``: seed, noiseless, the rates (``baro_rate_hz``, ``mag_rate_hz``,
+    ``airspeed_rate_hz``, ``gps_rate_hz``: each block's ``rate_hz``), then one table of
+    overrides per sensor block."""
+    _check_keys(doc, {"seed", "noiseless", *_SENSOR_BLOCKS, *_RATE_KEYS}, "sensors")
+    doc = dict(doc)
+    for key, name in _RATE_KEYS.items():
+        if key in doc:
+            block = dict(_table(doc, name))
+            if "rate_hz" in block:
+                raise ScenarioError(f"sensors.{key} and sensors.{name}.rate_hz: give the rate once")
+            block["rate_hz"] = doc.pop(key)
+            doc[name] = block
     seed = _get(doc, "seed", 0, "sensors", int)
     if isinstance(seed, bool) or not 0 <= seed < 2**63:
         raise ScenarioError(f"sensors.seed must be an integer in [0, 2^63), got {seed!r}")

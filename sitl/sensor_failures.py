@@ -48,7 +48,7 @@ from sitl.link.failure_command import (
     encode_inject,
 )
 from sitl.plant import TRUTH_FX, TRUTH_FZ, truth
-from sitl.sensors import isa_altitude_m, sense_step
+from sitl.sensors import isa_altitude_m, sense_step, sensor_row_into
 
 UNITS = {u.key: u for u in FailureUnit}
 TYPES = {t.key: t for t in FailureType}
@@ -204,6 +204,7 @@ class _Active:
         self.held: np.ndarray | None = None  # the onset's sample (OFF, STUCK, DELAYED's start)
         self.past: deque = deque()  # DELAYED: (t_us, sample) since the onset
         self.count = 0  # SLOW: samples seen
+        self.reported: np.ndarray | None = None  # the value last reported (held between samples)
 
 
 class SensorFailures:
@@ -280,7 +281,14 @@ class SensorFailures:
                     gps = self._gps(a, t_us, gps.copy())
                 continue
             sl, bits = FIELDS[unit]
-            value, new = self._sample(a, unit, t_us, imu[sl].copy())
+            if not int(imu[hil.IMU_FIELDS]) & bits:  # not due (its own rate): hold what was reported
+                if a.held is None:
+                    a.held = imu[sl].copy()
+                value = a.reported if a.reported is not None else imu[sl]
+                new = False
+            else:
+                value, new = self._sample(a, unit, t_us, imu[sl].copy())
+                a.reported = np.array(value, dtype=np.float64)
             imu[sl] = value
             if unit is FailureUnit.BARO:  # the pressure altitude is of the pressure reported
                 imu[hil.IMU_ALT_M] = isa_altitude_m(float(value[0]))
@@ -385,11 +393,12 @@ __all__ = [
 ]
 
 
-def sense_failing(sim, t_us: int, k: int, z: np.ndarray, zg: np.ndarray, gps_due: bool) -> tuple[int, int]:
+def sense_failing(sim, t_us: int, k: int, z: np.ndarray, zg: np.ndarray, gps_due: bool, fields: int) -> tuple[int, int]:
     """:func:`sitl.simulator.sim_sense_sensors` for a step with a failure in force: the same
-    readings (:func:`sitl.sensors.sense_step`, the same draws and sensor state), then
-    ``sim.failures.apply``, then framed into the simulator core ``sim``'s buffers (HIL_GPS
-    first when one is sent). Returns (HIL_SENSOR length, HIL_GPS length or 0)."""
+    readings (:func:`sitl.sensors.sense_step`, the same draws, sensor state and sensors new in
+    ``fields``), then ``sim.failures.apply``, then framed into the simulator core ``sim``'s
+    buffers (HIL_GPS first when one is sent) and recorded in its sensors row k. Returns
+    (HIL_SENSOR length, HIL_GPS length or 0)."""
     su = sim.suite
     tr = truth(t_us * 1e-6, sim.x, sim.u, sim.p, sim.w, sim.pn)
     imu, gps = sense_step(
@@ -407,8 +416,11 @@ def sense_failing(sim, t_us: int, k: int, z: np.ndarray, zg: np.ndarray, gps_due
         sim.p[P_V],
         sim.geo,
         sim.period_us * 1e-6,
+        fields,
     )
     imu, gps = sim.failures.apply(t_us, imu, gps if gps_due else None)
+    sent = gps is not None
+    sensor_row_into(sim.sensor_rows[k], t_us, imu, gps if sent else su.last_gps.copy(), sent, su.last_gps)
     seq, n_gps = sim.frames_framed, 0
     if gps is not None:
         n_gps = hil.gps_frame_into(sim._buf_gps, t_us, gps, 0, 0, seq, sim.sysid, sim.compid)

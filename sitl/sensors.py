@@ -1,8 +1,12 @@
 """Sensor models of the plant simulator for sensor-level HIL (issue 13): sans-IO, seeded.
 
 What a flight controller in HIL reads instead of a perfect state: an IMU, a barometer, a
-magnetometer, an airspeed sensor (one HIL_SENSOR per simulation step) and a GPS (one
-HIL_GPS at its own rate, late by its latency). Each model is a pure function of its
+magnetometer, an airspeed sensor (one HIL_SENSOR per simulation step: the IMU new in every
+one, the others at their own rates, ``fields_updated`` marking what is new, the last value
+held between: :class:`SensorSuite`, issue 21 item 3) and a GPS (one HIL_GPS at its own rate,
+late by its latency). Default rates (docs/sensors.md): barometer 50 Hz (MS5611 at OSR 4096,
+two 9.04 ms conversions per sample), magnetometer 75 Hz (HMC5883L's fastest continuous
+rate), airspeed 100 Hz (PX4's MS4525DO driver, every 10 ms), GPS 10 Hz. Each model is a pure function of its
 parameters, its state, the true state and a row of standard normal draws; the draws come
 from numpy Generators seeded by :attr:`SensorParams.seed` (one stream for the turn-on
 biases, one for the per-step sensors, one for the GPS, so changing the GPS rate does not
@@ -56,6 +60,7 @@ from numba import njit
 
 from sitl import geodesy
 from sitl.aircraft import DEG, MU, THETA, TRACK, Q
+from sitl.history import N_SENSOR_COLUMNS, SENSOR_COLUMNS
 from sitl.link import hil
 from sitl.parameters import ParamBlock, ParameterError, param
 
@@ -80,6 +85,13 @@ ISA_LAPSE_K_M = 0.0065         # temperature lapse rate
 ISA_R_J_KG_K = 287.05287       # specific gas constant of dry air
 ISA_EXPONENT = G0_M_S2 / (ISA_R_J_KG_K * ISA_LAPSE_K_M)   # ≈ 5.25588
 KELVIN_0C = 273.15
+
+#: Bounds of the barometer's, magnetometer's and airspeed sensor's sample rates [Hz]: at
+#: least 10 Hz, so a healthy sensor is never silent for the 0.2 s after which the INS's
+#: health monitor calls it off (autopilot.sensor_health.TIMEOUT_S); at most the step rate
+#: (one HIL_SENSOR a step: :func:`check_rates`), checked when the step rate is known.
+MIN_RATE_HZ = 10.0
+MAX_RATE_HZ = 100_000.0
 
 #: CEP = σ √(2 ln 2) for a circular normal error: σ per axis of a CEP figure.
 CEP_TO_SIGMA = 1.0 / math.sqrt(2.0 * math.log(2.0))
@@ -109,6 +121,7 @@ class BaroParams(ParamBlock):
 
     noise_pa: float = param(1.2, 0.0, 100.0, "Pa", "white noise, 1 σ", "SNS_BAR_N")
     tau_s: float = param(0.01, 0.0, 2.0, "s", "first-order lag time constant (0 = none)", "SNS_BAR_TAU")
+    rate_hz: float = param(50.0, MIN_RATE_HZ, MAX_RATE_HZ, "Hz", "sample rate (≤ the step rate)", "SNS_BAR_RATE")
 
 
 @dataclass(frozen=True)
@@ -119,13 +132,14 @@ class MagParams(ParamBlock):
     field_e_gauss: float = param(0.01379, -1.0, 1.0, "gauss", "earth field, east", "SNS_MAG_E")
     field_d_gauss: float = param(0.43336, -1.0, 1.0, "gauss", "earth field, down", "SNS_MAG_D")
     noise_gauss: float = param(0.002, 0.0, 0.1, "gauss", "white noise, 1 σ per axis", "SNS_MAG_NSE")
+    rate_hz: float = param(75.0, MIN_RATE_HZ, MAX_RATE_HZ, "Hz", "sample rate (≤ the step rate)", "SNS_MAG_RATE")
 
 
 @dataclass(frozen=True)
 class GpsParams(ParamBlock):
     """GNSS receiver (u-blox NEO-M8N class): position and velocity of ``latency_s`` ago."""
 
-    rate_hz: float = param(10.0, 0.5, 100.0, "Hz", "fix rate (HIL_GPS)", "SNS_GPS_RATE")
+    rate_hz: float = param(10.0, 0.5, 100.0, "Hz", "fix rate (HIL_GPS; ≤ the step rate)", "SNS_GPS_RATE")
     latency_s: float = param(0.1, 0.0, 1.0, "s", "age of the state a fix describes", "SNS_GPS_LAT")
     pos_noise_h_m: float = param(2.5 * CEP_TO_SIGMA, 0.0, 100.0, "m", "horizontal position, 1 σ per axis", "SNS_GPS_PH")
     pos_noise_v_m: float = param(1.5 * 2.5 * CEP_TO_SIGMA, 0.0, 100.0, "m", "vertical position, 1 σ", "SNS_GPS_PV")
@@ -141,6 +155,7 @@ class AirspeedParams(ParamBlock):
     """Differential pressure (TE MS4525DO class): ½ ρ_ISA(h) V² plus noise."""
 
     noise_pa: float = param(1.0, 0.0, 100.0, "Pa", "white noise, 1 σ", "SNS_ASP_N")
+    rate_hz: float = param(100.0, MIN_RATE_HZ, MAX_RATE_HZ, "Hz", "sample rate (≤ the step rate)", "SNS_ASP_RATE")
 
 
 _NOISE_FIELDS = {
@@ -175,6 +190,16 @@ class SensorParams:
             name: getattr(self, name).replace(**dict.fromkeys(fields, 0.0))
             for name, fields in _NOISE_FIELDS.items()})
 
+    def every_step(self, rate_hz: float) -> SensorParams:
+        """The barometer, magnetometer and airspeed sensor sampled every step of ``rate_hz``
+        (all 13 field bits in every HIL_SENSOR), as before the sensors had their own rates
+        (issue 21 item 3); the GPS keeps its rate. The PX4 paths (SITL, :mod:`sitl.px4.sim_link`;
+        HITL, :mod:`sitl.board_process`) fly this: PX4's ``update_sensors`` publishes a sensor
+        only when its bits are set, and no PX4 flight has verified the datasheet rates yet."""
+        return dataclasses.replace(self, baro=self.baro.replace(rate_hz=rate_hz),
+                                   mag=self.mag.replace(rate_hz=rate_hz),
+                                   airspeed=self.airspeed.replace(rate_hz=rate_hz))
+
     def to_array(self) -> np.ndarray:
         """The blocks' values concatenated (imu, baro, mag, gps, airspeed), for the kernels."""
         return np.concatenate([self.imu.to_array(), self.baro.to_array(), self.mag.to_array(),
@@ -183,19 +208,22 @@ class SensorParams:
 
 # Kernel-side indices into SensorParams.to_array() (checked against the blocks below).
 (S_GYR_ND, S_GYR_B0, S_GYR_RW, S_ACC_ND, S_ACC_B0, S_ACC_RW,
- S_BAR_N, S_BAR_TAU,
- S_MAG_N, S_MAG_E, S_MAG_D, S_MAG_NSE,
+ S_BAR_N, S_BAR_TAU, S_BAR_RATE,
+ S_MAG_N, S_MAG_E, S_MAG_D, S_MAG_NSE, S_MAG_RATE,
  S_GPS_RATE, S_GPS_LAT, S_GPS_PH, S_GPS_PV, S_GPS_VH, S_GPS_VV, S_GPS_FIX, S_GPS_SATS,
- S_ASP_N) = range(21)
-N_SENSOR_PARAMS = 21
+ S_ASP_N, S_ASP_RATE) = range(24)
+N_SENSOR_PARAMS = 24
 assert [len(dataclasses.fields(c)) for c in (ImuParams, BaroParams, MagParams, GpsParams, AirspeedParams)] == [
-    6, 2, 4, 8, 1]
+    6, 3, 5, 8, 2]
 assert ImuParams.index("accel_bias_walk_m_s2_sqrt_s") == S_ACC_RW
 assert GpsParams.index("satellites") == S_GPS_SATS - S_GPS_RATE
 
-# Sensor state (what persists between samples): biases [body FRD] and the lagged pressure.
+# Sensor state (what persists between samples): biases [body FRD], the lagged pressure, and
+# the last sample of each sensor slower than the step (held in the frames it is not new in).
 X_BA, X_BG, X_P_LAG = 0, 3, 6      # accel bias [m/s²] ×3, gyro bias [rad/s] ×3, pressure [Pa]
-N_SENSOR_STATE = 7
+X_HOLD = 7                         # IMU_MX .. IMU_TEMP_DEGC of the last samples (7 values)
+N_SENSOR_STATE = X_HOLD + hil.IMU_FIELDS - hil.IMU_MX
+assert hil.IMU_FIELDS - hil.IMU_MX == 7 and hil.IMU_MX == 6
 
 # Standard normal draws per HIL_SENSOR sample, and per GPS fix.
 Z_ACC, Z_GYR, Z_ACC_RW, Z_GYR_RW, Z_BARO, Z_MAG, Z_DIFF = 0, 3, 6, 9, 12, 13, 16
@@ -327,19 +355,39 @@ def gps_fix(ps: np.ndarray, row: np.ndarray, zg: np.ndarray, geo: np.ndarray) ->
 
 
 @njit(cache=True)
+def hold_slow(imu: np.ndarray, s: np.ndarray, fields: int) -> None:
+    """The sensors slower than the step (:data:`SLOW_FIELDS`): a sensor new in ``fields``
+    (its fields_updated bits set) has its sample kept in ``s`` (X_HOLD…); one not due has the
+    kept sample put back in ``imu`` (in place), so a frame holds the last value of a sensor
+    that is not new, as a receiver that ignores the bits would see it. fields_updated ←
+    ``fields``."""
+    for j in range(hil.IMU_MX, hil.IMU_FIELDS):
+        bits = SLOW_FIELDS[j - hil.IMU_MX]
+        if fields & bits:
+            s[X_HOLD + j - hil.IMU_MX] = imu[j]
+        else:
+            imu[j] = s[X_HOLD + j - hil.IMU_MX]
+    imu[hil.IMU_FIELDS] = fields
+
+
+@njit(cache=True)
 def sense_step(ps: np.ndarray, s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
                k: int, gps_due: bool, latency_steps: int, x: np.ndarray, fx: float, fz: float,
-               v_air_m_s: float, geo: np.ndarray, dt_s: float):
-    """Step k of the suite: :func:`sensor_sample`, the true state pushed into the GPS delay
+               v_air_m_s: float, geo: np.ndarray, dt_s: float, fields: int = hil.UPDATED_ALL):
+    """Step k of the suite: :func:`sensor_sample`, the sensors not new in ``fields`` held
+    (:func:`hold_slow`; the IMU is new every step), the true state pushed into the GPS delay
     line ``ring`` (rows k mod len), and when ``gps_due`` the fix of step max(k − latency, 0).
     ``s`` and ``ring`` are updated in place (the suite's state: kept in the caller's arrays,
     as the plant state is). Returns (HIL_SENSOR vector, HIL_GPS vector: NaN when not due);
-    the first sample (k = 0) carries fields_updated's RESET bit (the sensors start)."""
+    the first sample (k = 0) carries fields_updated's RESET bit (the sensors start). Every
+    sample draws the same noise rows whatever is due, so the rates change no sensor's noise
+    and the barometer's lag runs at the step rate (a continuous-time lag sampled when due)."""
     psi = geo[2]
     imu, s_next = sensor_sample(ps, s, z, x[0], x[THETA], x[Q], fx, fz, v_air_m_s, psi, dt_s)
+    s[:] = s_next
+    hold_slow(imu, s, fields)
     if k == 0:
         imu[hil.IMU_FIELDS] += hil.UPDATED_RESET
-    s[:] = s_next
     n = ring.shape[0]
     ring[k % n] = gps_truth(x, v_air_m_s, psi)
     gps = np.full(hil.N_GPS, np.nan)
@@ -348,35 +396,82 @@ def sense_step(ps: np.ndarray, s: np.ndarray, ring: np.ndarray, z: np.ndarray, z
     return imu, gps
 
 
+#: fields_updated bits of IMU_MX .. IMU_TEMP_DEGC (the fields :func:`hold_slow` holds).
+SLOW_FIELDS = np.array([hil.UPDATED_MAG, hil.UPDATED_MAG, hil.UPDATED_MAG, hil.UPDATED_BARO,
+                        hil.UPDATED_DIFF_PRESSURE, hil.UPDATED_BARO, hil.UPDATED_BARO], dtype=np.int64)
+assert (hil.IMU_P_ABS_PA, hil.IMU_P_DIFF_PA, hil.IMU_ALT_M, hil.IMU_TEMP_DEGC) == (9, 10, 11, 12)
+#: fields_updated of the IMU alone (accelerometer and gyro: new every step).
+UPDATED_IMU = hil.UPDATED_ACCEL | hil.UPDATED_GYRO
+
+#: Columns of the run directory's sensors history (one row per HIL_SENSOR sample: what the
+#: simulator sent, after failures, SI): time, the HIL_SENSOR fields and fields_updated, whether
+#: a HIL_GPS went with it, and the last HIL_GPS sent (held between fixes, NaN before the first).
+SENSOR_ROW = hil.N_IMU + 2 + hil.N_GPS
+R_T, R_IMU, R_GPS_NEW, R_GPS = 0, 1, 1 + hil.N_IMU, 2 + hil.N_IMU
+assert SENSOR_ROW == N_SENSOR_COLUMNS and SENSOR_COLUMNS[R_GPS_NEW] == "gps_new"   # sitl.history's table
+
+
+@njit(cache=True)
+def sensor_row_into(row: np.ndarray, t_us: int, imu: np.ndarray, gps: np.ndarray, gps_sent: bool,
+                    last_gps: np.ndarray) -> None:
+    """One row of the sensors history (:data:`SENSOR_ROW` columns) in place; ``last_gps``
+    (float64[N_GPS], NaN before the first fix) is the last fix sent, updated when ``gps_sent``."""
+    row[R_T] = t_us * 1e-6
+    row[R_IMU:R_IMU + hil.N_IMU] = imu
+    row[R_GPS_NEW] = 1.0 if gps_sent else 0.0
+    if gps_sent:
+        last_gps[:] = gps
+    row[R_GPS:R_GPS + hil.N_GPS] = last_gps
+
+
 # ---------------------------------------------------------------- the suite of one flight
 
 #: Rows of standard normals drawn at once (the draws do not depend on it).
 NOISE_BLOCK = 4096
 
 
-class SensorSuite:
-    """The sensors of one flight: parameters, state, GPS delay line and seeded noise streams.
+def check_rates(params: SensorParams, rate_hz: float) -> None:
+    """Every sensor's rate at most the step rate ``rate_hz`` (one HIL_SENSOR a step carries
+    at most one new sample of each): ParameterError naming the sensor otherwise."""
+    for name in ("baro", "mag", "airspeed", "gps"):
+        r = getattr(params, name).rate_hz
+        if r > rate_hz * (1.0 + 1e-12):
+            raise ParameterError(f"sensors.{name}.rate_hz = {r:g} Hz exceeds the step rate {rate_hz:g} Hz "
+                                 "(one HIL_SENSOR a step: a sensor can be new at most once a step)")
 
-    ``period_us``: the simulation step (the HIL_SENSOR rate); the GPS fixes every
-    ``1 / gps.rate_hz`` (whole µs, a whole number of steps or not), describing the state
-    ``round(latency / period)`` steps before. :meth:`sample` at steps k = 0, 1, 2, ... in
-    order; the first sample carries the RESET bit.
+
+def due_us(n: int, rate_hz: float) -> int:
+    """Simulated time of a sensor's sample n [µs]: round(n · 10⁶ / rate), from n, so a rate
+    whose period is not a whole number of steps (75 Hz at 1 kHz: 13.33 steps) keeps its mean
+    rate exactly, its samples on the first step at or after their time (13 or 14 steps apart)."""
+    return int(round(n * 1e6 / rate_hz))
+
+
+class SensorSuite:
+    """The sensors of one flight: parameters, state, GPS delay line, seeded noise streams and
+    each sensor's schedule.
+
+    ``period_us``: the simulation step, the HIL_SENSOR and IMU rate. The barometer,
+    magnetometer, airspeed sensor and GPS sample at their own ``rate_hz`` (each at most the
+    step rate, :func:`check_rates`), on simulated time: sample n is due at :func:`due_us`
+    (n, rate) and goes out in the first step at or after it; its ``fields_updated`` bits are
+    set in that step's HIL_SENSOR only, and the frames between hold its last value
+    (:func:`hold_slow`). A GPS fix describes the state ``round(latency / period)`` steps
+    before. :meth:`sample` at steps k = 0, 1, 2, ... in order; every sensor is new at k = 0,
+    whose sample carries the RESET bit.
     """
 
     def __init__(self, params: SensorParams, period_us: int, geo: np.ndarray, x0: np.ndarray) -> None:
         self.params = params
         self.ps = params.to_array()
         self.period_us = int(period_us)
-        gps_us = 1e6 / params.gps.rate_hz
-        if abs(gps_us - round(gps_us)) > 1e-6:
-            raise ParameterError(f"GPS rate {params.gps.rate_hz} Hz does not give a whole-microsecond period")
-        self.gps_period_us = int(round(gps_us))
+        check_rates(params, 1e6 / self.period_us)
         self.latency_steps = int(round(params.gps.latency_s * 1e6 / self.period_us))
         self.geo = np.asarray(geo, dtype=np.float64)
         bias_rng, imu_rng, gps_rng = (np.random.default_rng(s)
                                       for s in np.random.SeedSequence(params.seed).spawn(3))
         b = bias_rng.standard_normal(6)
-        self.state = np.empty(N_SENSOR_STATE)
+        self.state = np.zeros(N_SENSOR_STATE)
         self.state[X_BA:X_BA + 3] = params.imu.accel_bias_sigma_m_s2 * b[:3]
         self.state[X_BG:X_BG + 3] = params.imu.gyro_bias_sigma_rad_s * b[3:]
         self.state[X_P_LAG] = float(isa_pressure_pa(float(x0[0])))   # no start-up transient
@@ -386,37 +481,48 @@ class SensorSuite:
         self._zg = gps_rng.standard_normal((NOISE_BLOCK, N_ZG))
         self._iz = self._izg = 0
         self.k = 0
-        self.next_gps_us = 0
+        # (fields_updated bits, rate [Hz], samples so far) of the sensors slower than the step
+        self.schedule = [[hil.UPDATED_BARO, params.baro.rate_hz, 0], [hil.UPDATED_MAG, params.mag.rate_hz, 0],
+                         [hil.UPDATED_DIFF_PRESSURE, params.airspeed.rate_hz, 0]]
+        self.gps_fixes = 0
+        self.last_gps = np.full(hil.N_GPS, np.nan)   # the last fix sent (the sensors history)
 
     def sample(self, t_us: int, x: np.ndarray, fx: float, fz: float, v_air_m_s: float):
         """The readings at step k (time ``t_us``) of plant state ``x`` with body specific
         force ``fx``, ``fz`` [m/s²] → (HIL_SENSOR vector, HIL_GPS vector or None)."""
-        z, zg, due = self.draws(t_us)
+        z, zg, due, fields = self.draws(t_us)
         imu, gps = sense_step(self.ps, self.state, self.ring, z, zg, self.k, due, self.latency_steps,
-                              x, fx, fz, v_air_m_s, self.geo, self.period_us * 1e-6)
+                              x, fx, fz, v_air_m_s, self.geo, self.period_us * 1e-6, fields)
         self.k += 1
         return imu, (gps if due else None)
 
-    def draws(self, t_us: int) -> tuple[np.ndarray, np.ndarray, bool]:
-        """The noise rows of the next sample and whether a GPS fix is due at ``t_us``
-        (advances the streams and the GPS schedule; the simulator's compiled step calls
-        :func:`sense_step` itself with these and then advances ``k``)."""
+    def draws(self, t_us: int) -> tuple[np.ndarray, np.ndarray, bool, int]:
+        """The noise rows of the next sample, whether a GPS fix is due at ``t_us`` and the
+        sample's fields_updated (the IMU's bits and those of each sensor due: :func:`due_us`).
+        Advances the streams and the schedules; the simulator's compiled step calls
+        :func:`sense_step` itself with these and then advances ``k``."""
         if self._iz == NOISE_BLOCK:
             self._z = self._imu_rng.standard_normal((NOISE_BLOCK, N_Z))
             self._iz = 0
         z = self._z[self._iz]
         self._iz += 1
-        due = t_us >= self.next_gps_us
+        fields = UPDATED_IMU
+        for item in self.schedule:
+            if t_us >= due_us(item[2], item[1]):
+                fields |= item[0]
+                item[2] += 1
+        due = t_us >= due_us(self.gps_fixes, self.params.gps.rate_hz)
         zg = self._zg[self._izg]
         if due:
-            self.next_gps_us += self.gps_period_us
+            self.gps_fixes += 1
             self._izg += 1
             if self._izg == NOISE_BLOCK:
                 self._zg = self._gps_rng.standard_normal((NOISE_BLOCK, N_ZG))
                 self._izg = 0
-        return z, zg, due
+        return z, zg, due, fields
 
 
 __all__ = ["SensorParams", "ImuParams", "BaroParams", "MagParams", "GpsParams", "AirspeedParams",
-           "SensorSuite", "sensor_sample", "gps_fix", "gps_truth", "sense_step", "field_body",
+           "SensorSuite", "sensor_sample", "check_rates", "due_us", "hold_slow", "sensor_row_into",
+           "gps_fix", "gps_truth", "sense_step", "field_body",
            "isa_pressure_pa", "isa_altitude_m", "isa_temperature_k", "isa_density_kg_m3"]

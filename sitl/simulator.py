@@ -145,15 +145,15 @@ def sim_sense_sensors(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarra
                       pn: np.ndarray, geo: np.ndarray, ps: np.ndarray, s: np.ndarray, ring: np.ndarray,
                       z: np.ndarray, zg: np.ndarray, k: int, gps_due: bool, latency_steps: int,
                       dt_s: float, buf: np.ndarray, buf_gps: np.ndarray, seq: int, sysid: int,
-                      compid: int):
-    """The sensor readings of step k at t (:func:`sitl.sensors.sense_step`; the accelerometer
-    sees the actuator held so far, as :func:`sim_sense`), framed: HIL_GPS into ``buf_gps``
-    when due (sequence number ``seq``), then HIL_SENSOR into ``buf`` (the next number).
-    Updates the sensor state ``s`` and delay line ``ring`` in place; returns (HIL_SENSOR
-    length, HIL_GPS length or 0)."""
+                      compid: int, fields: int, srow: np.ndarray, last_gps: np.ndarray):
+    """Step k's readings at t (:func:`sitl.sensors.sense_step`, new: ``fields``; the accelerometer
+    sees the actuator held so far) framed: HIL_GPS (if due, number ``seq``) into ``buf_gps``, then
+    HIL_SENSOR into ``buf``; row ``srow`` of the sensors history written. Updates ``s``, ``ring``,
+    ``last_gps`` in place; returns (HIL_SENSOR length, HIL_GPS length or 0)."""
     tr = truth(t_us * 1e-6, x, u_prev, p, w, pn)
     imu, gps = sensors.sense_step(ps, s, ring, z, zg, k, gps_due, latency_steps, x, tr[TRUTH_FX],
-                                  tr[TRUTH_FZ], p[P_V], geo, dt_s)
+                                  tr[TRUTH_FZ], p[P_V], geo, dt_s, fields)
+    sensors.sensor_row_into(srow, t_us, imu, gps, gps_due, last_gps)
     n_gps = 0
     if gps_due:
         n_gps = hil.gps_frame_into(buf_gps, t_us, gps, 0, 0, seq, sysid, compid)
@@ -166,14 +166,14 @@ def sim_period_sensors(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w
                        pn: np.ndarray, geo: np.ndarray, period_us: int, h_max: float, row: np.ndarray,
                        ps: np.ndarray, s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
                        gps_due: bool, latency_steps: int, buf: np.ndarray, buf_gps: np.ndarray,
-                       ids: np.ndarray, seq: int):
-    """:func:`sim_period` in sensors mode: one period flown from (t, x) with ``u`` held
-    (history row and state written in place), then the readings of step k + 1 framed
-    (:func:`sim_sense_sensors`; ``ids`` = [k, sysid, compid], ``z``, ``zg``, ``gps_due``
-    those of step k + 1). Returns (HIL_SENSOR length, HIL_GPS length or 0, flight lost)."""
+                       ids: np.ndarray, seq: int, fields: int, srow: np.ndarray, last_gps: np.ndarray):
+    """:func:`sim_period` in sensors mode, then step k + 1's readings framed (:func:`sim_sense_sensors`:
+    ``ids`` = [k, sysid, compid]; ``z``, ``zg``, ``gps_due``, ``fields``, ``srow`` of step k + 1).
+    Returns (HIL_SENSOR length, HIL_GPS length or 0, flight lost)."""
     bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)
     n, n_gps = sim_sense_sensors(t_us + period_us, x, u, p, w, pn, geo, ps, s, ring, z, zg, ids[0] + 1,
-                                 gps_due, latency_steps, period_us * 1e-6, buf, buf_gps, seq, ids[1], ids[2])
+                                 gps_due, latency_steps, period_us * 1e-6, buf, buf_gps, seq, ids[1], ids[2],
+                                 fields, srow, last_gps)
     return n, n_gps, bad
 
 
@@ -183,11 +183,11 @@ def sim_take_and_fly_sensors(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: 
                              period_us: int, h_max: float, row: np.ndarray, ps: np.ndarray,
                              s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
                              gps_due: bool, latency_steps: int, buf: np.ndarray, buf_gps: np.ndarray,
-                             ids: np.ndarray, seq: int):
+                             ids: np.ndarray, seq: int, fields: int, srow: np.ndarray, last_gps: np.ndarray):
     """Lockstep in sensors mode: as :func:`sim_take_and_fly` with :func:`sim_period_sensors`."""
     u[:] = hil.controls_to_actuators(c, cmap)
     return sim_period_sensors(ids[0] * period_us, x, u, p, w, pn, geo, period_us, h_max, row, ps, s, ring,
-                              z, zg, gps_due, latency_steps, buf, buf_gps, ids, seq)
+                              z, zg, gps_due, latency_steps, buf, buf_gps, ids, seq, fields, srow, last_gps)
 
 
 @njit(cache=True)
@@ -199,17 +199,15 @@ def diverged(x: np.ndarray, h_d: float) -> bool:
     return abs(x[H] - h_d) > DIVERGE_ERROR_M or abs(x[THETA] - x[MU]) > DIVERGE_ALPHA_RAD
 
 
-
 class SimulatorCore:
     """Plant + clock + HIL_STATE (or HIL_SENSOR/HIL_GPS)/HIL_ACTUATOR_CONTROLS exchange, no I/O.
 
     ``protocol``: :class:`sitl.link.hil.Protocol`. STATE sends the HIL_STATE of each step.
-    SENSORS sends the step's HIL_SENSOR (sensor rate = step rate; every field updated each
-    sample, RESET on the first) and, when due at ``sensors.gps.rate_hz``, a HIL_GPS before
-    it (:meth:`frames`); the readings of a step are drawn once, when the step is reached
-    (the models have state and seeded noise), so a re-sent step sends the same bytes and
-    real time does not re-sense when an actuator arrives between ticks. ``sensors``: the
-    suite's parameters (default: the scenario's). Sequence numbers count the frames sent.
+    SENSORS sends the step's HIL_SENSOR (IMU new every step, the others at their own rates,
+    ``fields_updated`` saying what is new: :class:`sitl.sensors.SensorSuite`) and, when due, a
+    HIL_GPS before it (:meth:`frames`), recorded in ``sensor_rows`` (sensors.parquet); a step's
+    readings are drawn once (seeded), so a re-sent step sends the same bytes. ``sensors``:
+    the suite's parameters (default: the scenario's). Sequence numbers count the frames sent.
 
     The shell's side (aioquic's): :meth:`start` when the link opens, :meth:`receive` for
     each datagram, :meth:`handle_timer` at :meth:`get_timer`, and after each of them
@@ -289,6 +287,8 @@ class SimulatorCore:
                                      self.geo, self.x)
             # failures (sitl.sensor_failures): a step with one in force is sensed in Python
             self.failures = SensorFailures(sc.failures, self.suite.params.seed)
+            self.sensor_store = hc.RowStore(self.steps + 1, hc.N_SENSOR_COLUMNS)
+            self.sensor_rows = self.sensor_store.rows
             self._buf_gps = np.empty(hil.FRAME_MAX, np.uint8)
             self._gps_frame: bytes | None = None   # the current step's HIL_GPS, if one was due
             self.frames_framed = 0                  # sequence number of the next frame
@@ -321,13 +321,13 @@ class SimulatorCore:
         """Sensors mode: the readings of the current step, framed (outside the step kernel:
         step 0)."""
         su = self.suite
-        z, zg, due = su.draws(self.t_us)
+        z, zg, due, fields = su.draws(self.t_us)
         if self.failures.engaged(self.t_us):
-            return self._sensed(*sense_failing(self, self.t_us, self.k, z, zg, due))
+            return self._sensed(*sense_failing(self, self.t_us, self.k, z, zg, due, fields))
         n, n_gps = sim_sense_sensors(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, su.ps,
                                      su.state, su.ring, z, zg, self.k, due, su.latency_steps,
                                      self.period_us * 1e-6, self._buf, self._buf_gps, self.frames_framed,
-                                     self.sysid, self.compid)
+                                     self.sysid, self.compid, fields, self.sensor_rows[self.k], su.last_gps)
         self._sensed(n, n_gps)
 
     def _sensed(self, n: int, n_gps: int) -> None:
@@ -453,14 +453,15 @@ class SimulatorCore:
         self.last_drop = None
         if self.lockstep and self.suite is not None:
             su = self.suite
-            z, zg, due = su.draws(self.t_us + self.period_us)
+            z, zg, due, fields = su.draws(self.t_us + self.period_us)
             if self.failures.engaged(self.t_us + self.period_us):
                 self.u[:] = hil.controls_to_actuators(controls, self.cmap)
-                return self._fly_failing(z, zg, due)
+                return self._fly_failing(z, zg, due, fields)
             n, n_gps, bad = sim_take_and_fly_sensors(
                 self.x, self.u, controls, self.cmap, self.p, self.w, self.pn, self.geo, self.period_us,
                 self.h_max_s, self.history[self.k], su.ps, su.state, su.ring, z, zg, due, su.latency_steps,
-                self._buf, self._buf_gps, self._ids, self.frames_framed)
+                self._buf, self._buf_gps, self._ids, self.frames_framed, fields, self.sensor_rows[self.k + 1],
+                su.last_gps)
             self._stepped_sensors(n, n_gps, bad)
         elif self.lockstep:
             n, bad = sim_take_and_fly(self.x, self.u, controls, self.cmap, self.p, self.w, self.pn,
@@ -526,14 +527,14 @@ class SimulatorCore:
     def _advance(self) -> None:
         if self.suite is not None:
             su = self.suite
-            z, zg, due = su.draws(self.t_us + self.period_us)
+            z, zg, due, fields = su.draws(self.t_us + self.period_us)
             if self.failures.engaged(self.t_us + self.period_us):
-                self._fly_failing(z, zg, due)
+                self._fly_failing(z, zg, due, fields)
                 return
             n, n_gps, bad = sim_period_sensors(
                 self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, self.period_us, self.h_max_s,
                 self.history[self.k], su.ps, su.state, su.ring, z, zg, due, su.latency_steps, self._buf,
-                self._buf_gps, self._ids, self.frames_framed)
+                self._buf_gps, self._ids, self.frames_framed, fields, self.sensor_rows[self.k + 1], su.last_gps)
             self._stepped_sensors(n, n_gps, bad)
             return
         n, bad = sim_period(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo,
@@ -549,12 +550,13 @@ class SimulatorCore:
         if bad:
             self.diverged = True
 
-    def _fly_failing(self, z: np.ndarray, zg: np.ndarray, due: bool) -> bool:
+    def _fly_failing(self, z: np.ndarray, zg: np.ndarray, due: bool, fields: int) -> bool:
         """Sensors mode, a failure in force at the next step: the period flown by the same
         kernel, the readings made by :func:`sitl.sensor_failures.sense_failing`."""
         bad = _fly_period(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.period_us, self.h_max_s,
                           self.history[self.k])
-        self._stepped_sensors(*sense_failing(self, self.t_us + self.period_us, self.k + 1, z, zg, due), bad)
+        self._stepped_sensors(*sense_failing(self, self.t_us + self.period_us, self.k + 1, z, zg, due, fields),
+                              bad)
         return True
 
     def _stepped_sensors(self, n: int, n_gps: int, bad: bool) -> None:
@@ -570,8 +572,14 @@ class SimulatorCore:
 
     def release(self, upto: int) -> None:
         """History rows below ``upto`` are stored elsewhere (the shell streamed them to disk):
-        give back their memory (:class:`sitl.history.RowStore`)."""
+        give back their memory (:class:`sitl.history.RowStore`); the sensors rows too."""
         self.store.release(min(upto, self.k))
+        if self.suite is not None:
+            self.sensor_store.release(min(upto, self.k))
+
+    def sensors_flown(self) -> np.ndarray | None:
+        """Sensors mode: a row per HIL_SENSOR framed (steps 0 to k, after failures); else None."""
+        return None if self.suite is None else self.sensor_rows[: self.k + 1]
 
     def control_age_report(self, bins: int = 8) -> dict:
         """Age of the actuator flown in each period so far: ms percentiles, mean, std, jitter

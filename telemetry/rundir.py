@@ -8,6 +8,10 @@
                          state each row answers (sim clock); rows of the two histories are paired
                          on it (telemetry.history.pair_rows). An in-process flight has no
                          ``time_usec`` (its rows are the steps).
+      sensors.parquet    sensors mode only: every HIL_SENSOR the simulator sent (and the last
+                         HIL_GPS), float64 columns sitl.history.SENSOR_COLUMNS (SI, units in the
+                         schema), one row per sample, steps 0 to the last: what each sensor read
+                         and ``fields_updated``, which of them were new (docs/sensors.md)
       metrics.json       the metrics of telemetry.metrics plus run facts (wall time, RTF, ...)
       config.json        scenario and controller parameters used (for reproduction)
 
@@ -44,12 +48,15 @@ import pyarrow.parquet as pq
 
 from autopilot.signals import NAMES as AP_COLUMNS
 from autopilot.signals import UNITS as AP_UNITS
+from sitl.history import SENSOR_COLUMNS, SENSOR_UNITS
 from telemetry import history_stream as hs
 from telemetry.history import SIM_COLUMNS, SIM_UNITS
 
 SIM_FILE = "sim.parquet"
 SIM_REPORT_FILE = "sim_report.json"
 AP_FILE = "autopilot.parquet"
+SENSORS_FILE = "sensors.parquet"
+_FILES = {"sim": SIM_FILE, "autopilot": AP_FILE, "sensors": SENSORS_FILE}
 #: the autopilot history's time column (int64, the sim clock of the state each row answers)
 AP_TIME = "time_usec"
 AP_TIME_UNIT = "us"
@@ -149,10 +156,11 @@ def write_ap_time(path: Path, time_us) -> None:
 
 
 def schema(history: str) -> pa.Schema:
-    """The Arrow schema of a history ("sim" or "autopilot"): float64 fields with their units,
-    the autopilot's int64 ``time_usec`` (the stream files of :mod:`telemetry.history_stream`
-    carry it too)."""
-    columns, units = (SIM_COLUMNS, SIM_UNITS) if history == "sim" else (AP_COLUMNS, AP_UNITS)
+    """The Arrow schema of a history ("sim", "autopilot" or "sensors"): float64 fields with
+    their units, the autopilot's int64 ``time_usec`` (the stream files of
+    :mod:`telemetry.history_stream` carry it too)."""
+    columns, units = {"sim": (SIM_COLUMNS, SIM_UNITS), "autopilot": (AP_COLUMNS, AP_UNITS),
+                      "sensors": (SENSOR_COLUMNS, SENSOR_UNITS)}[history]
     fields = [pa.field(c, pa.float64(), nullable=False, metadata={"unit": units[c]}) for c in columns]
     if history == "autopilot":
         fields.append(pa.field(AP_TIME, pa.int64(), nullable=False, metadata={"unit": AP_TIME_UNIT}))
@@ -182,7 +190,8 @@ def _table(path: Path) -> pa.Table:
     if path.exists() or not hs.stream_path(path).exists():
         return pq.read_table(path)
     # a stream cut before its first chunk (the schema goes with it) holds no rows
-    return hs.stream_table(hs.stream_path(path), schema("sim" if path.name == SIM_FILE else "autopilot"))
+    history = {v: k for k, v in _FILES.items()}.get(path.name, "autopilot")
+    return hs.stream_table(hs.stream_path(path), schema(history))
 
 
 def _read_parquet(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None]:
@@ -203,6 +212,27 @@ def write_sim(run_dir: str | Path, sim: np.ndarray) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     _write_parquet(d / SIM_FILE, "sim", SIM_COLUMNS, SIM_UNITS, sim)
     return d / SIM_FILE
+
+
+def write_sensors(run_dir: str | Path, rows: np.ndarray) -> Path:
+    """RUN_DIR/sensors.parquet (sensors mode: the rows of :meth:`sitl.simulator.SimulatorCore.
+    sensors_flown`); returns the file."""
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    _write_parquet(d / SENSORS_FILE, "sensors", SENSOR_COLUMNS, SENSOR_UNITS, rows)
+    return d / SENSORS_FILE
+
+
+def read_sensors(run_dir: str | Path) -> tuple[list[str], np.ndarray, dict[str, str]] | None:
+    """(columns, rows, units) of RUN_DIR's sensors history (or its stream), None when the run
+    has none (a state-mode flight)."""
+    path = Path(run_dir) / SENSORS_FILE
+    if not _has(path):
+        return None
+    table = _table(path)
+    names = table.column_names
+    units = {n: table.schema.field(n).metadata[b"unit"].decode() for n in names}
+    return names, np.column_stack([table.column(n).to_numpy() for n in names]), units
 
 
 def write_simulator_run(run_dir: str | Path, sim: np.ndarray, report: dict) -> None:
@@ -231,11 +261,11 @@ def write_autopilot(run_dir: str | Path, ap: np.ndarray, time_us=None) -> Path:
 
 
 def open_stream(run_dir: str | Path, history: str) -> hs.HistoryStream:
-    """A stream of RUN_DIR's ``history`` ("sim" or "autopilot") that a process appends chunks
+    """A stream of RUN_DIR's ``history`` ("sim", "autopilot" or "sensors") that a process appends chunks
     to as it flies (:mod:`telemetry.history_stream`); :func:`finish_stream` makes it the
     Parquet file. Until then the readers here read the stream (every complete chunk)."""
     d = Path(run_dir)
-    name = SIM_FILE if history == "sim" else AP_FILE
+    name = _FILES[history]
     (d / name).unlink(missing_ok=True)    # an older run's file would shadow the stream
     return hs.HistoryStream(hs.stream_path(d / name), schema(history))
 
@@ -246,7 +276,7 @@ def chunk_rows(period_us: int) -> int:
 
 
 def finish_stream(stream: hs.HistoryStream) -> Path:
-    """The stream's Parquet file (sim.parquet or autopilot.parquet beside it), written from the
+    """The stream's Parquet file (sim.parquet, autopilot.parquet or sensors.parquet beside it), written from the
     stream in row groups; the stream file is removed."""
     return stream.finish(stream.path.with_suffix(".parquet"), _PARQUET)
 

@@ -20,6 +20,7 @@ from sitl.link.hil import Protocol
 from sitl.parameters import ParameterError
 from sitl.plant import TRUTH_FX, TRUTH_FZ, truth
 from sitl.sensors import (
+    UPDATED_IMU,
     BaroParams,
     GpsParams,
     ImuParams,
@@ -112,7 +113,7 @@ def test_noiseless_readings_are_exact_functions_of_the_true_state():
     mag = field_body(sp.mag.field_n_gauss, sp.mag.field_e_gauss, sp.mag.field_d_gauss, x[THETA], GEO[2])
     assert tuple(v[hil.IMU_MX:hil.IMU_MZ + 1]) == mag
     assert v[hil.IMU_FIELDS] == hil.UPDATED_ALL | hil.UPDATED_RESET          # the first sample
-    assert su.sample(1000, x, FX, FZ, V)[0][hil.IMU_FIELDS] == hil.UPDATED_ALL
+    assert su.sample(1000, x, FX, FZ, V)[0][hil.IMU_FIELDS] == UPDATED_IMU      # the others at their rates
     lat, lon = geodesy.lat_lon_deg(1234.0, 0.0, GEO)                            # heading north
     assert (g[hil.GPS_LAT_DEG], g[hil.GPS_LON_DEG], g[hil.GPS_ALT_M]) == (lat, lon, 412.5)
     assert (g[hil.GPS_VN], g[hil.GPS_VE], g[hil.GPS_VD]) == geodesy.velocity_ned(V, 0.03, GEO[2])
@@ -146,8 +147,11 @@ def test_noiseless_sensors_flight_reads_the_plant_exactly_and_flies_the_same_pla
         tr = truth(t * 1e-6, sim.x, sim.u, sim.p, sim.w, sim.pn)
         assert v[hil.IMU_GY] == _f32(sim.x[Q]) and v[hil.IMU_AX] == _f32(tr[TRUTH_FX])
         assert v[hil.IMU_AZ] == _f32(tr[TRUTH_FZ])
-        assert abs(v[hil.IMU_ALT_M] - sim.x[0]) <= 4e-5                   # float32 at 350 m
-        assert v[hil.IMU_FIELDS] == hil.UPDATED_ALL | (hil.UPDATED_RESET if sim.k == 0 else 0)
+        fields = int(v[hil.IMU_FIELDS])
+        assert fields & UPDATED_IMU == UPDATED_IMU and bool(fields & hil.UPDATED_RESET) == (sim.k == 0)
+        assert bool(fields & hil.UPDATED_BARO) == (sim.k % 20 == 0)         # 50 Hz at 1 kHz
+        if fields & hil.UPDATED_BARO:
+            assert abs(v[hil.IMU_ALT_M] - sim.x[0]) <= 4e-5               # float32 at 350 m
         c = np.zeros(16)
         c[0] = 0.1 * math.sin(sim.k * 0.01)                                # some elevator
         reply = hil.encode_hil_actuator_controls(t, c, hil.MODE_ARMED_HIL, hil.FLAG_LOCKSTEP, 0,
@@ -180,7 +184,8 @@ def test_white_noise_sigma_is_density_times_root_rate(rate_hz):
 
 
 def test_barometer_magnetometer_airspeed_noise_sigma():
-    sp = _quiet(baro={"noise_pa": 1.2}, mag={"noise_gauss": 0.002}, airspeed={"noise_pa": 1.0})
+    sp = _quiet(baro={"noise_pa": 1.2, "rate_hz": 1000.0}, mag={"noise_gauss": 0.002, "rate_hz": 1000.0},
+                airspeed={"noise_pa": 1.0, "rate_hz": 1000.0})                 # every sample new
     imu, _ = _run(sp, 100_000)
     assert _sigma(imu[:, hil.IMU_P_ABS_PA]) == pytest.approx(1.2, rel=0.02)
     assert _sigma(imu[:, hil.IMU_ALT_M]) == pytest.approx(1.2 / (isa_density_kg_m3(350.0) * 9.80665), rel=0.02)
@@ -193,7 +198,8 @@ def test_barometer_magnetometer_airspeed_noise_sigma():
 def test_gps_noise_sigma_and_reported_accuracy():
     gp = GpsParams()
     sp = _quiet(gps={"pos_noise_h_m": gp.pos_noise_h_m, "pos_noise_v_m": gp.pos_noise_v_m,
-                     "vel_noise_h_m_s": 0.05, "vel_noise_v_m_s": 0.1})
+                     "vel_noise_h_m_s": 0.05, "vel_noise_v_m_s": 0.1},
+                baro={"rate_hz": 10.0}, mag={"rate_hz": 10.0}, airspeed={"rate_hz": 10.0})
     _, gps = _run(sp, 100_000, rate_hz=10.0)      # a fix at every step
     assert len(gps) == 100_000
     r = geodesy.EARTH_RADIUS_M
@@ -272,8 +278,9 @@ def test_gps_latency_is_a_delay_line_of_latency_steps():
     for k, g in fixes.items():
         assert g[hil.GPS_VD] == vd_true[max(k - 100, 0)]
     assert fixes[500][hil.GPS_VD] == 0.0 and fixes[600][hil.GPS_VD] < 0.0
-    with pytest.raises(ParameterError):
-        SensorSuite(dataclasses.replace(sp, gps=sp.gps.replace(rate_hz=7.0)), 1000, GEO, _x())
+    su = SensorSuite(dataclasses.replace(sp, gps=sp.gps.replace(rate_hz=7.0)), 1000, GEO, _x())
+    got = [k for k in range(2001) if su.sample(k * 1000, _x(), FX, FZ, V)[1] is not None]
+    assert got == [-(-round(n * 1e6 / 7) // 1000) for n in range(15)]   # 7 Hz on simulated time: 142/143 ms
 
 
 # ---------------------------------------------------------------- determinism and parameters

@@ -54,6 +54,7 @@ class FlightResult:
     wall_seconds: float
     protocol: str = hil.Protocol.STATE.value   # what the autopilot flew from
     failures: dict | None = None   # sensors mode: failures injected and what the INS detected (failures.json)
+    sensors: np.ndarray | None = None   # sensors mode: every HIL_SENSOR sent (sitl.history.SENSOR_COLUMNS)
 
     def summary(self) -> dict:
         m = dict(self.metrics)
@@ -147,7 +148,7 @@ def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H
     is_diverged = is_diverged or sim.diverged
     metrics = tm.compute(hist, aph, is_diverged, sc.duration_s, sc.disturbances.pulse_start_s)
     failures = {"injected": sim.failures.report(), "detected": ap.health.report()} if from_sensors else None
-    return FlightResult(sc, params, hist, aph, metrics, wall, protocol.value, failures)
+    return FlightResult(sc, params, hist, aph, metrics, wall, protocol.value, failures, sim.sensors_flown())
 
 
 def reference_run(sc: Scenario, params: ControllerParams | None = None,

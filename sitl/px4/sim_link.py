@@ -16,7 +16,8 @@ SimulatorMavlink.cpp``) connects to its simulator over TCP (:mod:`sitl.link.tcp_
                  m/s² body FRD with gravity (PX4Accelerometer FIFO at g/2048 per count), gyro
                  rad/s, mag gauss, abs_pressure hPa (× 100 to Pa), diff_pressure hPa, temperature
                  °C (taken with the baro bits only). We send all 13 field bits every step (every
-                 sensor sampled at the step rate, :mod:`sitl.sensors`), RESET on the very first.
+                 sensor sampled at the step rate: :meth:`sitl.sensors.SensorParams.every_step` overrides the scenario's
+                 sensor rates of :mod:`sitl.sensors` here), RESET on the very first.
     HIL_GPS      ``handle_message_hil_gps``: lat/lon degE7, alt mm (also as alt_ellipsoid),
                  eph/epv cm, vel/vn/ve/vd cm/s, cog cdeg (65535 = unknown), fix_type,
                  satellites_visible, ``id`` selects the GPS instance; 10 Hz here.
@@ -152,7 +153,7 @@ class Px4SimLink:
     def __init__(self, sc: Scenario, channel_map: Px4ChannelMap, sensors: SensorParams | None = None,
                  sysid: int = hil.SIM_SYSID, compid: int = hil.SIM_COMPID, heartbeat_hz: float = 1.0) -> None:
         self.sc = sc
-        self.sensors = sensors if sensors is not None else sc.sensors
+        self.sensors = (sensors if sensors is not None else sc.sensors).every_step(sc.rate_hz)
         self.cmap = channel_map
         self.sysid, self.compid = sysid, compid
         self.period_us = sc.period_us
