@@ -403,8 +403,9 @@ class SimulatorShell:
         su = self.core.suite
         if su is None:
             return "HIL_STATE each step, "
-        return (f"HIL_SENSOR each step and HIL_GPS at {1e6 / su.gps_period_us:g} Hz "
-                f"(sensor seed {su.params.seed}), ")
+        sp = su.params
+        return (f"HIL_SENSOR each step (baro {sp.baro.rate_hz:g}, mag {sp.mag.rate_hz:g}, airspeed "
+                f"{sp.airspeed.rate_hz:g} Hz) and HIL_GPS at {sp.gps.rate_hz:g} Hz (sensor seed {sp.seed}), ")
 
     def report(self) -> dict:
         r = {"steps": self.core.k, "replies": self.core.replies, "held_periods": self.core.held,
@@ -418,7 +419,9 @@ class SimulatorShell:
              "mode": "realtime" if self.realtime else "lockstep", "protocol": self.core.protocol.value}
         if self.core.suite is not None:
             su = self.core.suite
-            r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": 1e6 / su.gps_period_us,
+            r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": su.params.gps.rate_hz,
+                            "baro_rate_hz": su.params.baro.rate_hz, "mag_rate_hz": su.params.mag.rate_hz,
+                            "airspeed_rate_hz": su.params.airspeed.rate_hz,
                             "gps_latency_steps": su.latency_steps, "seed": su.params.seed,
                             "frames_framed": self.core.frames_framed}
         r.update(self.core.control_age_report())
