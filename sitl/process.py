@@ -105,6 +105,7 @@ class SimulatorShell(Reconnect):
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
         self.hist = None         # telemetry.history_stream.HistoryStream: the history, chunk by chunk
+        self.sensors_hist = None  # sensors mode: the sensors history (sensors.parquet), alongside
         self.hist_chunk = 0      # rows per chunk written to it
         self.hist_next = math.inf   # core.k at which the next chunk is due (the hot path's one comparison)
         self.startup_timeout_s = max(startup_timeout_s, timeout_s)
@@ -269,6 +270,12 @@ class SimulatorShell(Reconnect):
         done = self.hist.rows_written
         if upto > done:
             self.hist.write(core.history[done:upto])
+        if self.sensors_hist is not None:     # sensors mode: row k is the step's HIL_SENSOR
+            upto_s = core.k + 1 if final else upto
+            done_s = self.sensors_hist.rows_written
+            if upto_s > done_s:
+                self.sensors_hist.write(core.sensor_rows[done_s:upto_s])
+        if upto > done:
             core.release(upto - 1)
         self.hist_next = core.k + self.hist_chunk
 
@@ -427,8 +434,9 @@ class SimulatorShell(Reconnect):
         su = self.core.suite
         if su is None:
             return "HIL_STATE each step, "
-        return (f"HIL_SENSOR each step and HIL_GPS at {1e6 / su.gps_period_us:g} Hz "
-                f"(sensor seed {su.params.seed}), ")
+        sp = su.params
+        return (f"HIL_SENSOR each step (baro {sp.baro.rate_hz:g}, mag {sp.mag.rate_hz:g}, airspeed "
+                f"{sp.airspeed.rate_hz:g} Hz) and HIL_GPS at {sp.gps.rate_hz:g} Hz (sensor seed {sp.seed}), ")
 
     def report(self) -> dict:
         r = {"steps": self.core.k, "replies": self.core.replies, "held_periods": self.core.held,
@@ -444,7 +452,9 @@ class SimulatorShell(Reconnect):
              "wait": {"policy": self.wait.value} | (self.spinner.report() if self.spinner else {})}
         if self.core.suite is not None:
             su = self.core.suite
-            r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": 1e6 / su.gps_period_us,
+            r["sensors"] = {"sensor_rate_hz": 1e6 / self.core.period_us, "gps_rate_hz": su.params.gps.rate_hz,
+                            "baro_rate_hz": su.params.baro.rate_hz, "mag_rate_hz": su.params.mag.rate_hz,
+                            "airspeed_rate_hz": su.params.airspeed.rate_hz,
                             "gps_latency_steps": su.latency_steps, "seed": su.params.seed,
                             "frames_framed": self.core.frames_framed}
         r.update(self.core.control_age_report())
@@ -513,6 +523,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         # the history goes to disk a chunk at a time (telemetry.history_stream): flat memory,
         # and a process killed outright leaves every chunk written
         shell.hist = rundir.open_stream(out_dir, "sim")
+        if core.suite is not None:
+            shell.sensors_hist = rundir.open_stream(out_dir, "sensors")
         shell.hist_chunk = rundir.chunk_rows(core.period_us)
         shell.hist_next = shell.hist_chunk
     status = 0
@@ -537,6 +549,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         shell.hist.close()      # complete: the report next, then the Parquet file (a long one
         rundir.write_simulator_report(out_dir, report)   # may outlast a stop's grace)
         rundir.finish_stream(shell.hist)
+        if shell.sensors_hist is not None:
+            rundir.finish_stream(shell.sensors_hist)
     print(f"sim: {report['steps']} steps, {report['replies']} replies, wall {report['wall_seconds']:.2f} s"
           + (f", drift {report['drift_ms']:.2f} ms, lateness p99 {report['lateness_ms']['p99']:.3f} ms"
              if 'drift_ms' in report else "")
