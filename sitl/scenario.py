@@ -33,7 +33,7 @@ from sitl.disturbances import DampedSine, Disturbances
 from sitl.geodesy import Geodesy
 from sitl.parameters import ParameterError
 from sitl.sensor_failures import Failure, parse_failures
-from sitl.sensors import SensorParams, check_rates
+from sitl.sensors import SensorParams
 from sitl.turbulence import INTENSITIES, Gust, Wind
 
 if sys.version_info >= (3, 11):
@@ -306,10 +306,6 @@ def from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         raise ScenarioError(f"scenario.rate_hz: {exc}") from None
     if not 0.0 <= s.throttle <= 1.0:
         raise ScenarioError("effectors.throttle must be within 0..1")
-    try:
-        check_rates(s.sensors, s.rate_hz)
-    except ParameterError as exc:
-        raise ScenarioError(str(exc)) from None
     return s
 
 

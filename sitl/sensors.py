@@ -88,8 +88,8 @@ KELVIN_0C = 273.15
 
 #: Bounds of the barometer's, magnetometer's and airspeed sensor's sample rates [Hz]: at
 #: least 10 Hz, so a healthy sensor is never silent for the 0.2 s after which the INS's
-#: health monitor calls it off (autopilot.sensor_health.TIMEOUT_S); at most the step rate
-#: (one HIL_SENSOR a step: :func:`check_rates`), checked when the step rate is known.
+#: health monitor calls it off (autopilot.sensor_health.TIMEOUT_S). Above the step rate a
+#: sensor is new every step (one HIL_SENSOR a step: :func:`capped_rates`).
 MIN_RATE_HZ = 10.0
 MAX_RATE_HZ = 100_000.0
 
@@ -430,14 +430,13 @@ def sensor_row_into(row: np.ndarray, t_us: int, imu: np.ndarray, gps: np.ndarray
 NOISE_BLOCK = 4096
 
 
-def check_rates(params: SensorParams, rate_hz: float) -> None:
-    """Every sensor's rate at most the step rate ``rate_hz`` (one HIL_SENSOR a step carries
-    at most one new sample of each): ParameterError naming the sensor otherwise."""
-    for name in ("baro", "mag", "airspeed", "gps"):
-        r = getattr(params, name).rate_hz
-        if r > rate_hz * (1.0 + 1e-12):
-            raise ParameterError(f"sensors.{name}.rate_hz = {r:g} Hz exceeds the step rate {rate_hz:g} Hz "
-                                 "(one HIL_SENSOR a step: a sensor can be new at most once a step)")
+def capped_rates(params: SensorParams, rate_hz: float) -> SensorParams:
+    """The suite's parameters with every sensor's rate at most the step rate ``rate_hz``: one
+    HIL_SENSOR a step carries at most one new sample of each, so a sensor whose rate is above
+    the step rate (the 100 Hz airspeed sensor in a 50 Hz flight) is new every step."""
+    over = {name: getattr(params, name).replace(rate_hz=rate_hz) for name in ("baro", "mag", "airspeed", "gps")
+            if getattr(params, name).rate_hz > rate_hz}
+    return dataclasses.replace(params, **over) if over else params
 
 
 def due_us(n: int, rate_hz: float) -> int:
@@ -452,8 +451,8 @@ class SensorSuite:
     each sensor's schedule.
 
     ``period_us``: the simulation step, the HIL_SENSOR and IMU rate. The barometer,
-    magnetometer, airspeed sensor and GPS sample at their own ``rate_hz`` (each at most the
-    step rate, :func:`check_rates`), on simulated time: sample n is due at :func:`due_us`
+    magnetometer, airspeed sensor and GPS sample at their own ``rate_hz`` (capped at the
+    step rate, :func:`capped_rates`), on simulated time: sample n is due at :func:`due_us`
     (n, rate) and goes out in the first step at or after it; its ``fields_updated`` bits are
     set in that step's HIL_SENSOR only, and the frames between hold its last value
     (:func:`hold_slow`). A GPS fix describes the state ``round(latency / period)`` steps
@@ -462,10 +461,9 @@ class SensorSuite:
     """
 
     def __init__(self, params: SensorParams, period_us: int, geo: np.ndarray, x0: np.ndarray) -> None:
-        self.params = params
-        self.ps = params.to_array()
         self.period_us = int(period_us)
-        check_rates(params, 1e6 / self.period_us)
+        self.params = params = capped_rates(params, 1e6 / self.period_us)
+        self.ps = params.to_array()
         self.latency_steps = int(round(params.gps.latency_s * 1e6 / self.period_us))
         self.geo = np.asarray(geo, dtype=np.float64)
         bias_rng, imu_rng, gps_rng = (np.random.default_rng(s)
@@ -523,6 +521,6 @@ class SensorSuite:
 
 
 __all__ = ["SensorParams", "ImuParams", "BaroParams", "MagParams", "GpsParams", "AirspeedParams",
-           "SensorSuite", "sensor_sample", "check_rates", "due_us", "hold_slow", "sensor_row_into",
+           "SensorSuite", "sensor_sample", "capped_rates", "due_us", "hold_slow", "sensor_row_into",
            "gps_fix", "gps_truth", "sense_step", "field_body",
            "isa_pressure_pa", "isa_altitude_m", "isa_temperature_k", "isa_density_kg_m3"]

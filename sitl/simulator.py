@@ -203,36 +203,34 @@ def diverged(x: np.ndarray, h_d: float) -> bool:
 class SimulatorCore:
     """Plant + clock + HIL_STATE (or HIL_SENSOR/HIL_GPS)/HIL_ACTUATOR_CONTROLS exchange, no I/O.
 
-    ``protocol``: :class:`sitl.link.hil.Protocol`. STATE sends the HIL_STATE of each step.
-    SENSORS sends the step's HIL_SENSOR (IMU new every step, the others at their own rates,
-    ``fields_updated`` saying what is new: :class:`sitl.sensors.SensorSuite`) and, when due, a
-    HIL_GPS before it (:meth:`frames`), recorded in ``sensor_rows`` (sensors.parquet); a step's
-    readings are drawn once (seeded), so a re-sent step sends the same bytes. ``sensors``:
-    the suite's parameters (default: the scenario's). Sequence numbers count the frames sent.
+    ``protocol``: :class:`sitl.link.hil.Protocol`. STATE sends the HIL_STATE of each step. SENSORS sends the
+    step's HIL_SENSOR (IMU new every step, the others at their own rates, ``fields_updated`` saying what is new:
+    :class:`sitl.sensors.SensorSuite`) and, when due, a HIL_GPS before it (:meth:`frames`), recorded in
+    ``sensor_rows`` (sensors.parquet); a step's readings are drawn once (seeded), so a re-sent step sends the
+    same bytes. ``sensors``: the suite's parameters (default: the scenario's). Sequence numbers count the frames
+    sent.
 
-    The shell's side (aioquic's): :meth:`start` when the link opens, :meth:`receive` for
-    each datagram, :meth:`handle_timer` at :meth:`get_timer`, and after each of them
-    :meth:`datagrams_to_send` drained onto the wire; ``now`` is the shell's clock [s]
-    (``pacing``: :class:`sitl.pacing.Pacing`, the re-send period and the real-time clock's
-    speed and catch-up). Lockstep: the reply for the current step (matched by time_usec)
-    flies the period at once and the next step's state is due; an unanswered state is
-    re-sent. Real time: :meth:`receive` takes the newest actuator (the first one starts the
-    clock); the tick (:meth:`handle_timer`) flies one period with the last actuator, a held
-    one when no new one came (:meth:`advance_holding`, the step itself, which a shell with
-    its own clock, a HITL board's, calls directly). :meth:`state_frame` / :meth:`frames`
-    read the current step's frames (in-memory loops feed them to an autopilot core
-    directly). Every refused datagram is counted in ``rejected`` under its
-    :class:`sitl.link.hil.Drop` kind; each actuator taken in ``replies``.
+    The shell's side (aioquic's): :meth:`start` when the link opens, :meth:`receive` for each datagram,
+    :meth:`handle_timer` at :meth:`get_timer`, and after each of them :meth:`datagrams_to_send` drained onto the
+    wire; ``now`` is the shell's clock [s] (``pacing``: :class:`sitl.pacing.Pacing`, the re-send period and the
+    real-time clock's speed and catch-up). Lockstep: the reply for the current step (matched by time_usec) flies
+    the period at once and the next step's state is due; an unanswered state is re-sent. Real time:
+    :meth:`receive` takes the newest actuator (the first one starts the clock); the tick (:meth:`handle_timer`)
+    flies one period with the last actuator, a held one when no new one came (:meth:`advance_holding`, the step
+    itself, which a shell with its own clock, a HITL board's, calls directly). :meth:`state_frame` /
+    :meth:`frames` read the current step's frames (in-memory loops feed them to an autopilot core directly).
+    Every refused datagram is counted in ``rejected`` under its :class:`sitl.link.hil.Drop` kind; each actuator
+    taken in ``replies``.
 
-    TIMESYNC (MAVLink time synchronisation, as PX4's simulator answers it): a request
-    (tc1 = 0) from the autopilot is answered at once with tc1 = the simulation clock [ns] and
-    ts1 echoed (real time: tc1 on the tick clock's continuous line, :meth:`sitl.pacing.Pacer.sim_ns`);
-    the answer waits in :meth:`datagrams_to_send`.
-    Answers change nothing else: a flight is the same to the bit with or without requests.
+    TIMESYNC (MAVLink time synchronisation, as PX4's simulator answers it): a request (tc1 = 0) from the
+    autopilot is answered at once with tc1 = the simulation clock [ns] and ts1 echoed (real time: tc1 on the
+    tick clock's continuous line, :meth:`sitl.pacing.Pacer.sim_ns`); the answer waits in
+    :meth:`datagrams_to_send`. Answers change nothing else: a flight is the same to the bit with or without
+    requests.
 
-    Control age: each period flown records ``t_k − time_usec`` of the actuator flown over it
-    [µs] in ``control_age_us`` (a held actuator keeps ageing; lockstep: 0 by construction);
-    :meth:`control_age_report` summarises it.
+    Control age: each period flown records ``t_k − time_usec`` of the actuator flown over it [µs] in
+    ``control_age_us`` (a held actuator keeps ageing; lockstep: 0 by construction); :meth:`control_age_report`
+    summarises it.
     """
 
     def __init__(self, sc: Scenario, h_max_s: float = H_MAX_S, sysid: int = hil.SIM_SYSID,
@@ -258,9 +256,7 @@ class SimulatorCore:
         self.k = 0
         self.seq = 0
         self.u = np.array([0.0, sc.delta2_rad, sc.delta3_rad, sc.throttle])
-        # the history rows, committed as they are written; a shell that streams them to disk
-        # gives them back (:meth:`release`), so its memory stays flat on a long flight
-        self.store = hc.RowStore(self.steps, hc.N_SIM)
+        self.store = hc.RowStore(self.steps, hc.N_SIM)   # rows committed as written, given back once streamed
         self.history = self.store.rows
         self.rejected: Counter = Counter()   # refused datagrams per Drop kind (the autopilot core's shape)
         self.replies = 0
@@ -279,16 +275,14 @@ class SimulatorCore:
         self._send_due = False           # the current step's frames are to be sent (drained)
         self.pacer = Pacer(self.period_us, pacing or Pacing(), lockstep)   # when to wake (sitl.pacing)
         self.gaps = PeerGaps(self.period_us)   # real time: silences of the autopilot flown through
-        # age of the actuator flown over each period [µs]; lockstep flies the reply to its own
-        # state, so 0 without a write per step; real time: NaN until an actuator is flown
+        # age of the actuator flown each period [µs]: lockstep 0 by construction; real time NaN until one flies
         self.control_age_us = np.zeros(self.steps) if lockstep else np.full(self.steps, np.nan)
         self.suite: SensorSuite | None = None   # sensors mode: the sensor models, their state
         self.failures: SensorFailures | None = None
         if self.protocol is hil.Protocol.SENSORS:
             self.suite = SensorSuite(sensors if sensors is not None else sc.sensors, self.period_us,
                                      self.geo, self.x)
-            # failures (sitl.sensor_failures): a step with one in force is sensed in Python
-            self.failures = SensorFailures(sc.failures, self.suite.params.seed)
+            self.failures = SensorFailures(sc.failures, self.suite.params.seed)   # a step with one: sensed in Python
             self.sensor_store = hc.RowStore(self.steps + 1, hc.N_SENSOR_COLUMNS)
             self.sensor_rows = self.sensor_store.rows
             self._buf_gps = np.empty(hil.FRAME_MAX, np.uint8)

@@ -92,18 +92,33 @@ def test_rates_at_the_step_rate_are_the_sensors_of_before():
     np.testing.assert_array_equal(imu_f[baro_new, hil.IMU_P_ABS_PA], imu_d[baro_new, hil.IMU_P_ABS_PA])
 
 
-def test_a_rate_above_the_step_rate_is_refused():
-    sp = SensorParams()
-    with pytest.raises(ParameterError, match="sensors.baro.rate_hz = 50 Hz exceeds the step rate 40 Hz"):
-        SensorSuite(sp, 25000, GEO, _x())
+def test_a_rate_above_the_step_rate_is_every_step_and_one_below_10_hz_is_refused():
+    """At 40 Hz (25 ms steps) the 50 Hz barometer, 75 Hz magnetometer and 100 Hz airspeed
+    sensor are new in every HIL_SENSOR (one a step carries at most one sample of each); the
+    10 Hz GPS keeps its rate."""
+    suite = SensorSuite(SensorParams(), 25000, GEO, _x())
+    assert (suite.params.baro.rate_hz, suite.params.mag.rate_hz, suite.params.airspeed.rate_hz) == (40.0,) * 3
+    assert suite.params.gps.rate_hz == 10.0
+    imu, fixes = _samples(SensorParams(), 25000, 81)
+    assert (imu[1:, hil.IMU_FIELDS] == hil.UPDATED_ALL).all()
+    assert [k for k, g in enumerate(fixes) if g is not None] == list(range(0, 81, 4))
     with pytest.raises(ParameterError, match="outside"):
-        sp.baro.replace(rate_hz=5.0)  # below 10 Hz: the health monitor's 0.2 s timeout
+        SensorParams().baro.replace(rate_hz=5.0)  # below 10 Hz: the health monitor's 0.2 s timeout
+
+
+def test_a_flight_slower_than_its_sensors_flies(tmp_path, env):
+    """``fly --rate 80`` in sensors mode: below the airspeed sensor's 100 Hz, not an error (the
+    airspeed sensor is new every step; 50 Hz is too slow for the paper's law even from HIL_STATE)."""
+    r = subprocess.run(cli("fly", "--in-process", "--protocol", "sensors", "--rate", "80", "--duration", "5",
+                           "--json", "--quiet", "--out", str(tmp_path / "run")),
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert not json.loads(r.stdout)["diverged"]
 
 
 @pytest.mark.parametrize(
     "text, msg",
     [
-        ("[sensors]\nbaro_rate_hz = 2000\n", "sensors.baro.rate_hz = 2000 Hz exceeds the step rate 1000 Hz"),
         ("[sensors]\nmag_rate_hz = 5\n", "sensors.mag"),
         ("[sensors]\nairspeed_rate_hz = 50\n[sensors.airspeed]\nrate_hz = 60\n", "give the rate once"),
         ("[sensors.gps]\nrate_hz = 1001\n", "sensors.gps"),
