@@ -15,10 +15,11 @@ flight ends (the peer never came back: the peer timeout ended the flight) is rep
 
 from __future__ import annotations
 
-#: Shortest silence reported as a gap [s of simulated time]: longer than any run of late
-#: replies on a loaded machine (a stall past ``max_catchup_s``, 20 ms, re-bases the clock
-#: instead of flying held periods), shorter than the autopilot's own stale-stream timeout (0.5 s).
-GAP_MIN_S = 0.1
+#: Shortest silence reported as a gap [s of simulated time]: longer than a run of late replies
+#: the simulator's own stalls make (a stall past ``max_catchup_s``, 20 ms, re-bases the clock
+#: instead of flying held periods), shorter than a restart onto the warm standby (58 ms measured
+#: on a quiet machine, 0.2 s at load 6-13) and the autopilot's stale-stream timeout (0.5 s).
+GAP_MIN_S = 0.03
 #: Gaps listed at most (the rest are counted): a flapping link cannot grow the report.
 GAPS_LISTED = 100
 

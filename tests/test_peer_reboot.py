@@ -36,18 +36,20 @@ def _sc(duration_s: float):
 
 
 def test_peer_gaps_record_silences_longer_than_the_minimum_and_one_left_open():
-    g = PeerGaps(1000)                       # 1 kHz: a gap is >= 100 periods between actuators taken
-    assert g.min_steps == round(GAP_MIN_S * 1000)
+    g = PeerGaps(1000)                       # 1 kHz: a gap is >= 30 periods between actuators taken
+    assert g.min_steps == round(GAP_MIN_S * 1000) == 30
     for k in range(50):                      # every period answered
         g.taken(k, 0)
-    g.taken(148, 98)                         # 99 periods on: not a gap
-    g.taken(400, 349)                        # 252 periods on, 251 of them held: a gap
-    rep = g.report(401, 349)
+    g.taken(78, 28)                          # 29 periods on: not a gap
+    for k in range(79, 149):                 # every period answered again
+        g.taken(k, 28)
+    g.taken(400, 279)                        # 252 periods on, 251 of them held: a gap
+    rep = g.report(401, 279)
     assert rep["peer_gaps_count"] == 1
     (gap,) = rep["peer_gaps"]
     assert gap == {"start_s": 0.148, "end_s": 0.4, "duration_s": pytest.approx(0.252), "held_steps": 251,
                    "open": False}
-    rep = g.report(900, 848)                 # silent since step 400 when the flight ended
+    rep = g.report(900, 778)                 # silent since step 400 when the flight ended
     assert rep["peer_gaps_count"] == 2 and rep["peer_gaps"][-1]["open"] is True
     assert rep["peer_gaps"][-1]["held_steps"] == 499
 
@@ -151,17 +153,19 @@ def test_an_autopilot_killed_mid_flight_and_restarted_by_the_launcher_re_engages
 
     status, s, err = _fly(tmp_path, "--duration", "40", "--kill-autopilot-at", "30", "--restart-autopilot", "1",
                           "--autopilot-standby")
-    assert "fault injection: killing itself with SIGKILL" in err and "autopilot back after" in err
+    assert "fault injection: killing itself with SIGKILL" in err and "autopilot back after" in err, err[-3000:]
     assert s["autopilot_lives"][0]["ended"] == "killed by SIGKILL" and s["autopilot_lives"][0]["restarted"]
-    (gap,) = s["peer_gaps"]
-    assert gap["start_s"] == pytest.approx(30.0, abs=0.01) and gap["duration_s"] > 0 and gap["held_steps"] > 0
+    # the restart's gap (58 ms on a quiet machine, 0.2 s at load 6-13); a loaded machine's own
+    # silences of the peer may be listed beside it
+    (gap,) = [g for g in s["peer_gaps"] if g["start_s"] == pytest.approx(30.0, abs=0.01)]
+    assert gap["duration_s"] > 0 and gap["held_steps"] > 0
     assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
     run = tmp_path / "run"
     assert (run / "autopilot-life-1" / "autopilot.arrows").exists()          # what the killed one flew
     assert not (run / "autopilot-life-1" / "autopilot_report.json").exists()   # killed: no report
     rep = json.loads((run / "sim_report.json").read_text())
-    assert rep["peer_gaps"][0]["held_steps"] == gap["held_steps"]
+    assert [g["held_steps"] for g in rep["peer_gaps"] if g["start_s"] == gap["start_s"]] == [gap["held_steps"]]
     _, sim = rundir.read_sim(run)
     _, ap, t_us = rundir.read_autopilot(run)          # both lives, joined by the launcher
     i_sim, i_ap = hc.pair_rows(len(sim), len(ap), t_us, 1000)
@@ -200,8 +204,8 @@ def test_a_serial_device_unplugged_and_plugged_back_is_reopened_and_the_flight_g
     assert "Traceback" not in err
     replug = s["relay_report"]["replugs"][0]
     assert replug["plugged_s"] - replug["unplugged_s"] >= 0.5
-    (gap,) = s["peer_gaps"]
-    assert gap["duration_s"] >= 0.45 and gap["held_steps"] > 0 and 28.0 < gap["start_s"] < 33.0
+    (gap,) = [g for g in s["peer_gaps"] if 28.0 < g["start_s"] < 33.0]   # the replug's (not a stall's)
+    assert gap["duration_s"] >= 0.45 and gap["held_steps"] > 0
     assert s["sim_report"]["serial"]["hung_up_times"] == 1
     assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
@@ -264,8 +268,8 @@ def test_an_autopilot_restarted_by_hand_with_the_same_key_is_taken_back_through_
     err = (tmp_path / "sim.err").read_text()
     rep = json.loads((tmp_path / "run" / "sim_report.json").read_text())
     assert "autopilot back after" in err, err[-3000:]
-    closed = [g for g in rep["peer_gaps"] if not g["open"]]
-    assert closed and closed[0]["duration_s"] > 0.2 and 1.5 < closed[0]["start_s"] < 6.0, rep["peer_gaps"]
+    closed = [g for g in rep["peer_gaps"] if not g["open"] and g["duration_s"] > 0.2]   # the restart's
+    assert closed and 1.5 < closed[0]["start_s"] < 6.0, rep["peer_gaps"]
     # taken back through the link guard: the same address, the same key, nothing refused
     assert rep["rejected"] == {} and rep["hil_link"]["peer"] == f"127.0.0.1:{port}", rep["rejected"]
     assert rep["replies"] > 0.5 * rep["steps"]

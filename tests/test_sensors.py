@@ -410,7 +410,7 @@ def test_sim_process_streams_sensors_over_udp_to_a_stand_in_autopilot(tmp_path, 
         ap.close()
     _, err = sim.communicate(timeout=60)
     assert sim.returncode == 0, err
-    assert "HIL_SENSOR each step and HIL_GPS at 5 Hz" in err
+    assert "HIL_SENSOR each step (baro 50, mag 75, airspeed 100 Hz) and HIL_GPS at 5 Hz" in err
     assert sensor_t == {k * 1000 for k in range(1000)}
     assert gps_t == {k * 200_000 for k in range(5)}
     report = json.loads((out / "sim_report.json").read_text())

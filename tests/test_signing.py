@@ -363,10 +363,10 @@ def key_file(tmp: Path, text: str) -> Path:
 
 @pytest.mark.e2e
 def test_mavproxy_without_the_key_is_ignored_with_signing_key_it_tunes_and_commands(tmp_path, procs, env):
-    from test_gcs_clients import MavProxy
+    from test_gcs_clients import mavproxy
 
     port = launcher.free_udp_port()
-    mp = MavProxy(tmp_path, port, procs, env)
+    mp = mavproxy(tmp_path, port, procs, env)
     out = tmp_path / "run"
     ap_env = dict(env, **{sgn.KEY_ENV: PASSPHRASE})            # the passphrase MAVProxy is given
     err = open(tmp_path / "ap.err", "wb")
