@@ -125,7 +125,10 @@ def test_px4_and_ours_side_by_side(ours, tmp_path, env):
     assert px4["mavproxy"]["tlog"]["HEARTBEAT"]["autopilot"] == 12 and \
         ours["mavproxy"]["tlog"]["HEARTBEAT"]["autopilot"] == 0        # MAV_AUTOPILOT_PX4 vs GENERIC
     assert "LOITER" in px4["mavproxy"]["modes"] and "FBWA" in ours["mavproxy"]["modes"]   # MAVProxy's tables
-    assert tel(px4, "battery")["last"]["remaining_percent"] == 100.0 and \
+    # PX4 SITL's battery simulator drains while armed (SIM_BAT_DRAIN 60 s, floor SIM_BAT_MIN_PCT 50:
+    # src/modules/simulation/battery_simulator/BatterySimulator.cpp), so its reading depends on how
+    # long the probe has been armed (98 % on a loaded machine); ours has no battery at all
+    assert 50.0 <= tel(px4, "battery")["last"]["remaining_percent"] <= 100.0 and \
         tel(ours, "battery")["last"]["remaining_percent"] == -1.0        # no battery in our plant
     assert tel(px4, "unix_epoch_time")["n"] > 0 and tel(ours, "unix_epoch_time")["n"] == 0   # SYSTEM_TIME
     assert tel(px4, "health")["last"]["is_magnetometer_calibration_ok"] and \
