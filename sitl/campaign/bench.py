@@ -8,17 +8,8 @@ import tempfile
 
 from sitl.campaign.executors import _warm_up
 from sitl.campaign.expansion import plan
-from sitl.campaign.runner import run_campaign
+from sitl.campaign.runner import _cpu_seconds, run_campaign
 from sitl.campaign.spec import load_campaign
-
-
-def _cpu_seconds() -> float:
-    try:
-        import resource
-    except ImportError:  # pragma: no cover - not POSIX
-        return float("nan")
-    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
-                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def bench(n_flights: int = 12, worker_counts=(1, 2), duration_s: float | None = None, repeat: int = 1) -> dict:

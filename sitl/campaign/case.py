@@ -141,11 +141,13 @@ def fly_case(spec: CaseSpec) -> dict:
     """Fly one case (in a worker). Never raises for the case's own failures: they are rows."""
     from telemetry import metrics as tm
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res: dict = {"case_id": spec.case.case_id, "index": spec.case.index, "metrics": {}, "envelope": None,
                  "error": None, "histories": None, "code_digest": code_digest()}
     sim = ap = None
     extra: dict = {}
+    metrics = None      # the compiled path's, computed once by fly_compiled on the same arrays
+    parts: dict = {}    # where the worker's time went [s]: res["timing"], summed by the runner
     try:
         sc, params = build_case(spec.scenario_doc, spec.case.factors, f"<case {spec.case.case_id}>")
         if is_px4(spec.case.factors):
@@ -162,12 +164,20 @@ def fly_case(spec: CaseSpec) -> dict:
 
             r = fly_compiled(sc, params)
             sim, ap, div = r.sim, r.ap, bool(r.metrics["diverged"])
+            metrics = dict(r.metrics)       # the loop's two histories have one length: no cut below
+            parts["loop_cpu_s"], parts["loop_wall_s"] = r.cpu_seconds, r.wall_seconds
+        c1 = time.process_time()
+        parts["fly_cpu_s"] = c1 - c0
         n = min(len(sim), len(ap))
         sim, ap = sim[:n], ap[:n]
-        res["metrics"] = tm.compute(sim, ap, div, sc.duration_s, sc.disturbances.pulse_start_s)
+        if metrics is None:
+            metrics = tm.compute(sim, ap, div, sc.duration_s, sc.disturbances.pulse_start_s)
+        res["metrics"] = metrics
         res["metrics"].update(tm.pulse_metrics(sim, ap, sc.disturbances.pulse_start_s))
         res["metrics"].update(extra)
+        c2 = time.process_time()
         res["envelope"] = envelope(sim, ap, spec.bucket_s)
+        parts["metrics_cpu_s"], parts["envelope_cpu_s"] = c2 - c1, time.process_time() - c2
         res["status"] = Status.DIVERGED.value if div else Status.OK.value
     except Exception as exc:  # noqa: BLE001 - a failing case is a result of the campaign, not its end
         tb = traceback.format_exception(type(exc), exc, exc.__traceback__)
@@ -182,6 +192,8 @@ def fly_case(spec: CaseSpec) -> dict:
         else:
             res["histories"] = (sim, ap)
     res["wall_seconds"] = time.perf_counter() - t0
+    parts["cpu_s"] = time.process_time() - c0
+    res["timing"] = parts
     return res
 
 

@@ -12,15 +12,30 @@ from concurrent.futures import as_completed as _futures_as_completed
 from concurrent.futures import wait as _futures_wait
 from typing import Any
 
-from sitl.campaign.spec import CampaignError
+from sitl.campaign.spec import CampaignError, Mode
 
 
-def _warm_up() -> None:
-    """Compile (or load from the disk cache) the flight kernels in this process."""
+def _warm_up(specs=()) -> None:
+    """Compile (or load from the disk cache) the flight kernels in this process: the paper
+    law's compiled loop, and that of every other law the in-process cases ``specs``
+    (:class:`~sitl.campaign.case.CaseSpec`) fly, so forked workers inherit them instead of
+    each compiling its own (on a cold cache, both at once)."""
     from sitl import scenario
+    from sitl.campaign.expansion import build_case, is_px4
     from sitl.flight.in_process import fly_compiled
 
     fly_compiled(dataclasses.replace(scenario.load(), duration_s=0.01))
+    seen = {"eso"}
+    for s in specs:
+        law = s.case.factors.get("controller", "eso")
+        if law in seen or is_px4(s.case.factors) or s.mode != Mode.IN_PROCESS.value or s.protocol != "state":
+            continue
+        seen.add(law)
+        try:
+            sc, params = build_case(s.scenario_doc, s.case.factors, f"<case {s.case.case_id}>")
+            fly_compiled(dataclasses.replace(sc, duration_s=0.01), params)
+        except Exception:  # noqa: BLE001 - the case itself will report what is wrong, as a row
+            pass
 
 
 #: A stopping campaign waits this long for the flights its workers were flying to end [s]:
@@ -101,12 +116,12 @@ class SerialExecutor:
 class PoolExecutor(SerialExecutor):
     """Local worker processes (fork after the parent's warm-up where the OS has fork)."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, specs=()) -> None:
         import multiprocessing as mp
 
         fork = "fork" in mp.get_all_start_methods()
         if fork:
-            _warm_up()
+            _warm_up(specs)
         ctx = mp.get_context("fork" if fork else "spawn")
         self.stop_event = ctx.Event()
         self._workers: list = []

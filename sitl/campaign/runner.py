@@ -49,6 +49,16 @@ class CampaignProgress(Progress):
                 + f"  {rate:.1f} flights/min  ETA {eta:.0f} s" * bool(rate) + f"  failed {self.failed}")
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and its reaped children (user + system) [s]; NaN off POSIX."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not POSIX
+        return float("nan")
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
 def default_out(c: Campaign) -> Path:
     return Path(f"campaign-{c.name}")
 
@@ -121,6 +131,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
             todo = todo[:max_cases]
         by_id = {k.case_id: k for k in cases}
         flown: list[str] = []
+        timing: dict = {}           # where the time went [s]: result["timing"] (docs/campaigns.md)
         stopped: list[str] = []       # cases whose flight the stop cut short (flown again on resume)
         interrupted = False
         progress_line = CampaignProgress(c.name, len(done) + len(todo), resumed) if progress else None
@@ -147,6 +158,8 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
             if row["status"] != Status.ERROR.value:
                 done[case.case_id] = row
             flown.append(case.case_id)
+            for k, v in (res.get("timing") or {}).items():
+                timing[f"flights_{k}"] = timing.get(f"flights_{k}", 0.0) + v
             if progress_line:
                 progress_line.case_done(row["status"])
 
@@ -155,19 +168,21 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                     "error": f"{type(exc).__name__}: {exc}", "wall_seconds": 0.0, "code_digest": code_digest()}
 
         executor = None
+        cpu0 = _cpu_seconds()
         try:
             if todo:
+                local = not scheduler
+                specs = {k.case_id: CaseSpec(k, c.scenario_doc, c.mode.value, c.bucket_s, hist.value,
+                                             str(out / "histories") if local else None, c.protocol,
+                                             px4_dir) for k in todo}
                 if scheduler:
                     executor = DaskExecutor(scheduler)
                 else:
                     n = workers or os.cpu_count() or 1
                     n = min(n, len(todo))
-                    executor = SerialExecutor() if n == 1 else PoolExecutor(n)
+                    executor = SerialExecutor() if n == 1 else PoolExecutor(n, specs.values())
                 (out / "histories").mkdir(exist_ok=True)
-                local = not scheduler
-                specs = {k.case_id: CaseSpec(k, c.scenario_doc, c.mode.value, c.bucket_s, hist.value,
-                                             str(out / "histories") if local else None, c.protocol,
-                                             px4_dir) for k in todo}
+                timing["start_cpu_s"] = _cpu_seconds() - cpu0     # imports done before; warm-up, fork
                 t0 = time.perf_counter()
                 futs = {executor.submit(fly_case, s): by_id[cid] for cid, s in specs.items()}
                 try:
@@ -198,6 +213,7 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
             if progress_line:
                 progress_line.close()
         flying_s = time.perf_counter() - t0
+        timing["flying_cpu_s"] = _cpu_seconds() - cpu0 - timing.get("start_cpu_s", 0.0)   # pool reaped by now
         rows = [done[k.case_id] for k in all_cases if k.case_id in done]
         tables = store.write_table(rows)
         counts = {s.value: sum(1 for r in rows if r["status"] == s.value) for s in Status}
@@ -222,13 +238,16 @@ def run_campaign(c: Campaign, out_dir: str | Path | None = None, *, workers: int
                   "resumed_from_other_code": stale, "code_digest": code_digest(),
                   "dropped_torn_line": store.dropped_torn_line,
                   "tables": {k: str(v) for k, v in tables.items()}}
+        result["timing"] = timing
         if report and not interrupted and rows:
             from telemetry import campaign_report
 
+            r0, rc0 = time.perf_counter(), _cpu_seconds()
             rep = campaign_report.make_report(rows, store.read_envelope, out / "report",
                                               title=f"Campaign {c.name}", description=c.description,
                                               pulse=_pulse(c.scenario_doc, cases))
             result["report"] = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v])
                                 for k, v in rep.items() if k != "summary"}
             result["summary"] = rep["summary"]
+            timing["report_wall_s"], timing["report_cpu_s"] = time.perf_counter() - r0, _cpu_seconds() - rc0
     return result

@@ -55,6 +55,7 @@ class FlightResult:
     protocol: str = hil.Protocol.STATE.value   # what the autopilot flew from
     failures: dict | None = None   # sensors mode: failures injected and what the INS detected (failures.json)
     sensors: np.ndarray | None = None   # sensors mode: every HIL_SENSOR sent (sitl.history.SENSOR_COLUMNS)
+    cpu_seconds: float | None = None    # fly_compiled: this process's CPU time in the loop [s]
 
     def summary(self) -> dict:
         m = dict(self.metrics)
@@ -88,12 +89,12 @@ def fly_compiled(sc: Scenario, params: ControllerParams | None = None, wire: boo
     pc = params.flatten(period_s)
     cmap = hil.ChannelMap().to_array()
     u_fixed = np.array([sc.delta2_rad, sc.delta3_rad, sc.throttle])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sim, ap, diverged = run(pc, p, pn, w, x0, sc.command_array(), geo, cmap,
                              u_fixed, sc.period_us, sc.steps, h_max_s, wire)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     metrics = tm.compute(sim, ap, bool(diverged), sc.duration_s, sc.disturbances.pulse_start_s)
-    return FlightResult(sc, params, sim, ap, metrics, wall)
+    return FlightResult(sc, params, sim, ap, metrics, wall, cpu_seconds=cpu)
 
 
 def fly(sc: Scenario, params: ControllerParams | None = None, h_max_s: float = H_MAX_S,
