@@ -147,7 +147,7 @@ class INSParams(ParamBlock):
     gps_vel_noise: float = param(0.1, 1e-3, 10.0, "m/s", "GPS velocity noise", "INS_GPS_VEL_NSE")
     gps_delay_s: float = param(0.1, 0.0, 0.25, "s", "GPS fix age at arrival", "INS_GPS_DELAY")
     q_lpf_rad_s: float = param(0.0, 0.0, 1e4, "rad/s", "pitch-rate output low-pass (0: none)", "INS_Q_LPF")
-    f_lpf_rad_s: float = param(0.0, 0.0, 1e4, "rad/s", "specific-force output low-pass (0: none)", "INS_F_LPF")
+    f_lpf_rad_s: float = param(94.0, 0.0, 1e4, "rad/s", "specific-force output low-pass (0: none; default derived: autopilot/noise_budget.py)", "INS_F_LPF")
 
 
 (P_GYR_NSD, P_ACC_NSD, P_GYR_BRW, P_ACC_BRW, P_GYR_B_SD0, P_ACC_B_SD0, P_TH_SD0, P_VEL_SD0,
