@@ -49,16 +49,18 @@ nominal airspeed), the GPS horizontal position (nothing longitudinal depends on 
 Output, the :mod:`autopilot.estimator` measurement [h, v_n, v_e, v_d, θ, q, f_x, f_z]:
 the filter's h and v (v_h split along the GPS course), θ, the bias-corrected gyro (through
 a first-order low-pass at ``INS_Q_LPF``, default none) and the bias-corrected specific
-force (low-pass ``INS_F_LPF``, default none). The law differentiates its estimates through
-the FTCD chain (Eqs. (16), (23), (29)), so sensor noise reaches the elevator at full
-bandwidth: over the paper flight from MPU-6000-class sensors the elevator travels 1017°
-(34° from HIL_STATE), almost all of it the accelerometer's 400 µg/√Hz through the
-estimator's μ̇ path (accelerometer noise alone: 1003°). Measured: INS_Q_LPF 100 rad/s
-1012°, 300 rad/s 1017° (the gyro's noise reaches the law through θ̂ = ∫ q, not through q);
-INS_F_LPF 100 rad/s 260° (251° with INS_Q_LPF 100), tracking unchanged; it stays off by
-default because its lag adds to the estimator's 200 rad/s accelerometer low-pass, whose
-lag at 60 rad/s let 40 of the 64 corners diverge (autopilot/estimator.py), and with an
-interim noise model INS_Q_LPF 100 + INS_F_LPF 100 diverged at 0.85 s.
+force through a first-order low-pass at ``INS_F_LPF`` = 94 rad/s. The law differentiates
+its estimates through the FTCD chain (Eqs. (16), (23), (29)), so unfiltered the
+accelerometer's 400 µg/√Hz reaches the elevator through the estimator's μ̇ path: 1016°
+of travel over the paper flight (34° from HIL_STATE; accelerometer noise alone 1003°;
+INS_Q_LPF does not help, 100 rad/s: 1012°, the gyro's noise reaches the law through
+θ̂ = ∫ q). The cutoff is derived, not tuned (:mod:`autopilot.noise_budget`): the noise
+carried through the linearised estimator and law predicts the TV (1228° unfiltered at
+1 kHz, 406° at 250 Hz; flown 1003°, 405°), and 94 rad/s is the highest cutoff that leaves
+2/3 of the paper's 300° to the noise; with the estimator's 200 rad/s pair it lags
+28.1° at the μ loop's 24 rad/s crossover (27.4° held all 64 corners, 43.9° lost 40).
+Flown: TV 242°, max |e| and after 20 s unchanged (docs/results.md). State mode never runs
+the INS, so HIL_STATE flights are untouched.
 
 Initial alignment (first IMU sample): h from the barometer, θ = atan2(f_x, −f_z) (the
 specific force taken as gravity: an error of a_n / g under a normal acceleration a_n),
@@ -147,7 +149,7 @@ class INSParams(ParamBlock):
     gps_vel_noise: float = param(0.1, 1e-3, 10.0, "m/s", "GPS velocity noise", "INS_GPS_VEL_NSE")
     gps_delay_s: float = param(0.1, 0.0, 0.25, "s", "GPS fix age at arrival", "INS_GPS_DELAY")
     q_lpf_rad_s: float = param(0.0, 0.0, 1e4, "rad/s", "pitch-rate output low-pass (0: none)", "INS_Q_LPF")
-    f_lpf_rad_s: float = param(94.0, 0.0, 1e4, "rad/s", "specific-force output low-pass (0: none; default derived: autopilot/noise_budget.py)", "INS_F_LPF")
+    f_lpf_rad_s: float = param(94.0, 0.0, 1e4, "rad/s", "specific-force low-pass (0: none; noise_budget)", "INS_F_LPF")
 
 
 (P_GYR_NSD, P_ACC_NSD, P_GYR_BRW, P_ACC_BRW, P_GYR_B_SD0, P_ACC_B_SD0, P_TH_SD0, P_VEL_SD0,

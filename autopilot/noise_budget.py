@@ -57,8 +57,13 @@ def _lp(omega_rad_s: float, period_s: float, z1: np.ndarray) -> np.ndarray:
     return a / (1.0 - (1.0 - a) * z1)
 
 
-def elevator_tv_deg(f_lpf_rad_s: float, rate_hz: float = 1000.0, duration_s: float = 100.0,
-                    accel_noise: float | None = None, n_grid: int = 100_000) -> float:
+def elevator_tv_deg(
+    f_lpf_rad_s: float,
+    rate_hz: float = 1000.0,
+    duration_s: float = 100.0,
+    accel_noise: float | None = None,
+    n_grid: int = 100_000,
+) -> float:
     """Predicted elevator total variation [deg] from the accelerometer's white noise alone
     over ``duration_s`` at ``rate_hz``, the INS low-pass at ``f_lpf_rad_s`` (0: none),
     the default law, ESO, estimator and nominal aircraft (module docstring).
@@ -68,12 +73,12 @@ def elevator_tv_deg(f_lpf_rad_s: float, rate_hz: float = 1000.0, duration_s: flo
     T = 1.0 / rate_hz
     v = ac.V_m_s
     _, phi2, _, phi4 = control_model(ac.to_array(), 0.0, 0.0, 0.0)
-    g2 = law.k2 + 0.5 * v + 0.5 + phi2 * phi2 / (4.0 * law.lambda1 ** 2)
-    l1, l2 = eso.w1 / eso.s2, eso.w3 / eso.s2 ** 2
+    g2 = law.k2 + 0.5 * v + 0.5 + phi2 * phi2 / (4.0 * law.lambda1**2)
+    l1, l2 = eso.w1 / eso.s2, eso.w3 / eso.s2**2
     w = np.linspace(math.pi / n_grid, math.pi, n_grid)
     z1 = np.exp(-1j * w)
-    s = (1.0 - z1) / T                            # backward difference
-    integ = T * (1.0 + z1) / (2.0 * (1.0 - z1))   # trapezoid
+    s = (1.0 - z1) / T  # backward difference
+    integ = T * (1.0 + z1) / (2.0 * (1.0 - z1))  # trapezoid
     h = _lp(est.omega_a, T, z1) ** 2
     if f_lpf_rad_s > 0.0:
         h = h * _lp(f_lpf_rad_s, T, z1)
@@ -81,7 +86,7 @@ def elevator_tv_deg(f_lpf_rad_s: float, rate_hz: float = 1000.0, duration_s: flo
     mu_r = -(law.k1 / v + 0.5) * v * nu * integ
     d_mu = l2 * (s + phi2) * nu / (s * s + l1 * s + l2)
     th_r = (-g2 * (nu - mu_r) + phi2 * nu - d_mu + s * mu_r) / phi2
-    delta = (s + law.k4 + 1.0) * (s + law.k3 + law.lambda1 ** 2 + 1.0) * th_r / phi4
+    delta = (s + law.k4 + 1.0) * (s + law.k3 + law.lambda1**2 + 1.0) * th_r / phi4
     n = nd * math.sqrt(rate_hz) / v
     var = n * n * np.trapezoid(np.abs((1.0 - z1) * delta) ** 2, w) / math.pi
     return math.degrees(duration_s * rate_hz * math.sqrt(2.0 / math.pi) * math.sqrt(var))
@@ -91,7 +96,7 @@ def crossover_rad_s() -> float:
     """The μ loop's gain G2 of Eq. (16) [rad/s], its crossover."""
     law, v = LawParams(), AircraftParams().V_m_s
     _, phi2, _, _ = control_model(AircraftParams().to_array(), 0.0, 0.0, 0.0)
-    return law.k2 + 0.5 * v + 0.5 + phi2 * phi2 / (4.0 * law.lambda1 ** 2)
+    return law.k2 + 0.5 * v + 0.5 + phi2 * phi2 / (4.0 * law.lambda1**2)
 
 
 def lag_deg(f_lpf_rad_s: float) -> float:
@@ -101,8 +106,9 @@ def lag_deg(f_lpf_rad_s: float) -> float:
     return math.degrees(lag)
 
 
-def derived_f_lpf(rate_hz: float = 1000.0, budget_deg: float = NOISE_SHARE * PAPER_TV_DEG,
-                  accel_noise: float | None = None) -> float:
+def derived_f_lpf(
+    rate_hz: float = 1000.0, budget_deg: float = NOISE_SHARE * PAPER_TV_DEG, accel_noise: float | None = None
+) -> float:
     """The highest cutoff [rad/s] whose predicted noise TV is ``budget_deg`` (bisection on
     the log of ω; 0 when no filter is needed)."""
     if elevator_tv_deg(0.0, rate_hz, accel_noise=accel_noise) <= budget_deg:

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from autopilot import ins
+from autopilot import ins, noise_budget
 from sitl.aircraft import V_TRIM_M_S
 from sitl.link import hil
 from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
@@ -72,8 +72,9 @@ def sensors(traj, seed: int = 0, gyro_sd: float = 0.0, accel_sd: float = 0.0, ba
     return imu, gps
 
 
-#: The fixture's barometer has no lag unless a test adds one.
-NO_LAG = ins.INSParams(baro_tau_s=0.0)
+#: The fixture's barometer has no lag unless a test adds one; noiseless, the INS needs no
+#: specific-force low-pass (autopilot.noise_budget.derived_f_lpf of zero noise is 0).
+NO_LAG = ins.INSParams(baro_tau_s=0.0, f_lpf_rad_s=0.0)
 
 
 def run(imu, gps, p: ins.INSParams = NO_LAG):
@@ -217,10 +218,13 @@ def paper_flight(quiet: bool = False, params=None):
 
 def test_paper_flight_from_sensors_with_default_noise_is_in_the_band():
     """Section 5 flown from MPU-6000 / MS5611 / NEO-M8N-class sensors (sitl.sensors
-    defaults), in process, lockstep at 1 kHz: the paper's band."""
+    defaults), in process, lockstep at 1 kHz: the paper's band, and an elevator travel
+    within the paper's 300° (1016° without the INS's specific-force low-pass)."""
     m = paper_flight()
     assert not m["diverged"]
     assert m["max_abs_error_m"] < 0.5 and m["max_abs_error_after_20s_m"] < 0.2
+    # the derived INS_F_LPF keeps the elevator within the paper's own travel (issue 21 item 4)
+    assert m["elevator_total_variation_deg"] <= noise_budget.PAPER_TV_DEG
     assert m["est_h_rms_error_after_2s_m"] < 0.1 and m["est_theta_rms_error_after_2s_rad"] < 0.01
 
 
@@ -236,3 +240,24 @@ def test_paper_flight_from_noiseless_sensors_estimates_the_truth():
     assert m["est_theta_max_abs_error_after_2s_rad"] < 1e-3
     assert m["est_q_max_abs_error_after_2s_rad_s"] < 1e-3
     assert m["max_abs_error_m"] < 0.035 and m["max_abs_error_after_20s_m"] < 0.01
+
+
+# ----------------------------------------------------------------------------- the derived filter
+
+def test_default_specific_force_low_pass_is_the_derived_one():
+    """INS_F_LPF's default is autopilot.noise_budget's cutoff for the simulated sensors at the
+    default 1 kHz (change the noise figures, the law or the estimator and this says so)."""
+    assert ins.INSParams().f_lpf_rad_s == pytest.approx(noise_budget.derived_f_lpf(), abs=1.0)
+
+
+def test_noise_budget_prediction_behaves():
+    """The predicted TV is linear in the noise density, falls as the cutoff falls while the
+    lag grows; no noise needs no filter; a slower rate passes less noise (needs less filter)."""
+    tv = noise_budget.elevator_tv_deg
+    assert tv(100.0, accel_noise=2e-3) == pytest.approx(0.5 * tv(100.0, accel_noise=4e-3), rel=1e-9)
+    assert tv(0.0) > tv(300.0) > tv(100.0) > tv(50.0)
+    assert noise_budget.lag_deg(50.0) > noise_budget.lag_deg(100.0) > noise_budget.lag_deg(0.0)
+    assert noise_budget.derived_f_lpf(accel_noise=0.0) == 0.0
+    assert noise_budget.derived_f_lpf(250.0) > noise_budget.derived_f_lpf(1000.0)
+    budget = noise_budget.NOISE_SHARE * noise_budget.PAPER_TV_DEG
+    assert tv(noise_budget.derived_f_lpf()) == pytest.approx(budget, rel=0.02)
