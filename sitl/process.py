@@ -47,12 +47,14 @@ import dataclasses
 import functools
 import logging
 import math
+import os
 import signal
 import sys
 import time
 from pathlib import Path
 
 from sitl import history as hc
+from sitl import numba_cache
 from sitl.link import endpoints, hil
 from sitl.link.endpoints import RECV_SIZE, prepare_hil_guard
 from sitl.link.hil_link import HilLinkGuard
@@ -69,10 +71,10 @@ from telemetry import rundir
 
 log = logging.getLogger("saucer-sitl.sim")
 _clock = time.perf_counter
+#: A first run's compile of one flight's simulator kernels on 2 cores, roughly [s] (docs/first-run.md).
+COLD_COMPILE_S = "15-30"
 
 
-#: Before the first reply, how often the simulator says it is still waiting [s].
-STARTUP_NOTE_S = 10.0
 
 class SimulationFailed(RuntimeError):
     """The flight could not be completed (peer silent, …); exit status 1."""
@@ -128,7 +130,6 @@ class SimulatorShell(Reconnect):
         self.send_errors = 0
         self.last_progress_wall = 0.0
         self.waiting_logged = False
-        self.next_startup_note_s = 0.0   # before the first reply: when to say it is still waiting
         self.drift_s = float("nan")
         self.wall_s = float("nan")
         self.burst = BurstLog("sim")
@@ -313,18 +314,14 @@ class SimulatorShell(Reconnect):
                 break
             for line in self.burst.flush(time.monotonic()) + self.tx_burst.flush(time.monotonic()):
                 print(line, file=sys.stderr, flush=True)
-            if idle >= self.resend_s and not self.realtime:
-                # once per stall; before the first reply every STARTUP_NOTE_S (an autopilot's
-                # first run compiles its kernels for a minute or more: one line, not one a resend;
-                # the core re-sends the state, on its own timer)
-                due = self.core.k == 0 and idle >= self.next_startup_note_s
-                if not self.waiting_logged or due:
-                    first = " (an autopilot starting for the first time compiles its kernels first)" if due else ""
-                    print(f"sim: waiting for HIL_ACTUATOR_CONTROLS time_usec={self.core.t_us} from "
-                          f"{self.peer or self.ep} ({idle:.1f} s){first}", file=sys.stderr, flush=True)
-                    self.waiting_logged = True
-                    if due:
-                        self.next_startup_note_s = idle + STARTUP_NOTE_S
+            if idle >= self.resend_s and not self.realtime and not self.waiting_logged:
+                # one line, not one a re-send (the core re-sends the state on its own timer): a
+                # first run's autopilot compiles its kernels for a while and says so itself
+                first = (f" (an autopilot on its first run compiles its kernels first; giving up after "
+                         f"{self.startup_timeout_s:.0f} s)") if self.core.k == 0 else ""
+                print(f"sim: waiting for HIL_ACTUATOR_CONTROLS time_usec={self.core.t_us} from "
+                      f"{self.peer or self.ep}{first}", file=sys.stderr, flush=True)
+                self.waiting_logged = True
 
     # -- the core's timer -----------------------------------------------------------------
     def _rearm(self) -> None:
@@ -506,7 +503,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     pacing = Pacing(speed=speed, max_catchup_s=max_catchup_s, skip_superseded=ep.mode == "serial")
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
                          protocol=protocol, sensors=sensors, pacing=pacing)
-    warm_up(sc, protocol)
+    _compile_note(protocol, realtime)
+    warm_up(sc, protocol, lockstep=not realtime, serial=ep.mode == "serial")
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID,
@@ -562,18 +560,30 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     return status
 
 
-def warm_up(sc: Scenario, protocol: hil.Protocol = hil.Protocol.STATE) -> None:
+def warm_up(sc: Scenario, protocol: hil.Protocol = hil.Protocol.STATE, *, lockstep: bool | None = None,
+            serial: bool = True) -> None:
     """Compile the simulator's kernels before the link opens: one throwaway in-memory exchange
     (:func:`sitl.shell.warm_up_exchange`) against a fixed reply (the autopilot's kernels are
-    the autopilot process's to compile); in sensors mode its step paths too (lockstep and
-    real time)."""
-    warm_up_exchange(sc, held_controls_reply, held_controls_reply)
+    the autopilot process's to compile); in sensors mode its step paths too. ``lockstep``
+    True / False: that mode's paths only (None: both); ``serial`` False: not the serial
+    stream parser (a first run compiles only what its flight reaches)."""
+    warm_up_exchange(sc, held_controls_reply, held_controls_reply, lockstep=lockstep, serial=serial)
     if protocol is hil.Protocol.SENSORS:
-        sim = SimulatorCore(sc, protocol=protocol)
-        sim.receive(held_controls_reply(sim.state_frame()))
-        sim = SimulatorCore(sc, protocol=protocol, lockstep=False)
-        sim.receive(held_controls_reply(sim.state_frame()))
-        sim.advance_holding()
+        if lockstep is not False:
+            sim = SimulatorCore(sc, protocol=protocol)
+            sim.receive(held_controls_reply(sim.state_frame()))
+        if lockstep is not True:
+            sim = SimulatorCore(sc, protocol=protocol, lockstep=False)
+            sim.receive(held_controls_reply(sim.state_frame()))
+            sim.advance_holding()
+
+
+def _compile_note(protocol: hil.Protocol, realtime: bool) -> None:
+    """On a first run, one line: what compiles, that it happens once, where the cache is."""
+    if numba_cache.is_cold(source_dir=numba_cache.ROOT / "sitl"):
+        print(f"sim: first run of this code: compiling the simulator's kernels ({protocol.value} mode, "
+              f"{'real time' if realtime else 'lockstep'}), about {COLD_COMPILE_S} s on 2 cores, once: cached in "
+              f"{os.environ.get('NUMBA_CACHE_DIR')}", file=sys.stderr, flush=True)
 
 
 async def _run_with_signals(shell: SimulatorShell) -> None:

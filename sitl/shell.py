@@ -40,22 +40,27 @@ def held_controls_reply(state: bytes) -> bytes:
                                             hil.AUTOPILOT_SYSID, hil.AUTOPILOT_COMPID)
 
 
-def warm_up_exchange(sc: Scenario, lockstep_peer: Peer, realtime_peer: Peer) -> None:
+def warm_up_exchange(sc: Scenario, lockstep_peer: Peer, realtime_peer: Peer, *, lockstep: bool | None = None,
+                     serial: bool = True) -> None:
     """Compile (or load from the cache) the step paths of one throwaway in-memory exchange
     before the link opens: the simulator core in lockstep (the reply flown in the receive
     call) and in real time (flown on the tick, then a lost state: the peer's gap path), and
     the serial stream parser on a split frame. ``lockstep_peer`` / ``realtime_peer`` answer
-    the states (:func:`held_controls_reply`, or an autopilot core's ``receive``)."""
-    sim = SimulatorCore(sc)
-    sim.receive(lockstep_peer(sim.state_frame()))
-    sim = SimulatorCore(sc, lockstep=False)
-    sim.receive(realtime_peer(sim.state_frame()))
-    sim.advance_holding()
-    sim.advance_holding()                      # a lost state: the peer's gap path compiles
-    sim.receive(realtime_peer(sim.state_frame()))   # now too, not on the first loss mid-flight
-    frame, parser = sim.state_frame(), StreamParser()   # a serial link's parser: split, glued, noise
-    parser.feed(b"\xfd\x05\x00" + frame[:9])
-    parser.feed(frame[9:] + frame)
+    the states (:func:`held_controls_reply`, or an autopilot core's ``receive``).
+    ``lockstep`` True / False: that mode only (None: both); ``serial`` False: no parser."""
+    if lockstep is not False:
+        sim = SimulatorCore(sc)
+        sim.receive(lockstep_peer(sim.state_frame()))
+    if lockstep is not True:
+        sim = SimulatorCore(sc, lockstep=False)
+        sim.receive(realtime_peer(sim.state_frame()))
+        sim.advance_holding()
+        sim.advance_holding()                      # a lost state: the peer's gap path compiles
+        sim.receive(realtime_peer(sim.state_frame()))   # now too, not on the first loss mid-flight
+    if serial:
+        frame, parser = sim.state_frame(), StreamParser()   # a serial link's parser: split, glued, noise
+        parser.feed(b"\xfd\x05\x00" + frame[:9])
+        parser.feed(frame[9:] + frame)
 
 
 __all__ = ["Peer", "settle", "held_controls_reply", "warm_up_exchange"]

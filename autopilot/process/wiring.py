@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -20,6 +21,7 @@ from autopilot.process.durations import GcWatch
 from autopilot.process.numba_census import numba_overloads
 from autopilot.process.shell import AutopilotShell
 from autopilot.process.warmup import warm_up
+from sitl import numba_cache
 from sitl.link import endpoints, hil
 from sitl.link import signing as sgn
 from sitl.link.hil_link import HilLinkGuard
@@ -30,6 +32,8 @@ from telemetry import rundir
 #: PX4's defaults: QGroundControl listens on 14550, MAVSDK / API clients on 14540.
 DEFAULT_GCS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 _clock = time.perf_counter
+#: A first run's compile of one flight's autopilot kernels on 2 cores, roughly [s] (measured: docs/first-run.md).
+COLD_COMPILE_S = "30-60"
 
 
 def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_dir: str | None = None,
@@ -64,6 +68,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; real time blocks).
     """
     ep = endpoints.parse(hil_spec)
+    protocol = hil.Protocol(protocol)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
     endpoints.check_endpoint("autopilot: HIL link", ep, allow_remote)
     link = endpoints.open_link(ep) if ep.mode == "serial" else None   # a wrong device: exit 2 now
@@ -99,8 +104,15 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     t_warm = _clock()
     warm = (sc, params, station.config if station is not None else None)
     signed_gcs = station is not None and station.signing is not None
+    needs = {"lockstep": lockstep, "protocol": protocol, "serial": ep.mode == "serial",
+             "say": lambda line: print(f"autopilot: {line}", file=sys.stderr, flush=True)}
+    if numba_cache.is_cold():
+        print(f"autopilot: first run of this code: compiling the kernels this flight needs ({protocol.value} "
+              f"mode, {'lockstep' if lockstep else 'real time'}, {params.controller} law), about "
+              f"{COLD_COMPILE_S} s on 2 cores, once: cached in {os.environ.get('NUMBA_CACHE_DIR')} "
+              "(saucer-sitl warm compiles every choice ahead)", file=sys.stderr, flush=True)
     if standby_fd is not None:   # a warm spare: the slow part now, the files and sockets on the go
-        warm_up(*warm, signing=signed_gcs)
+        warm_up(*warm, signing=signed_gcs, **needs)
         print(f"autopilot: standby, warmed up in {_clock() - t_warm:.2f} s; waiting for the launcher's go",
               file=sys.stderr, flush=True)
         if not _wait_for_go(standby_fd):
@@ -124,7 +136,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         shell.hist = rundir.open_stream(out_dir, "autopilot")
         shell.hist_chunk_us = shell.hist_next_us = rundir.chunk_rows(sc.period_us) * sc.period_us
     if standby_fd is None:
-        warm_up(*warm, signing=signed_gcs)
+        warm_up(*warm, signing=signed_gcs, **needs)
     ready = numba_overloads()
     gc_watch = GcWatch()
     gc.callbacks.append(gc_watch)

@@ -435,10 +435,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         procs.append(p)
         names[p.pid] = name
         return p
-    if numba_cache.is_cold():
-        print(f"launcher: first run of this code: the numba kernels compile once (a minute or two on 2 cores) "
-              f"and are cached in {os.environ['NUMBA_CACHE_DIR']}; later flights start in seconds",
-              file=sys.stderr, flush=True)
+    # a first run: each process says what it compiles, once, and where the cache is
     lives = None
     if restart_autopilot is not None:
         from sitl.flight.restarts import AutopilotLives
