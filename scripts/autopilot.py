@@ -8,6 +8,7 @@ from scripts.common import (
     allow_remote_arg,
     controller_args,
     controller_params,
+    cpu_arg,
     hil_key,
     hil_link_args,
     load_scenario,
@@ -58,6 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
     hil_link_args(p, "states")
     wait_arg(p)
+    cpu_arg(p)
     allow_remote_arg(p)
     signing_args(p)
     telemetry_args(p)
@@ -74,7 +76,7 @@ def run_cli(args) -> int:
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,
                          tlog=not args.no_tlog, journal=not args.no_journal, crash_at_s=args.crash_at,
-                         standby_fd=args.standby_fd, wait=args.wait,
+                         standby_fd=args.standby_fd, wait=args.wait, cpu=args.cpu,
                          **gcs_options(args))
 
 

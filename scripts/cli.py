@@ -11,7 +11,21 @@ import argparse
 import os
 import sys
 
-from scripts import autopilot, bench, campaign, compare, export, faults, fly, gcs_probe, relay, replay, report, sim
+from scripts import (
+    autopilot,
+    bench,
+    campaign,
+    compare,
+    export,
+    faults,
+    fly,
+    gcs_probe,
+    relay,
+    replay,
+    report,
+    sim,
+    warm,
+)
 from scripts.common import EXIT_FAILED, EXIT_OK, EXIT_USAGE, UsageError  # noqa: F401  (the exit codes, re-exported)
 
 #: Every subcommand: (name, its module with ``add_arguments`` and ``run_cli``, one-line help).
@@ -28,6 +42,7 @@ SUBCOMMANDS = (
                        "(exit 1 names the first difference)"),
     ("export", export, "a run directory's histories as CSV files (--csv)"),
     ("relay", relay, "fault-injecting UDP relay: drop, delay, duplicate, reorder (seeded)"),
+    ("warm", warm, "compile the numba kernels ahead (CI, campaigns): one flight's choices, or --all"),
     ("gcs-probe", gcs_probe, "MAVSDK and MAVProxy probes against a vehicle (ours, PX4 SITL, or any UDP endpoint)"),
 )
 

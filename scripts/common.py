@@ -81,6 +81,13 @@ def signing_args(p: argparse.ArgumentParser) -> None:
                         "or set $SAUCER_SITL_SIGNING_KEY. Unsigned or wrongly signed messages are dropped")
 
 
+def cpu_arg(p: argparse.ArgumentParser) -> None:
+    """``--cpu N``: the launcher's placement, taken once the process has compiled its kernels."""
+    p.add_argument("--cpu", type=int, metavar="N",
+                   help="pin the process to CPU N once its kernels are compiled (saucer-sitl fly's placement: "
+                        "a first run's two compiles then use two CPUs, the lockstep flight one)")
+
+
 def wait_arg(p: argparse.ArgumentParser, launcher: bool = False) -> None:
     """``--wait block|spin|auto``: how a lockstep process waits for the other side's datagram
     (sitl/link/wait.py; docs/performance.md)."""

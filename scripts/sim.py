@@ -7,6 +7,7 @@ import argparse
 from scripts.common import (
     UsageError,
     allow_remote_arg,
+    cpu_arg,
     hil_key,
     hil_link_args,
     load_scenario,
@@ -51,6 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "autopilot can be told to accept this simulator only (--hil-peer)")
     hil_link_args(p, "actuators")
     wait_arg(p)
+    cpu_arg(p)
     allow_remote_arg(p)
     telemetry_args(p)
     board_args(p)
@@ -179,4 +181,4 @@ def run_cli(args) -> int:
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
                          local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate,
-                         tlog=not args.no_tlog, peer_timeout_s=args.peer_timeout, wait=args.wait)
+                         tlog=not args.no_tlog, peer_timeout_s=args.peer_timeout, wait=args.wait, cpu=args.cpu)

@@ -65,7 +65,7 @@ from sitl.link.wait import Spinner, Wait
 from sitl.pacing import Pacing
 from sitl.reconnect import PEER_TIMEOUT_S, REBIND_AFTER_S, Reconnect
 from sitl.scenario import Scenario
-from sitl.shell import held_controls_reply, settle, warm_up_exchange
+from sitl.shell import held_controls_reply, pin_to_cpu, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 
@@ -475,7 +475,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   hil_key: bytes | None = None, local_port: int = 0,
                   protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
                   tlog: bool = True, peer_timeout_s: float = PEER_TIMEOUT_S,
-                  wait: Wait | str = Wait.BLOCK) -> int:
+                  wait: Wait | str = Wait.BLOCK, cpu: int | None = None) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -489,7 +489,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     ``peer_timeout_s``: real time, the flight ends (status 1) after this long without an
     actuator, flying on held controls meanwhile; ``wait``: lockstep's waiting policy
     (:mod:`sitl.link.wait`; ``auto`` on its own: spin while it finds the replies,
-    :class:`sitl.link.wait.Spinner`)."""
+    :class:`sitl.link.wait.Spinner`); ``cpu``: pinned there once warmed up."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -505,6 +505,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                          protocol=protocol, sensors=sensors, pacing=pacing)
     _compile_note(protocol, realtime)
     warm_up(sc, protocol, lockstep=not realtime, serial=ep.mode == "serial")
+    pin_to_cpu(cpu)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID,

@@ -27,6 +27,7 @@ from sitl.link import signing as sgn
 from sitl.link.hil_link import HilLinkGuard
 from sitl.link.wait import Wait
 from sitl.scenario import Scenario
+from sitl.shell import pin_to_cpu
 from telemetry import rundir
 
 #: PX4's defaults: QGroundControl listens on 14550, MAVSDK / API clients on 14540.
@@ -45,7 +46,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   signing_key: tuple[bytes, str] | None = None, hil_peer: tuple[str, int] | None = None,
                   hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE,
                   tlog: bool = True, journal: bool = True, crash_at_s: float | None = None,
-                  standby_fd: int | None = None, wait: Wait | str = Wait.BLOCK) -> int:
+                  standby_fd: int | None = None, wait: Wait | str = Wait.BLOCK,
+                  cpu: int | None = None) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
     ``protocol``: what the HIL link carries (sensors: HIL_SENSOR answered through the INS,
@@ -65,7 +67,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     ``standby_fd``: a warm spare (``fly --autopilot-standby``): imports, kernels and warm-up
     done, it waits for one byte on this inherited pipe before it opens any file or socket,
     then flies as a restarted autopilot; end of file instead (the launcher is done): exit 0.
-    ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; real time blocks).
+    ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; real time blocks). ``cpu``: pin
+    the process there once warmed up (:func:`sitl.shell.pin_to_cpu`).
     """
     ep = endpoints.parse(hil_spec)
     protocol = hil.Protocol(protocol)
@@ -137,6 +140,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         shell.hist_chunk_us = shell.hist_next_us = rundir.chunk_rows(sc.period_us) * sc.period_us
     if standby_fd is None:
         warm_up(*warm, signing=signed_gcs, **needs)
+    pin_to_cpu(cpu)
     ready = numba_overloads()
     gc_watch = GcWatch()
     gc.callbacks.append(gc_watch)

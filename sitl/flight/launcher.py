@@ -423,6 +423,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     def start(name: str, cmd: list[str], env_: dict, signed: bool = True,
               keep_fds: tuple[int, ...] = (), cpu_: int | None = None) -> subprocess.Popen:
         fds: tuple[int, ...] = ()
+        if name != "relay" and can_pin and cpu_ is not None:   # pinned once compiled: a first run's
+            cmd, cpu_ = [*cmd, "--cpu", str(cpu_)], None         # two compiles on two CPUs, not one
         if key_hex is not None and signed:
             fds = (_key_pipe(key_hex),)
             cmd = [*cmd, "--hil-key-fd", str(fds[0])]
