@@ -56,18 +56,20 @@ def configure() -> None:
         numba.core.config.CACHE_DIR = str(path)
 
 
-def is_cold(path: str | None = None, source_dir: Path = ROOT / "autopilot") -> bool:
+def is_cold(path: str | None = None, source_dir: Path = ROOT / "autopilot", pattern: str = "*.nbi") -> bool:
     """True when the kernel cache (``path``, default the configured one) holds no compiled
     kernel of ``source_dir`` (the autopilot's, the most to compile) yet: its first run compiles
     them, a minute or more on 2 cores. numba keeps each source folder's kernels in a subfolder
     named after that folder's absolute path (``numba.core.caching._CacheLocator
-    .get_suitable_cache_subpath``), so another checkout's kernels do not count."""
+    .get_suitable_cache_subpath``), so another checkout's kernels do not count. ``pattern``: which
+    index files count (``simulator.*.nbi``: the simulator's own, not the link kernels the
+    autopilot process compiled into ``sitl/`` meanwhile)."""
     path = path or os.environ.get("NUMBA_CACHE_DIR")
     if not path:
         return False
     folder = source_dir.resolve()
     sub = Path(path) / f"{folder.name}_{hashlib.sha1(str(folder).encode()).hexdigest()}"
-    return not any(sub.glob("*.nbi"))
+    return not any(sub.glob(pattern))
 
 
 configure()

@@ -61,18 +61,17 @@ from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
 from sitl.link.serial_link import check_serial_rate
 from sitl.link.signing import Signing
-from sitl.link.wait import Spinner, Wait
+from sitl.link.wait import Spinner, Wait, pin_to_cpu
 from sitl.pacing import Pacing
 from sitl.reconnect import PEER_TIMEOUT_S, REBIND_AFTER_S, Reconnect
 from sitl.scenario import Scenario
-from sitl.shell import held_controls_reply, pin_to_cpu, settle, warm_up_exchange
+from sitl.shell import held_controls_reply, settle, warm_up_exchange
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 
 log = logging.getLogger("saucer-sitl.sim")
 _clock = time.perf_counter
-#: A first run's compile of one flight's simulator kernels on 2 cores, roughly [s] (docs/first-run.md).
-COLD_COMPILE_S = "15-30"
+COLD_COMPILE_S = "15-30"   # a first run's compile of a flight's kernels, 2 cores [s] (docs/first-run.md)
 
 
 
@@ -503,8 +502,10 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     pacing = Pacing(speed=speed, max_catchup_s=max_catchup_s, skip_superseded=ep.mode == "serial")
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
                          protocol=protocol, sensors=sensors, pacing=pacing)
-    _compile_note(protocol, realtime)
+    cold, t_warm = _compile_note(protocol, realtime), _clock()
     warm_up(sc, protocol, lockstep=not realtime, serial=ep.mode == "serial")
+    if cold:
+        print(f"sim: compiled in {_clock() - t_warm:.1f} s", file=sys.stderr, flush=True)
     pin_to_cpu(cpu)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
@@ -579,12 +580,15 @@ def warm_up(sc: Scenario, protocol: hil.Protocol = hil.Protocol.STATE, *, lockst
             sim.advance_holding()
 
 
-def _compile_note(protocol: hil.Protocol, realtime: bool) -> None:
-    """On a first run, one line: what compiles, that it happens once, where the cache is."""
-    if numba_cache.is_cold(source_dir=numba_cache.ROOT / "sitl"):
+def _compile_note(protocol: hil.Protocol, realtime: bool) -> bool:
+    """On a first run (True), one line: what compiles, once, where the cache is. The
+    simulator's own kernels tell (the autopilot compiles ``sitl/``'s link kernels too)."""
+    cold = numba_cache.is_cold(source_dir=numba_cache.ROOT / "sitl", pattern="simulator.*.nbi")
+    if cold:
         print(f"sim: first run of this code: compiling the simulator's kernels ({protocol.value} mode, "
               f"{'real time' if realtime else 'lockstep'}), about {COLD_COMPILE_S} s on 2 cores, once: cached in "
               f"{os.environ.get('NUMBA_CACHE_DIR')}", file=sys.stderr, flush=True)
+    return cold
 
 
 async def _run_with_signals(shell: SimulatorShell) -> None:

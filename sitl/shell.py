@@ -9,7 +9,6 @@ simulator side never imports the autopilot.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 
 import numpy as np
@@ -64,22 +63,4 @@ def warm_up_exchange(sc: Scenario, lockstep_peer: Peer, realtime_peer: Peer, *, 
         parser.feed(frame[9:] + frame)
 
 
-def pin_to_cpu(cpu: int | None) -> None:
-    """Pin every thread of this process to ``cpu`` (None: leave it): the launcher's lockstep
-    placement, taken after the warm-up so that a first run's two compiles use two CPUs
-    (pinned from the start, both compiled on one). Linux's affinity is per thread, hence
-    each task of ``/proc/self/task``; elsewhere the calling thread's."""
-    if cpu is None or not hasattr(os, "sched_setaffinity"):
-        return
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
-        try:
-            os.sched_setaffinity(tid, {cpu})
-        except OSError:   # a thread that ended meanwhile
-            pass
-
-
-__all__ = ["Peer", "settle", "held_controls_reply", "pin_to_cpu", "warm_up_exchange"]
+__all__ = ["Peer", "settle", "held_controls_reply", "warm_up_exchange"]

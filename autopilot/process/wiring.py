@@ -25,9 +25,8 @@ from sitl import numba_cache
 from sitl.link import endpoints, hil
 from sitl.link import signing as sgn
 from sitl.link.hil_link import HilLinkGuard
-from sitl.link.wait import Wait
+from sitl.link.wait import Wait, pin_to_cpu
 from sitl.scenario import Scenario
-from sitl.shell import pin_to_cpu
 from telemetry import rundir
 
 #: PX4's defaults: QGroundControl listens on 14550, MAVSDK / API clients on 14540.
@@ -68,7 +67,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     done, it waits for one byte on this inherited pipe before it opens any file or socket,
     then flies as a restarted autopilot; end of file instead (the launcher is done): exit 0.
     ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; real time blocks). ``cpu``: pin
-    the process there once warmed up (:func:`sitl.shell.pin_to_cpu`).
+    the process there once warmed up (:func:`sitl.link.wait.pin_to_cpu`).
     """
     ep = endpoints.parse(hil_spec)
     protocol = hil.Protocol(protocol)

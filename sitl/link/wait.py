@@ -20,6 +20,7 @@ bit-identical under either (tested).
 from __future__ import annotations
 
 import enum
+import os
 import time
 
 _clock = time.perf_counter
@@ -118,4 +119,22 @@ def parse_wait(value: str | Wait) -> Wait:
     return value if isinstance(value, Wait) else Wait(str(value).strip().lower())
 
 
-__all__ = ["ADAPT_WAITS", "SPIN_S", "SPIN_TURN_S", "Spinner", "Wait", "parse_wait"]
+def pin_to_cpu(cpu: int | None) -> None:
+    """Pin every thread of this process to ``cpu`` (None: leave it): the launcher's lockstep
+    placement, taken after the warm-up so that a first run's two compiles use two CPUs
+    (pinned from the start, both compiled on one). Linux's affinity is per thread, hence
+    each task of ``/proc/self/task``; elsewhere the calling thread's."""
+    if cpu is None or not hasattr(os, "sched_setaffinity"):
+        return
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, {cpu})
+        except OSError:   # a thread that ended meanwhile
+            pass
+
+
+__all__ = ["ADAPT_WAITS", "SPIN_S", "SPIN_TURN_S", "Spinner", "Wait", "parse_wait", "pin_to_cpu"]
