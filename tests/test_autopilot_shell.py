@@ -296,3 +296,50 @@ print(json.dumps({"late": sorted(k for k, n in process.numba_overloads().items()
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["periods"] == 2                 # the lead and the predictor ran ...
     assert out["late"] == []                   # ... and nothing compiled after the warm-up
+
+
+def test_a_lockstep_flights_own_warm_up_leaves_nothing_it_reaches_to_compile():
+    """A first run compiles only its flight's paths (lockstep, state mode, a UDP link): a
+    lockstep flight with a ground station, a gap (re-initialised, faded back) and a
+    parameter change compiles nothing after it."""
+    code = r'''
+import dataclasses, json
+from autopilot import ground_station as gs, process
+from autopilot.controller import ControllerParams
+from autopilot.core import AutopilotCore
+from sitl import scenario
+from sitl.link import hil
+from sitl.simulator import SimulatorCore
+from pymavlink.dialects.v20 import common as mav
+sc = dataclasses.replace(scenario.load(), duration_s=1.0)
+params = ControllerParams()
+process.warm_up(sc, params, gs.GcsConfig(), lockstep=True, protocol=hil.Protocol.STATE, serial=False)
+from sitl.process import warm_up as warm_up_simulator
+warm_up_simulator(sc, lockstep=True, serial=False)
+ready = process.numba_overloads()
+station = gs.GroundStation(params, gs.GcsConfig())
+station.add_link("a", ("127.0.0.1", 9))
+client = mav.MAVLink(None, srcSystem=250, srcComponent=1)
+core, sim = AutopilotCore(params, sc), SimulatorCore(sc)
+msgs = [mav.MAVLink_param_request_list_message(1, 1), mav.MAVLink_param_set_message(1, 1, b"BS_K3", 8.5, 9)]
+for k in range(sc.steps):
+    frame = sim.state_frame()
+    if k == 500:     # a restarted autopilot joins the flight in progress: re-initialised, faded
+        core = AutopilotCore(params, sc)
+    sim.receive(core.receive(frame, k * 1e-3))
+    if k % 100 == 0:
+        snap = core.snapshot(k * 1e-3)
+        station.receive_datagram(0, bytes(msgs[(k // 100) % 2].pack(client)), ("127.0.0.1", 9), k * 1e-3, snap)
+        station.handle_timer(k * 1e-3, snap)
+        while (ev := station.next_event()) is not None:
+            if isinstance(ev, gs.ParamsChanged):
+                core.set_params(ev.params)
+        station.datagrams_to_send()
+print(json.dumps({"late": sorted(k for k, n in process.numba_overloads().items() if n > ready.get(k, 0)),
+                  "reinits": core.reinits, "steps": sim.k}))
+'''
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["steps"] == 1000 and out["reinits"] >= 1    # the paths ...
+    assert out["late"] == []                                # ... and none compiled after the warm-up

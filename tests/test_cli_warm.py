@@ -18,8 +18,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "scripts.cli", *argv], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "scripts.cli", *argv], cwd=REPO, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_warm_help_names_its_choices():
@@ -49,8 +50,10 @@ def test_warm_json_is_one_object_and_leaves_the_cache_warm():
     r = _cli("warm", "--json", timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)
-    assert [p["part"] for p in out["parts"]] == ["autopilot, eso, state mode, lockstep",
-                                                 "simulator, state mode, lockstep"]
+    assert [p["part"] for p in out["parts"]] == [
+        "autopilot, eso, state mode, lockstep",
+        "simulator, state mode, lockstep",
+    ]
     assert all(p["signatures"] > 0 for p in out["parts"])
     assert not numba_cache.is_cold(out["cache_dir"])
 
@@ -61,9 +64,19 @@ def test_the_simulator_says_once_that_it_waits_for_its_autopilot(tmp_path):
     # before the first reply was the old behaviour: two lines here), and gives up, exit 1
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]     # a port nobody reads: the states go nowhere
-    r = _cli("sim", "--hil", f"udpout:127.0.0.1:{port}", "--duration", "1", "--timeout", "1",
-             "--startup-timeout", "12", timeout=300)
+        port = s.getsockname()[1]  # a port nobody reads: the states go nowhere
+    r = _cli(
+        "sim",
+        "--hil",
+        f"udpout:127.0.0.1:{port}",
+        "--duration",
+        "1",
+        "--timeout",
+        "1",
+        "--startup-timeout",
+        "12",
+        timeout=300,
+    )
     assert r.returncode == 1, r.stderr[-3000:]
     waiting = [ln for ln in r.stderr.splitlines() if "waiting for HIL_ACTUATOR_CONTROLS" in ln]
     assert len(waiting) == 1, r.stderr[-3000:]

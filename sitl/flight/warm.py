@@ -53,10 +53,11 @@ def parts_for(
     """The parts of one flight's choices (what ``saucer-sitl fly`` with them compiles), or with
     ``everything`` every law, protocol, mode and link, and the in-process flight (campaigns)."""
     if everything:
-        return [Part("autopilot", law_, None, None, True) for law_ in LAWS] + [
-            Part("simulator", None, None, None, True),
-            Part("in-process", None, "state", True),
-        ]
+        # the first law beside the simulator, then the others: they find what every law shares
+        # (codecs, estimator, INS, ground station) in the cache instead of compiling it twice at
+        # once (eso and acfb side by side took 290 s each, pid after them 65 s, measured)
+        first, *rest = (Part("autopilot", law_, None, None, True) for law_ in LAWS)
+        return [first, Part("simulator", None, None, None, True), Part("in-process", None, "state", True), *rest]
     return [
         Part("autopilot", law, protocol, not realtime, serial),
         Part("simulator", None, protocol, not realtime, serial),
