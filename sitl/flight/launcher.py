@@ -423,6 +423,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     def start(name: str, cmd: list[str], env_: dict, signed: bool = True,
               keep_fds: tuple[int, ...] = (), cpu_: int | None = None) -> subprocess.Popen:
         fds: tuple[int, ...] = ()
+        if name != "relay" and can_pin and cpu_ is not None:   # pinned once compiled: a first run's
+            cmd, cpu_ = [*cmd, "--cpu", str(cpu_)], None         # two compiles on two CPUs, not one
         if key_hex is not None and signed:
             fds = (_key_pipe(key_hex),)
             cmd = [*cmd, "--hil-key-fd", str(fds[0])]
@@ -435,10 +437,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         procs.append(p)
         names[p.pid] = name
         return p
-    if numba_cache.is_cold():
-        print(f"launcher: first run of this code: the numba kernels compile once (a minute or two on 2 cores) "
-              f"and are cached in {os.environ['NUMBA_CACHE_DIR']}; later flights start in seconds",
-              file=sys.stderr, flush=True)
+    # a first run: each process says what it compiles, once, and where the cache is
     lives = None
     if restart_autopilot is not None:
         from sitl.flight.restarts import AutopilotLives
