@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from scripts.common import (
     allow_remote_arg,
@@ -11,8 +12,11 @@ from scripts.common import (
     hil_key,
     hil_link_args,
     load_scenario,
+    loop_delay_arg,
+    loop_delay_us,
     positive,
     scenario_args,
+    serial_baud,
     signing_args,
     signing_key,
     telemetry_args,
@@ -57,6 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="parameter file (NAME VALUE lines): loaded at start if it exists, written on "
                         "MAV_CMD_PREFLIGHT_STORAGE (without it: written to OUT/params.parm, never loaded)")
     hil_link_args(p, "states")
+    loop_delay_arg(p)
     wait_arg(p)
     allow_remote_arg(p)
     signing_args(p)
@@ -69,7 +74,12 @@ def run_cli(args) -> int:
     key = signing_key(args)
     hkey = hil_key(args)
     sc = load_scenario(args)
-    return run_autopilot(controller_params(args, sc), sc, args.hil, out_dir=args.out,
+    params = controller_params(args, sc)
+    delay_us = loop_delay_us(args.loop_delay_ms, sc, realtime=args.no_lockstep_flag, baud=serial_baud(args.hil),
+                             signed=hkey is not None)
+    if delay_us:      # the simulator flies each control at this age: predict over exactly it
+        params = dataclasses.replace(params, link=params.link.replace(delay_ms=delay_us * 1e-3))
+    return run_autopilot(params, sc, args.hil, out_dir=args.out,
                          idle_exit_s=args.idle_exit, sysid=args.sysid, sim_sysid=args.sim_sysid,
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,

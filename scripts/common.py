@@ -132,6 +132,76 @@ def hil_key(args) -> bytes | None:
     return None
 
 
+
+#: ``fly``'s default loop delay is ``auto`` on a serial line this slow or slower, in real time
+#: (at 115200 baud the round trip straddles one and two periods: docs/serial-and-hardware.md);
+#: off on faster lines and UDP, where the measured horizon flies in band.
+AUTO_LOOP_DELAY_MAX_BAUD = 115200
+
+
+def loop_delay_arg(p: argparse.ArgumentParser, default: str | None = "off") -> None:
+    """``--loop-delay-ms MS|auto|off``: a constant loop delay (sitl/loop_delay.py)."""
+    p.add_argument("--loop-delay-ms", type=_loop_delay, default=default, metavar="MS|auto|off",
+                   help="real time: every control flies exactly this long after the state it answers (rounded "
+                        "to whole periods; the simulator queues it by its time_usec, the autopilot predicts over "
+                        "it), so wire jitter no longer changes the loop's delay; auto: from the serial line's baud "
+                        "rate and frame sizes; off: the newest control flies at the next tick"
+                        + (f" (default: auto on a serial line at <= {AUTO_LOOP_DELAY_MAX_BAUD} baud in real time, "
+                           "else off)" if default is None else " (default off; both ends must agree)"))
+
+
+def _loop_delay(s: str):
+    if s in ("auto", "off"):
+        return s
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected a delay in ms, auto or off") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{s!r}: a loop delay is > 0 ms (off: none)")
+    return v
+
+
+def serial_baud(hil_spec: str) -> int | None:
+    """The baud rate of a serial HIL connection string; None for UDP or TCP (or one that does not
+    parse: the process refuses it itself, with its own message)."""
+    from sitl.link import endpoints
+
+    try:
+        ep = endpoints.parse(hil_spec)
+    except ValueError:       # the shell reports a bad string (exit 2)
+        return None
+    return ep.baud if ep.mode == "serial" else None
+
+
+def loop_delay_us(value, sc, *, realtime: bool, baud: float | None, signed: bool,
+                  usb_frame_ms: float = 0.0, speed: float = 1.0) -> int:
+    """D [µs of simulation time], a whole number of periods, of ``--loop-delay-ms`` (None: ``fly``'s
+    default); 0: none. ``baud``: the serial line's (None: UDP). UsageError in lockstep, for
+    ``auto`` without a serial line, below one period or beyond the predictor's 400 ms."""
+    from sitl.link.serial_link import auto_loop_delay_periods
+
+    if value is None:
+        value = "auto" if realtime and baud and baud <= AUTO_LOOP_DELAY_MAX_BAUD else "off"
+    if value == "off":
+        return 0
+    if not realtime:
+        raise UsageError("--loop-delay-ms is for real time: in lockstep each control flies its own period")
+    t_us = sc.period_us
+    if value == "auto":
+        if not baud:
+            raise UsageError("--loop-delay-ms auto derives the delay from a serial line's baud rate: "
+                             "on UDP give it in ms")
+        n = auto_loop_delay_periods(baud, t_us * 1e-6, signed, usb_frame_ms * 1e-3, speed)
+    else:
+        n = round(value * 1e3 / t_us)
+        if n < 1:
+            raise UsageError(f"--loop-delay-ms {value:g}: less than one period ({t_us * 1e-3:g} ms at "
+                             f"{sc.rate_hz:g} Hz); a control cannot fly before the next tick")
+    if n * t_us > 400_000:
+        raise UsageError(f"--loop-delay-ms: {n * t_us * 1e-3:g} ms is beyond the predictor's 400 ms (LINK_DELAY_MS)")
+    return n * t_us
+
 def telemetry_factory(side: str, args):
     """taps_factory for a process, or None when telemetry is off."""
     if getattr(args, "rerun", "off") == "off":

@@ -14,6 +14,8 @@ from scripts.common import (
     controller_params,
     emit,
     load_scenario,
+    loop_delay_arg,
+    loop_delay_us,
     positive,
     scenario_args,
     signing_args,
@@ -52,6 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--link pty: deliver on USB frame boundaries of this period [ms] (USB CDC: 1)")
     p.add_argument("--speed", type=positive(float), default=1.0,
                    help="real-time speed factor (like PX4_SIM_SPEED_FACTOR)")
+    loop_delay_arg(p, default=None)
     p.add_argument("--timeout", type=positive(float), default=10.0, help="lockstep stall timeout [s]")
     p.add_argument("--peer-timeout", type=positive(float), metavar="S",
                    help="real time: the simulator flies on held controls this long without the autopilot, "
@@ -171,6 +174,8 @@ def link_line(link: dict, sim_report: dict) -> str:
     rtt = link.get("rtt_ms") or {}
     age = sim_report.get("control_age_ms") or {}
     parts = [f"delay {link['delay_ms']:.0f} ms predicted ({link['predicted_periods']} periods)"]
+    if (q := sim_report.get("loop_delay")):
+        parts[0] += f", held constant ({q['on_time']} controls on time, {q['late']} late, {q['superseded']} superseded)"
     if rtt:
         parts.append(f"RTT p50 {rtt['p50']:.3f} / p99 {rtt['p99']:.3f} ms, jitter {rtt['jitter']:.3f} ms")
     if age:
@@ -273,8 +278,14 @@ def run_cli(args) -> int:
         raise UsageError("the scenario's [[failures]] act on our sensor models: fly with --protocol sensors "
                          "(and our autopilot)")
     if args.autopilot == "px4":
+        if args.loop_delay_ms not in (None, "off"):
+            raise UsageError("--autopilot px4: --loop-delay-ms is for our autopilot (PX4 does not predict over it)")
         return run_px4(args, sc)
     params = controller_params(args, sc)
+    delay_us = loop_delay_us(args.loop_delay_ms, sc, realtime=args.real_time and not args.in_process,
+                             baud=args.baud if args.link == "pty" else None, signed=not args.no_hil_signing,
+                             usb_frame_ms=args.usb_frame_ms, speed=args.speed)
+    delay_args = ["--loop-delay-ms", repr(delay_us * 1e-3)] if delay_us else []
     if args.in_process:
         if args.real_time:
             raise UsageError("--real-time needs the two-process run (drop --in-process)")
@@ -341,7 +352,8 @@ def run_cli(args) -> int:
         summary, out, status = launcher.fly_two_process(
             sc, params, args.scenario, args.out, realtime=args.real_time, speed=args.speed,
             timeout_s=args.timeout, pin_cpu=args.pin_cpu, nice=args.nice,
-            child_args=telemetry_passthrough(args) + protocol_args + (["--no-tlog"] if args.no_tlog else []),
+            child_args=telemetry_passthrough(args) + protocol_args + (["--no-tlog"] if args.no_tlog else [])
+            + delay_args,
             autopilot_args=ap_args, progress=not args.quiet, hil_signing=not args.no_hil_signing,
             reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms,
             restart_autopilot=args.restart_autopilot, kill_autopilot_at_s=args.kill_autopilot_at,
@@ -349,6 +361,7 @@ def run_cli(args) -> int:
             replug_serial=None if args.replug_serial_at is None else (args.replug_serial_at, args.replug_down),
             wait=args.wait)
         summary["run_dir"] = str(out)
+        summary["loop_delay_ms"] = delay_us * 1e-3 if delay_us else None
         if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
             emit(summary, args.json, f"saucer-sitl fly: {summary['stopped']}: flew {summary['sim_seconds']:.3f} s "
                                       f"of {sc.duration_s:g} s; run dir {out}")

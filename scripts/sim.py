@@ -10,8 +10,11 @@ from scripts.common import (
     hil_key,
     hil_link_args,
     load_scenario,
+    loop_delay_arg,
+    loop_delay_us,
     positive,
     scenario_args,
+    serial_baud,
     telemetry_args,
     telemetry_factory,
     wait_arg,
@@ -50,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="udpout: send from this local port (default: an ephemeral one), so that the "
                         "autopilot can be told to accept this simulator only (--hil-peer)")
     hil_link_args(p, "actuators")
+    loop_delay_arg(p)
     wait_arg(p)
     allow_remote_arg(p)
     telemetry_args(p)
@@ -165,6 +169,9 @@ def run_cli(args) -> int:
     from sitl.process import run_simulator
 
     sc = load_scenario(args)
+    if args.loop_delay_ms != "off" and (args.px4_sitl or args.board):
+        raise UsageError("--loop-delay-ms is for our autopilot's HIL_STATE link: a flight controller's "
+                         "controls carry its own clock")
     if args.px4_sitl:
         return run_px4_cli(args, sc)
     if (board := board_options(args)):     # a HITL flight controller: its own shell (sitl/board_process.py)
@@ -172,11 +179,14 @@ def run_cli(args) -> int:
 
         return run_board(sc, args.hil, timeout_s=args.timeout, startup_timeout_s=args.startup_timeout,
                          out_dir=args.out, sysid=args.sysid, allow_remote=args.allow_remote, **board)
-    return run_simulator(sc, args.hil, realtime=args.real_time, speed=args.speed,
+    key = hil_key(args)
+    delay_us = loop_delay_us(args.loop_delay_ms, sc, realtime=args.real_time, baud=serial_baud(args.hil),
+                             signed=key is not None, speed=args.speed)
+    return run_simulator(sc, args.hil, realtime=args.real_time, speed=args.speed, loop_delay_us=delay_us,
                          timeout_s=args.timeout, startup_timeout_s=args.startup_timeout,
                          max_catchup_s=args.max_catchup,
                          out_dir=args.out, sysid=args.sysid,
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
-                         allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=hil_key(args),
+                         allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=key,
                          local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate,
                          tlog=not args.no_tlog, peer_timeout_s=args.peer_timeout, wait=args.wait)

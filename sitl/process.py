@@ -400,6 +400,7 @@ class SimulatorShell(Reconnect):
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first heartbeat'}, "
               f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}, "
               f"{'real time x' + str(self.core.pacer.pacing.speed) if self.realtime else 'lockstep'}, "
+              f"{f'loop delay {self.core.queue.delay_us * 1e-3:g} ms, ' if self.core.queue is not None else ''}"
               f"{'' if self.realtime else f'waiting: {self.wait.value}, '}"
               f"{self._protocol_line()}"
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
@@ -458,6 +459,8 @@ class SimulatorShell(Reconnect):
                             "gps_latency_steps": su.latency_steps, "seed": su.params.seed,
                             "frames_framed": self.core.frames_framed}
         r.update(self.core.control_age_report())
+        if self.core.queue is not None:
+            r["loop_delay"] = self.core.queue.report()
         if self.stream:
             r["serial"] = (self.sock.report() if self.sock is not None else dict(self.down_report, down=True)) | {
                 "hung_up_times": self.link_downs}
@@ -478,7 +481,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   hil_key: bytes | None = None, local_port: int = 0,
                   protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
                   tlog: bool = True, peer_timeout_s: float = PEER_TIMEOUT_S,
-                  wait: Wait | str = Wait.BLOCK) -> int:
+                  wait: Wait | str = Wait.BLOCK, loop_delay_us: int = 0) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -492,7 +495,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     ``peer_timeout_s``: real time, the flight ends (status 1) after this long without an
     actuator, flying on held controls meanwhile; ``wait``: lockstep's waiting policy
     (:mod:`sitl.link.wait`; ``auto`` on its own: spin while it finds the replies,
-    :class:`sitl.link.wait.Spinner`)."""
+    :class:`sitl.link.wait.Spinner`); ``loop_delay_us``: real time, each actuator flies at its
+    time_usec + D (:mod:`sitl.loop_delay`; 0: the newest flies at the next tick)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -505,7 +509,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         sensors = dataclasses.replace(sensors, gps=sensors.gps.replace(rate_hz=gps_rate_hz))
     pacing = Pacing(speed=speed, max_catchup_s=max_catchup_s, skip_superseded=ep.mode == "serial")
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
-                         protocol=protocol, sensors=sensors, pacing=pacing)
+                         protocol=protocol, sensors=sensors, pacing=pacing, loop_delay_us=loop_delay_us)
     warm_up(sc, protocol)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),

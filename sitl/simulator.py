@@ -29,6 +29,7 @@ from sitl import sensors
 from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
 from sitl.link import hil
 from sitl.link.failure_command import decode_inject
+from sitl.loop_delay import ControlQueue, control_age_report
 from sitl.pacing import Pacer, Pacing
 from sitl.peer_gaps import PeerGaps
 from sitl.plant import (
@@ -238,8 +239,10 @@ class SimulatorCore:
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
                  autopilot_compid: int = hil.AUTOPILOT_COMPID,
                  protocol: hil.Protocol = hil.Protocol.STATE, sensors: SensorParams | None = None,
-                 pacing: Pacing | None = None) -> None:
+                 pacing: Pacing | None = None, loop_delay_us: int = 0) -> None:
         self.scenario = sc
+        # real time, a constant loop delay (sitl.loop_delay): each actuator flies at time_usec + D
+        self.queue = ControlQueue(loop_delay_us) if loop_delay_us and not lockstep else None
         self.protocol = hil.Protocol(protocol)
         self.p = sc.aircraft.to_array()
         self.pn = sc.nominal.to_array()
@@ -464,8 +467,13 @@ class SimulatorCore:
                                       self.geo, self.period_us, self.h_max_s, self.history[self.k],
                                       self._buf, self._ids)
             self._stepped(n, bad)
-        else:
+        elif self.queue is not None and self.queue.flown_us >= 0:
+            self.queue.push(time_usec, controls)   # flies at its slot (advance_holding)
+            self.gaps.taken(self.k, self.held)
+        else:                            # (with a loop delay: the first one flies at once)
             self.u = hil.controls_to_actuators(controls, self.cmap)
+            if self.queue is not None:
+                self.queue.flown_us = int(time_usec)
             if self.suite is None:
                 self._frame = None       # the accelerometer sees the actuator held so far
             if time_usec < self.t_us:
@@ -512,13 +520,18 @@ class SimulatorCore:
         return self._fresh
 
     def advance_holding(self) -> bool:
-        """Real time: advance one period now; returns False if the actuator was held."""
+        """Real time: advance one period now; returns False if the actuator was held (with a loop
+        delay: no control's slot came)."""
+        if self.queue is not None and (c := self.queue.due(self.t_us)) is not None:
+            self.u = hil.controls_to_actuators(c, self.cmap)
+            self._fresh = True
         fresh = self._fresh
         if not fresh:
             self.held += 1
         self._fresh = False
-        if self._taken_us >= 0:
-            self.control_age_us[self.k] = self.t_us - self._taken_us
+        flown_us = self._taken_us if self.queue is None else self.queue.flown_us
+        if flown_us >= 0:
+            self.control_age_us[self.k] = self.t_us - flown_us
         self._advance()
         return fresh
 
@@ -580,19 +593,5 @@ class SimulatorCore:
         return None if self.suite is None else self.sensor_rows[: self.k + 1]
 
     def control_age_report(self, bins: int = 8) -> dict:
-        """Age of the actuator flown in each period so far: ms percentiles, mean, std, jitter
-        (p99 − p50) and a histogram in whole periods (``bins`` values, then ``">=bins"``).
-        Periods flown before any actuator arrived are left out."""
-        a = self.control_age_us[: self.k]
-        a = a[np.isfinite(a)]
-        if not a.size:
-            return {"control_age_ms": None, "control_age_jitter_ms": None, "control_age_periods": {}}
-        ms = a * 1e-3
-        pct = {f"p{q}": float(np.percentile(ms, q)) for q in (50, 90, 99)}
-        periods = np.minimum(a // self.period_us, bins).astype(np.int64)
-        hist = np.bincount(periods, minlength=bins + 1)
-        return {"control_age_ms": pct | {"max": float(ms.max()), "mean": float(ms.mean()),
-                                         "std": float(ms.std())},
-                "control_age_jitter_ms": pct["p99"] - pct["p50"],
-                "control_age_periods": {(str(i) if i < bins else f">={bins}"): int(n)
-                                        for i, n in enumerate(hist)}}
+        """Age of the actuator flown in each period so far (:func:`sitl.loop_delay.control_age_report`)."""
+        return control_age_report(self.control_age_us[: self.k], self.period_us, bins)

@@ -11,7 +11,8 @@ from sitl.flight.link_model import DOWN, UP, RelayCore
 from sitl.flight.tracking import tracking
 
 
-def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5, **core_options) -> dict:
+def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5, loop_delay_us: int = 0,
+             **core_options) -> dict:
     """Fly the real-time protocol in memory through :class:`~sitl.flight.link_model.RelayCore`.
 
     Both cores run as in the processes (simulator in real-time mode, autopilot without the
@@ -23,14 +24,19 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     it re-sends its state every 50 ms until the first actuator arrives, then re-sends the
     then-current state and starts its clock at that instant; TIMESYNC answers go back at once,
     stamped with the continuous simulation clock. ``core_options`` go to
-    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``).
+    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``). ``loop_delay_us``: a constant
+    loop delay D (:mod:`sitl.loop_delay`): the simulator flies each actuator at its time_usec + D
+    and the autopilot predicts over D (``LINK_DELAY_MS``); 0: none (the newest actuator flies).
     """
+    import dataclasses
     import heapq
 
     from autopilot.core import AutopilotCore
     from sitl.simulator import DIVERGE_ERROR_M, SimulatorCore
 
-    sim = SimulatorCore(sc, lockstep=False)
+    sim = SimulatorCore(sc, lockstep=False, loop_delay_us=loop_delay_us)
+    if loop_delay_us:
+        params = dataclasses.replace(params, link=params.link.replace(delay_ms=loop_delay_us * 1e-3))
     ap = AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
     relay = RelayCore(up, down, seed)
     heap: list = []
@@ -81,6 +87,6 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
                             "duplicate_replies": sim.duplicates, "startup_wait_seconds": t0,
                             "timesync_answered": sim.timesync_answered,
                             "rejected": {k.value: v for k, v in sim.rejected.items()}}
-                | sim.control_age_report(),
+                | sim.control_age_report() | ({"loop_delay": sim.queue.report()} if sim.queue is not None else {}),
                 autopilot_failsafe=ap.failsafe_report(), autopilot_link=ap.link_report(),
                 relay_report=relay.report())

@@ -35,6 +35,7 @@ waits for both frames), so any rate flies there.
 from __future__ import annotations
 
 import errno
+import math
 import os
 from collections import deque
 from dataclasses import dataclass
@@ -132,6 +133,26 @@ def check_serial_rate(baud: float, rate_hz: float, speed: float = 1.0, signed: b
         f"({wire_time_s(b['controls'], baud) * 1e3:.2f} ms on the wire) each step, plus TIMESYNC; at most "
         f"{limit:.0f} Hz fits ({MAX_UTILISATION:.0%} of the line). Use {fits}, a faster baud rate, or lockstep")
 
+
+
+#: What a round trip holds besides wire time [s]: the relay, both processes' wake-ups and the
+#: tick's lateness. At 115200 baud the TIMESYNC round trip's p99 is 8-10 ms above its p50
+#: (docs/serial-and-hardware.md), so a slot closer than this to the wire time is missed often.
+LOOP_DELAY_SLACK_S = 0.010
+
+
+def auto_loop_delay_periods(baud: float, period_s: float, signed: bool = False, usb_frame_s: float = 0.0,
+                            speed: float = 1.0) -> int:
+    """The constant loop delay n [periods] a real-time loop over this line flies at
+    (:mod:`sitl.loop_delay`): the state of t_k leaves at the tick of t_k and its control flies
+    from the tick of t_k + n T, (n + 1) T / ``speed`` of wall time later, so that must hold the
+    round trip's wire time (HIL_STATE down, HIL_ACTUATOR_CONTROLS up, a TIMESYNC queued ahead
+    of each, a USB frame each way) plus :data:`LOOP_DELAY_SLACK_S`:
+    n = max(1, ⌈(RTT_wire + slack) × speed / T⌉ − 1). E.g. 115200 baud, 80 Hz signed: 23.4 ms
+    of wire time, n = 2 (25 ms)."""
+    b = hil_step_bytes(signed)
+    wire_s = wire_time_s(b["state"] + b["controls"] + 2 * b["timesync"], baud) + 2 * usb_frame_s
+    return max(1, math.ceil((wire_s + LOOP_DELAY_SLACK_S) * speed / period_s - 1e-9) - 1)
 
 class SerialLink:
     """A serial device as a HIL "socket": ``recvfrom`` gives one whole frame, ``sendto`` writes one.
