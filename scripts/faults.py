@@ -17,6 +17,8 @@ from scripts.common import (
     controller_params,
     link_model_kwargs,
     load_scenario,
+    loop_delay_arg,
+    loop_delay_us,
     positive,
     scenario_args,
 )
@@ -46,6 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serial line rate per direction [bit/s], 0: none (default 0)")
     add_link_model_arguments(p)
     p.add_argument("--speed", type=positive(float), default=4.0, help="real-time speed factor (default 4)")
+    loop_delay_arg(p)
     p.add_argument("--seed", type=int, default=1, help="relay seed (same loss pattern in every case)")
     p.add_argument("--timeout", type=positive(float), default=20.0, help="simulator stall timeout [s]")
     p.add_argument("--in-memory", action="store_true",
@@ -68,17 +71,27 @@ def run_cli(args) -> int:
                 LinkFaults(jitter_s=j * 1e-3, baud=b, **link)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+
+    def loop_delay(baud: float) -> int:   # in memory the cores' frames are unsigned, the processes' signed
+        return loop_delay_us(args.loop_delay_ms, sc, realtime=True, baud=baud or None, signed=not args.in_memory,
+                             usb_frame_ms=args.usb_frame_ms, speed=1.0 if args.in_memory else args.speed)
+
+    for b in args.baud:                   # refused before any flight (auto without a serial line)
+        loop_delay(b)
     how = "in memory on the simulation clock" if args.in_memory else f"real time x{args.speed:g} over UDP"
     model = (f"jitter {args.jitter_dist} on [0, J), order {args.jitter_order}"
              + (f", USB frames {args.usb_frame_ms:g} ms" if args.usb_frame_ms else "")
-             + (f", transmit buffer {args.tx_buffer} B" if any(args.baud) else ""))
+             + (f", transmit buffer {args.tx_buffer} B" if any(args.baud) else "")
+             + (f", loop delay {args.loop_delay_ms}" + (" ms" if args.loop_delay_ms != "auto" else "")
+                if args.loop_delay_ms != "off" else ""))
     print(f"saucer-sitl faults: {sc.name}, controller {params.controller}, {sc.duration_s:g} s at "
           f"{sc.rate_hz:g} Hz, {how}, relay seed {args.seed}; loss, delay, jitter and serial line per direction "
           f"({model}); tracking error against the reference on the simulation clock", file=sys.stderr, flush=True)
     print(HEADER, file=sys.stderr, flush=True)
     rows = run_table(sc, params, args.loss, args.delay_ms, args.speed, args.seed, args.out, args.timeout,
                      args.scenario, log=lambda line: print(line, file=sys.stderr, flush=True),
-                     in_memory=args.in_memory, jitter_ms=args.jitter_ms, baud=args.baud, link=link)
+                     in_memory=args.in_memory, jitter_ms=args.jitter_ms, baud=args.baud, link=link,
+                     loop_delay=loop_delay)
     print("\n" + pivot(rows) + "\n\n" + pivot(rows, "max_abs_error_m"), file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps({"scenario": sc.name, "controller": params.controller, "in_memory": args.in_memory,

@@ -162,6 +162,17 @@ def test_115200_baud_with_the_loop_delay_flies_in_band_through_the_line_model():
     assert free["diverged"] or free["max_abs_error_m"] > r["max_abs_error_m"]
 
 
+def test_with_the_loop_delay_jitter_within_the_budget_does_not_change_the_flight():
+    """Every control flies at D whatever its arrival time, so 10 ms of FIFO jitter each way on the
+    115200-baud line flies the same flight as none, to the bit (whole-run metrics compared)."""
+    keys = ("max_abs_error_m", "max_abs_error_after_20s_m", "rms_error_m", "max_abs_elevator_deg")
+    clean, _ = _fly_115200(80.0, True, jitter_ms=0.0, duration_s=10.0)
+    jittered, _ = _fly_115200(80.0, True, jitter_ms=10.0, duration_s=10.0)
+    assert jittered["sim_report"]["loop_delay"]["late"] == 0
+    assert {k: clean[k] for k in keys} == {k: jittered[k] for k in keys}
+    assert clean["sim_report"]["control_age_ms"] == jittered["sim_report"]["control_age_ms"]
+
+
 @pytest.mark.e2e
 def test_real_time_115200_baud_over_a_pty_flies_in_band_with_the_default_loop_delay(tmp_path, env):
     """``fly --link pty --baud 115200 --rate 80 --real-time``: the default is the auto loop delay

@@ -71,11 +71,13 @@ def case_row(loss_pct: float, delay_ms: float, speed: float, summary: dict | Non
 
 def run_table(sc, params, loss_pct, delay_ms, speed: float, seed: int, out_dir: str | None,
               timeout_s: float, scenario_file: str | None = None, log=print,
-              in_memory: bool = False, jitter_ms=JITTER_MS, baud=BAUD, link: dict | None = None) -> list[dict]:
+              in_memory: bool = False, jitter_ms=JITTER_MS, baud=BAUD, link: dict | None = None,
+              loop_delay=None) -> list[dict]:
     """Fly every (jitter, baud, loss, delay) case, one after another; one row each.
 
     ``link``: further :class:`sitl.flight.link_model.LinkFaults` keywords for every case (jitter
-    distribution and order, USB frame period, transmit buffer)."""
+    distribution and order, USB frame period, transmit buffer). ``loop_delay(baud)``: the constant
+    loop delay D [µs] of the cases at that baud rate (0: none; :mod:`sitl.loop_delay`)."""
     from sitl.flight.link_model import LinkFaults
 
     link = dict(link or {})
@@ -86,15 +88,17 @@ def run_table(sc, params, loss_pct, delay_ms, speed: float, seed: int, out_dir: 
             for loss in loss_pct:
                 for d in delay_ms:
                     faults = LinkFaults(drop=loss / 100.0, delay_s=d * 1e-3, jitter_s=j * 1e-3, baud=b, **link)
+                    d_us = loop_delay(b) if loop_delay else 0
                     if in_memory:
-                        summary = fly_link(sc, params, faults, faults, seed)
+                        summary = fly_link(sc, params, faults, faults, seed, loop_delay_us=d_us)
                         row = case_row(loss, d, 1.0, summary, 1 if summary["diverged"] else 0, jitter_ms=j, baud=b)
                         # exact on the simulation clock: what the relay model added
                         row["measured_delay_ms"] = {k: v["mean"] for k, v in
                                                     summary["relay_report"]["added_delay_ms"].items()}
                     else:
                         row = _real_time_case(sc, params, scenario_file, parent, faults, loss, d, j, b, speed,
-                                              seed, timeout_s)
+                                              seed, timeout_s, d_us)
+                    row["loop_delay_ms"] = d_us * 1e-3 if d_us else None
                     rows.append(row)
                     log(format_row(row))
     return rows
@@ -120,8 +124,8 @@ def _relay_options(f, speed: float, seed: int) -> dict:
 
 
 def _real_time_case(sc, params, scenario_file, parent: Path, faults, loss: float, d: float, j: float, b: float,
-                    speed: float, seed: int, timeout_s: float) -> dict:
-    """One case flown as two real-time processes through the relay."""
+                    speed: float, seed: int, timeout_s: float, loop_delay_us: int = 0) -> dict:
+    """One case flown as two real-time processes through the relay (both told the loop delay)."""
     from sitl.flight import launcher
     from telemetry import rundir
 
@@ -129,7 +133,8 @@ def _real_time_case(sc, params, scenario_file, parent: Path, faults, loss: float
     try:
         summary, _, status = launcher.fly_two_process(
             sc, params, scenario_file, str(run), realtime=True, speed=speed, timeout_s=timeout_s,
-            relay=_relay_options(faults, speed, seed))
+            relay=_relay_options(faults, speed, seed),
+            child_args=["--loop-delay-ms", repr(loop_delay_us * 1e-3)] if loop_delay_us else None)
         summary.update(tracking(sc, params, rundir.read_sim(run)[1]))
         row = case_row(loss, d, speed, summary, status, jitter_ms=j, baud=b)
         if status == 130:                    # Ctrl-C in the launcher: stop the table
