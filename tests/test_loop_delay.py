@@ -211,3 +211,7 @@ def test_real_time_115200_baud_over_a_pty_flies_in_band_with_the_default_loop_de
     q = s["sim_report"]["loop_delay"]
     assert q["on_time"] > 0.5 * 30 * 80 and s["sim_report"]["control_age_ms"]["p50"] == 25.0
     assert s["autopilot_link"]["predicted_periods"] == 2
+    from sitl.flight import replay  # and the session replays bit for bit: LINK_DELAY_MS = D is in the journal
+    from telemetry import journal
+
+    assert replay.replay(*journal.read(tmp_path / "rt" / journal.FILENAME)).reproduced
