@@ -15,7 +15,7 @@ from sitl.aircraft import U_DELTA1
 from sitl.flight.link_model import LinkFaults
 from sitl.flight.memory_link import fly_link
 from sitl.link import hil
-from sitl.link.serial_link import auto_loop_delay_periods, hil_step_bytes, wire_time_s
+from sitl.link.serial_link import LOOP_DELAY_SLACK_S, auto_loop_delay_periods, hil_step_bytes, wire_time_s
 from sitl.loop_delay import ControlQueue
 from sitl.simulator import SimulatorCore
 
@@ -99,11 +99,11 @@ def test_the_real_time_simulator_flies_every_control_at_age_d_whenever_it_arrive
 def test_auto_delay_holds_the_round_trips_wire_time_and_slack():
     b = hil_step_bytes(signed=True)
     assert auto_loop_delay_periods(115200, 1 / 80, signed=True) == 2  # 25 ms at 80 Hz
-    assert auto_loop_delay_periods(115200, 1 / 100, signed=False) == 2  # 20 ms at 100 Hz unsigned
+    assert auto_loop_delay_periods(115200, 1 / 100, signed=False) == 3  # 30 ms at 100 Hz unsigned
     for baud, rate in ((921600, 625), (460800, 320), (115200, 80), (57600, 40)):
         n = auto_loop_delay_periods(baud, 1 / rate, signed=True)
-        wire = wire_time_s(b["state"] + b["controls"] + 2 * b["timesync"], baud)
-        assert (n + 1) / rate >= wire + 0.010 > n / rate or n == 1  # the smallest n whose budget holds it
+        wire = wire_time_s(b["state"] + b["controls"], baud)
+        assert (n + 1) / rate >= wire + LOOP_DELAY_SLACK_S > n / rate or n == 1  # the smallest n whose budget holds it
     assert auto_loop_delay_periods(115200, 1 / 80, signed=True, usb_frame_s=0.001) >= 2
 
 

@@ -135,10 +135,13 @@ def check_serial_rate(baud: float, rate_hz: float, speed: float = 1.0, signed: b
 
 
 
-#: What a round trip holds besides wire time [s]: the relay, both processes' wake-ups and the
-#: tick's lateness. At 115200 baud the TIMESYNC round trip's p99 is 8-10 ms above its p50
-#: (docs/serial-and-hardware.md), so a slot closer than this to the wire time is missed often.
-LOOP_DELAY_SLACK_S = 0.010
+#: What a control's round trip holds besides the two frames' wire time [s]: a TIMESYNC queued
+#: ahead of a frame, the relay, both processes' wake-ups and the tick's lateness on a loaded
+#: machine. Measured at 115200 baud (docs/serial-and-hardware.md): 100 Hz unsigned diverges with
+#: D = 20 ms (30 ms from state to slot, 16 ms above the 14 ms of wire time; 2.5 % of the slots
+#: missed) and flies with 30 ms (26 ms above); 80 Hz signed flies with 25 ms (37.5 ms from state
+#: to slot, 21 ms above its 16.2 ms; 0.05-0.5 % missed).
+LOOP_DELAY_SLACK_S = 0.020
 
 
 def auto_loop_delay_periods(baud: float, period_s: float, signed: bool = False, usb_frame_s: float = 0.0,
@@ -146,12 +149,12 @@ def auto_loop_delay_periods(baud: float, period_s: float, signed: bool = False, 
     """The constant loop delay n [periods] a real-time loop over this line flies at
     (:mod:`sitl.loop_delay`): the state of t_k leaves at the tick of t_k and its control flies
     from the tick of t_k + n T, (n + 1) T / ``speed`` of wall time later, so that must hold the
-    round trip's wire time (HIL_STATE down, HIL_ACTUATOR_CONTROLS up, a TIMESYNC queued ahead
-    of each, a USB frame each way) plus :data:`LOOP_DELAY_SLACK_S`:
-    n = max(1, ⌈(RTT_wire + slack) × speed / T⌉ − 1). E.g. 115200 baud, 80 Hz signed: 23.4 ms
-    of wire time, n = 2 (25 ms)."""
+    round trip's wire time (HIL_STATE down, HIL_ACTUATOR_CONTROLS up, a USB frame each way)
+    plus :data:`LOOP_DELAY_SLACK_S`: n = max(1, ⌈(wire + slack) × speed / T⌉ − 1). The shortest
+    such D: the law's margin shrinks with D (at 80 Hz 37.5 ms already diverges in memory). E.g.
+    115200 baud: 80 Hz signed (16.2 ms of wire) n = 2, 25 ms; 100 Hz unsigned (14.0 ms) n = 3, 30 ms."""
     b = hil_step_bytes(signed)
-    wire_s = wire_time_s(b["state"] + b["controls"] + 2 * b["timesync"], baud) + 2 * usb_frame_s
+    wire_s = wire_time_s(b["state"] + b["controls"], baud) + 2 * usb_frame_s
     return max(1, math.ceil((wire_s + LOOP_DELAY_SLACK_S) * speed / period_s - 1e-9) - 1)
 
 class SerialLink:
