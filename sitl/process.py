@@ -65,7 +65,7 @@ from sitl.link.wait import Spinner, Wait, pin_to_cpu
 from sitl.pacing import Pacing
 from sitl.reconnect import PEER_TIMEOUT_S, REBIND_AFTER_S, Reconnect
 from sitl.scenario import Scenario
-from sitl.shell import held_controls_reply, settle, warm_up_exchange
+from sitl.shell import settle, warm_up
 from sitl.simulator import SimulatorCore
 from telemetry import rundir
 
@@ -396,6 +396,7 @@ class SimulatorShell(Reconnect):
               f"{f'{g.peer[0]}:{g.peer[1]}' if g.peer else 'bound by the first heartbeat'}, "
               f"{f'signed (key {g.signing.fingerprint})' if g.signing else 'unsigned'}, "
               f"{'real time x' + str(self.core.pacer.pacing.speed) if self.realtime else 'lockstep'}, "
+              f"{f'loop delay {self.core.queue.delay_us * 1e-3:g} ms, ' if self.core.queue is not None else ''}"
               f"{'' if self.realtime else f'waiting: {self.wait.value}, '}"
               f"{self._protocol_line()}"
               f"{self.core.steps} steps of {self.core.period_us} µs", file=sys.stderr, flush=True)
@@ -454,6 +455,8 @@ class SimulatorShell(Reconnect):
                             "gps_latency_steps": su.latency_steps, "seed": su.params.seed,
                             "frames_framed": self.core.frames_framed}
         r.update(self.core.control_age_report())
+        if self.core.queue is not None:
+            r["loop_delay"] = self.core.queue.report()
         if self.stream:
             r["serial"] = (self.sock.report() if self.sock is not None else dict(self.down_report, down=True)) | {
                 "hung_up_times": self.link_downs}
@@ -474,7 +477,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   hil_key: bytes | None = None, local_port: int = 0,
                   protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
                   tlog: bool = True, peer_timeout_s: float = PEER_TIMEOUT_S,
-                  wait: Wait | str = Wait.BLOCK, cpu: int | None = None) -> int:
+                  wait: Wait | str = Wait.BLOCK, cpu: int | None = None, loop_delay_us: int = 0) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -488,7 +491,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     ``peer_timeout_s``: real time, the flight ends (status 1) after this long without an
     actuator, flying on held controls meanwhile; ``wait``: lockstep's waiting policy
     (:mod:`sitl.link.wait`; ``auto`` on its own: spin while it finds the replies,
-    :class:`sitl.link.wait.Spinner`); ``cpu``: pinned there once warmed up."""
+    :class:`sitl.link.wait.Spinner`); ``cpu``: pinned there once warmed up; ``loop_delay_us``: real time,
+    each actuator flies at its time_usec + D (:mod:`sitl.loop_delay`; 0: the newest at the next tick)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -501,7 +505,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
         sensors = dataclasses.replace(sensors, gps=sensors.gps.replace(rate_hz=gps_rate_hz))
     pacing = Pacing(speed=speed, max_catchup_s=max_catchup_s, skip_superseded=ep.mode == "serial")
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
-                         protocol=protocol, sensors=sensors, pacing=pacing)
+                         protocol=protocol, sensors=sensors, pacing=pacing, loop_delay_us=loop_delay_us)
     cold, t_warm = _compile_note(protocol, realtime), _clock()
     warm_up(sc, protocol, lockstep=not realtime, serial=ep.mode == "serial")
     if cold:
@@ -560,24 +564,6 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     if core.diverged:
         status = status or 1
     return status
-
-
-def warm_up(sc: Scenario, protocol: hil.Protocol = hil.Protocol.STATE, *, lockstep: bool | None = None,
-            serial: bool = True) -> None:
-    """Compile the simulator's kernels before the link opens: one throwaway in-memory exchange
-    (:func:`sitl.shell.warm_up_exchange`) against a fixed reply (the autopilot's kernels are
-    the autopilot process's to compile); in sensors mode its step paths too. ``lockstep``
-    True / False: that mode's paths only (None: both); ``serial`` False: not the serial
-    stream parser (a first run compiles only what its flight reaches)."""
-    warm_up_exchange(sc, held_controls_reply, held_controls_reply, lockstep=lockstep, serial=serial)
-    if protocol is hil.Protocol.SENSORS:
-        if lockstep is not False:
-            sim = SimulatorCore(sc, protocol=protocol)
-            sim.receive(held_controls_reply(sim.state_frame()))
-        if lockstep is not True:
-            sim = SimulatorCore(sc, protocol=protocol, lockstep=False)
-            sim.receive(held_controls_reply(sim.state_frame()))
-            sim.advance_holding()
 
 
 def _compile_note(protocol: hil.Protocol, realtime: bool) -> bool:

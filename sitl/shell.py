@@ -63,4 +63,22 @@ def warm_up_exchange(sc: Scenario, lockstep_peer: Peer, realtime_peer: Peer, *, 
         parser.feed(frame[9:] + frame)
 
 
-__all__ = ["Peer", "settle", "held_controls_reply", "warm_up_exchange"]
+def warm_up(sc: Scenario, protocol: hil.Protocol = hil.Protocol.STATE, *, lockstep: bool | None = None,
+            serial: bool = True) -> None:
+    """Compile the simulator's kernels before the link opens: one throwaway in-memory exchange
+    (:func:`sitl.shell.warm_up_exchange`) against a fixed reply (the autopilot's kernels are
+    the autopilot process's to compile); in sensors mode its step paths too. ``lockstep``
+    True / False: that mode's paths only (None: both); ``serial`` False: not the serial
+    stream parser (a first run compiles only what its flight reaches)."""
+    warm_up_exchange(sc, held_controls_reply, held_controls_reply, lockstep=lockstep, serial=serial)
+    if protocol is hil.Protocol.SENSORS:
+        if lockstep is not False:
+            sim = SimulatorCore(sc, protocol=protocol)
+            sim.receive(held_controls_reply(sim.state_frame()))
+        if lockstep is not True:
+            sim = SimulatorCore(sc, protocol=protocol, lockstep=False)
+            sim.receive(held_controls_reply(sim.state_frame()))
+            sim.advance_holding()
+
+
+__all__ = ["Peer", "settle", "held_controls_reply", "warm_up", "warm_up_exchange"]
