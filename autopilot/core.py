@@ -46,7 +46,7 @@ from collections import Counter
 
 import numpy as np
 
-from autopilot import ins
+from autopilot import ins, rejoin
 from autopilot import signals as sig
 from autopilot.control_step import Fault, effector_controls, reference_lead, trim_elevator_rad
 from autopilot.controller import O_INS, O_LAW, O_REFZ, ControllerParams, state_size
@@ -57,7 +57,6 @@ from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods
 from autopilot.sensor_health import SensorHealth
 from sitl.link import framing, hil
-from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 from sitl.scenario import Scenario, command_at
 
 #: Failsafe event lines kept for the shell between two :meth:`AutopilotCore.pop_events`.
@@ -310,7 +309,8 @@ class AutopilotCore:
         gap_us = time_usec - self.last_time_usec
         if self.last_time_usec < 0:
             if time_usec > self.failsafe.reinit_gap_us:     # joining a flight in progress
-                self._reinit(self.failsafe.trim_delta_rad, f"joined the flight at time_usec={time_usec}")
+                self._reinit(self.failsafe.trim_delta_rad, f"joined the flight at time_usec={time_usec}",
+                             ref=rejoin.scheduled(self.law, self.period_us, time_usec))
             elif not self.lockstep:                # engage: hold trim while the observers converge
                 self._reinit(self.failsafe.trim_delta_rad, "engaging", count=False,
                              fade_steps=self.failsafe.engage_fade_steps)
@@ -318,8 +318,9 @@ class AutopilotCore:
             held = self.failsafe.held_rad()
             self._reinit(held, f"sensors reset at time_usec={time_usec}")
         elif (was_stale and not self.lockstep) or gap_us > self.failsafe.reinit_gap_us:
-            held = self.failsafe.held_rad()
-            self._reinit(held, f"states resumed at time_usec={time_usec} (gap {gap_us * 1e-6:.3f} s)")
+            ref = rejoin.resumed(self.law, round(gap_us / self.period_us) - 1)
+            why = f"states resumed at time_usec={time_usec} (gap {gap_us * 1e-6:.3f} s)"
+            self._reinit(self.failsafe.held_rad(), why, ref=ref, lead=False)
         elif gap_us > self.period_us:
             self._fly_gap(v, int(round(gap_us / self.period_us)))
         self.estimator.v_last = v
@@ -361,13 +362,16 @@ class AutopilotCore:
             self.failsafe.events.append(line)
 
     def _reinit(self, held_rad: float, why: str, count: bool = True, fade_steps: int | None = None,
-                reset_ins: bool = True) -> None:
+                reset_ins: bool = True, ref: np.ndarray | None = None, lead: bool = True) -> None:
         """Estimator, observers and differentiators (sensors mode: and the INS, unless
-        ``reset_ins`` is False) restart from the next measurement;
-        the elevator is held at ``held_rad`` for ``engage_hold_steps`` (real time), then fades
-        to the law's output. The predictor's record says ``held_rad`` has been held."""
+        ``reset_ins`` is False) restart from the next measurement, the reference from ``ref``
+        (:mod:`autopilot.rejoin`; None: at rest at the estimate; ``lead``: still to lead by the
+        predictor's horizon); the elevator is held at ``held_rad`` for ``engage_hold_steps`` (real
+        time), then fades to the law's output. The predictor's record says ``held_rad`` has been held."""
         self.estimator.s_est = np.zeros(N_EST_STATE)
         self.law.s_ctrl = np.zeros(self.law.s_ctrl.size)
+        if ref is not None:
+            rejoin.seed(self.law.s_ctrl, ref)
         if reset_ins:
             self.estimator.s_ins = np.zeros(ins.N_STATE)
         self._applied(held_rad)
@@ -376,7 +380,7 @@ class AutopilotCore:
             self.failsafe.reinits += 1
         self.failsafe.fade_from = held_rad
         self.failsafe.hold_left = self.failsafe.engage_hold_steps
-        self.predictor.lead_pending = self.predictor.n_pred       # the reference restarts at rest at the next step
+        self.predictor.lead_pending = self.predictor.n_pred if lead or ref is None else 0
         self.failsafe.fade_steps = self.failsafe.recovery_steps if fade_steps is None else fade_steps
         self.failsafe.fade_left = self.failsafe.fade_steps
         self._event(f"{why}: estimator, observers and differentiators re-initialised from the "
@@ -493,30 +497,15 @@ class AutopilotCore:
         if not self.rows or self.estimator.v_last is None:
             return Snapshot(-1, 0, None, None, _NO_CONTROLS, channels, h_cmd, None, silent, self.failsafe.stale,
                             self.law.kind, rejected, health)
-        state = self._ins_state(t_us) if self.sensors else self._received_state(t_us)
+        est = self.estimator
+        state = VehicleState.estimated(t_us, est.s_ins, est.gps_last) if self.sensors else \
+            VehicleState.received(t_us, est.v_last)
         row = self.rows[-1]
         observer_error = self.law.law.observer_error
         err = None if observer_error is None else observer_error(self.law.s_ctrl)
         return Snapshot(t_us, len(self.rows), state, tuple(row.tolist()),
                         tuple(self._cmd_controls(row[sig.DELTA1]).tolist()), channels, h_cmd, err, silent,
                         self.failsafe.stale, self.law.kind, rejected, health)
-
-    def _received_state(self, t_us: int) -> VehicleState:
-        """State mode: the HIL_STATE answered, from its wire units to SI (as the compiled step
-        reads it: :func:`sitl.link.hil.wire_to_measurement`'s factors)."""
-        v = self.estimator.v_last.tolist()
-        g = hil.G0_M_S2 * 1e-3
-        return VehicleState(t_us, *v[1:7], v[7] * 1e-7, v[8] * 1e-7, v[9] * 1e-3, v[10] * 1e-2, v[11] * 1e-2,
-                            v[12] * 1e-2, v[13] * g, v[14] * g, v[15] * g)
-
-    def _ins_state(self, t_us: int) -> VehicleState:
-        """Sensors mode: the INS estimate (wings level; lat/lon of the last fix, 0 before one), SI."""
-        m = ins.measurement(self.estimator.s_ins)
-        g = self.estimator.gps_last
-        lat, lon = (0.0, 0.0) if g is None else (float(g[hil.GPS_LAT_DEG]), float(g[hil.GPS_LON_DEG]))
-        return VehicleState(t_us, 0.0, float(m[M_PITCH]), float(self.estimator.s_ins[ins.S_PSI]), 0.0, float(m[M_Q]),
-                            0.0, lat, lon, float(m[M_H]), float(m[M_VN]), float(m[M_VE]), float(m[M_VD]),
-                            float(m[M_FX]), 0.0, float(m[M_FZ]))
 
     # -- timer (stale-stream failsafe) -------------------------------------------------------
     def get_timer(self) -> float | None:

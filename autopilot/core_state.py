@@ -12,12 +12,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from autopilot import ins
 from autopilot.control_step import Fault
 from autopilot.controller import ControllerParams
 from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.ins import N_STATE as N_INS_STATE
 from autopilot.law import Law
 from autopilot.predictor import RING
+from sitl.link import hil
+from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 
 
 @dataclass
@@ -114,6 +117,24 @@ class VehicleState(NamedTuple):
     f_x_m_s2: float                # body specific force [m/s²]
     f_y_m_s2: float
     f_z_m_s2: float
+
+    @classmethod
+    def received(cls, t_us: int, v: np.ndarray) -> VehicleState:
+        """State mode: the HIL_STATE wire fields ``v`` answered, to SI (as the compiled step
+        reads them: :func:`sitl.link.hil.wire_to_measurement`'s factors)."""
+        v = v.tolist()
+        g = hil.G0_M_S2 * 1e-3
+        return cls(t_us, *v[1:7], v[7] * 1e-7, v[8] * 1e-7, v[9] * 1e-3, v[10] * 1e-2, v[11] * 1e-2,
+                   v[12] * 1e-2, v[13] * g, v[14] * g, v[15] * g)
+
+    @classmethod
+    def estimated(cls, t_us: int, s_ins: np.ndarray, gps_last: np.ndarray | None) -> VehicleState:
+        """Sensors mode: the INS estimate (wings level; lat/lon of the last fix, 0 before one), SI."""
+        m = ins.measurement(s_ins)
+        g = gps_last
+        lat, lon = (0.0, 0.0) if g is None else (float(g[hil.GPS_LAT_DEG]), float(g[hil.GPS_LON_DEG]))
+        return cls(t_us, 0.0, float(m[M_PITCH]), float(s_ins[ins.S_PSI]), 0.0, float(m[M_Q]), 0.0, lat, lon,
+                   float(m[M_H]), float(m[M_VN]), float(m[M_VE]), float(m[M_VD]), float(m[M_FX]), 0.0, float(m[M_FZ]))
 
 
 class Snapshot(NamedTuple):

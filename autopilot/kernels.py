@@ -53,7 +53,7 @@ def controller_step(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: 
     p = pc[O_LAW:]
     nominal = pc[O_NOM:O_LINK]
     s = s_ctrl[:n]
-    if s_ctrl[n + R_INIT] == 0.0:
+    if s_ctrl[n + R_INIT] != 1.0:      # 0: fresh, 2: reference seeded (autopilot.rejoin)
         s = law_init(p, s, est, ref, nominal)
     ns, out = law_step(p, s, est, ref, nominal, period_s)
     return law_result(s_ctrl, ns, out, est, ref)

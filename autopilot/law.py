@@ -58,7 +58,9 @@ from autopilot import signals as sig
 from sitl.parameters import ParamBlock, ParameterError
 
 #: The autopilot's slots after each law's state in the controller state vector: the
-#: reference filter [h_d, ḣ_d], the command held since the last step, the initialised flag.
+#: reference filter [h_d, ḣ_d], the command held since the last step, the initialised flag
+#: (0: the law and the reference start on the next step, the reference at rest at the estimate;
+#: 1: running; 2: the reference written by :func:`autopilot.rejoin.seed`, the law to start).
 R_HD, R_HD_DOT, R_CMD_PREV, R_INIT = range(4)
 N_REF = 4
 #: ``ref`` input of a law's step.

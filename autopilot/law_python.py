@@ -30,7 +30,7 @@ def python_kernels(law: Law) -> SimpleNamespace:
         n = s_ctrl.size - N_REF
         p, nominal = pc[O_LAW:], pc[O_NOM:O_LINK]
         s = s_ctrl[:n].copy()
-        if s_ctrl[n + R_INIT] == 0.0:
+        if s_ctrl[n + R_INIT] != 1.0:
             s = np.asarray(law.init(p, s, est, ref, nominal), dtype=np.float64)
         ns, out = law.step(p, s, est, ref, nominal, period_s)
         return law_result(s_ctrl, np.asarray(ns, dtype=np.float64), np.array(out, dtype=np.float64), est, ref)

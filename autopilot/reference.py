@@ -14,6 +14,7 @@ from numba import njit
 from scipy.linalg import expm
 
 from sitl.parameters import ParamBlock, param
+from sitl.scenario import command_at
 
 
 @dataclass(frozen=True)
@@ -55,3 +56,24 @@ def reference_advance(phi_gamma: np.ndarray, s: np.ndarray, h_cmd_prev: float, h
         out[1] = 0.0
         return out
     return reference_step(phi_gamma, s, h_cmd_prev)
+
+
+@njit(cache=True)
+def scheduled_reference(phi_gamma: np.ndarray, cmds: np.ndarray, h_start: float, h0: float, period_us: int,
+                        steps: int) -> np.ndarray:
+    """The scenario's reference, steps × [h_d, ḣ_d, command held since the last step]: the
+    filter at rest at ``h_start`` at t = 0, stepped once a period on the scheduled command
+    (``cmds`` as :func:`sitl.scenario.command_at` reads them). The tracking error's h_d
+    (:func:`sitl.flight.tracking.ideal_reference`) and where a rejoining autopilot finds the
+    reference it had been flying (:class:`autopilot.core.AutopilotCore`)."""
+    out = np.empty((steps, 3))
+    s = np.array([h_start, 0.0])
+    cmd_prev = h0
+    for k in range(steps):
+        if k:
+            s = reference_step(phi_gamma, s, cmd_prev)
+        out[k, 0] = s[0]
+        out[k, 1] = s[1]
+        out[k, 2] = cmd_prev
+        cmd_prev = command_at(cmds, k * period_us * 1e-6, h0)
+    return out

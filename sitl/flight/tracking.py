@@ -8,24 +8,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
-from autopilot.core import command_at
-from autopilot.reference import discretise, reference_step
-
-
-@njit(cache=True)
-def _reference_run(z: np.ndarray, cmds: np.ndarray, h_start: float, h0: float, period_us: int,
-                   steps: int) -> np.ndarray:
-    out = np.empty(steps)
-    s = np.array([h_start, 0.0])
-    cmd_prev = h0
-    for k in range(steps):
-        if k:
-            s = reference_step(z, s, cmd_prev)
-        out[k] = s[0]
-        cmd_prev = command_at(cmds, k * period_us * 1e-6, h0)
-    return out
+from autopilot.reference import discretise, scheduled_reference
+from sitl.link.units import wire_altitude_m
 
 
 def ideal_reference(sc, params) -> np.ndarray:
@@ -33,8 +18,8 @@ def ideal_reference(sc, params) -> np.ndarray:
     at rest at the wire altitude of t = 0 and stepped once per period with the scheduled
     command. Tracking error against it does not depend on which states reached the autopilot
     (its own h_d rows are one per state it received, not one per step)."""
-    return _reference_run(discretise(params.reference, sc.period_us * 1e-6), sc.command_array(),
-                          round(sc.h0_m * 1000.0) * 1e-3, sc.h0_m, sc.period_us, sc.steps)
+    return scheduled_reference(discretise(params.reference, sc.period_us * 1e-6), sc.command_array(),
+                               wire_altitude_m(sc.h0_m), sc.h0_m, sc.period_us, sc.steps)[:, 0]
 
 
 def tracking(sc, params, sim_hist: np.ndarray) -> dict:

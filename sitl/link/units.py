@@ -74,6 +74,11 @@ def round_wire(v: float, lo: float, hi: float) -> int:
     return int(-r if v < 0.0 else r)
 
 
+def wire_altitude_m(alt_m: float) -> float:
+    """``alt_m`` [m] as HIL_STATE's ``alt`` carries it (mm), read back [m]."""
+    return round_wire(alt_m * 1000.0, -I32, I32) * 1e-3
+
+
 @njit(cache=True)
 def f32(v: float) -> float:
     """``v`` as the float32 the wire carries (as a float64)."""
