@@ -263,10 +263,12 @@ class AutopilotCore:
     def _not_a_sample(self, code: int, data: bytes, v: np.ndarray, now: float | None) -> None:
         """A heartbeat, a TIMESYNC, the other protocol's message (ignored and counted, as PX4
         ignores HIL_STATE in HITL) or a refusal."""
-        if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE):
+        if code in (hil.HEARTBEAT_CODE, hil.TIMESYNC_CODE, hil.ACTUATORS_CODE):
             self.last_drop = None
             if code == hil.TIMESYNC_CODE:
                 self._on_timesync(v, now)
+            elif code == hil.ACTUATORS_CODE:
+                self.failsafe.flown = (int(v[4]), float(v[0]))
             return None
         if code == hil.C_UNKNOWN_MSG:
             name = self._foreign.get(framing.msgid_of(data))
@@ -308,9 +310,12 @@ class AutopilotCore:
                 self._out.append(hil.encode_timesync(0, ts1, self.seq, self.sysid, self.compid))
         gap_us = time_usec - self.last_time_usec
         if self.last_time_usec < 0:
-            if time_usec > self.failsafe.reinit_gap_us:     # joining a flight in progress
-                self._reinit(self.failsafe.trim_delta_rad, f"joined the flight at time_usec={time_usec}",
-                             ref=rejoin.scheduled(self.law, self.period_us, time_usec))
+            if time_usec > self.failsafe.reinit_gap_us:     # joining a flight in progress: on the
+                flown = self.failsafe.flown_rad(time_usec)  # elevator flown if the simulator says it
+                self._reinit(self.failsafe.trim_delta_rad if flown is None else flown,
+                             f"joined the flight at time_usec={time_usec}", ref=rejoin.scheduled(
+                                 self.law, self.period_us, time_usec),
+                             fade_steps=None if flown is None else self.failsafe.engage_fade_steps)
             elif not self.lockstep:                # engage: hold trim while the observers converge
                 self._reinit(self.failsafe.trim_delta_rad, "engaging", count=False,
                              fade_steps=self.failsafe.engage_fade_steps)

@@ -89,10 +89,18 @@ class FailsafeState:
     fade_left: int = 0
     fade_steps: int = 0
     hold_left: int = 0
+    flown: tuple[int, float] | None = None  # (time_usec, δ1LR [rad]) the simulator said it holds
 
     def held_rad(self) -> float:
         """The elevator to hold [rad]: the last one sent, trim before any."""
         return self.delta_out_rad if self.delta_out_rad is not None else self.trim_delta_rad
+
+    def flown_rad(self, time_usec: int) -> float | None:
+        """The elevator the simulator reported holding (ACTUATOR_OUTPUT_STATUS) within
+        ``reinit_gap_us`` before ``time_usec`` [rad], else None."""
+        if self.flown is None or not 0 <= time_usec - self.flown[0] <= self.reinit_gap_us:
+            return None
+        return self.flown[1]
 
 
 class VehicleState(NamedTuple):

@@ -43,12 +43,16 @@ class PeerGaps:
                 self.gaps.append((self.taken_k, k, held - self.taken_held))
         self.taken_k, self.taken_held = k, held
 
+    def silent(self, k: int) -> bool:
+        """A gap is open at step ``k``: the peer has been silent at least :data:`GAP_MIN_S`."""
+        return self.taken_k >= 0 and k - self.taken_k >= self.min_steps
+
     def report(self, k: int, held: int) -> dict:
         """``peer_gaps`` (start, end, duration [s], held periods, open) and their number, at step ``k``."""
         T = self.period_us * 1e-6
         rows = [(a, b, n, False) for a, b, n in self.gaps]
         count = self.count
-        if self.taken_k >= 0 and k - self.taken_k >= self.min_steps:  # silent to the end
+        if self.silent(k):  # silent to the end
             count += 1
             rows.append((self.taken_k, k, held - self.taken_held, True))
         return {

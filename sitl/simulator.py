@@ -307,11 +307,13 @@ class SimulatorCore:
         return self._frame
 
     def frames(self) -> list[bytes]:
-        """What to send for the current step, in order: the HIL_STATE; or (sensors mode) the
-        HIL_GPS if one is due at this step, then the HIL_SENSOR. Same bytes when asked again."""
-        if self.suite is None:
-            return [self.state_frame()]
-        return [self._frame] if self._gps_frame is None else [self._gps_frame, self._frame]
+        """What to send for the current step, in order: while the autopilot is silent (a gap, real
+        time) the effectors held (ACTUATOR_OUTPUT_STATUS, what a restarted autopilot re-engages on);
+        the HIL_STATE, or (sensors mode) the HIL_GPS if one is due, then the HIL_SENSOR. Same bytes when asked again."""
+        out = [self.state_frame()] if self.suite is None else [f for f in (self._gps_frame, self._frame) if f]
+        if self.gaps.silent(self.k) and not self.lockstep:
+            out.insert(0, hil.encode_actuator_output_status(self.t_us, self.u, self.k & 0xFF, self.sysid, self.compid))
+        return out
 
     def _sense_sensors(self) -> None:
         """Sensors mode: the readings of the current step, framed (outside the step kernel:

@@ -36,8 +36,9 @@ R2D = 180.0 / math.pi
 #: Bound on the elevator's change per 1 ms step through a recovery [deg]; the law's own
 #: start-up from a cold state moves it by up to 2.5 deg in one step without the fade.
 MAX_RECOVERY_STEP_DEG = 0.2
-#: Bound on |h − h_d| after joining the climb at t = 10 s (1.1 m measured) [m].
-JOIN_ERROR_M = 1.5
+#: Bound on |h − h_d| after joining the climb at t = 10 s [m]: 0.076 m measured with the
+#: reference resumed on the schedule (1.1 m when it restarted at rest at the measured altitude).
+JOIN_ERROR_M = 0.15
 
 
 def _sc(duration_s: float):
@@ -213,9 +214,11 @@ def test_joining_a_flight_in_progress_fades_in_from_trim():
     steps = np.abs(np.diff(deltas)) * R2D
     assert steps[0] == pytest.approx(abs(last - trim) * R2D)   # the one step: last output → trim
     assert steps[1:].max() <= MAX_RECOVERY_STEP_DEG
-    # it tracks its own reference, which restarts at rest at the measured altitude (the law's
-    # initialisation): the aircraft, climbing at ~4 m/s, overshoots it while the output fades in
-    e = sim.flown()[10000:, 1] - new.history()[:, sig.H_D]
+    # its reference is the scenario's at the state's time (autopilot.rejoin), not one restarted
+    # at rest at the measured altitude, which the aircraft climbing at ~4 m/s overshot by 1.1 m
+    ideal = ideal_reference(sc, new.params)[10000:]
+    assert np.array_equal(new.history()[:, sig.H_D], ideal)
+    e = sim.flown()[10000:, 1] - ideal
     assert np.max(np.abs(e)) < JOIN_ERROR_M and np.max(np.abs(e[3000:])) < 0.01
 
 

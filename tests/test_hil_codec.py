@@ -377,3 +377,24 @@ def test_timesync_frames_are_pymavlinks_and_decode_on_both_links():
             assert hil.DROP_OF_CODE[fn(ours, 2, 200)[0]] is Drop.WRONG_SOURCE
         broken = ours[:-1] + bytes((ours[-1] ^ 1,))
         assert hil.DROP_OF_CODE[hil.decode_state(broken, 1, 200)[0]] is Drop.BAD_CRC
+
+
+def test_actuator_output_status_is_pymavlinks_and_reaches_only_the_autopilots_decoders():
+    """ACTUATOR_OUTPUT_STATUS (#375): the effectors a simulator holds while its autopilot is
+    silent (issue 24), SI in actuator[0:4]; the autopilot's decoders return it, the
+    simulator's (HIL_ACTUATOR_CONTROLS) count it unknown as before."""
+    u = np.array([-0.0123, 0.002, -0.001, 0.6])
+    for t, seq in [(6_000_000, 7), (2**40, 255)]:
+        mav = _mav(1, 200, seq)
+        ours = hil.encode_actuator_output_status(t, u, seq, 1, 200)
+        want = np.zeros(32, np.float32)
+        want[:4] = u
+        assert ours == mav.actuator_output_status_encode(t, hil.AO_ACTIVE, want.tolist()).pack(mav)
+        assert decode(ours).fields[:2] == (t, hil.AO_ACTIVE)
+        for code, v in (hil.decode_state(ours, 1, 200)[::2], hil.decode_sensor_frame(ours, 1, 200)[::3]):
+            assert code == hil.ACTUATORS_CODE and v[4] == t
+            assert np.array_equal(v[:4], u.astype(np.float32).astype(np.float64))
+        assert hil.DROP_OF_CODE[hil.decode_state(ours, 2, 200)[0]] is Drop.WRONG_SOURCE
+        assert hil.DROP_OF_CODE[hil.decode_controls(ours, 1, 200)[0]] is Drop.UNKNOWN_MSG
+    bad = hil.encode_actuator_output_status(1, np.array([math.nan, 0.0, 0.0, 0.5]), 0, 1, 200)
+    assert hil.DROP_OF_CODE[hil.decode_state(bad, 1, 200)[0]] is Drop.NOT_FINITE

@@ -11,7 +11,8 @@ from sitl.flight.link_model import DOWN, UP, RelayCore
 from sitl.flight.tracking import tracking
 
 
-def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5, **core_options) -> dict:
+def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5,
+             restart_at_s: float | None = None, silence_s: float = 0.2, **core_options) -> dict:
     """Fly the real-time protocol in memory through :class:`~sitl.flight.link_model.RelayCore`.
 
     Both cores run as in the processes (simulator in real-time mode, autopilot without the
@@ -23,7 +24,9 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     it re-sends its state every 50 ms until the first actuator arrives, then re-sends the
     then-current state and starts its clock at that instant; TIMESYNC answers go back at once,
     stamped with the continuous simulation clock. ``core_options`` go to
-    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``).
+    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``). ``restart_at_s``: the
+    autopilot dies at this simulation time (nothing reaches it, it sends nothing) and a fresh
+    core, as a restarted process, gets the states again ``silence_s`` later.
     """
     import heapq
 
@@ -31,7 +34,17 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     from sitl.simulator import DIVERGE_ERROR_M, SimulatorCore
 
     sim = SimulatorCore(sc, lockstep=False)
-    ap = AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
+
+    def autopilot():
+        return AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
+
+    ap = autopilot()
+    lives = 1
+
+    def dead(t):  # simulation time of the flight at shell time t, within the dead autopilot's silence
+        t0 = sim.pacer.started_s if sim.pacer.started else None
+        return restart_at_s is not None and t0 is not None and restart_at_s <= t - t0 < restart_at_s + silence_s
+
     relay = RelayCore(up, down, seed)
     heap: list = []
     seq = 0
@@ -55,6 +68,11 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
         if heap and heap[0][0] <= when + 1e-9:
             t, _, direction, data = heapq.heappop(heap)
             if direction == UP:
+                if dead(t):
+                    continue
+                if lives == 1 and restart_at_s is not None and sim.pacer.started and \
+                        t - sim.pacer.started_s >= restart_at_s + silence_s:
+                    ap, lives = autopilot(), 2
                 reply = ap.receive(data, t)
                 if reply is not None:
                     post(DOWN, reply, t)
@@ -66,7 +84,7 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
             continue
         if not sim.pacer.started and when > 60.0:
             raise RuntimeError("in-memory link: no actuator for the first state in 60 s")
-        if sim.pacer.started:
+        if sim.pacer.started and not dead(when):
             trim = ap.handle_timer(when)
             if trim is not None:
                 post(DOWN, trim, when)

@@ -20,6 +20,7 @@ from sitl.link.contract import (
     IMU_P_ABS_PA,
     IMU_P_DIFF_PA,
     IMU_TEMP_DEGC,
+    MSG_ACTUATOR_OUTPUT_STATUS,
     MSG_HEARTBEAT,
     MSG_HIL_ACTUATOR_CONTROLS,
     MSG_HIL_GPS,
@@ -57,6 +58,7 @@ HEARTBEAT = layout_of(MSG_HEARTBEAT)
 TIMESYNC = layout_of(MSG_TIMESYNC)
 HIL_SENSOR = layout_of(MSG_HIL_SENSOR)
 HIL_GPS = layout_of(MSG_HIL_GPS)
+ACTUATOR_OUTPUT_STATUS = layout_of(MSG_ACTUATOR_OUTPUT_STATUS)
 HIL_STATE_PACK = struct.Struct("<Q6f3i6h")  # = pymavlink's '<Qffffffiiihhhhhh' (wire order = declaration order)
 # The compiled codec below reads and writes these layouts at fixed offsets; pymavlink's
 # generated format is the contract, checked here at import:
@@ -68,6 +70,7 @@ assert HIL_SENSOR.packer.format == "<QfffffffffffffIB" and HIL_SENSOR.wire_order
 # time_usec, lat lon alt, eph epv vel, vn ve vd, cog, fix_type satellites_visible, id (ext.),
 # yaw (ext., at an odd offset: written byte by byte)
 assert HIL_GPS.packer.format == "<QiiiHHHhhhHBBBH"
+assert ACTUATOR_OUTPUT_STATUS.packer.format == "<QI32f"  # time_usec, active, actuator[32]
 assert TIMESYNC.packer.format.startswith("<qq")  # tc1, ts1 [ns] (newer definitions append target ids)
 
 # Compile-time constants of the compiled codec (msgid, CRC_EXTRA, payload length).
@@ -77,6 +80,9 @@ HB_ID, HB_CRC, HB_LEN = HEARTBEAT.msgid, HEARTBEAT.crc_extra, HEARTBEAT.length
 TS_ID, TS_CRC, TS_LEN = TIMESYNC.msgid, TIMESYNC.crc_extra, TIMESYNC.length
 SE_ID, SE_CRC, SE_LEN = HIL_SENSOR.msgid, HIL_SENSOR.crc_extra, HIL_SENSOR.length
 GP_ID, GP_CRC, GP_LEN = HIL_GPS.msgid, HIL_GPS.crc_extra, HIL_GPS.length
+AO_ID, AO_CRC, AO_LEN = ACTUATOR_OUTPUT_STATUS.msgid, ACTUATOR_OUTPUT_STATUS.crc_extra, ACTUATOR_OUTPUT_STATUS.length
+#: ACTUATOR_OUTPUT_STATUS ``active`` of the simulator's: actuator[0:4] are the effectors.
+AO_ACTIVE = 0b1111
 
 
 @njit(cache=True)
@@ -211,6 +217,15 @@ def encode_timesync(tc1_ns: int, ts1_ns: int, seq: int, sysid: int, compid: int)
     payload = TIMESYNC.packer.pack(int(tc1_ns), int(ts1_ns), *([0] * (len(TIMESYNC.wire_order) - 2)))
     return frame(TIMESYNC, payload, seq, sysid, compid)
 
+
+
+def encode_actuator_output_status(time_usec: int, u, seq: int, sysid: int, compid: int) -> bytes:
+    """ACTUATOR_OUTPUT_STATUS (#375) from the simulator: the effectors the plant holds at
+    ``time_usec``, actuator[0:4] = δ1LR, δ2LR, δ3 [rad], throttle [0-1] (SI, as the plant
+    flies them, not the autopilot's normalised controls: a restarted autopilot re-engages on
+    the elevator being flown; :mod:`autopilot.rejoin`). Sent while the autopilot is silent."""
+    payload = ACTUATOR_OUTPUT_STATUS.packer.pack(int(time_usec), AO_ACTIVE, *(float(x) for x in u[:4]), *([0.0] * 28))
+    return frame(ACTUATOR_OUTPUT_STATUS, payload, seq, sysid, compid)
 
 
 def frame(layout: MessageLayout, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:

@@ -22,6 +22,7 @@ MSG_HEARTBEAT = mavlink2.MAVLink_heartbeat_message
 MSG_TIMESYNC = mavlink2.MAVLink_timesync_message
 MSG_HIL_SENSOR = mavlink2.MAVLink_hil_sensor_message
 MSG_HIL_GPS = mavlink2.MAVLink_hil_gps_message
+MSG_ACTUATOR_OUTPUT_STATUS = mavlink2.MAVLink_actuator_output_status_message
 
 MODE_ARMED_HIL = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 FLAG_LOCKSTEP = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
@@ -153,6 +154,9 @@ OK = 0
 HEARTBEAT_CODE = -1
 #: A TIMESYNC (#111) from the expected peer: fields[0] = tc1, fields[1] = ts1 [ns].
 TIMESYNC_CODE = -2
+#: An ACTUATOR_OUTPUT_STATUS (#375) from the expected peer: fields[0:4] = the effectors the
+#: plant holds (:func:`sitl.link.codec.encode_actuator_output_status`), fields[4] = time_usec.
+ACTUATORS_CODE = -3
 (C_TOO_SHORT, C_NOT_MAVLINK2, C_BAD_LENGTH, C_BAD_CRC, C_SIGNED, C_UNKNOWN_MSG, C_WRONG_SOURCE,
  C_NOT_FINITE, C_OUT_OF_RANGE, C_STALE_TIME) = range(1, 11)
 

@@ -55,6 +55,9 @@ from sitl.link.codec import (
     AC_CRC,
     AC_ID,
     AC_LEN,
+    ACTUATOR_OUTPUT_STATUS,
+    AO_ACTIVE,
+    AO_ID,
     GP_CRC,
     GP_ID,
     GP_LEN,
@@ -79,6 +82,7 @@ from sitl.link.codec import (
     TS_LEN,
     MessageLayout,
     controls_frame_into,
+    encode_actuator_output_status,
     encode_hil_actuator_controls,
     encode_hil_gps,
     encode_hil_sensor,
@@ -91,6 +95,7 @@ from sitl.link.codec import (
     state_frame_into,
 )
 from sitl.link.contract import (
+    ACTUATORS_CODE,
     AUTOPILOT_COMPID,
     AUTOPILOT_SYSID,
     C_BAD_CRC,
@@ -167,6 +172,7 @@ from sitl.link.contract import (
     M_VE,
     M_VN,
     MODE_ARMED_HIL,
+    MSG_ACTUATOR_OUTPUT_STATUS,
     MSG_HEARTBEAT,
     MSG_HIL_ACTUATOR_CONTROLS,
     MSG_HIL_GPS,
@@ -255,6 +261,8 @@ from sitl.link.validate import (
 )
 
 __all__ = [
+    "ACTUATOR_OUTPUT_STATUS", "AO_ACTIVE", "AO_ID", "encode_actuator_output_status", "ACTUATORS_CODE",
+    "MSG_ACTUATOR_OUTPUT_STATUS",
     "FRAME_MAX", "x25_crc", "AUTOPILOT_COMPID", "AUTOPILOT_SYSID", "C_BAD_CRC", "C_BAD_LENGTH", "C_NOT_FINITE",
     "C_NOT_MAVLINK2", "C_OUT_OF_RANGE", "C_SIGNED", "C_STALE_TIME", "C_TOO_SHORT", "C_UNKNOWN_MSG", "C_WRONG_SOURCE",
     "CM_ELEVATOR", "CM_ELEVATOR_LIM", "CM_RUDDER", "CM_RUDDER_LIM", "CM_TAILERON", "CM_TAILERON_LIM", "CM_THROTTLE",

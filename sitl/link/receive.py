@@ -5,6 +5,7 @@ same kernels."""
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -14,6 +15,10 @@ from sitl.link.codec import (
     AC_CRC,
     AC_ID,
     AC_LEN,
+    ACTUATOR_OUTPUT_STATUS,
+    AO_CRC,
+    AO_ID,
+    AO_LEN,
     GP_CRC,
     GP_ID,
     GP_LEN,
@@ -37,8 +42,10 @@ from sitl.link.codec import (
     TS_LEN,
 )
 from sitl.link.contract import (
+    ACTUATORS_CODE,
     C_BAD_CRC,
     C_BAD_LENGTH,
+    C_NOT_FINITE,
     C_NOT_MAVLINK2,
     C_SIGNED,
     C_TOO_SHORT,
@@ -102,6 +109,8 @@ def parse_frame(data) -> tuple:
         crc_extra, length = SE_CRC, SE_LEN
     elif msgid == GP_ID:
         crc_extra, length = GP_CRC, GP_LEN
+    elif msgid == AO_ID:
+        crc_extra, length = AO_CRC, AO_LEN
     else:
         return C_UNKNOWN_MSG, msgid, 0, 0, 0, empty
     crc = np.int64(data[10 + n]) | (np.int64(data[11 + n]) << 8)
@@ -194,6 +203,21 @@ def _other_message(msgid: int, pl: np.ndarray, sy: int, co: int, sysid: int, com
     return TIMESYNC_CODE
 
 
+@njit(cache=True)
+def _actuators(pl: np.ndarray, sy: int, co: int, sysid: int, compid: int, v: np.ndarray) -> int:
+    """An ACTUATOR_OUTPUT_STATUS from the expected peer (the effectors the plant holds, SI:
+    :func:`sitl.link.codec.encode_actuator_output_status`): v[0:4] = actuator[0:4], v[4] = time_usec."""
+    if sy != sysid or co != compid:
+        return C_WRONG_SOURCE
+    a = pl[12:28].view(np.float32)
+    for i in range(4):
+        v[i] = a[i]
+        if not math.isfinite(v[i]):
+            return C_NOT_FINITE
+    v[4] = pl[0:8].view(np.uint64)[0]
+    return ACTUATORS_CODE
+
+
 class Frame(NamedTuple):
     msgid: int
     seq: int
@@ -204,7 +228,7 @@ class Frame(NamedTuple):
 
 _LAYOUTS = {HIL_STATE.msgid: HIL_STATE, HIL_ACTUATOR_CONTROLS.msgid: HIL_ACTUATOR_CONTROLS,
             MSG_HEARTBEAT.id: HEARTBEAT, MSG_TIMESYNC.id: TIMESYNC, HIL_SENSOR.msgid: HIL_SENSOR,
-            HIL_GPS.msgid: HIL_GPS}
+            HIL_GPS.msgid: HIL_GPS, ACTUATOR_OUTPUT_STATUS.msgid: ACTUATOR_OUTPUT_STATUS}
 
 
 def decode(data: bytes) -> Frame | Drop:
@@ -236,6 +260,8 @@ def decode_state(data, sysid: int, compid: int):
     none = np.zeros(16)
     if code != OK:
         return code, np.uint64(0), none
+    if msgid == AO_ID:
+        return _actuators(pl, sy, co, sysid, compid, none), np.uint64(0), none
     if msgid != ST_ID:
         return _other_message(msgid, pl, sy, co, sysid, compid, none), np.uint64(0), none
     if sy != sysid or co != compid:
@@ -269,6 +295,8 @@ def _decode_sensors(data, sysid: int, compid: int, sensor: bool, gps: bool):
     none = np.zeros(N_IMU)
     if code != OK:
         return code, msgid, np.uint64(0), none
+    if msgid == AO_ID:
+        return _actuators(pl, sy, co, sysid, compid, none), msgid, np.uint64(0), none
     if not ((sensor and msgid == SE_ID) or (gps and msgid == GP_ID)):
         return _other_message(msgid, pl, sy, co, sysid, compid, none), msgid, np.uint64(0), none
     if sy != sysid or co != compid:

@@ -1,0 +1,87 @@
+"""An autopilot re-engaging mid-flight (issue 24): the reference resumes where the flight is
+(autopilot/rejoin.py) and a restarted autopilot starts from the elevator the simulator says
+it holds (ACTUATOR_OUTPUT_STATUS), in memory on the simulation clock (deterministic)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from autopilot import rejoin
+from autopilot.controller import ControllerParams
+from autopilot.core import AutopilotCore, trim_elevator_rad
+from sitl import scenario
+from sitl.flight.link_model import LinkFaults
+from sitl.flight.memory_link import fly_link
+from sitl.flight.tracking import ideal_reference
+from sitl.link import hil
+from sitl.link.units import state_fields
+
+
+def _sc(duration_s: float):
+    return dataclasses.replace(scenario.load(), duration_s=duration_s)
+
+
+def test_the_scheduled_reference_is_the_tracking_metrics_and_a_resumed_one_keeps_its_velocity():
+    sc = _sc(40.0)
+    core = AutopilotCore(ControllerParams(), sc, lockstep=False)
+    ideal = ideal_reference(sc, core.params)
+    for k in (1, 6000, 30000):
+        ref = rejoin.scheduled(core.law, sc.period_us, k * sc.period_us)
+        assert ref[0] == ideal[k - 1] and ref[2] == (sc.h0_m if k == 1 else 450.0)  # command held since the last step
+    assert rejoin.scheduled(core.law, sc.period_us, 0) is None
+    assert rejoin.resumed(core.law, 10) is None                     # nothing flown yet: nothing to resume
+    rejoin.seed(core.law.s_ctrl, rejoin.scheduled(core.law, sc.period_us, 30000 * sc.period_us))
+    ahead = rejoin.resumed(core.law, 200)                            # 0.2 s on, on the held command
+    assert ahead[0] == pytest.approx(ideal[29999 + 200], abs=1e-9)
+    assert ahead[1] == pytest.approx(0.93, abs=0.01)                 # ḣ_d at t = 30.2 s: still climbing
+
+
+def _state(t_us: int) -> bytes:
+    return hil.encode_hil_state(state_fields(t_us, 0.0, 0.12, 0.0, 0.0, 0.0, 0.0, 30.0, 120.0, 420.0,
+                                             21.9, 0.0, -0.9, 1.0, 0.0, -9.7), 0, hil.SIM_SYSID, hil.SIM_COMPID)
+
+
+def _elevator(reply: bytes, core: AutopilotCore) -> float:
+    f = hil.decode(reply)
+    return float(hil.controls_to_actuators(np.array(f.fields[2:18], dtype=float), core.cmap)[0])
+
+
+@pytest.mark.parametrize("reported", [True, False])
+def test_a_restarted_autopilot_holds_the_elevator_the_simulator_reports_else_trim(reported):
+    sc = _sc(40.0)
+    core = AutopilotCore(ControllerParams(), sc, lockstep=False)
+    t = 30_000_000
+    flown = -0.031
+    if reported:
+        status = hil.encode_actuator_output_status(t - 1000, np.array([flown, 0.0, 0.0, 0.6]), 0,
+                                                   hil.SIM_SYSID, hil.SIM_COMPID)
+        assert core.receive(status, 1.0) is None and not core.rejected
+    reply = core.receive(_state(t), 1.0)
+    want = np.float32(flown) if reported else trim_elevator_rad(sc)
+    assert _elevator(reply, core) == pytest.approx(want, abs=1e-6)
+    fade = core.failsafe.fade_steps
+    assert fade == (core.failsafe.engage_fade_steps if reported else core.failsafe.recovery_steps)
+
+
+def test_a_report_older_than_the_reinit_gap_is_not_what_is_flown():
+    sc = _sc(40.0)
+    core = AutopilotCore(ControllerParams(), sc, lockstep=False)
+    status = hil.encode_actuator_output_status(20_000_000, np.array([-0.05, 0.0, 0.0, 0.6]), 0,
+                                               hil.SIM_SYSID, hil.SIM_COMPID)
+    core.receive(status, 1.0)
+    assert _elevator(core.receive(_state(30_000_000), 1.0), core) == pytest.approx(trim_elevator_rad(sc), abs=1e-6)
+
+
+@pytest.mark.parametrize("t_restart", [6.0, 30.0])    # in the climb's transient, and later
+def test_an_autopilot_restarted_mid_flight_holds_the_band(t_restart):
+    """The autopilot dies at t_restart, a fresh core gets the states 0.2 s later (what the
+    launcher's warm standby does): in the band throughout (before the fix: 2.3 m at t = 30 s
+    against the scenario's h_d, divergence at t = 6 s with the start's short fade)."""
+    sc = _sc(t_restart + 6.0)
+    got = fly_link(sc, ControllerParams(), LinkFaults(), LinkFaults(), restart_at_s=t_restart)
+    assert not got["diverged"] and got["sim_seconds"] == pytest.approx(sc.duration_s)
+    assert got["max_abs_error_m"] < 0.05
+    assert got["sim_report"]["held_periods"] >= 200                  # it did fly on held controls
