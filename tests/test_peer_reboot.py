@@ -145,8 +145,8 @@ def test_an_autopilot_killed_mid_flight_and_restarted_by_the_launcher_re_engages
     """Killed (SIGKILL) at t = 30 s of a 40 s real-time flight, its warm standby flies on: the
     flight reaches its end, the simulator reports the gap, the restarted autopilot's rows
     resume (joined in one run directory) and it tracks again: back within 5 cm of h_d for the
-    last 5 s. (The error right after re-engaging is measured in docs/long-flights.md, not
-    asserted: it is the law's re-initialisation, 0.12-0.57 m at t = 30 s.)"""
+    last 5 s, and within the band right after re-engaging (0.53 m before it re-engaged on the
+    elevator flown and the scheduled reference; docs/long-flights.md)."""
     from autopilot import signals as sig
     from telemetry import history as hc
     from telemetry import rundir
@@ -171,8 +171,12 @@ def test_an_autopilot_killed_mid_flight_and_restarted_by_the_launcher_re_engages
     i_sim, i_ap = hc.pair_rows(len(sim), len(ap), t_us, 1000)
     t = sim[i_sim, hc.C_T]
     err_m = np.abs(sim[i_sim, hc.C_H] - ap[i_ap, sig.H_D])
-    assert t[t < 30.0].size > 20_000 and t[t > gap["end_s"]].size > 5_000   # rows of both lives
+    # rows of both lives (a loaded machine's real time answers fewer states: 19,885 of 30,000 at load 14)
+    assert t[t < 30.0].size > 10_000 and t[t > gap["end_s"]].size > 2_500
     assert err_m[t > 35.0].max() < 0.05, err_m[t > 35.0].max()
+    # the restarted one re-engaged on the elevator the simulator held and the scenario's
+    # reference (autopilot/rejoin.py): within the paper's band from its first state on
+    assert err_m[t > gap["end_s"]].max() < 0.2, err_m[t > gap["end_s"]].max()
 
 
 @pytest.mark.e2e
