@@ -312,9 +312,9 @@ class AutopilotCore:
         if self.last_time_usec < 0:
             if time_usec > self.failsafe.reinit_gap_us:     # joining a flight in progress: on the
                 flown = self.failsafe.flown_rad(time_usec)  # elevator flown if the simulator says it
+                ref = rejoin.scheduled(self.law, self.period_us, time_usec)
                 self._reinit(self.failsafe.trim_delta_rad if flown is None else flown,
-                             f"joined the flight at time_usec={time_usec}", ref=rejoin.scheduled(
-                                 self.law, self.period_us, time_usec),
+                             f"joined the flight at time_usec={time_usec}", ref=ref,
                              fade_steps=None if flown is None else self.failsafe.engage_fade_steps)
             elif not self.lockstep:                # engage: hold trim while the observers converge
                 self._reinit(self.failsafe.trim_delta_rad, "engaging", count=False,
@@ -325,7 +325,8 @@ class AutopilotCore:
         elif (was_stale and not self.lockstep) or gap_us > self.failsafe.reinit_gap_us:
             ref = rejoin.resumed(self.law, round(gap_us / self.period_us) - 1)
             why = f"states resumed at time_usec={time_usec} (gap {gap_us * 1e-6:.3f} s)"
-            self._reinit(self.failsafe.held_rad(), why, ref=ref, lead=False)
+            flown = self.failsafe.flown_rad(time_usec)     # not the trim sent into a dead link
+            self._reinit(self.failsafe.held_rad() if flown is None else flown, why, ref=ref, lead=False)
         elif gap_us > self.period_us:
             self._fly_gap(v, int(round(gap_us / self.period_us)))
         self.estimator.v_last = v

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from autopilot import rejoin
+from autopilot import signals as sig
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore, trim_elevator_rad
 from sitl import scenario
@@ -81,7 +82,26 @@ def test_an_autopilot_restarted_mid_flight_holds_the_band(t_restart):
     launcher's warm standby does): in the band throughout (before the fix: 2.3 m at t = 30 s
     against the scenario's h_d, divergence at t = 6 s with the start's short fade)."""
     sc = _sc(t_restart + 6.0)
-    got = fly_link(sc, ControllerParams(), LinkFaults(), LinkFaults(), restart_at_s=t_restart)
+    got = fly_link(sc, ControllerParams(), LinkFaults(), LinkFaults(), outage_at_s=t_restart)
     assert not got["diverged"] and got["sim_seconds"] == pytest.approx(sc.duration_s)
     assert got["max_abs_error_m"] < 0.05
     assert got["sim_report"]["held_periods"] >= 200                  # it did fly on held controls
+
+
+def test_a_stream_back_after_a_replug_fades_from_the_elevator_flown_not_the_trim_sent_into_the_void():
+    """The same autopilot, its link down 1 s (its stale-stream trim frames lost): the
+    simulator's report of what it held is where the fade starts; the reference resumes."""
+    sc = _sc(40.0)
+    core = AutopilotCore(ControllerParams(), sc, lockstep=False, stale_timeout_s=0.25)
+    t0 = 29_000_000
+    for k in range(50):
+        core.receive(_state(t0 + k * 1000), 1.0 + k * 1e-3)
+    assert core.handle_timer(1.5) is not None and core.stale            # trim, into a dead link
+    flown = float(np.float32(-0.0042))
+    status = hil.encode_actuator_output_status(t0 + 1_049_000, np.array([flown, 0.0, 0.0, 0.6]), 0,
+                                               hil.SIM_SYSID, hil.SIM_COMPID)
+    core.receive(status, 2.05)
+    h_d_before = core.rows[-1][sig.H_D]
+    reply = core.receive(_state(t0 + 1_050_000), 2.05)
+    assert core.reinits == 2 and _elevator(reply, core) == pytest.approx(flown, abs=1e-6)   # joined, resumed
+    assert core.rows[-1][sig.H_D] > h_d_before + 0.5                     # the climb's reference went on

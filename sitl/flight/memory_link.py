@@ -12,7 +12,7 @@ from sitl.flight.tracking import tracking
 
 
 def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5,
-             restart_at_s: float | None = None, silence_s: float = 0.2, **core_options) -> dict:
+             outage_at_s: float | None = None, outage_s: float = 0.2, restart: bool = True, **core_options) -> dict:
     """Fly the real-time protocol in memory through :class:`~sitl.flight.link_model.RelayCore`.
 
     Both cores run as in the processes (simulator in real-time mode, autopilot without the
@@ -24,9 +24,10 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     it re-sends its state every 50 ms until the first actuator arrives, then re-sends the
     then-current state and starts its clock at that instant; TIMESYNC answers go back at once,
     stamped with the continuous simulation clock. ``core_options`` go to
-    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``). ``restart_at_s``: the
-    autopilot dies at this simulation time (nothing reaches it, it sends nothing) and a fresh
-    core, as a restarted process, gets the states again ``silence_s`` later.
+    :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``). ``outage_at_s``: the link is
+    down both ways from this simulation time for ``outage_s`` (a serial device unplugged and
+    plugged in again); ``restart``: the autopilot died then (it sends nothing) and a fresh core,
+    as a restarted process, gets the states when the link is back.
     """
     import heapq
 
@@ -41,9 +42,9 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     ap = autopilot()
     lives = 1
 
-    def dead(t):  # simulation time of the flight at shell time t, within the dead autopilot's silence
+    def cut(t):  # shell time t within the outage
         t0 = sim.pacer.started_s if sim.pacer.started else None
-        return restart_at_s is not None and t0 is not None and restart_at_s <= t - t0 < restart_at_s + silence_s
+        return outage_at_s is not None and t0 is not None and outage_at_s <= t - t0 < outage_at_s + outage_s
 
     relay = RelayCore(up, down, seed)
     heap: list = []
@@ -67,11 +68,11 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
         when = sim.get_timer()
         if heap and heap[0][0] <= when + 1e-9:
             t, _, direction, data = heapq.heappop(heap)
+            if cut(t):
+                continue
             if direction == UP:
-                if dead(t):
-                    continue
-                if lives == 1 and restart_at_s is not None and sim.pacer.started and \
-                        t - sim.pacer.started_s >= restart_at_s + silence_s:
+                if lives == 1 and restart and outage_at_s is not None and sim.pacer.started and \
+                        t - sim.pacer.started_s >= outage_at_s + outage_s:
                     ap, lives = autopilot(), 2
                 reply = ap.receive(data, t)
                 if reply is not None:
@@ -84,7 +85,7 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
             continue
         if not sim.pacer.started and when > 60.0:
             raise RuntimeError("in-memory link: no actuator for the first state in 60 s")
-        if sim.pacer.started and not dead(when):
+        if sim.pacer.started and not (restart and cut(when)):
             trim = ap.handle_timer(when)
             if trim is not None:
                 post(DOWN, trim, when)
