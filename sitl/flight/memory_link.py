@@ -12,7 +12,7 @@ from sitl.flight.tracking import tracking
 
 
 def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5, loop_delay_us: int = 0,
-             **core_options) -> dict:
+             outage_at_s: float | None = None, outage_s: float = 0.2, restart: bool = True, **core_options) -> dict:
     """Fly the real-time protocol in memory through :class:`~sitl.flight.link_model.RelayCore`.
 
     Both cores run as in the processes (simulator in real-time mode, autopilot without the
@@ -27,6 +27,9 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     :class:`autopilot.core.AutopilotCore` (e.g. ``engage_hold_s``). ``loop_delay_us``: a constant
     loop delay D (:mod:`sitl.loop_delay`): the simulator flies each actuator at its time_usec + D
     and the autopilot predicts over D (``LINK_DELAY_MS``); 0: none (the newest actuator flies).
+    ``outage_at_s``: the link is down both ways from this simulation time for ``outage_s`` (a
+    serial device unplugged and plugged in again); ``restart``: the autopilot died then (it sends
+    nothing) and a fresh core, as a restarted process, gets the states when the link is back.
     """
     import dataclasses
     import heapq
@@ -37,7 +40,17 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     sim = SimulatorCore(sc, lockstep=False, loop_delay_us=loop_delay_us)
     if loop_delay_us:
         params = dataclasses.replace(params, link=params.link.replace(delay_ms=loop_delay_us * 1e-3))
-    ap = AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
+
+    def autopilot():
+        return AutopilotCore(params, sc, lockstep=False, stale_timeout_s=stale_timeout_s, **core_options)
+
+    ap = autopilot()
+    lives = 1
+
+    def cut(t):  # shell time t within the outage
+        t0 = sim.pacer.started_s if sim.pacer.started else None
+        return outage_at_s is not None and t0 is not None and outage_at_s <= t - t0 < outage_at_s + outage_s
+
     relay = RelayCore(up, down, seed)
     heap: list = []
     seq = 0
@@ -60,7 +73,12 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
         when = sim.get_timer()
         if heap and heap[0][0] <= when + 1e-9:
             t, _, direction, data = heapq.heappop(heap)
+            if cut(t):
+                continue
             if direction == UP:
+                if lives == 1 and restart and outage_at_s is not None and sim.pacer.started and \
+                        t - sim.pacer.started_s >= outage_at_s + outage_s:
+                    ap, lives = autopilot(), 2
                 reply = ap.receive(data, t)
                 if reply is not None:
                     post(DOWN, reply, t)
@@ -72,7 +90,7 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
             continue
         if not sim.pacer.started and when > 60.0:
             raise RuntimeError("in-memory link: no actuator for the first state in 60 s")
-        if sim.pacer.started:
+        if sim.pacer.started and not (restart and cut(when)):
             trim = ap.handle_timer(when)
             if trim is not None:
                 post(DOWN, trim, when)
