@@ -80,9 +80,10 @@ class AutopilotCore:
                  sim_compid: int = hil.SIM_COMPID, stale_timeout_s: float = 0.5,
                  reinit_gap_s: float = 0.25, recovery_s: float = 2.0, engage_hold_s: float = 0.02,
                  engage_fade_s: float = 0.1, timesync_rate_hz: float = TIMESYNC_RATE_HZ,
-                 protocol: hil.Protocol | str = hil.Protocol.STATE) -> None:
+                 protocol: hil.Protocol | str = hil.Protocol.STATE, signed: bool = False) -> None:
         """``protocol``: what the link carries (:class:`sitl.hil.Protocol`; sensors: each
         HIL_SENSOR is answered through the INS, each HIL_GPS goes into it unanswered);
+        ``signed``: the link is signed (frames taken and framed signed; its guard checks and fills the blocks);
         ``stale_timeout_s`` [s of the shell's clock]: no new state for this long → stale;
         ``reinit_gap_s`` [s of simulation time]: a longer jump in time_usec re-initialises;
         ``recovery_s`` [s of simulation time]: fade from the held output to the law's (2 s: the
@@ -102,7 +103,7 @@ class AutopilotCore:
                         "stale_timeout_s": stale_timeout_s, "reinit_gap_s": reinit_gap_s,
                         "recovery_s": recovery_s, "engage_hold_s": engage_hold_s,
                         "engage_fade_s": engage_fade_s, "timesync_rate_hz": timesync_rate_hz,
-                        "protocol": hil.Protocol(protocol).value}
+                        "protocol": hil.Protocol(protocol).value, "signed": signed}
         self.protocol = hil.Protocol(protocol)
         self.sensors = self.protocol is hil.Protocol.SENSORS
         #: The sample message of the link, and the other protocol's (ignored and counted).
@@ -117,8 +118,8 @@ class AutopilotCore:
         # the wire: ids, flags, the reply buffer the compiled step frames into, counters
         self.cmap = (channel_map or hil.ChannelMap()).to_array()
         self.sysid, self.compid, self.sim_sysid, self.sim_compid = sysid, compid, sim_sysid, sim_compid
-        self.flags = hil.FLAG_LOCKSTEP if lockstep else 0
-        self._wire = np.array([hil.MODE_ARMED_HIL, self.flags, sysid, compid], dtype=np.int64)
+        self.flags, self.signed = hil.FLAG_LOCKSTEP if lockstep else 0, signed
+        self._wire = np.array([hil.MODE_ARMED_HIL, self.flags, sysid, compid, hil.IFLAG_SIGNED * signed], np.int64)
         self._buf = np.empty(hil.FRAME_MAX, np.uint8)
         self._out: list[bytes] = []            # frames for the shell to send besides replies
         self.seq = 0
@@ -201,11 +202,11 @@ class AutopilotCore:
         None: it is to be received in arrival order. A query with the core's own decode: it
         changes nothing, so a replay need not make it (the real-time shell's drain)."""
         if self.sensors:
-            code, msgid, t_us, v = hil.decode_sensor_frame(data, self.sim_sysid, self.sim_compid)
+            code, msgid, t_us, v = hil.decode_sensor_frame(data, self.sim_sysid, self.sim_compid, self.signed)
             if code != hil.OK or msgid != hil.HIL_SENSOR.msgid or int(v[hil.IMU_FIELDS]) & hil.UPDATED_RESET:
                 return None
             return t_us
-        code, t_us, _ = hil.decode_state(data, self.sim_sysid, self.sim_compid)
+        code, t_us, _ = hil.decode_state(data, self.sim_sysid, self.sim_compid, self.signed)
         return t_us if code == hil.OK else None
 
     def to_simulator(self, frame: bytes) -> None:   # a forwarded MAV_CMD_INJECT_FAILURE
@@ -242,7 +243,7 @@ class AutopilotCore:
         """
         if self.sensors:
             return self._receive_sensors(data, now)
-        code, time_usec, v = hil.decode_state(data, self.sim_sysid, self.sim_compid)
+        code, time_usec, v = hil.decode_state(data, self.sim_sysid, self.sim_compid, self.signed)
         if code:
             return self._not_a_sample(code, data, v, now)
         return self._on_sample(time_usec, v, now)
@@ -250,7 +251,7 @@ class AutopilotCore:
     def _receive_sensors(self, data: bytes, now: float | None) -> bytes | None:
         """Sensors mode: a HIL_SENSOR is a sample (answered, as a state is); a HIL_GPS goes
         into the INS unanswered; a reset bit after the first sample re-initialises."""
-        code, msgid, time_usec, v = hil.decode_sensor_frame(data, self.sim_sysid, self.sim_compid)
+        code, msgid, time_usec, v = hil.decode_sensor_frame(data, self.sim_sysid, self.sim_compid, self.signed)
         if code:
             return self._not_a_sample(code, data, v, now)
         if msgid == hil.HIL_GPS.msgid:

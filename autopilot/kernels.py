@@ -92,7 +92,7 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
     """One control step from HIL_STATE wire fields ``v`` (float64[16], wire order) to the
     framed reply, in one compiled call (the hot path): :func:`sitl.hil.wire_to_measurement`,
     :func:`command_at` (``h_cmd_override`` NaN: the schedule), :func:`guarded_compute` and
-    :func:`sitl.hil.controls_frame_into` (``wire`` = [mode, flags, sysid, compid]).
+    :func:`sitl.hil.controls_frame_into` (``wire`` = [mode, flags, sysid, compid, incompat]).
     ``t`` [s] is the time the command schedule is read at (the state's time plus the
     predicted horizon). The reply carries :func:`autopilot.control_step.sent_controls`
     (``fade_w``, ``fade_from``, ``held_rad``: the failsafe's hold and fade, and the elevator a
@@ -111,7 +111,7 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
     s_est[:] = s_e
     s_ctrl[:] = s_c
     controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
-    n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3])
+    n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3], wire[4])
     return out, n, fault
 
 
@@ -137,7 +137,7 @@ def autopilot_sensor_step(pc: np.ndarray, s_ins: np.ndarray, s_est: np.ndarray, 
     s_est[:] = s_e
     s_ctrl[:] = s_c
     controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
-    n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3])
+    n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3], wire[4])
     return out, n, fault
 
 

@@ -55,7 +55,8 @@ def python_kernels(law: Law) -> SimpleNamespace:
 
     def _frame(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap, buf, time_usec, seq, wire):
         controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
-        return out, hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3]), fault
+        n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3], wire[4])
+        return out, n, fault
 
     def autopilot_step(pc, s_est, s_ctrl, v, t, cmds, h0, h_cmd_override, u_fixed, cmap, period_s, buf,
                        time_usec, seq, wire, ring, pos, n_pred, fade_w=0.0, fade_from=0.0, held_rad=0.0):

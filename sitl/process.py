@@ -504,13 +504,14 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     if gps_rate_hz is not None:
         sensors = dataclasses.replace(sensors, gps=sensors.gps.replace(rate_hz=gps_rate_hz))
     pacing = Pacing(speed=speed, max_catchup_s=max_catchup_s, skip_superseded=ep.mode == "serial")
+    signed = hil_key is not None   # the core frames and takes signed frames; the guard signs and checks them
     core = SimulatorCore(sc, sysid=sysid, autopilot_sysid=autopilot_sysid, lockstep=not realtime,
-                         protocol=protocol, sensors=sensors, pacing=pacing)
+                         protocol=protocol, sensors=sensors, pacing=pacing, signed=signed)
     warm_up(sc, protocol)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
-                         Signing(hil_key) if hil_key is not None else None, link_id=hil.SIM_COMPID,
-                         rebind_after_s=REBIND_AFTER_S)
+                         Signing(hil_key) if signed else None, link_id=hil.SIM_COMPID,
+                         rebind_after_s=REBIND_AFTER_S, signed_core=signed)
     shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
                            guard=guard, local_port=local_port, peer_timeout_s=peer_timeout_s, wait=Wait(wait))
     shell.sock = link

@@ -423,6 +423,6 @@ def sense_failing(sim, t_us: int, k: int, z: np.ndarray, zg: np.ndarray, gps_due
     sensor_row_into(sim.sensor_rows[k], t_us, imu, gps if sent else su.last_gps.copy(), sent, su.last_gps)
     seq, n_gps = sim.frames_framed, 0
     if gps is not None:
-        n_gps = hil.gps_frame_into(sim._buf_gps, t_us, gps, 0, 0, seq, sim.sysid, sim.compid)
+        n_gps = hil.gps_frame_into(sim._buf_gps, t_us, gps, 0, 0, seq, sim.sysid, sim.compid, sim._ids[3])
         seq += 1
-    return hil.sensor_frame_into(sim._buf, t_us, imu, 0, seq, sim.sysid, sim.compid), n_gps
+    return hil.sensor_frame_into(sim._buf, t_us, imu, 0, seq, sim.sysid, sim.compid, sim._ids[3]), n_gps

@@ -128,7 +128,7 @@ def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nda
     """
     bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)
     fields = sim_sense(t_us + period_us, x, u, p, w, pn, geo)
-    return hil.state_frame_into(buf, fields, ids[0] + 1, ids[1], ids[2]), bad
+    return hil.state_frame_into(buf, fields, ids[0] + 1, ids[1], ids[2], ids[3]), bad
 
 
 @njit(cache=True)
@@ -146,7 +146,7 @@ def sim_sense_sensors(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarra
                       pn: np.ndarray, geo: np.ndarray, ps: np.ndarray, s: np.ndarray, ring: np.ndarray,
                       z: np.ndarray, zg: np.ndarray, k: int, gps_due: bool, latency_steps: int,
                       dt_s: float, buf: np.ndarray, buf_gps: np.ndarray, seq: int, sysid: int,
-                      compid: int, fields: int, srow: np.ndarray, last_gps: np.ndarray):
+                      compid: int, fields: int, srow: np.ndarray, last_gps: np.ndarray, incompat: int = 0):
     """Step k's readings at t (:func:`sitl.sensors.sense_step`, new: ``fields``; the accelerometer
     sees the actuator held so far) framed: HIL_GPS (if due, number ``seq``) into ``buf_gps``, then
     HIL_SENSOR into ``buf``; row ``srow`` of the sensors history written. Updates ``s``, ``ring``,
@@ -157,9 +157,9 @@ def sim_sense_sensors(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarra
     sensors.sensor_row_into(srow, t_us, imu, gps, gps_due, last_gps)
     n_gps = 0
     if gps_due:
-        n_gps = hil.gps_frame_into(buf_gps, t_us, gps, 0, 0, seq, sysid, compid)
+        n_gps = hil.gps_frame_into(buf_gps, t_us, gps, 0, 0, seq, sysid, compid, incompat)
         seq += 1
-    return hil.sensor_frame_into(buf, t_us, imu, 0, seq, sysid, compid), n_gps
+    return hil.sensor_frame_into(buf, t_us, imu, 0, seq, sysid, compid, incompat), n_gps
 
 
 @njit(cache=True)
@@ -174,7 +174,7 @@ def sim_period_sensors(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w
     bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)
     n, n_gps = sim_sense_sensors(t_us + period_us, x, u, p, w, pn, geo, ps, s, ring, z, zg, ids[0] + 1,
                                  gps_due, latency_steps, period_us * 1e-6, buf, buf_gps, seq, ids[1], ids[2],
-                                 fields, srow, last_gps)
+                                 fields, srow, last_gps, ids[3])
     return n, n_gps, bad
 
 
@@ -238,7 +238,7 @@ class SimulatorCore:
                  channel_map: hil.ChannelMap | None = None, lockstep: bool = True,
                  autopilot_compid: int = hil.AUTOPILOT_COMPID,
                  protocol: hil.Protocol = hil.Protocol.STATE, sensors: SensorParams | None = None,
-                 pacing: Pacing | None = None) -> None:
+                 pacing: Pacing | None = None, signed: bool = False) -> None:   # signed: as AutopilotCore's
         self.scenario = sc
         self.protocol = hil.Protocol(protocol)
         self.p = sc.aircraft.to_array()
@@ -251,8 +251,7 @@ class SimulatorCore:
         self.steps = sc.steps
         self.h_max_s = h_max_s
         self.sysid, self.compid, self.autopilot_sysid = sysid, compid, autopilot_sysid
-        self.autopilot_compid = autopilot_compid
-        self.lockstep = lockstep
+        self.autopilot_compid, self.signed, self.lockstep = autopilot_compid, signed, lockstep
         self.k = 0
         self.seq = 0
         self.u = np.array([0.0, sc.delta2_rad, sc.delta3_rad, sc.throttle])
@@ -269,7 +268,8 @@ class SimulatorCore:
         self._taken_us = -1      # time_usec of the last actuator taken
         self._frame: bytes | None = None    # HIL_STATE of the current step, once framed
         self._buf = np.empty(hil.FRAME_MAX, np.uint8)   # the compiled step frames into it
-        self._ids = np.array([0, sysid, compid], dtype=np.int64)   # [k, sysid, compid]
+        # [k, sysid, compid, incompat flags framed: signed, a zeroed signature block the guard fills]
+        self._ids = np.array([0, sysid, compid, hil.IFLAG_SIGNED if signed else 0], dtype=np.int64)
         self.timesync_answered = 0   # TIMESYNC requests answered
         self._outbox: list[bytes] = []   # TIMESYNC answers the shell has not sent yet
         self._send_due = False           # the current step's frames are to be sent (drained)
@@ -303,7 +303,7 @@ class SimulatorCore:
         its HIL_SENSOR (the frame the reply answers)."""
         if self._frame is None:
             fields = sim_sense(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo)
-            self._frame = hil.encode_hil_state(fields, self.k, self.sysid, self.compid)
+            self._frame = hil.encode_hil_state(fields, self.k, self.sysid, self.compid, self._ids[3])
         return self._frame
 
     def frames(self) -> list[bytes]:
@@ -323,7 +323,8 @@ class SimulatorCore:
         n, n_gps = sim_sense_sensors(self.t_us, self.x, self.u, self.p, self.w, self.pn, self.geo, su.ps,
                                      su.state, su.ring, z, zg, self.k, due, su.latency_steps,
                                      self.period_us * 1e-6, self._buf, self._buf_gps, self.frames_framed,
-                                     self.sysid, self.compid, fields, self.sensor_rows[self.k], su.last_gps)
+                                     self.sysid, self.compid, fields, self.sensor_rows[self.k], su.last_gps,
+                                     self._ids[3])
         self._sensed(n, n_gps)
 
     def _sensed(self, n: int, n_gps: int) -> None:
@@ -422,9 +423,9 @@ class SimulatorCore:
         replayed one is STALE_TIME, except another copy of the reply last taken (the answer to
         a re-sent state), which is counted in ``duplicates``.
         """
-        code, time_usec, controls = hil.decode_controls(data, self.autopilot_sysid,
-                                                        self.autopilot_compid)
+        code, time_usec, controls = hil.decode_controls(data, self.autopilot_sysid, self.autopilot_compid, self.signed)
         if code:
+            data = hil.without_signature(data) if self.signed else data   # the cold paths parse it unsigned
             if code == hil.C_UNKNOWN_MSG and self.failures is not None:
                 cmd = decode_inject(data, self.autopilot_sysid, self.autopilot_compid)
                 if cmd is not None:      # MAV_CMD_INJECT_FAILURE forwarded by the autopilot

@@ -86,10 +86,12 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         if signing is not None:
             print(f"autopilot: MAVLink 2 signing required on every ground-station link "
                   f"(key {signing.fingerprint} from {signing_key[1]})", file=sys.stderr, flush=True)
-    core = AutopilotCore(params, sc, sysid=sysid, sim_sysid=sim_sysid, lockstep=lockstep, protocol=protocol)
+    signed = hil_key is not None   # the core frames and takes signed frames; the guard signs and checks them
+    core = AutopilotCore(params, sc, sysid=sysid, sim_sysid=sim_sysid, lockstep=lockstep, protocol=protocol,
+                         signed=signed)
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
-                         sgn.Signing(hil_key) if hil_key is not None else None, link_id=hil.AUTOPILOT_COMPID)
+                         sgn.Signing(hil_key) if signed else None, link_id=hil.AUTOPILOT_COMPID, signed_core=signed)
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
                            newest_only=not lockstep, expected_states=sc.steps, guard=guard,
                            wait=Wait(wait))

@@ -281,8 +281,10 @@ def floor_placement(cpus: dict, policy: str = "block") -> str:
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
     (default placement), interleaved; and per frame [µs], what a side adds for one frame it
-    sends (:meth:`sitl.link.hil_link.HilLinkGuard.seal`) and one it receives (``accept``: peer,
-    signature, stream, re-framing for the core), against ``accept`` unsigned (peer only)."""
+    sends (:meth:`sitl.link.hil_link.HilLinkGuard.seal`: a signed core's HIL_STATE, framed with
+    the flag and room for the block, filled with one hash) and one it receives (``accept``:
+    peer, signature with one hash, stream; the frame goes to the signed core as it came),
+    against ``accept`` unsigned (peer only)."""
     import json
     import os
 
@@ -291,16 +293,20 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     from sitl.link.hil_link import HilLinkGuard
     from sitl.link.signing import Signing
 
+    from sitl.link import hil
+
     state, _ = _wire_frames()
+    room = hil.encode_hil_state(hil.decode(state).fields, 0, hil.SIM_SYSID, hil.SIM_COMPID, hil.IFLAG_SIGNED)
     peer = ("127.0.0.1", 9)
     key = os.urandom(32)
-    tx, rx, plain = HilLinkGuard(peer, Signing(key)), HilLinkGuard(peer, Signing(key)), HilLinkGuard(peer)
+    tx, rx = HilLinkGuard(peer, Signing(key), signed_core=True), HilLinkGuard(peer, Signing(key), signed_core=True)
+    plain = HilLinkGuard(peer)
 
     def t(fn) -> float:
         return statistics.median(timeit.repeat(fn, number=n, repeat=5)) / n * 1e6
 
-    seal_us = t(lambda: tx.seal(state, 0.0))
-    sealed = [tx.seal(state, 0.0) for _ in range(5 * n + 10)]   # fresh timestamps: none is a replay
+    seal_us = t(lambda: tx.seal(room, 0.0))
+    sealed = [tx.seal(room, 0.0) for _ in range(5 * n + 10)]   # fresh timestamps: none is a replay
     it = iter(sealed)
     accept_us = t(lambda: rx.accept(next(it), peer, 0.0))
     plain_us = t(lambda: plain.accept(state, peer, 0.0))

@@ -29,7 +29,7 @@ from sitl.link.contract import (
     N_GPS,
     N_IMU,
 )
-from sitl.link.framing import FRAME_MAX, STX_V2, x25
+from sitl.link.framing import FRAME_MAX, IFLAG_SIGNED, SIGNATURE_LEN, STX_V2, x25
 from sitl.link.units import U32, gps_to_wire, round_wire
 
 assert sys.byteorder == "little"  # the compiled codec reads and writes fields as native numbers
@@ -81,15 +81,21 @@ GP_ID, GP_CRC, GP_LEN = HIL_GPS.msgid, HIL_GPS.crc_extra, HIL_GPS.length
 
 @njit(cache=True)
 def _finish_frame(buf: np.ndarray, length: int, msgid: int, crc_extra: int, seq: int, sysid: int,
-                  compid: int) -> int:
+                  compid: int, incompat: int = 0) -> int:
     """Header and CRC around the payload already in ``buf[10:10 + length]``, trailing zeros
-    stripped (MAVLink 2; one byte kept); returns the frame length [bytes]."""
+    stripped (MAVLink 2; one byte kept); returns the frame length [bytes].
+
+    ``incompat`` IFLAG_SIGNED (a signed link): the flag is in the header and under the CRC,
+    and the 13-byte signature block after the CRC is left zeroed and counted in the length,
+    for the link to fill in place (:meth:`sitl.link.signing.Signing.sign_frame`): signing
+    then costs one hash, no re-framing. Any other ``incompat`` bit is ignored."""
     n = length
     while n > 1 and buf[9 + n] == 0:
         n -= 1
     buf[0] = STX_V2
     buf[1] = n
-    buf[2] = 0
+    signed = incompat & IFLAG_SIGNED
+    buf[2] = signed
     buf[3] = 0
     buf[4] = seq & 0xFF
     buf[5] = sysid & 0xFF
@@ -100,6 +106,10 @@ def _finish_frame(buf: np.ndarray, length: int, msgid: int, crc_extra: int, seq:
     crc = x25(buf, 1, 10 + n, crc_extra)
     buf[10 + n] = crc & 0xFF
     buf[11 + n] = crc >> 8
+    if signed:
+        for i in range(12 + n, 12 + n + SIGNATURE_LEN):
+            buf[i] = 0
+        return 12 + n + SIGNATURE_LEN
     return 12 + n
 
 
@@ -110,9 +120,9 @@ def _put(buf: np.ndarray, at: int, payload: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def state_frame_into(buf: np.ndarray, fields, seq: int, sysid: int, compid: int) -> int:
+def state_frame_into(buf: np.ndarray, fields, seq: int, sysid: int, compid: int, incompat: int = 0) -> int:
     """HIL_STATE frame of ``fields`` (the 16 values of :func:`state_to_wire`, wire order)
-    written into ``buf`` (≥ FRAME_MAX bytes); returns its length."""
+    written into ``buf`` (≥ FRAME_MAX bytes); returns its length (``incompat``: :func:`_finish_frame`)."""
     pl = np.zeros(ST_LEN, np.uint8)   # aligned: fields are views at their natural offsets
     pl[0:8].view(np.uint64)[0] = fields[0]
     f = pl[8:32].view(np.float32)
@@ -134,13 +144,14 @@ def state_frame_into(buf: np.ndarray, fields, seq: int, sysid: int, compid: int)
     i2[4] = fields[14]
     i2[5] = fields[15]
     _put(buf, 10, pl)
-    return _finish_frame(buf, ST_LEN, ST_ID, ST_CRC, seq, sysid, compid)
+    return _finish_frame(buf, ST_LEN, ST_ID, ST_CRC, seq, sysid, compid, incompat)
 
 
 @njit(cache=True)
 def controls_frame_into(buf: np.ndarray, time_usec: int, controls: np.ndarray, mode: int, flags: int,
-                        seq: int, sysid: int, compid: int) -> int:
-    """HIL_ACTUATOR_CONTROLS frame (16 ``controls``) written into ``buf``; returns its length."""
+                        seq: int, sysid: int, compid: int, incompat: int = 0) -> int:
+    """HIL_ACTUATOR_CONTROLS frame (16 ``controls``) written into ``buf``; returns its length
+    (``incompat``: :func:`_finish_frame`)."""
     pl = np.zeros(AC_LEN + 7, np.uint8)   # rounded up to 8 for the views
     q = pl[0:16].view(np.uint64)
     q[0] = time_usec
@@ -150,13 +161,13 @@ def controls_frame_into(buf: np.ndarray, time_usec: int, controls: np.ndarray, m
         c[i] = controls[i]
     pl[80] = mode
     _put(buf, 10, pl[:AC_LEN])
-    return _finish_frame(buf, AC_LEN, AC_ID, AC_CRC, seq, sysid, compid)
+    return _finish_frame(buf, AC_LEN, AC_ID, AC_CRC, seq, sysid, compid, incompat)
 
 
 
 @njit(cache=True)
 def sensor_frame_into(buf: np.ndarray, time_usec: int, v: np.ndarray, sensor_id: int, seq: int,
-                      sysid: int, compid: int) -> int:
+                      sysid: int, compid: int, incompat: int = 0) -> int:
     """HIL_SENSOR frame of the decoded vector ``v`` (float64[N_IMU], SI: pressures in Pa go
     out in hPa; fields_updated rounded and clamped to uint32) written into ``buf``
     (≥ FRAME_MAX bytes); returns its length."""
@@ -172,12 +183,12 @@ def sensor_frame_into(buf: np.ndarray, time_usec: int, v: np.ndarray, sensor_id:
     pl[60:64].view(np.uint32)[0] = np.uint32(round_wire(v[IMU_FIELDS], 0.0, U32))
     pl[64] = sensor_id & 0xFF
     _put(buf, 10, pl[:SE_LEN])
-    return _finish_frame(buf, SE_LEN, SE_ID, SE_CRC, seq, sysid, compid)
+    return _finish_frame(buf, SE_LEN, SE_ID, SE_CRC, seq, sysid, compid, incompat)
 
 
 @njit(cache=True)
 def gps_frame_into(buf: np.ndarray, time_usec: int, v: np.ndarray, gps_id: int, yaw_cdeg: int,
-                   seq: int, sysid: int, compid: int) -> int:
+                   seq: int, sysid: int, compid: int, incompat: int = 0) -> int:
     """HIL_GPS frame of the decoded vector ``v`` (float64[N_GPS], SI; :func:`gps_to_wire`)
     with extensions id and yaw [cdeg, 0 = unknown] written into ``buf``; returns its length."""
     lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix, sats = gps_to_wire(v)
@@ -202,7 +213,7 @@ def gps_frame_into(buf: np.ndarray, time_usec: int, v: np.ndarray, gps_id: int, 
     pl[37] = yaw_cdeg & 0xFF
     pl[38] = (yaw_cdeg >> 8) & 0xFF
     _put(buf, 10, pl[:GP_LEN])
-    return _finish_frame(buf, GP_LEN, GP_ID, GP_CRC, seq, sysid, compid)
+    return _finish_frame(buf, GP_LEN, GP_ID, GP_CRC, seq, sysid, compid, incompat)
 
 
 def encode_timesync(tc1_ns: int, ts1_ns: int, seq: int, sysid: int, compid: int) -> bytes:
@@ -221,11 +232,12 @@ def frame(layout: MessageLayout, payload: bytes, seq: int, sysid: int, compid: i
     return buf[:n].tobytes()
 
 
-def encode_hil_state(fields: tuple, seq: int, sysid: int, compid: int) -> bytes:
-    """HIL_STATE frame from the 16 field values of :func:`state_to_wire`."""
+def encode_hil_state(fields: tuple, seq: int, sysid: int, compid: int, incompat: int = 0) -> bytes:
+    """HIL_STATE frame from the 16 field values of :func:`state_to_wire` (``incompat``:
+    :func:`_finish_frame`)."""
     buf = np.empty(FRAME_MAX, np.uint8)
     n = state_frame_into(buf, (np.uint64(fields[0]), *(float(v) for v in fields[1:7]),
-                               *(int(v) for v in fields[7:16])), seq, sysid, compid)
+                               *(int(v) for v in fields[7:16])), seq, sysid, compid, int(incompat))
     return buf[:n].tobytes()
 
 

@@ -193,7 +193,7 @@ from sitl.link.contract import (
     Protocol,
     SensorUpdated,
 )
-from sitl.link.framing import FRAME_MAX, x25_crc
+from sitl.link.framing import FRAME_MAX, IFLAG_SIGNED, x25_crc
 from sitl.link.receive import (
     Frame,
     decode,
@@ -255,7 +255,8 @@ from sitl.link.validate import (
 )
 
 __all__ = [
-    "FRAME_MAX", "x25_crc", "AUTOPILOT_COMPID", "AUTOPILOT_SYSID", "C_BAD_CRC", "C_BAD_LENGTH", "C_NOT_FINITE",
+    "FRAME_MAX", "IFLAG_SIGNED", "x25_crc",
+    "AUTOPILOT_COMPID", "AUTOPILOT_SYSID", "C_BAD_CRC", "C_BAD_LENGTH", "C_NOT_FINITE",
     "C_NOT_MAVLINK2", "C_OUT_OF_RANGE", "C_SIGNED", "C_STALE_TIME", "C_TOO_SHORT", "C_UNKNOWN_MSG", "C_WRONG_SOURCE",
     "CM_ELEVATOR", "CM_ELEVATOR_LIM", "CM_RUDDER", "CM_RUDDER_LIM", "CM_TAILERON", "CM_TAILERON_LIM", "CM_THROTTLE",
     "DROP_OF_CODE", "FLAG_LOCKSTEP", "G0_M_S2", "GPS_ALT_M", "GPS_EPH_M", "GPS_EPV_M", "GPS_FIX", "GPS_FIX_3D",

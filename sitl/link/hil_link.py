@@ -16,10 +16,15 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
 * **Signing.** With a :class:`sitl.link.signing.Signing` (the ground-station link's signer,
   reused: one implementation of the spec), every incoming frame must be signed with the
   flight's key, newer than the last one of its stream and not more than a minute behind our
-  clock (``unsigned``, ``bad_signature``, ``replayed``, ``stale_signature``); it reaches the
-  core as the unsigned frame it carried (:func:`sitl.link.hil.without_signature`), so a signed
-  flight's cores see exactly the bytes of an unsigned one. Every outgoing frame is signed
-  as it leaves (a re-sent state gets a new timestamp, so it is not a replay).
+  clock (``unsigned``, ``bad_signature``, ``replayed``, ``stale_signature``). With
+  ``signed_core`` (the processes: their cores are built ``signed``, and their compiled
+  decoders skip the checked block) it reaches the core as it came, else as the unsigned frame
+  it carried (:func:`sitl.link.hil.without_signature`). Every outgoing frame is signed as it
+  leaves (a re-sent state gets a new timestamp, so it is not a replay); a signed core's
+  compiled encoders frame with the flag and room for the block, which is filled in place of
+  the zeros (:meth:`sitl.link.signing.Signing.fill_signature`): one SHA-256 a frame each way,
+  nothing re-framed. Frames framed unsigned (TIMESYNC, forwarded commands) get the flag's
+  CRC patch first (:func:`sitl.link.hil.with_signed_flag`).
 
 The address is checked before the signature: a stranger's datagram costs a tuple compare,
 not a SHA-256.
@@ -40,7 +45,10 @@ import enum
 from collections import Counter
 
 from sitl.link import hil
+from sitl.link.framing import IFLAG_SIGNED
 from sitl.link.signing import Signing, Verdict
+
+_SIGNED_BYTE = bytes((IFLAG_SIGNED,))   # incompat_flags of a frame framed signed (with room)
 
 
 class LinkDrop(enum.Enum):
@@ -67,10 +75,11 @@ class HilLinkGuard:
 
     ``peer``: (host, port) to accept from, or None (bound by :meth:`handshake`);
     ``signing``: sign and require signatures, or None; ``link_id``: the signature's link id
-    of what this side sends."""
+    of what this side sends; ``signed_core``: accepted frames go to the core signed, as they
+    came (a core built ``signed``), not re-framed unsigned."""
 
     def __init__(self, peer: tuple[str, int] | None = None, signing: Signing | None = None,
-                 link_id: int = 0, rebind_after_s: float | None = None) -> None:
+                 link_id: int = 0, rebind_after_s: float | None = None, signed_core: bool = False) -> None:
         self.peer = None if peer is None else _address(peer)
         self.bound_by = None if peer is None else "launcher"
         self.rebind_after_s = rebind_after_s   # signed, handshake-bound: re-bind after this silence [s]
@@ -78,6 +87,7 @@ class HilLinkGuard:
         self.rebinds: list[tuple[str, int]] = []   # addresses re-bound to (the report; the shell logs)
         self.signing = signing
         self.link_id = link_id
+        self.signed_core = signed_core
         self.rejected: Counter = Counter()
         self.last_drop: LinkDrop | None = None
         self.first_wrong_peer: tuple[str, int] | None = None   # for the report
@@ -90,7 +100,7 @@ class HilLinkGuard:
                 self.rebinds.append(self.peer)
                 self.last_heard = now
                 self.last_drop = None
-                return hil.without_signature(data)
+                return data if self.signed_core else hil.without_signature(data)
             if self.first_wrong_peer is None:
                 self.first_wrong_peer = _address(addr)
             return self._refuse(LinkDrop.WRONG_PEER)
@@ -103,7 +113,7 @@ class HilLinkGuard:
             return self._refuse(_DROP_OF_VERDICT[verdict])
         self.last_drop = None
         self.last_heard = now
-        return hil.without_signature(data)
+        return data if self.signed_core else hil.without_signature(data)
 
     def _may_rebind(self, now: float) -> bool:
         """A signed link's handshake-bound peer silent for ``rebind_after_s`` (module docstring)."""
@@ -120,9 +130,12 @@ class HilLinkGuard:
 
     def seal(self, frame: bytes, now: float) -> bytes:
         """``frame`` as it goes on the wire: signed (a new timestamp each time) or as it is."""
-        if self.signing is None:
+        signing = self.signing
+        if signing is None:
             return frame
-        return self.signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
+        if frame[2:3] == _SIGNED_BYTE:     # framed signed, the block zeroed (a signed core's frames)
+            return signing.fill_signature(frame, now, self.link_id)
+        return signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
 
     def _refuse(self, kind: LinkDrop) -> None:
         self.rejected[kind] += 1

@@ -73,9 +73,13 @@ from sitl.link.validate import controls_code, gps_code, sensor_code, state_code
 
 
 @njit(cache=True)
-def parse_frame(data) -> tuple:
+def parse_frame(data, signed: bool = False) -> tuple:
     """(code, msgid, seq, sysid, compid, payload zero-padded to the message's length) of one
-    MAVLink 2 frame of a HIL-link message; ``code`` 0 or a framing Drop code. Never raises."""
+    MAVLink 2 frame of a HIL-link message; ``code`` 0 or a framing Drop code. Never raises.
+
+    ``signed``: the link guard has checked the frame's signature block
+    (:meth:`sitl.link.hil_link.HilLinkGuard.accept`), which is skipped here; else a signed
+    frame is refused (SIGNED: nothing checked its signature)."""
     empty = np.zeros(0, np.uint8)
     size = len(data)
     if size < MIN_FRAME_V2:
@@ -107,7 +111,7 @@ def parse_frame(data) -> tuple:
     crc = np.int64(data[10 + n]) | (np.int64(data[11 + n]) << 8)
     if x25(data, 1, 10 + n, crc_extra) != crc:
         return C_BAD_CRC, msgid, 0, 0, 0, empty
-    if incompat & IFLAG_SIGNED:
+    if incompat & IFLAG_SIGNED and not signed:
         return C_SIGNED, msgid, 0, 0, 0, empty
     if n > length:
         return C_BAD_LENGTH, msgid, 0, 0, 0, empty
@@ -207,9 +211,10 @@ _LAYOUTS = {HIL_STATE.msgid: HIL_STATE, HIL_ACTUATOR_CONTROLS.msgid: HIL_ACTUATO
             HIL_GPS.msgid: HIL_GPS}
 
 
-def decode(data: bytes) -> Frame | Drop:
-    """Parse exactly one MAVLink 2 frame of a HIL-link message; never raises."""
-    code, msgid, seq, sysid, compid, pl = parse_frame(data)
+def decode(data: bytes, signed: bool = False) -> Frame | Drop:
+    """Parse exactly one MAVLink 2 frame of a HIL-link message; never raises (``signed``:
+    :func:`parse_frame`)."""
+    code, msgid, seq, sysid, compid, pl = parse_frame(data, signed)
     if code != OK:
         return DROP_OF_CODE[code]
     if msgid == ST_ID:
@@ -227,12 +232,12 @@ def decode(data: bytes) -> Frame | Drop:
 # ---------------------------------------------------------------- compiled receive path
 
 @njit(cache=True)
-def decode_state(data, sysid: int, compid: int):
+def decode_state(data, sysid: int, compid: int, signed: bool = False):
     """A datagram on the autopilot's HIL link → (code, time_usec, float64[16] fields in wire
     order). ``code``: 0 a sound HIL_STATE from (sysid, compid); HEARTBEAT_CODE; TIMESYNC_CODE
     (fields[0:2] = tc1, ts1); else the Drop code, checked in the order of :func:`decode`, then
-    message, source, content."""
-    code, msgid, _, sy, co, pl = parse_frame(data)
+    message, source, content. ``signed``: :func:`parse_frame`."""
+    code, msgid, _, sy, co, pl = parse_frame(data, signed)
     none = np.zeros(16)
     if code != OK:
         return code, np.uint64(0), none
@@ -245,10 +250,10 @@ def decode_state(data, sysid: int, compid: int):
 
 
 @njit(cache=True)
-def decode_controls(data, sysid: int, compid: int):
+def decode_controls(data, sysid: int, compid: int, signed: bool = False):
     """A datagram on the simulator's HIL link → (code, time_usec, float64[16] controls), as
     :func:`decode_state` for HIL_ACTUATOR_CONTROLS."""
-    code, msgid, _, sy, co, pl = parse_frame(data)
+    code, msgid, _, sy, co, pl = parse_frame(data, signed)
     none = np.zeros(16)
     if code != OK:
         return code, np.uint64(0), none
@@ -261,11 +266,11 @@ def decode_controls(data, sysid: int, compid: int):
 
 
 @njit(cache=True)
-def _decode_sensors(data, sysid: int, compid: int, sensor: bool, gps: bool):
+def _decode_sensors(data, sysid: int, compid: int, sensor: bool, gps: bool, signed: bool):
     """The receive path of the sensor-level link: HIL_SENSOR if ``sensor``, HIL_GPS if
     ``gps``, checked in the order of :func:`decode_state` (framing, message, source,
-    content) → (code, msgid, time_usec, decoded vector)."""
-    code, msgid, _, sy, co, pl = parse_frame(data)
+    content) → (code, msgid, time_usec, decoded vector); ``signed``: :func:`parse_frame`."""
+    code, msgid, _, sy, co, pl = parse_frame(data, signed)
     none = np.zeros(N_IMU)
     if code != OK:
         return code, msgid, np.uint64(0), none
@@ -281,26 +286,26 @@ def _decode_sensors(data, sysid: int, compid: int, sensor: bool, gps: bool):
 
 
 @njit(cache=True)
-def decode_sensor_frame(data, sysid: int, compid: int):
+def decode_sensor_frame(data, sysid: int, compid: int, signed: bool = False):
     """A datagram on the autopilot's sensor-level HIL link → (code, msgid, time_usec, v):
     one call for either message. ``code`` as :func:`decode_state` (0 a sound HIL_SENSOR or
     HIL_GPS from (sysid, compid); HEARTBEAT_CODE; TIMESYNC_CODE with v[0:2] = tc1, ts1; else
     the Drop code). ``msgid`` tells which vector ``v`` is: float64[N_IMU] for HIL_SENSOR
     (IMU_*), float64[N_GPS] for HIL_GPS (GPS_*)."""
-    return _decode_sensors(data, sysid, compid, True, True)
+    return _decode_sensors(data, sysid, compid, True, True, signed)
 
 
 @njit(cache=True)
-def decode_hil_sensor(data, sysid: int, compid: int):
+def decode_hil_sensor(data, sysid: int, compid: int, signed: bool = False):
     """(code, time_usec, float64[N_IMU]) as :func:`decode_state`, for HIL_SENSOR alone (a
     HIL_GPS is UNKNOWN_MSG here)."""
-    code, _, t, v = _decode_sensors(data, sysid, compid, True, False)
+    code, _, t, v = _decode_sensors(data, sysid, compid, True, False, signed)
     return code, t, v
 
 
 @njit(cache=True)
-def decode_hil_gps(data, sysid: int, compid: int):
+def decode_hil_gps(data, sysid: int, compid: int, signed: bool = False):
     """(code, time_usec, float64[N_GPS]) as :func:`decode_state`, for HIL_GPS alone (a
     HIL_SENSOR is UNKNOWN_MSG here)."""
-    code, _, t, v = _decode_sensors(data, sysid, compid, False, True)
+    code, _, t, v = _decode_sensors(data, sysid, compid, False, True, signed)
     return code, t, v[:N_GPS].copy()

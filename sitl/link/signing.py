@@ -57,6 +57,7 @@ TICKS_PER_S = 100_000                      # timestamp unit: 10 µs
 NEW_STREAM_WINDOW = 60 * TICKS_PER_S       # a new stream may be this far behind our clock [ticks]
 KEY_LEN = 32
 _HEX_KEY = re.compile(r"[0-9a-fA-F]{64}")
+_ROOM = bytes(SIGNATURE_LEN)               # a signature block before it is filled
 
 
 class SigningKeyError(ValueError):
@@ -138,17 +139,29 @@ class Signing:
         return Verdict.OK
 
     def sign_frame(self, frame: bytes, now: float, link_id: int = 0) -> bytes:
-        """``frame`` with its signature block appended, for frames not packed by pymavlink (the
-        HIL link's compiled codec). ``frame`` must already carry IFLAG_SIGNED in its
-        incompat_flags and the CRC computed with it (:func:`sitl.link.hil.with_signed_flag`). The
-        timestamp is max(last + 1, our clock) per ``link_id``, as :meth:`stamp` gives pymavlink."""
+        """``frame`` with its signature block appended, for frames not packed by pymavlink nor
+        framed with room for the block (the HIL link's cold frames: TIMESYNC, forwarded
+        commands). ``frame`` must already carry IFLAG_SIGNED in its incompat_flags and the CRC
+        computed with it (:func:`sitl.link.hil.with_signed_flag`); :meth:`fill_signature`."""
+        return self.fill_signature(frame + _ROOM, now, link_id)
+
+    def fill_signature(self, frame: bytes, now: float, link_id: int = 0) -> bytes:
+        """``frame`` as the compiled encoders frame it for a signed link (IFLAG_SIGNED set and
+        under the CRC, then the 13-byte block zeroed: :func:`sitl.link.codec._finish_frame`)
+        with its block filled: link id, timestamp, and the signature, SHA-256(key ‖ frame up to
+        the timestamp)[:6], one hash call; nothing re-framed. The timestamp is
+        max(last + 1, our clock) per ``link_id``, as :meth:`stamp` gives pymavlink.
+
+        Per frame on the hot path: :meth:`clock` inlined, one concatenation for the hash's
+        input and one for the frame (a hasher copied from a key-primed one, or the block
+        written into a bytearray through a memoryview, measured no faster: more calls)."""
         ts = self._sent.get(link_id, -1) + 1
-        clock = self.clock(now)
+        clock = int((now + self.unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)   # self.clock(now)
         if clock > ts:
             ts = clock
         self._sent[link_id] = ts
         # link id and timestamp as one little-endian 7-byte number: per frame, one int op
-        head = frame + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
+        head = frame[:-SIGNATURE_LEN] + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
         return head + _frame_sha256(self._key + head).digest()[:6]
 
     def setup_encoder(self, encoder, link_id: int) -> None:
