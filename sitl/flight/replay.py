@@ -146,8 +146,9 @@ def _signal(name: str, cmap) -> str:
 
 def first_field_difference(recorded: bytes, replayed: bytes, cmap) -> tuple[str, object, object]:
     """(signal, recorded value, replayed value) of the first field that differs between two
-    frames (decoded; header fields after the payload's); the raw bytes when one does not decode."""
-    a, b = hil.decode(recorded), hil.decode(replayed)
+    frames (decoded; header fields after the payload's); the raw bytes when one does not decode.
+    The core's own frames: a signed core's carry the flag and an unfilled block, skipped."""
+    a, b = hil.decode(recorded, signed=True), hil.decode(replayed, signed=True)
     if not (isinstance(a, hil.Frame) and isinstance(b, hil.Frame)) or a.msgid != b.msgid:
         return "frame", recorded, replayed
     names = CONTROLS_FIELDS if a.msgid == hil.HIL_ACTUATOR_CONTROLS.msgid else tuple(
