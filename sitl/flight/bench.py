@@ -290,10 +290,9 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
 
     from autopilot.controller import ControllerParams
     from sitl.flight.launcher import fly_two_process
+    from sitl.link import hil
     from sitl.link.hil_link import HilLinkGuard
     from sitl.link.signing import Signing
-
-    from sitl.link import hil
 
     state, _ = _wire_frames()
     room = hil.encode_hil_state(hil.decode(state).fields, 0, hil.SIM_SYSID, hil.SIM_COMPID, hil.IFLAG_SIGNED)
