@@ -43,12 +43,15 @@ from autopilot.backstepping import LawParams
 from autopilot.eso import ESOParams
 from autopilot.estimator import EstimatorParams
 from sitl.aircraft import AircraftParams, control_model
-from sitl.sensors import ImuParams
 
 #: The paper's own elevator travel over Section 5 (its 10 µs reference: 305-315°) [deg].
 PAPER_TV_DEG = 300.0
 #: Share of it the accelerometer noise may take (module docstring).
 NOISE_SHARE = 2.0 / 3.0
+#: The accelerometer the INS is designed for: MPU-6000, 400 µg/√Hz (InvenSense PS-MPU-6000A,
+#: "total noise power spectral density") [m/s²/√Hz]; the simulator's sensor model uses the same
+#: datasheet figure (tests/test_ins.py checks they agree; the autopilot does not import it).
+ACCEL_NOISE_M_S2_SQRT_HZ = 400e-6 * 9.80665
 
 
 def _lp(omega_rad_s: float, period_s: float, z1: np.ndarray) -> np.ndarray:
@@ -69,7 +72,7 @@ def elevator_tv_deg(
     the default law, ESO, estimator and nominal aircraft (module docstring).
     ``accel_noise`` [m/s²/√Hz]: default the simulated MPU-6000's."""
     law, eso, est, ac = LawParams(), ESOParams(), EstimatorParams(), AircraftParams()
-    nd = ImuParams().accel_noise_density_m_s2_sqrt_hz if accel_noise is None else accel_noise
+    nd = ACCEL_NOISE_M_S2_SQRT_HZ if accel_noise is None else accel_noise
     T = 1.0 / rate_hz
     v = ac.V_m_s
     _, phi2, _, phi4 = control_model(ac.to_array(), 0.0, 0.0, 0.0)

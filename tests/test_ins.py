@@ -248,6 +248,10 @@ def test_default_specific_force_low_pass_is_the_derived_one():
     """INS_F_LPF's default is autopilot.noise_budget's cutoff for the simulated sensors at the
     default 1 kHz (change the noise figures, the law or the estimator and this says so)."""
     assert ins.INSParams().f_lpf_rad_s == pytest.approx(noise_budget.derived_f_lpf(), abs=1.0)
+    from sitl.sensors import ImuParams
+
+    nd = ImuParams().accel_noise_density_m_s2_sqrt_hz   # the simulated sensor is the designed-for one
+    assert noise_budget.ACCEL_NOISE_M_S2_SQRT_HZ == pytest.approx(nd, rel=1e-6)
 
 
 def test_noise_budget_prediction_behaves():

@@ -441,6 +441,9 @@ def test_pymavlink_without_the_key_cannot_change_a_parameter_or_the_altitude_wit
         children = _children(fly.pid)
         hb = keyed.wait("HEARTBEAT", lambda m: True)
         assert hb.get_signed() and hb.get_link_id() == 2          # verified by pymavlink with the key
+        # the flight has started (ATTITUDE needs a state; the ground-station link is up while the
+        # simulator still compiles on a first run, and a change then lands before the first step)
+        keyed.wait("ATTITUDE", lambda m: True, timeout=300)
         for _ in range(3):                                        # without the key, with a wrong one
             unkeyed.attempt(9.5, 380.0)
             wrong.attempt(9.0, 390.0)

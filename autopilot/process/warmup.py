@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from autopilot import ground_station as gs
+from autopilot import rejoin
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from sitl.link import hil
@@ -194,6 +195,7 @@ def warm_up(sc: Scenario, params: ControllerParams, config: gs.GcsConfig | None 
     if hil.Protocol.SENSORS in protocols:
         core = _warm_up_sensors(sc, params, lockstep)
         parts.done("the sensors-mode paths")
+    rejoin.scheduled(core.law, sc.period_us, 2 * sc.period_us)   # the reference of an autopilot joining a flight
     if config is None:
         return _freeze()
     mav = gs.mav
