@@ -286,6 +286,7 @@ def run_board(sc: Scenario, hil_spec: str, board: str, *, gcs_forward: str | Non
     channel_map = channel_map or PX4_FW_CHANNEL_MAP
     core = SimulatorCore(sc, sysid=sysid, channel_map=channel_map, lockstep=False,
                          protocol=hil.Protocol.SENSORS, sensors=sensors)
+    core.report_actuators = False       # PX4 firmware on the board does not read ACTUATOR_OUTPUT_STATUS
     warm_up(sc, sensors)
     link = BoardLink(rates, sysid=sysid)
     shell = BoardShell(core, link, serial, gcs_ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s,

@@ -208,8 +208,7 @@ class SimulatorCore:
     step's HIL_SENSOR (IMU new every step, the others at their own rates, ``fields_updated`` saying what is new:
     :class:`sitl.sensors.SensorSuite`) and, when due, a HIL_GPS before it (:meth:`frames`), recorded in
     ``sensor_rows`` (sensors.parquet); a step's readings are drawn once (seeded), so a re-sent step sends the
-    same bytes. ``sensors``: the suite's parameters (default: the scenario's). Sequence numbers count the frames
-    sent.
+    same bytes. ``sensors``: the suite's parameters (default: the scenario's). Sequence numbers count frames sent.
 
     The shell's side (aioquic's): :meth:`start` when the link opens, :meth:`receive` for each datagram,
     :meth:`handle_timer` at :meth:`get_timer`, and after each of them :meth:`datagrams_to_send` drained onto the
@@ -233,6 +232,7 @@ class SimulatorCore:
     ``control_age_us`` (a held actuator keeps ageing; lockstep: 0 by construction); :meth:`control_age_report`
     summarises it.
     """
+    report_actuators = True  # real time: ACTUATOR_OUTPUT_STATUS while the autopilot is silent (off: a board, PX4)
 
     def __init__(self, sc: Scenario, h_max_s: float = H_MAX_S, sysid: int = hil.SIM_SYSID,
                  compid: int = hil.SIM_COMPID, autopilot_sysid: int = hil.AUTOPILOT_SYSID,
@@ -314,7 +314,7 @@ class SimulatorCore:
         time) the effectors held (ACTUATOR_OUTPUT_STATUS, what a restarted autopilot re-engages on);
         the HIL_STATE, or (sensors mode) the HIL_GPS if one is due, then the HIL_SENSOR. Same bytes when asked again."""
         out = [self.state_frame()] if self.suite is None else [f for f in (self._gps_frame, self._frame) if f]
-        if self.gaps.silent(self.k) and not self.lockstep:
+        if self.gaps.silent(self.k) and not self.lockstep and self.report_actuators:
             out.insert(0, hil.encode_actuator_output_status(self.t_us, self.u, self.k & 0xFF, self.sysid, self.compid))
         return out
 

@@ -214,6 +214,7 @@ def test_board_controls_in_sensors_mode_keep_the_step_readings_and_gps_comes_at_
 
     core = SimulatorCore(scenario.load().with_rate(250.0), lockstep=False, protocol=hil.Protocol.SENSORS,
                          channel_map=board.PX4_FW_CHANNEL_MAP)
+    core.report_actuators = False                           # as the board shell builds it
     frames = core.frames()
     dec = mavlink2.MAVLink(None)
     assert [dec.decode(bytearray(f)).get_type() for f in frames] == ["HIL_GPS", "HIL_SENSOR"]

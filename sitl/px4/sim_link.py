@@ -394,6 +394,7 @@ class Px4SimLink:
         sc = dataclasses.replace(self.sc, geodesy=self.sc.geodesy.replace(lat0_deg=lat, lon0_deg=lon))
         self.core = SimulatorCore(sc, sysid=self.sysid, compid=self.compid, lockstep=False,
                                   protocol=hil.Protocol.SENSORS, sensors=self.sensors)
+        self.core.report_actuators = False   # PX4 does not read ACTUATOR_OUTPUT_STATUS
         self.started_us = t0
 
     def report(self) -> dict:
