@@ -314,7 +314,7 @@ class SimulatorCore:
         time) the effectors held (ACTUATOR_OUTPUT_STATUS, what a restarted autopilot re-engages on);
         the HIL_STATE, or (sensors mode) the HIL_GPS if one is due, then the HIL_SENSOR. Same bytes when asked again."""
         out = [self.state_frame()] if self.suite is None else [f for f in (self._gps_frame, self._frame) if f]
-        if self.gaps.silent(self.k) and not self.lockstep and self.report_actuators:
+        if not self.lockstep and self.report_actuators and self.gaps.silent(self.k):
             out.insert(0, hil.encode_actuator_output_status(self.t_us, self.u, self.k & 0xFF, self.sysid, self.compid))
         return out
 

@@ -110,30 +110,12 @@ def test_auto_delay_holds_the_round_trips_wire_time_and_slack():
 def test_the_options_refuse_what_cannot_fly(env):
     import subprocess
 
-    p = subprocess.run(
-        cli("fly", "--loop-delay-ms", "25", "--duration", "1", "--in-process"),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert p.returncode == 2 and "for real time" in p.stderr, p.stderr
-    p = subprocess.run(
-        cli("fly", "--loop-delay-ms", "auto", "--real-time", "--duration", "1"),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert p.returncode == 2 and "serial line" in p.stderr, p.stderr
-    p = subprocess.run(
-        cli("fly", "--loop-delay-ms", "2", "--real-time", "--rate", "100", "--duration", "1"),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert p.returncode == 2 and "less than one period" in p.stderr, p.stderr
+    for args, why in ((("25", "--in-process"), "for real time"),
+                      (("auto", "--real-time"), "serial line"),
+                      (("2", "--real-time", "--rate", "100"), "less than one period")):
+        p = subprocess.run(cli("fly", "--loop-delay-ms", *args, "--duration", "1"),
+                           env=env, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and why in p.stderr, p.stderr
 
 
 def _fly_115200(rate_hz: float, loop_delay: bool, jitter_ms: float = 0.0, duration_s: float = 30.0):
