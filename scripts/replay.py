@@ -5,6 +5,11 @@ check that every frame it computes equals the one the flight sent, bit for bit
 Exit status: 0 reproduced, 1 a frame differs (the first is named: step, signal, both
 values), 2 bad input (no run directory, no journal, a journal cut short, an unknown
 ``--param``), with a message saying what to fix. ``--json``: one object on stdout.
+
+A flight whose autopilot was restarted (``fly --restart-autopilot``) is replayed life by life:
+each dead life's journal in ``RUN_DIR/autopilot-life-K/`` up to where it was killed, then the
+directory's own (the last life's); ``reproduced`` only when every life is, and ``lives`` in the
+JSON has each life's result (``--param`` applies to every life, STEP counted in its own steps).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_cli(args) -> int:
     from scripts.common import EXIT_FAILED, EXIT_OK, UsageError
     from sitl.flight import replay as rp
+    from sitl.flight.restarts import archived_lives, life_dir
     from sitl.parameters import ParameterError
     from telemetry import journal
 
@@ -38,24 +44,33 @@ def run_cli(args) -> int:
     if not path.exists():
         raise UsageError(f"{path}: no autopilot journal in this run directory; fly it again with this version "
                          "(saucer-sitl fly --out DIR, or saucer-sitl autopilot --out DIR, records one)")
+    # a restarted flight (fly --restart-autopilot): every dead life's journal first, each from its
+    # own fresh core, read up to its cut (it was killed); the directory's own journal is the last life's
+    dead = archived_lives(d)
+    lives = [(k, life_dir(d, k) / journal.FILENAME, True) for k in dead]
+    lives = [life for life in lives if life[1].exists()] + [(max(dead, default=0) + 1, path, args.partial)]
     try:
         overrides = [rp.Override.parse(s) for s in args.param]
-        header, records = journal.read(path, partial=args.partial)
-        base = rp.build_core(header).params
+        read = [(k, p, journal.read(p, partial=partial)) for k, p, partial in lives]
+        base = rp.build_core(read[-1][2][0]).params
         for o in overrides:       # an unknown name or a value out of bounds: exit 2, before replaying
             base.with_parameter(o.name, o.value)
     except (journal.JournalError, ValueError) as exc:   # ParameterError is a ValueError
         kind = "parameter" if isinstance(exc, ParameterError) else "input"
         raise UsageError(f"bad {kind}: {exc}") from None
-    res = rp.replay(header, records, overrides)
+    results = [(k, p, rp.replay(header, records, overrides)) for k, p, (header, records) in read]
     changed = "".join(f", {o.name}={o.value:g} from step {o.from_step}" for o in overrides)
-    head = (f"saucer-sitl replay: {d} ({res.mode}, {res.records} records, {res.steps} steps, "
-            f"{res.param_changes} recorded parameter changes{changed})")
-    if res.reproduced:
-        human = f"{head}\n  reproduced: all {res.frames_compared} frames bit for bit"
-    else:
-        human = f"{head}\n  DIFFERS: {res.difference.line()}"
-    print(human, file=sys.stderr)
+    for k, p, res in results:
+        life = f" life {k} of {len(results)}," if len(results) > 1 else ""
+        head = (f"saucer-sitl replay: {p.parent}{life} ({res.mode}, {res.records} records, {res.steps} steps, "
+                f"{res.param_changes} recorded parameter changes{changed})")
+        tail = (f"reproduced: all {res.frames_compared} frames bit for bit" if res.reproduced
+                else f"DIFFERS: {res.difference.line()}")
+        print(f"{head}\n  {tail}", file=sys.stderr)
+    reproduced = all(res.reproduced for _, _, res in results)
     if args.json:
-        print(json.dumps(res.to_json() | {"run_dir": str(d)}, sort_keys=True, default=str))
-    return EXIT_OK if res.reproduced else EXIT_FAILED
+        out = results[-1][2].to_json() | {"run_dir": str(d), "reproduced": reproduced}
+        if len(results) > 1:
+            out["lives"] = [res.to_json() | {"life": k, "journal": str(p)} for k, p, res in results]
+        print(json.dumps(out, sort_keys=True, default=str))
+    return EXIT_OK if reproduced else EXIT_FAILED

@@ -157,7 +157,11 @@ def test_an_autopilot_killed_mid_flight_and_restarted_by_the_launcher_re_engages
     assert s["autopilot_lives"][0]["ended"] == "killed by SIGKILL" and s["autopilot_lives"][0]["restarted"]
     # the restart's gap (58 ms on a quiet machine, 0.2 s at load 6-13); a loaded machine's own
     # silences of the peer may be listed beside it
-    (gap,) = [g for g in s["peer_gaps"] if g["start_s"] == pytest.approx(30.0, abs=0.01)]
+    # (the kill's gap may start a little before 30 s: a stall of the loaded machine that runs
+    # into the kill is one gap: a run at load 6 here found none starting within 10 ms of 30 s)
+    near = [g for g in s["peer_gaps"] if 29.5 <= g["start_s"] <= 30.05 and g["end_s"] > 30.0]
+    assert near, s["peer_gaps"]
+    gap = max(near, key=lambda g: g["duration_s"])
     assert gap["duration_s"] > 0 and gap["held_steps"] > 0
     assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
@@ -177,6 +181,14 @@ def test_an_autopilot_killed_mid_flight_and_restarted_by_the_launcher_re_engages
     # the restarted one re-engaged on the elevator the simulator held and the scenario's
     # reference (autopilot/rejoin.py): within the paper's band from its first state on
     assert err_m[t > gap["end_s"]].max() < 0.2, err_m[t > gap["end_s"]].max()
+    # replay: each life from its own journal, the killed one up to its cut, both bit for bit
+    r = subprocess.run([sys.executable, "-m", "scripts.cli", "replay", str(run), "--json"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=240, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    rep = json.loads(r.stdout)
+    assert r.returncode == 0 and rep["reproduced"], r.stderr[-2000:]
+    assert [life["life"] for life in rep["lives"]] == [1, 2] and all(life["reproduced"] for life in rep["lives"])
+    assert rep["lives"][0]["steps"] > 10_000 and rep["lives"][1]["steps"] > 2_500   # states each life answered
+    assert "life 1 of 2" in r.stderr and "life 2 of 2" in r.stderr
 
 
 @pytest.mark.e2e

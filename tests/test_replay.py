@@ -197,6 +197,35 @@ def test_bad_input_exits_2_with_what_to_fix(lockstep_run, env, tmp_path):
     assert code == 2 and "NAME=VALUE" in err
 
 
+def test_a_restarted_flight_replays_life_by_life(lockstep_run, env, tmp_path):
+    """``fly --restart-autopilot`` leaves each dead life's journal in ``autopilot-life-K/``:
+    replay replays every life from its own fresh core (a killed one up to its cut) and says
+    reproduced only when every life is; a life that differs is named."""
+    _, out = lockstep_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    data = (out / journal.FILENAME).read_bytes()
+    life1 = run / "autopilot-life-1"
+    life1.mkdir()
+    (life1 / journal.FILENAME).write_bytes(data[:len(data) // 2])      # killed: cut inside a record
+    code, res, err = replay_cli(env, run)
+    assert code == 0, err
+    assert res["reproduced"] and [life["life"] for life in res["lives"]] == [1, 2]
+    assert 0 < res["lives"][0]["records"] < res["lives"][1]["records"] == res["records"]
+    assert "life 1 of 2" in err and "life 2 of 2" in err
+    header, records = journal.read(out / journal.FILENAME)
+    k = next(i for i, r in enumerate(records) if i > 100 and r.kind == journal.Kind.RECEIVE and r.out)
+    w = journal.JournalWriter(life1 / journal.FILENAME, header)       # life 1 recorded one reply otherwise
+    for i, r in enumerate(records[:k + 1]):
+        w._write(r.kind, r.now, r.data, r.out if i < k else r.out[:-3] + bytes(b ^ 0xFF for b in r.out[-3:]))
+    w.close()
+    code, res, err = replay_cli(env, run)
+    assert code == 1 and not res["reproduced"], err
+    assert not res["lives"][0]["reproduced"] and res["lives"][1]["reproduced"]
+    assert res["lives"][0]["difference"]["record"] == k
+    assert "life 1 of 2" in err and "DIFFERS" in err
+
+
 def test_journal_round_trip_and_cost(tmp_path):
     """Records read back as written (now as the exact float64); writing one costs about as
     much as a tlog record (bound generous: a loaded machine)."""

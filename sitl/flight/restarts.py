@@ -32,6 +32,12 @@ def life_dir(out: Path, life: int) -> Path:
     return out / f"autopilot-life-{life}"
 
 
+def archived_lives(out: Path) -> list[int]:
+    """Numbers K of the ``autopilot-life-K`` directories in ``out``, in order (none: one life)."""
+    ks = [d.name.removeprefix("autopilot-life-") for d in out.glob("autopilot-life-*") if d.is_dir()]
+    return sorted(int(k) for k in ks if k.isdigit())
+
+
 def archive_life(out: Path, life: int) -> list[str]:
     """Move the files of the autopilot life ``life`` (dead, reaped) into :func:`life_dir`;
     returns the names moved."""
@@ -193,4 +199,5 @@ class AutopilotLives:
             self.spare = None
 
 
-__all__ = ["LIFE_FILES", "AutopilotLives", "archive_life", "joined_autopilot", "life_dir", "reconnections"]
+__all__ = ["LIFE_FILES", "AutopilotLives", "archive_life", "archived_lives", "joined_autopilot", "life_dir",
+           "reconnections"]
