@@ -228,7 +228,7 @@ def test_a_serial_device_unplugged_and_plugged_back_is_reopened_and_the_flight_g
 
 
 @pytest.mark.e2e
-def test_an_autopilot_restarted_by_hand_with_the_same_key_is_taken_back_through_the_signed_link(tmp_path):
+def test_an_autopilot_restarted_by_hand_with_the_same_key_is_taken_back_through_the_signed_link(tmp_path, procs):
     """``saucer-sitl sim`` and ``saucer-sitl autopilot`` by hand on a signed HIL link (a key file);
     the autopilot is SIGKILLed mid-flight and started again with the same command line: the
     simulator (real time at 0.25x, so a cold start is about a second of flight) flies through
@@ -251,36 +251,23 @@ def test_an_autopilot_restarted_by_hand_with_the_same_key_is_taken_back_through_
                     "--duration", "8", "--hil-signing-key-file", str(key), "--idle-exit", "30"]
     sim_cmd = cli + ["sim", "--hil", f"udpout:127.0.0.1:{port}", "--real-time", "--speed", "0.25", "--duration", "8",
                      "--hil-signing-key-file", str(key), "--peer-timeout", "30", "--out", str(tmp_path / "run")]
-    procs = []
-
-    def start(cmd, name):
-        f = open(tmp_path / f"{name}.err", "w")
-        p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=f)
+    def start(cmd, name):     # conftest's procs terminates and reaps whatever is left
+        with open(tmp_path / f"{name}.err", "w") as f:
+            p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=f)
         procs.append(p)
         return p
 
-    try:
-        ap1 = start(ap_cmd, "ap1")
-        sim = start(sim_cmd, "sim")
-        deadline = time.monotonic() + 180
-        while "engaging" not in (tmp_path / "ap1.err").read_text():
-            assert time.monotonic() < deadline and sim.poll() is None, (tmp_path / "sim.err").read_text()
-            time.sleep(0.1)
-        time.sleep(12.0)                       # about 3 s of flight at 0.25x
-        ap1.send_signal(signal.SIGKILL)
-        ap1.wait(timeout=10)
-        start(ap_cmd, "ap2")
-        sim.wait(timeout=180)
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+    ap1 = start(ap_cmd, "ap1")
+    sim = start(sim_cmd, "sim")
+    deadline = time.monotonic() + 180
+    while "engaging" not in (tmp_path / "ap1.err").read_text():
+        assert time.monotonic() < deadline and sim.poll() is None, (tmp_path / "sim.err").read_text()
+        time.sleep(0.1)
+    time.sleep(12.0)                       # about 3 s of flight at 0.25x
+    ap1.send_signal(signal.SIGKILL)
+    ap1.wait(timeout=10)
+    start(ap_cmd, "ap2")
+    sim.wait(timeout=180)
     err = (tmp_path / "sim.err").read_text()
     rep = json.loads((tmp_path / "run" / "sim_report.json").read_text())
     assert "autopilot back after" in err, err[-3000:]
