@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 
 from scripts.common import (
+    UsageError,
     allow_remote_arg,
     controller_args,
     controller_params,
@@ -65,6 +66,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     loop_delay_arg(p)
     wait_arg(p)
     cpu_arg(p)
+    p.add_argument("--fifo", type=int, metavar="PRIO",
+                   help="real time (--no-lockstep-flag) only: run SCHED_FIFO at PRIO (1-99) once warmed up, when "
+                        "permitted (root or CAP_SYS_NICE; otherwise its niceness stays, and it says so); "
+                        "saucer-sitl fly --sched sets it")
     allow_remote_arg(p)
     signing_args(p)
     telemetry_args(p)
@@ -72,6 +77,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_cli(args) -> int:
     from autopilot.process import run_autopilot
+
+    if args.fifo is not None and not args.no_lockstep_flag:
+        raise UsageError("--fifo is for real time (--no-lockstep-flag) only: a lockstep process may spin on its "
+                         "socket (--wait), and at SCHED_FIFO it would own its CPU")
+    if args.fifo is not None and not 1 <= args.fifo <= 99:
+        raise UsageError(f"--fifo {args.fifo}: a SCHED_FIFO priority is 1 to 99")
 
     key = signing_key(args)
     hkey = hil_key(args)
@@ -86,7 +97,7 @@ def run_cli(args) -> int:
                          lockstep=not args.no_lockstep_flag, taps_factory=telemetry_factory("autopilot", args),
                          signing_key=key, hil_peer=args.hil_peer, hil_key=hkey, protocol=args.protocol,
                          tlog=not args.no_tlog, journal=not args.no_journal, crash_at_s=args.crash_at,
-                         standby_fd=args.standby_fd, wait=args.wait, cpu=args.cpu,
+                         standby_fd=args.standby_fd, wait=args.wait, cpu=args.cpu, fifo=args.fifo,
                          **gcs_options(args))
 
 

@@ -84,6 +84,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="niceness of both processes: auto (default) runs a real-time flight at -10, ahead "
                         "of other work on the machine (needs root or CAP_SYS_NICE; without, the headline "
                         "says so), and leaves lockstep alone; none never changes it")
+    p.add_argument("--sched", choices=("auto", "fifo", "fifo-autopilot", "nice"), default="auto",
+                   help="real time: auto (default) and fifo run the autopilot and the simulator SCHED_FIFO 10 once "
+                        "warmed up when permitted (root or CAP_SYS_NICE; otherwise they keep --nice and say so), "
+                        "as PX4 runs its tasks; fifo-autopilot: the autopilot only; nice: never. Lockstep is "
+                        "never FIFO (fifo is refused there) (docs/real-time.md)")
     p.add_argument("--out", metavar="DIR", help="run directory to write (default: a temporary one)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -122,6 +127,16 @@ def gaps_line(m: dict) -> str:
              f"max |h - h_d| after {g['max_abs_error_after_m']:.4f} m" for g in m.get("peer_gaps", [])]
     parts += [f"t = {g['start_s']:.3f} s to the end, never back" for g in m.get("peer_gaps_open", [])]
     return "; ".join(parts)
+
+
+def _sched_note(summary: dict) -> str:
+    """The autopilot's scheduling for the headline, when it is not plain niceness."""
+    from sitl.link.wait import describe_sched
+
+    parts = [f"{who} {describe_sched(s)}" for who, s in (("autopilot", summary.get("process_scheduling")),
+                                                        ("simulator", summary.get("sim_scheduling")))
+             if s and (s["policy"] == "fifo" or "note" in s)]
+    return "".join(", " + p for p in parts)
 
 
 def _nice(s: str):
@@ -332,6 +347,9 @@ def run_cli(args) -> int:
             raise UsageError("--autopilot-standby needs --restart-autopilot N (N >= 1)")
         if args.peer_timeout is not None and not args.real_time:
             raise UsageError("--peer-timeout is for real time (--real-time); lockstep gives up after --timeout")
+        if args.sched.startswith("fifo") and not args.real_time:
+            raise UsageError(f"--sched {args.sched} is for real time (--real-time): a lockstep process may spin on "
+                             "its socket (--wait), and at SCHED_FIFO it would own its CPU")
 
         if (isinstance(args.pin_cpu, int) and hasattr(os, "sched_getaffinity")
                 and args.pin_cpu not in os.sched_getaffinity(0)):
@@ -359,7 +377,7 @@ def run_cli(args) -> int:
             restart_autopilot=args.restart_autopilot, kill_autopilot_at_s=args.kill_autopilot_at,
             peer_timeout_s=args.peer_timeout, autopilot_standby=args.autopilot_standby,
             replug_serial=None if args.replug_serial_at is None else (args.replug_serial_at, args.replug_down),
-            wait=args.wait)
+            wait=args.wait, sched=args.sched)
         summary["run_dir"] = str(out)
         summary["loop_delay_ms"] = delay_us * 1e-3 if delay_us else None
         if "stopped" in summary:   # a signal or a child ending early: what was flown, no metrics
@@ -369,7 +387,7 @@ def run_cli(args) -> int:
         over = "UDP" if args.link == "udp" else f"a pty serial line at {args.baud} baud"
         waiting = "waiting: spin, " if summary["wait_policy"] == "spin" else ""
         mode = (f"two processes over {over} ({summary['mode']}, {waiting}{summary['cpu_pinning']}, "
-                f"{summary['process_priority']}), run dir {out}")
+                f"{summary['process_priority']}{_sched_note(summary)}), run dir {out}")
     human = (f"saucer-sitl fly: {sc.name}, controller {params.controller}, "
              f"{sc.rate_hz:g} Hz, {mode}\n" + metrics_table(summary))
     emit(summary, args.json, human)

@@ -57,6 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     loop_delay_arg(p)
     wait_arg(p)
     cpu_arg(p)
+    p.add_argument("--fifo", type=int, metavar="PRIO",
+                   help="real time only: run SCHED_FIFO at PRIO (1-99) once warmed up when permitted, its ticks "
+                        "woken by a timerfd (saucer-sitl fly --sched sets it; docs/real-time.md)")
     allow_remote_arg(p)
     telemetry_args(p)
     board_args(p)
@@ -171,6 +174,9 @@ def run_cli(args) -> int:
     from sitl.process import run_simulator
 
     sc = load_scenario(args)
+    if args.fifo is not None and not args.real_time:
+        raise UsageError("--fifo is for real time (--real-time) only: a lockstep process may spin on its socket "
+                         "(--wait), and at SCHED_FIFO it would own its CPU")
     if args.loop_delay_ms != "off" and (args.px4_sitl or args.board):
         raise UsageError("--loop-delay-ms is for our autopilot's HIL_STATE link: a flight controller's "
                          "controls carry its own clock")
@@ -191,4 +197,5 @@ def run_cli(args) -> int:
                          autopilot_sysid=args.autopilot_sysid, taps_factory=telemetry_factory("sim", args),
                          allow_remote=args.allow_remote, hil_peer=args.hil_peer, hil_key=key,
                          local_port=args.hil_local_port, protocol=args.protocol, gps_rate_hz=args.gps_rate,
-                         tlog=not args.no_tlog, peer_timeout_s=args.peer_timeout, wait=args.wait, cpu=args.cpu)
+                         tlog=not args.no_tlog, peer_timeout_s=args.peer_timeout, wait=args.wait, cpu=args.cpu,
+                         fifo=args.fifo)

@@ -56,12 +56,14 @@ from pathlib import Path
 from sitl import history as hc
 from sitl import numba_cache
 from sitl.link import endpoints, hil
+from sitl.link import wait as wait_mod
+from sitl.link.deadline import MARGIN_S, open_deadline_timer
 from sitl.link.endpoints import RECV_SIZE, prepare_hil_guard
 from sitl.link.hil_link import HilLinkGuard
 from sitl.link.ratelimit import BurstLog
 from sitl.link.serial_link import check_serial_rate
 from sitl.link.signing import Signing
-from sitl.link.wait import Spinner, Wait, pin_to_cpu
+from sitl.link.wait import Spinner, Wait, pin_to_cpu, set_fifo
 from sitl.pacing import Pacing
 from sitl.reconnect import PEER_TIMEOUT_S, REBIND_AFTER_S, Reconnect
 from sitl.scenario import Scenario
@@ -140,6 +142,7 @@ class SimulatorShell(Reconnect):
         self.startup_wait_s = float("nan")
         self._sleeper: asyncio.Future | None = None   # the timer task's sleep, cut short by _rearm
         self._armed: float | None = None              # the deadline it sleeps to [perf_counter s]
+        self.sched, self.deadline = {}, None   # set_fifo's answer; SCHED_FIFO: a sitl.link.deadline timer
 
     # -- feeding the core -------------------------------------------------------------------
     def _send_due(self) -> None:
@@ -337,12 +340,14 @@ class SimulatorShell(Reconnect):
         Real time sleeps to 1.5 ms before and yields to the loop until the deadline (asyncio's
         timers are late by up to a millisecond), and yields once on an overrun, so a reply
         already there is read before the tick; lockstep's re-send needs no such precision."""
-        loop = asyncio.get_running_loop()
-        wait = when - _clock() - (0.0015 if self.realtime else 0.0)
-        if wait > (0.0005 if self.realtime else 0.0):
+        loop, timer = asyncio.get_running_loop(), self.deadline   # timer: SCHED_FIFO (sitl/link/deadline.py)
+        margin = (MARGIN_S if timer else 0.0015) if self.realtime else 0.0
+        wait = when - _clock() - margin
+        if wait > (0.0005 if self.realtime and not timer else 0.0):
             fut = self._sleeper = loop.create_future()
             self._armed = when
-            handle = loop.call_later(wait, lambda: fut.done() or fut.set_result(True))
+            handle = (timer.arm(when - margin, fut) if timer else
+                      loop.call_later(wait, lambda: fut.done() or fut.set_result(True)))
             try:
                 if not await fut:
                     return False
@@ -389,6 +394,8 @@ class SimulatorShell(Reconnect):
         if self.wait is not Wait.BLOCK:
             self.spinner = Spinner(adaptive=self.wait is Wait.AUTO)
         loop.add_reader(self.sock.fileno(), self._on_readable)
+        if self.realtime and self.sched.get("policy") == "fifo":   # no yielding loop at SCHED_FIFO
+            self.deadline = open_deadline_timer(loop)
         self.local = self.sock.getsockname()
         where, exposure = endpoints.describe(self.ep, self.sock)
         g = self.guard
@@ -417,6 +424,8 @@ class SimulatorShell(Reconnect):
             if self.sock is not None:
                 loop.remove_reader(self.sock.fileno())
                 self.sock.close()
+            if self.deadline is not None:
+                self.deadline.close()
             if not self.realtime:
                 # the flight's wall time: from sending the state that the first reply answered
                 # (an autopilot still starting is not the loop's speed; that wait is reported
@@ -461,7 +470,8 @@ class SimulatorShell(Reconnect):
             r["serial"] = (self.sock.report() if self.sock is not None else dict(self.down_report, down=True)) | {
                 "hung_up_times": self.link_downs}
         if self.realtime:
-            r.update(self.core.gaps.report(self.core.k, self.core.held), peer_timeout_s=self.peer_timeout_s)
+            r.update(self.core.gaps.report(self.core.k, self.core.held), peer_timeout_s=self.peer_timeout_s,
+                     scheduling=self.sched | {"timerfd": self.deadline is not None, "demoted": wait_mod.fifo_demoted})
         if self.tlog is not None:
             r["tlog"] = self.tlog.stats()
         if self.realtime and self.core.pacer.lateness_s:
@@ -477,7 +487,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
                   hil_key: bytes | None = None, local_port: int = 0,
                   protocol: hil.Protocol = hil.Protocol.STATE, gps_rate_hz: float | None = None,
                   tlog: bool = True, peer_timeout_s: float = PEER_TIMEOUT_S,
-                  wait: Wait | str = Wait.BLOCK, cpu: int | None = None, loop_delay_us: int = 0) -> int:
+                  wait: Wait | str = Wait.BLOCK, cpu: int | None = None, loop_delay_us: int = 0,
+                  fifo: int | None = None) -> int:
     """Run the simulator process to the end of the scenario; returns the exit status.
 
     ``taps_factory(core)`` returns telemetry taps (see :mod:`telemetry.rerun_stream`);
@@ -492,7 +503,8 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     actuator, flying on held controls meanwhile; ``wait``: lockstep's waiting policy
     (:mod:`sitl.link.wait`; ``auto`` on its own: spin while it finds the replies,
     :class:`sitl.link.wait.Spinner`); ``cpu``: pinned there once warmed up; ``loop_delay_us``: real time,
-    each actuator flies at its time_usec + D (:mod:`sitl.loop_delay`; 0: the newest at the next tick)."""
+    each actuator flies at its time_usec + D (:mod:`sitl.loop_delay`; 0: the newest at the next tick);
+    ``fifo``: real time, SCHED_FIFO once warmed up, its ticks on a timerfd (:mod:`sitl.link.deadline`)."""
     ep = endpoints.parse(hil_spec)
     endpoints.check_endpoint("sim: HIL link", ep, allow_remote)
     if ep.mode == "serial" and realtime:     # a rate the line cannot carry: exit 2 with the highest that fits
@@ -513,13 +525,14 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     if cold:
         print(f"sim: compiled in {_clock() - t_warm:.1f} s", file=sys.stderr, flush=True)
     pin_to_cpu(cpu)
+    sched = set_fifo(fifo if realtime else None, "sim")
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if signed else None, link_id=hil.SIM_COMPID,
                          rebind_after_s=REBIND_AFTER_S, signed_core=signed)
     shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
                            guard=guard, local_port=local_port, peer_timeout_s=peer_timeout_s, wait=Wait(wait))
-    shell.sock = link
+    shell.sock, shell.sched = link, sched
     if out_dir:
         from telemetry.tlog import TlogWriter
 

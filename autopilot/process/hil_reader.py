@@ -28,6 +28,12 @@ from sitl.link.ratelimit import BurstLog
 from sitl.link.wait import Spinner, Wait
 
 _clock = time.perf_counter
+_thread_time = time.thread_time
+
+#: Real time: a reply slower than this (wake-up -> sendto) [s] is kept in the report's
+#: ``slow_replies`` with the CPU time the process spent on it, so that the rest (wall minus
+#: CPU) reads as the time the OS kept it off the CPU.
+SLOW_REPLY_S = 0.5e-3
 
 #: Real time: datagrams read per HIL wake-up at most (a flood cannot hold the loop). More
 #: than a full socket buffer of HIL frames (~200 at Linux's default 208 KiB): at 64, a
@@ -67,6 +73,8 @@ class HilReader:
         self.hil_hung_up = False         # the serial device went away
         self.hil_send_errors = 0
         self.core_s = 0.0        # wall time spent in core.receive for HIL datagrams [s]
+        self.slow = [0, 0.0, 0.0, []]   # real time: slow replies: count, max CPU, max off-CPU [s], worst 8
+        self._c_wake = 0.0       # thread CPU time at the wake-up (real time)
 
     def crash_at(self, t_s: float) -> None:
         """Fault injection (issue 24): on the first state at or after ``t_s`` [s of simulated
@@ -177,6 +185,7 @@ class HilReader:
         datagram that is not a sound state does, in arrival order, to be counted as a drop (or
         ignored, a heartbeat; a HIL_GPS fix is fused), as in lockstep."""
         t_wake = _clock()
+        self._c_wake = _thread_time()
         now = time.monotonic()
         sock = self.hil_sock
         core = self.core
@@ -245,7 +254,10 @@ class HilReader:
                 print(f"autopilot: HIL peer {addr[0]}:{addr[1]} bound (first state answered); datagrams "
                       f"from any other address are dropped as wrong_peer", file=sys.stderr, flush=True)
             self._send_hil(reply, addr)
-            self.reply_latency.add(_clock() - t_wake)
+            dt = _clock() - t_wake
+            self.reply_latency.add(dt)
+            if dt > SLOW_REPLY_S and self.newest_only:
+                self._note_slow(dt, _thread_time() - self._c_wake)
             if journal is not None:
                 journal.receive(now, data, reply)
             if not self.core.lockstep:             # TIMESYNC requests (after the reply)
@@ -259,6 +271,26 @@ class HilReader:
                 self.stream_history()
             if self.core.last_time_usec >= self.next_progress_us:
                 self.progress_line()
+
+    def _note_slow(self, wall_s: float, cpu_s: float) -> None:
+        slow = self.slow
+        slow[0] += 1
+        slow[1] = max(slow[1], cpu_s)
+        slow[2] = max(slow[2], wall_s - cpu_s)
+        worst = slow[3]
+        worst.append((wall_s, cpu_s, self.core.last_time_usec))
+        if len(worst) > 8:
+            worst.remove(min(worst))
+
+    def slow_report(self) -> dict:
+        """Real time: replies slower than :data:`SLOW_REPLY_S`: how many, the most CPU one took and
+        the longest the process was off the CPU in one (wall − CPU time), the 8 slowest
+        [wall ms, CPU ms, state time s]."""
+        n, cpu, off, worst = self.slow
+        return {"over_ms": SLOW_REPLY_S * 1e3, "n": n, "cpu_max_ms": round(cpu * 1e3, 3),
+                "off_cpu_max_ms": round(off * 1e3, 3),
+                "worst": [[round(w * 1e3, 3), round(c * 1e3, 3), round(t * 1e-6, 3)]
+                          for w, c, t in sorted(worst, reverse=True)]}
 
     def stream_history(self, final: bool = False) -> None:
         """Move the rows of the last chunk (:data:`telemetry.history_stream.CHUNK_S` of simulated

@@ -24,8 +24,9 @@ from autopilot.process.warmup import warm_up
 from sitl import numba_cache
 from sitl.link import endpoints, hil
 from sitl.link import signing as sgn
+from sitl.link import wait as wait_mod
 from sitl.link.hil_link import HilLinkGuard
-from sitl.link.wait import Wait, pin_to_cpu
+from sitl.link.wait import Wait, pin_to_cpu, set_fifo
 from sitl.scenario import Scenario
 from telemetry import rundir
 
@@ -46,7 +47,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   hil_key: bytes | None = None, protocol: hil.Protocol | str = hil.Protocol.STATE,
                   tlog: bool = True, journal: bool = True, crash_at_s: float | None = None,
                   standby_fd: int | None = None, wait: Wait | str = Wait.BLOCK,
-                  cpu: int | None = None) -> int:
+                  cpu: int | None = None, fifo: int | None = None) -> int:
     """Run the autopilot process until stopped; returns the exit status.
 
     ``protocol``: what the HIL link carries (sensors: HIL_SENSOR answered through the INS,
@@ -67,8 +68,13 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     done, it waits for one byte on this inherited pipe before it opens any file or socket,
     then flies as a restarted autopilot; end of file instead (the launcher is done): exit 0.
     ``wait``: lockstep's waiting policy (:mod:`sitl.link.wait`; real time blocks). ``cpu``: pin
-    the process there once warmed up (:func:`sitl.link.wait.pin_to_cpu`).
+    the process there once warmed up (:func:`sitl.link.wait.pin_to_cpu`). ``fifo``: real time,
+    run SCHED_FIFO at this priority once warmed up, when the kernel permits
+    (:func:`sitl.link.wait.set_fifo`; what it got is the report's ``scheduling``).
     """
+    if fifo is not None and lockstep:
+        raise ValueError("SCHED_FIFO is for real time only: a lockstep process may spin (--wait) and would "
+                         "own its CPU")
     ep = endpoints.parse(hil_spec)
     protocol = hil.Protocol(protocol)
     gcs_eps = [endpoints.parse(s) for s in (gcs or ())]
@@ -142,6 +148,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     if standby_fd is None:
         warm_up(*warm, signing=signed_gcs, **needs)
     pin_to_cpu(cpu)
+    sched = set_fifo(fifo, "autopilot")
     ready = numba_overloads()
     gc_watch = GcWatch()
     gc.callbacks.append(gc_watch)
@@ -171,6 +178,9 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
                   "compiled_after_ready": late, "gc": gc_watch.report(),
                   "failsafe": core.failsafe_report(), "link": core.link_report(), "wait": shell.wait_report()}
+        if shell.newest_only:
+            report["slow_replies"] = shell.slow_report()
+            report["scheduling"] = sched | {"demoted": wait_mod.fifo_demoted}
         if shell.stream and shell.hil_sock is not None:
             report["serial"] = shell.hil_sock.report()
         if shell.journal is not None:

@@ -42,7 +42,7 @@ from sitl.flight.stopped import exit_reason, stopped_summary
 from sitl.flight.wait_probe import resolve_wait
 from sitl.link.serial_link import hil_step_bytes
 from sitl.link.signing import KEY_ENV
-from sitl.link.wait import Wait
+from sitl.link.wait import Wait, resolve_sched
 from sitl.scenario import Scenario
 from telemetry import history as hc
 from telemetry import metrics as tm
@@ -282,7 +282,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     kill_autopilot_at_s: float | None = None,
                     peer_timeout_s: float | None = None, autopilot_standby: bool = False,
                     replug_serial: tuple[float, float] | None = None,
-                    wait: str = "block") -> tuple[dict, Path, int]:
+                    wait: str = "block", sched: str = "auto") -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
     ``pin_cpu``: a CPU number, ``"auto"`` (lockstep: pin both to the idlest CPU; real time:
@@ -291,6 +291,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     (:func:`resolve_nice`) or None; what they got is in the summary (``process_priority``).
     ``wait``: lockstep's waiting policy, block, spin or auto (:func:`sitl.flight.wait_probe.resolve_wait`
     decides it with the placement; the summary's ``wait_policy`` and ``wait`` say what flew and why).
+
+    ``sched``: the autopilot's scheduling, auto / fifo / nice (:func:`sitl.link.wait.resolve_sched`;
+    what it got is the summary's ``process_scheduling``).
 
     ``child_args`` go to both children as given, ``autopilot_args`` to the autopilot only (e.g.
     ``--gcs URL``, ``--signing-key-file PATH``); ``$SAUCER_SITL_SIGNING_KEY`` reaches the
@@ -393,6 +396,9 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     if Wait(wait) is not Wait.BLOCK:
         print(f"launcher: --wait {Wait(wait).value}: {plan.note}; {plan.pinning}", file=sys.stderr, flush=True)
     cpu, pinning = (plan.sim_cpu if plan.sim_cpu == plan.ap_cpu else None), plan.pinning
+    fifo = resolve_sched(sched, realtime)   # taken once warmed up (a first run's compiles stay SCHED_OTHER)
+    ap_cmd += ["--fifo", str(fifo["autopilot"])] if "autopilot" in fifo else []
+    sim_cmd += ["--fifo", str(fifo["sim"])] if "sim" in fifo else []
     first_ap_cmd = ap_cmd + (["--crash-at", repr(kill_autopilot_at_s)] if kill_autopilot_at_s is not None else [])
     want_nice = resolve_nice(nice, realtime) if hasattr(os, "setpriority") else None
     can_pin = hasattr(os, "sched_setaffinity")
@@ -547,6 +553,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                 {"injected": sim_report.get("failures"), "detected": rep["sensor_health"]}, indent=2) + "\n")
         summary["autopilot_reply_latency_ms"] = rep.get("reply_latency_ms")
         summary["autopilot_superseded"] = rep.get("superseded")
+        summary["process_scheduling"] = rep.get("scheduling")
+        summary["sim_scheduling"] = sim_report.get("scheduling")
         summary["autopilot_link"] = rep.get("link")
     summary["link"] = {"kind": link} | ({"baud": baud, "usb_frame_ms": usb_frame_ms} if link == "pty" else {})
     if realtime:   # what the simulator flew through without its peer (sitl.peer_gaps)

@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import enum
 import os
+import resource
+import signal
+import sys
 import time
 
 _clock = time.perf_counter
@@ -137,4 +140,97 @@ def pin_to_cpu(cpu: int | None) -> None:
             pass
 
 
-__all__ = ["ADAPT_WAITS", "SPIN_S", "SPIN_TURN_S", "Spinner", "Wait", "parse_wait", "pin_to_cpu"]
+#: SCHED_FIFO priority of a real-time flight's autopilot (``fly --sched``): above every
+#: SCHED_OTHER task whatever its niceness, below the kernel's threaded interrupts (50) and
+#: PX4's own MAVLink task (SCHED_PRIORITY_DEFAULT, 50: PX4 v1.14
+#: platforms/common/include/px4_platform_common/tasks.h; src/modules/mavlink/mavlink_main.cpp).
+FIFO_PRIORITY = 10
+#: RLIMIT_RTTIME of a SCHED_FIFO process [µs of CPU without a blocking call]: at the soft
+#: limit SIGXCPU drops it back to SCHED_OTHER (:func:`set_fifo`), at the hard one the kernel
+#: kills it. Real-time scheduling is not throttled on every machine
+#: (``/proc/sys/kernel/sched_rt_runtime_us`` = -1 or the whole period): a FIFO process
+#: that never blocks would own its CPU. A real-time autopilot blocks every period (1 ms).
+RT_WATCHDOG_US = (200_000, 2_000_000)
+
+
+#: ``fly --sched`` choices: who runs SCHED_FIFO in a real-time flight.
+SCHED_CHOICES = {"auto": ("autopilot", "sim"), "fifo": ("autopilot", "sim"), "fifo-autopilot": ("autopilot",),
+                 "nice": ()}
+
+
+def resolve_sched(sched: str, realtime: bool) -> dict[str, int]:
+    """``fly --sched``: {process: SCHED_FIFO priority} for the processes to run FIFO (the others
+    keep ``--nice``). ``auto`` (default): both, at :data:`FIFO_PRIORITY`, in real time, and
+    nothing in lockstep; ``fifo``: the same, refused in lockstep (ValueError: a spinning
+    lockstep process at SCHED_FIFO would own its CPU); ``fifo-autopilot``: the autopilot only;
+    ``nice``: neither. A FIFO simulator sleeps to its ticks on a timerfd
+    (:mod:`sitl.link.deadline`), not in the yielding loop of its last 1.5 ms, which at
+    SCHED_FIFO would take a CPU from everything else."""
+    sched = str(sched).strip().lower()
+    if sched not in SCHED_CHOICES:
+        raise ValueError(f"--sched {sched!r}: expected one of {', '.join(SCHED_CHOICES)}")
+    if sched.startswith("fifo") and not realtime:
+        raise ValueError(f"--sched {sched} is for real time (--real-time): a lockstep process may spin on its socket "
+                         "(--wait), and at SCHED_FIFO it would own its CPU")
+    return {who: FIFO_PRIORITY for who in SCHED_CHOICES[sched]} if realtime else {}
+
+
+def _fifo_watchdog(signum, frame) -> None:
+    global fifo_demoted
+    fifo_demoted += 1
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    print(f"{_fifo_who}: warning: ran {RT_WATCHDOG_US[0] / 1e3:g} ms of CPU without blocking at SCHED_FIFO: "
+          f"back to SCHED_OTHER (nice {os.getpriority(os.PRIO_PROCESS, 0)})", file=sys.stderr, flush=True)
+
+
+_fifo_who = "process"
+#: Times the watchdog dropped this process back to SCHED_OTHER (its report says so).
+fifo_demoted = 0
+
+
+def set_fifo(priority: int | None, who: str) -> dict:
+    """Run this process's main thread SCHED_FIFO at ``priority`` (None: leave it), as PX4 on
+    Linux spawns its tasks, falling back to what it has when the kernel refuses (PX4 v1.14
+    platforms/posix/src/px4/common/tasks.cpp, px4_task_spawn_cmd: SCHED_FIFO, and on EPERM
+    the default attributes). Other threads keep theirs. Under a watchdog
+    (:data:`RT_WATCHDOG_US`). Returns what it runs at, from the kernel
+    (``{"policy": "fifo"|"other", "priority", "nice", "note"?}``); says it in one line."""
+    global _fifo_who
+    note = None
+    if priority is not None and hasattr(os, "sched_setscheduler"):
+        _fifo_who = who
+        try:
+            if hasattr(resource, "RLIMIT_RTTIME"):
+                resource.setrlimit(resource.RLIMIT_RTTIME, RT_WATCHDOG_US)
+                signal.signal(signal.SIGXCPU, _fifo_watchdog)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, ValueError) as exc:
+            note = f"SCHED_FIFO {priority} refused ({exc.strerror if isinstance(exc, OSError) else exc})"
+    got = sched_now()
+    if priority is not None:
+        if note is not None:
+            got["note"] = note
+        print(f"{who}: scheduling {describe_sched(got)}", file=sys.stderr, flush=True)
+    return got
+
+
+def sched_now(pid: int = 0) -> dict:
+    """The scheduling policy, real-time priority and niceness of ``pid`` (0: this thread)."""
+    if not hasattr(os, "sched_getscheduler"):
+        return {"policy": "other", "priority": 0, "nice": 0}
+    policy = os.sched_getscheduler(pid)
+    return {"policy": {os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}.get(policy, "other"),
+            "priority": os.sched_getparam(pid).sched_priority, "nice": os.getpriority(os.PRIO_PROCESS, pid)}
+
+
+def describe_sched(s: dict) -> str:
+    """``SCHED_FIFO 10`` or ``nice -10`` (and why not FIFO, when asked and refused)."""
+    what = f"SCHED_FIFO {s['priority']}" if s["policy"] == "fifo" else f"nice {s['nice']}"
+    return what + (f" ({s['note']}: other work on the machine can delay the loop)" if s.get("note") else "")
+
+
+__all__ = ["ADAPT_WAITS", "FIFO_PRIORITY", "RT_WATCHDOG_US", "SCHED_CHOICES", "SPIN_S", "SPIN_TURN_S", "Spinner",
+           "Wait", "describe_sched", "parse_wait", "pin_to_cpu", "resolve_sched", "sched_now", "set_fifo"]

@@ -1,0 +1,146 @@
+"""The autopilot's scheduling (issue 20 item 3, ``fly --sched``): a real-time flight's autopilot
+runs SCHED_FIFO once warmed up when the kernel permits it (and says what it got when not),
+lockstep never does, and a FIFO process that stops blocking is dropped back to SCHED_OTHER by
+its watchdog. Behaviour only: what the scheduling does to the reply latency is measured by
+``tests/reply_latency.py`` (docs/real-time.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import cli
+
+from sitl.link.wait import FIFO_PRIORITY
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling policies")
+
+
+def fifo_permitted() -> bool:
+    """Whether this machine lets a process of ours take SCHED_FIFO (root or CAP_SYS_NICE, and an
+    RT budget): asked of a child, so that this process keeps its policy."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=30).returncode == 0
+
+
+def children(pid: int) -> list[int]:
+    """Every descendant of ``pid`` (``/proc/*/task/*/children``)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            tasks = os.listdir(f"/proc/{p}/task")
+        except OSError:
+            continue
+        for t in tasks:
+            try:
+                kids = [int(k) for k in Path(f"/proc/{p}/task/{t}/children").read_text().split()]
+            except OSError:
+                continue
+            out += kids
+            todo += kids
+    return out
+
+
+def policies_while_running(fly: subprocess.Popen) -> dict[str, set[int]]:
+    """Poll the scheduling policy of the flight's autopilot and simulator until it ends:
+    {"autopilot": {policies seen}, "sim": {...}}."""
+    seen: dict[str, set[int]] = {"autopilot": set(), "sim": set()}
+    while fly.poll() is None:
+        for pid in children(fly.pid):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                role = next((r for r in seen if r.encode() in cmd), None)
+                if role is not None:
+                    seen[role].add(os.sched_getscheduler(pid))
+            except OSError:    # gone meanwhile
+                pass
+        time.sleep(0.05)
+    return seen
+
+
+@pytest.mark.e2e
+def test_a_real_time_flights_autopilot_runs_sched_fifo_when_permitted_and_says_so(tmp_path, env):
+    out = tmp_path / "run"
+    fly = subprocess.Popen(cli("fly", "--real-time", "--duration", "4", "--no-gcs", "--json", "--quiet",
+                               "--out", str(out)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=env)
+    try:
+        seen = policies_while_running(fly)
+        stdout, stderr = fly.communicate(timeout=300)
+    finally:
+        if fly.poll() is None:
+            fly.kill()
+            fly.wait(timeout=30)
+    assert fly.returncode == 0, stderr[-3000:]
+    summary = json.loads(stdout)
+    report = json.loads((out / "autopilot_report.json").read_text())
+    sched = summary["process_scheduling"]
+    assert sched == report["scheduling"]
+    assert os.SCHED_OTHER in seen["autopilot"]    # while it warms up (a first run's compile is not FIFO)
+    assert seen["sim"] == {os.SCHED_OTHER}        # the simulator keeps its niceness (its wait yields in a loop)
+    if fifo_permitted():
+        assert sched == {"policy": "fifo", "priority": FIFO_PRIORITY, "nice": -10}, sched
+        assert os.SCHED_FIFO in seen["autopilot"], seen
+        assert f"autopilot: scheduling SCHED_FIFO {FIFO_PRIORITY}" in stderr
+    else:
+        assert sched["policy"] == "other" and "refused" in sched["note"], sched
+        assert os.SCHED_FIFO not in seen["autopilot"]
+        assert "autopilot: scheduling nice" in stderr
+
+
+@pytest.mark.e2e
+def test_sched_nice_and_lockstep_never_run_fifo(tmp_path, env):
+    for args in (("--real-time", "--sched", "nice"), ()):   # asked not to; lockstep with the default auto
+        out = tmp_path / f"run{len(args)}"
+        fly = subprocess.Popen(cli("fly", "--duration", "20" if not args else "3", "--no-gcs", "--json", "--quiet",
+                                   "--out", str(out), *args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=env)
+        try:
+            seen = policies_while_running(fly)
+            stdout, stderr = fly.communicate(timeout=300)
+        finally:
+            if fly.poll() is None:
+                fly.kill()
+                fly.wait(timeout=30)
+        assert fly.returncode == 0, stderr[-3000:]
+        assert seen["autopilot"] == {os.SCHED_OTHER} and seen["sim"] <= {os.SCHED_OTHER}, (args, seen)
+        summary = json.loads(stdout)
+        if args:
+            assert summary["process_scheduling"]["policy"] == "other" and "SCHED_FIFO" not in stderr
+        else:
+            assert summary["process_scheduling"] is None and summary["mode"] == "lockstep"
+
+
+def test_fifo_is_refused_in_lockstep_with_exit_2(env):
+    r = subprocess.run(cli("fly", "--sched", "fifo", "--duration", "1", "--no-gcs"), capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 2 and "--sched fifo is for real time" in r.stderr, r.stderr
+    r = subprocess.run(cli("autopilot", "--fifo", "10", "--no-gcs"), capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 2 and "--fifo is for real time" in r.stderr, r.stderr
+
+
+WATCHDOG = r"""
+import os, sys, time
+from sitl.link.wait import set_fifo, sched_now
+got = set_fifo(1, "spinner")
+print(got["policy"], flush=True)
+t_end = time.thread_time() + 1.0            # a second of CPU without blocking, unless demoted first
+while time.thread_time() < t_end and sched_now()["policy"] == "fifo":
+    pass
+print(sched_now()["policy"], flush=True)
+"""
+
+
+@pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
+def test_a_fifo_process_that_stops_blocking_is_dropped_to_sched_other(env):
+    r = subprocess.run([sys.executable, "-c", WATCHDOG], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["fifo", "other"], (r.stdout, r.stderr)
+    assert "spinner: warning: ran 200 ms of CPU without blocking at SCHED_FIFO: back to SCHED_OTHER" in r.stderr
