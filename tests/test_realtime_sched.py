@@ -1,8 +1,9 @@
-"""The autopilot's scheduling (issue 20 item 3, ``fly --sched``): a real-time flight's autopilot
-runs SCHED_FIFO once warmed up when the kernel permits it (and says what it got when not),
-lockstep never does, and a FIFO process that stops blocking is dropped back to SCHED_OTHER by
-its watchdog. Behaviour only: what the scheduling does to the reply latency is measured by
-``tests/reply_latency.py`` (docs/real-time.md)."""
+"""The processes' scheduling (issue 20 item 3, ``fly --sched``): a real-time flight's
+autopilot and simulator run SCHED_FIFO once warmed up when the kernel permits it (and say
+what they got when not), the simulator then waking on a timerfd; lockstep never does, and a
+FIFO process that stops blocking is dropped back to SCHED_OTHER by its watchdog. Behaviour
+only: what the scheduling does to the reply latency is measured by ``tests/reply_latency.py``
+(docs/real-time.md)."""
 
 from __future__ import annotations
 
@@ -80,17 +81,19 @@ def test_a_real_time_flights_autopilot_runs_sched_fifo_when_permitted_and_says_s
     assert fly.returncode == 0, stderr[-3000:]
     summary = json.loads(stdout)
     report = json.loads((out / "autopilot_report.json").read_text())
-    sched = summary["process_scheduling"]
-    assert sched == report["scheduling"]
+    sched, sim_sched = summary["process_scheduling"], summary["sim_scheduling"]
+    assert sched == report["scheduling"] and sim_sched == summary["sim_report"]["scheduling"]
     assert os.SCHED_OTHER in seen["autopilot"]    # while it warms up (a first run's compile is not FIFO)
-    assert seen["sim"] == {os.SCHED_OTHER}        # the simulator keeps its niceness (its wait yields in a loop)
     if fifo_permitted():
-        assert sched == {"policy": "fifo", "priority": FIFO_PRIORITY, "nice": -10}, sched
-        assert os.SCHED_FIFO in seen["autopilot"], seen
+        fifo = {"policy": "fifo", "priority": FIFO_PRIORITY, "nice": -10, "demoted": 0}
+        assert sched == fifo and sim_sched == fifo | {"timerfd": True}, (sched, sim_sched)
+        assert os.SCHED_FIFO in seen["autopilot"] and os.SCHED_FIFO in seen["sim"], seen
         assert f"autopilot: scheduling SCHED_FIFO {FIFO_PRIORITY}" in stderr
+        assert f"sim: scheduling SCHED_FIFO {FIFO_PRIORITY}" in stderr
+        assert f"autopilot SCHED_FIFO {FIFO_PRIORITY}, simulator SCHED_FIFO {FIFO_PRIORITY}" in stderr   # headline
     else:
-        assert sched["policy"] == "other" and "refused" in sched["note"], sched
-        assert os.SCHED_FIFO not in seen["autopilot"]
+        assert sched["policy"] == sim_sched["policy"] == "other" and "refused" in sched["note"], sched
+        assert not sim_sched["timerfd"] and os.SCHED_FIFO not in seen["autopilot"] | seen["sim"]
         assert "autopilot: scheduling nice" in stderr
 
 
@@ -112,9 +115,11 @@ def test_sched_nice_and_lockstep_never_run_fifo(tmp_path, env):
         assert seen["autopilot"] == {os.SCHED_OTHER} and seen["sim"] <= {os.SCHED_OTHER}, (args, seen)
         summary = json.loads(stdout)
         if args:
-            assert summary["process_scheduling"]["policy"] == "other" and "SCHED_FIFO" not in stderr
+            assert summary["process_scheduling"]["policy"] == summary["sim_scheduling"]["policy"] == "other"
+            assert not summary["sim_scheduling"]["timerfd"] and "SCHED_FIFO" not in stderr
         else:
-            assert summary["process_scheduling"] is None and summary["mode"] == "lockstep"
+            assert summary["process_scheduling"] is None and summary["sim_scheduling"] is None
+            assert summary["mode"] == "lockstep"
 
 
 def test_fifo_is_refused_in_lockstep_with_exit_2(env):
@@ -123,6 +128,8 @@ def test_fifo_is_refused_in_lockstep_with_exit_2(env):
     assert r.returncode == 2 and "--sched fifo is for real time" in r.stderr, r.stderr
     r = subprocess.run(cli("autopilot", "--fifo", "10", "--no-gcs"), capture_output=True, text=True, env=env,
                        timeout=120)
+    assert r.returncode == 2 and "--fifo is for real time" in r.stderr, r.stderr
+    r = subprocess.run(cli("sim", "--fifo", "10"), capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2 and "--fifo is for real time" in r.stderr, r.stderr
 
 
@@ -144,3 +151,31 @@ def test_a_fifo_process_that_stops_blocking_is_dropped_to_sched_other(env):
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["fifo", "other"], (r.stdout, r.stderr)
     assert "spinner: warning: ran 200 ms of CPU without blocking at SCHED_FIFO: back to SCHED_OTHER" in r.stderr
+
+
+def test_the_deadline_timer_fires_at_its_time_and_not_once_cancelled():
+    import asyncio
+
+    from sitl.link.deadline import open_deadline_timer
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        timer = open_deadline_timer(loop)
+        assert timer is not None
+        try:
+            t = time.perf_counter() + 0.002
+            fut = loop.create_future()
+            timer.arm(t, fut)
+            assert await asyncio.wait_for(fut, 5) is True and time.perf_counter() >= t   # never early
+            cancelled = loop.create_future()
+            timer.arm(time.perf_counter() + 0.002, cancelled).cancel()
+            await asyncio.sleep(0.02)
+            assert not cancelled.done()
+            late, soon = loop.create_future(), loop.create_future()   # re-armed sooner: the old arming is gone
+            timer.arm(time.perf_counter() + 10.0, late)
+            timer.arm(time.perf_counter() + 0.002, soon)
+            assert await asyncio.wait_for(soon, 5) is True and not late.done()
+        finally:
+            timer.close()
+
+    asyncio.run(main())

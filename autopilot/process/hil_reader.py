@@ -18,6 +18,11 @@ import time
 
 import numpy as np
 
+try:
+    from resource import RUSAGE_THREAD, getrusage
+except ImportError:   # not Linux: no per-thread context switches in slow_replies
+    RUSAGE_THREAD = getrusage = None
+
 from autopilot import ground_station as gs
 from autopilot import signals as sig
 from autopilot.process.durations import DurationLog
@@ -75,6 +80,7 @@ class HilReader:
         self.core_s = 0.0        # wall time spent in core.receive for HIL datagrams [s]
         self.slow = [0, 0.0, 0.0, []]   # real time: slow replies: count, max CPU, max off-CPU [s], worst 8
         self._c_wake = 0.0       # thread CPU time at the wake-up (real time)
+        self._ru_wake = None     # this thread's rusage at the wake-up (real time; context switches)
 
     def crash_at(self, t_s: float) -> None:
         """Fault injection (issue 24): on the first state at or after ``t_s`` [s of simulated
@@ -186,6 +192,7 @@ class HilReader:
         ignored, a heartbeat; a HIL_GPS fix is fused), as in lockstep."""
         t_wake = _clock()
         self._c_wake = _thread_time()
+        self._ru_wake = getrusage(RUSAGE_THREAD) if getrusage is not None else None
         now = time.monotonic()
         sock = self.hil_sock
         core = self.core
@@ -278,19 +285,23 @@ class HilReader:
         slow[1] = max(slow[1], cpu_s)
         slow[2] = max(slow[2], wall_s - cpu_s)
         worst = slow[3]
-        worst.append((wall_s, cpu_s, self.core.last_time_usec))
+        ru, ru0 = (getrusage(RUSAGE_THREAD), self._ru_wake) if self._ru_wake is not None else (None, None)
+        sw = (ru.ru_nvcsw - ru0.ru_nvcsw, ru.ru_nivcsw - ru0.ru_nivcsw, ru.ru_majflt - ru0.ru_majflt,
+              ru.ru_minflt - ru0.ru_minflt) if ru is not None else ()
+        worst.append((wall_s, cpu_s, self.core.last_time_usec, *sw))
         if len(worst) > 8:
             worst.remove(min(worst))
 
     def slow_report(self) -> dict:
         """Real time: replies slower than :data:`SLOW_REPLY_S`: how many, the most CPU one took and
         the longest the process was off the CPU in one (wall − CPU time), the 8 slowest
-        [wall ms, CPU ms, state time s]."""
+        [wall ms, CPU ms, state time s, voluntary and involuntary context switches, major and
+        minor page faults in it (Linux)]."""
         n, cpu, off, worst = self.slow
         return {"over_ms": SLOW_REPLY_S * 1e3, "n": n, "cpu_max_ms": round(cpu * 1e3, 3),
                 "off_cpu_max_ms": round(off * 1e3, 3),
-                "worst": [[round(w * 1e3, 3), round(c * 1e3, 3), round(t * 1e-6, 3)]
-                          for w, c, t in sorted(worst, reverse=True)]}
+                "worst": [[round(w * 1e3, 3), round(c * 1e3, 3), round(t * 1e-6, 3), *sw]
+                          for w, c, t, *sw in sorted(worst, reverse=True)]}
 
     def stream_history(self, final: bool = False) -> None:
         """Move the rows of the last chunk (:data:`telemetry.history_stream.CHUNK_S` of simulated
