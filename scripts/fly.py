@@ -130,7 +130,7 @@ def gaps_line(m: dict) -> str:
 
 
 def _sched_note(summary: dict) -> str:
-    """The autopilot's scheduling for the headline, when it is not plain niceness."""
+    """Both processes' scheduling for the headline, where it is not plain niceness."""
     from sitl.link.wait import describe_sched
 
     parts = [f"{who} {describe_sched(s)}" for who, s in (("autopilot", summary.get("process_scheduling")),

@@ -9,6 +9,9 @@ One line per run (reply latency p50 / p99 / p99.9 / max, max |h − h_d| after t
 scheduling the processes got, the load) and a JSON object of all runs on stdout with
 ``--json``. The hogs (``sh -c 'while :; do :; done'``) and every client are killed at the
 end of each run, whatever happens. Extra arguments after ``--`` go to ``saucer-sitl fly``.
+``--gap-probe S`` instead spins a thread for S s (10 ms on, 10 ms off, beside the hogs) and
+counts the pauses in it that no context switch explains: time the machine (a VM's host,
+interrupts) took from the CPU, which no scheduling inside it can give back.
 """
 
 from __future__ import annotations
@@ -130,6 +133,35 @@ def one_run(tmp: Path, duration: float, hogs: int, fly_args: list[str], env: dic
             h.wait(timeout=10)
 
 
+def gap_probe(duration_s: float, hogs: int) -> dict:
+    """Pauses over 0.3 ms in a spinning thread, with and without a context switch in them."""
+    import resource
+
+    hog_procs = [subprocess.Popen(["sh", "-c", "while :; do :; done"], start_new_session=True)
+                 for _ in range(hogs)]
+    try:
+        gaps, spun, t_end = [], 0.0, time.perf_counter() + duration_s
+        while time.perf_counter() < t_end:
+            ru0 = resource.getrusage(resource.RUSAGE_THREAD)
+            w0 = last = time.perf_counter()
+            while (now := time.perf_counter()) - w0 < 0.010:
+                if now - last > 0.3e-3:
+                    ru = resource.getrusage(resource.RUSAGE_THREAD)
+                    gaps.append((now - last, ru.ru_nvcsw - ru0.ru_nvcsw + ru.ru_nivcsw - ru0.ru_nivcsw))
+                    ru0 = ru
+                last = now
+            spun += now - w0
+            time.sleep(0.010)
+    finally:
+        for h in hog_procs:
+            os.killpg(h.pid, signal.SIGKILL)
+            h.wait(timeout=10)
+    clean = sorted(g for g, sw in gaps if sw == 0)
+    return {"spun_s": round(spun, 1), "gaps_over_0.3ms": len(gaps), "without_context_switch": len(clean),
+            "over_1ms": sum(g > 1e-3 for g in clean), "over_5ms": sum(g > 5e-3 for g in clean),
+            "largest_ms": [round(g * 1e3, 2) for g in clean[-8:]]}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     fly_args = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -139,7 +171,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hogs", type=int, default=2)
     p.add_argument("--duration", type=float, default=35.0)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--gap-probe", type=float, metavar="S", help="spin S s beside the hogs instead of flying")
     args = p.parse_args(argv)
+    if args.gap_probe:
+        r = gap_probe(args.gap_probe, args.hogs)
+        print(json.dumps(r))
+        return 0
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     runs = []
