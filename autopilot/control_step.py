@@ -17,10 +17,11 @@ from numba import njit
 from autopilot import signals as sig
 from autopilot.controller import O_LINK, O_NOM, O_REFC, O_REFZ, estimate
 from autopilot.estimator import E_H, E_MU, E_Q, E_THETA, S_H, S_MU, path_angle
-from autopilot.law import N_REF, R_CMD_PREV, R_HD, R_HD_DOT, R_INIT
+from autopilot.law import N_REF, R_BLEND, R_BLEND_T, R_CMD_PREV, R_HD, R_HD_DOT, R_INIT, R_OFF, R_OFF_DOT
 from autopilot.predictor import P_USE_DHAT, predict
 from autopilot.reference import reference_advance, reference_step
-from sitl.aircraft import U_DELTA1, U_DELTA2, U_DELTA3, U_THROTTLE, control_model
+from autopilot.rejoin import SEEDED, blend
+from sitl.aircraft import P_V, U_DELTA1, U_DELTA2, U_DELTA3, U_THROTTLE, control_model
 from sitl.link import hil
 from sitl.link.hil import M_H, M_VD, M_VE, M_VN
 from sitl.scenario import Scenario
@@ -45,36 +46,63 @@ def estimate_ahead(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.
 
 
 @njit(cache=True)
-def law_reference(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: float) -> np.ndarray:
-    """The ``ref`` input of the law's step, [h_d, ḣ_d, ḧ_d, h_cmd] (:mod:`autopilot.law`):
-    the reference filter (its state after the law's in ``s_ctrl``) at rest at the estimated
-    altitude on the first step, else advanced one period on the command held since the last;
-    ḧ_d from the filter's equation with the command now in force."""
+def law_reference(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: float, period_s: float) -> np.ndarray:
+    """[h_d, ḣ_d, ḧ_d, h_cmd] the law's step takes as ``ref`` (:mod:`autopilot.law`), then the
+    filter's [h_d, ḣ_d]: the reference filter (its state
+    after the law's in ``s_ctrl``) at rest at the estimated altitude on the first step, else
+    advanced one period on the command held since the last; ḧ_d from the filter's equation
+    with the command now in force. A rejoin blend (:func:`autopilot.rejoin.blend`) adds its
+    offset, begun on its first step at the one that puts the law's reference at the estimate
+    (h, V sin μ; V the nominal airspeed); then [o₀, ȯ₀, t] of the blend (zeros: none)."""
     n = s_ctrl.size - N_REF
     first = s_ctrl[n + R_INIT] == 0.0
     hd = reference_advance(pc[O_REFZ:O_REFZ + 6], s_ctrl[n + R_HD:n + R_HD + 2], s_ctrl[n + R_CMD_PREV],
                            est[E_H], first)
-    ref = np.empty(4)
+    ref = np.empty(9)
     ref[0] = hd[0]
     ref[1] = hd[1]
     ref[2] = pc[O_REFC] * (h_cmd - hd[0]) - pc[O_REFC + 1] * hd[1]
     ref[3] = h_cmd
+    ref[4] = hd[0]
+    ref[5] = hd[1]
+    ref[6:] = 0.0
+    w = s_ctrl[n + R_BLEND]
+    if w > 0.0:
+        if s_ctrl[n + R_INIT] == SEEDED:
+            o0, od0, t = est[E_H] - hd[0], pc[O_NOM + P_V] * math.sin(est[E_MU]) - hd[1], 0.0
+        else:
+            o0, od0, t = s_ctrl[n + R_OFF], s_ctrl[n + R_OFF_DOT], s_ctrl[n + R_BLEND_T] + period_s
+        o, od, odd, over = blend(o0, od0, w, t)
+        if not over:
+            ref[0] += o
+            ref[1] += od
+            ref[2] += odd
+            ref[6] = o0
+            ref[7] = od0
+            ref[8] = t
     return ref
 
 
 @njit(cache=True)
 def law_result(s_ctrl: np.ndarray, ns: np.ndarray, out: np.ndarray, est: np.ndarray, ref: np.ndarray):
     """(controller state, outputs) after the law's step: its new state ``ns``, then the
-    reference slots; the reference and the estimate flown on written into ``out``."""
+    reference slots (``ref`` of :func:`law_reference`; the blend ends with its offset); the
+    filter's reference (the scenario's, never the blend's) and the estimate flown on written
+    into ``out``."""
     full = s_ctrl.copy()
     n = s_ctrl.size - N_REF
     full[:n] = ns
-    full[n + R_HD] = ref[0]
-    full[n + R_HD_DOT] = ref[1]
+    full[n + R_HD] = ref[4]
+    full[n + R_HD_DOT] = ref[5]
     full[n + R_CMD_PREV] = ref[3]
     full[n + R_INIT] = 1.0
-    out[sig.H_D] = ref[0]
-    out[sig.H_D_DOT] = ref[1]
+    full[n + R_OFF] = ref[6]
+    full[n + R_OFF_DOT] = ref[7]
+    full[n + R_BLEND_T] = ref[8]
+    if ref[6] == 0.0 and ref[7] == 0.0:
+        full[n + R_BLEND] = 0.0
+    out[sig.H_D] = ref[4]
+    out[sig.H_D_DOT] = ref[5]
     out[sig.H_EST] = est[E_H]
     out[sig.MU_EST] = est[E_MU]
     out[sig.THETA_EST] = est[E_THETA]

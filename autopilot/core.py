@@ -327,7 +327,9 @@ class AutopilotCore:
             ref = rejoin.resumed(self.law, round(gap_us / self.period_us) - 1)
             why = f"states resumed at time_usec={time_usec} (gap {gap_us * 1e-6:.3f} s)"
             flown = self.failsafe.flown_rad(time_usec)     # not the trim sent into a dead link
-            self._reinit(self.failsafe.held_rad() if flown is None else flown, why, ref=ref, lead=False)
+            short = gap_us <= rejoin.BLEND_MAX_GAP_S * 1e6    # blended from the aircraft, the short fade
+            self._reinit(self.failsafe.held_rad() if flown is None else flown, why, ref=ref, lead=False, blend=short,
+                         fade_steps=self.failsafe.engage_fade_steps if short else None)
         elif gap_us > self.period_us:
             self._fly_gap(v, int(round(gap_us / self.period_us)))
         self.estimator.v_last = v
@@ -369,16 +371,15 @@ class AutopilotCore:
             self.failsafe.events.append(line)
 
     def _reinit(self, held_rad: float, why: str, count: bool = True, fade_steps: int | None = None,
-                reset_ins: bool = True, ref: np.ndarray | None = None, lead: bool = True) -> None:
+                reset_ins: bool = True, ref: np.ndarray | None = None, lead: bool = True, blend: bool = True) -> None:
         """Estimator, observers and differentiators (sensors mode: and the INS, unless
         ``reset_ins`` is False) restart from the next measurement, the reference from ``ref``
-        (:mod:`autopilot.rejoin`; None: at rest at the estimate; ``lead``: still to lead by the
-        predictor's horizon); the elevator is held at ``held_rad`` for ``engage_hold_steps`` (real
-        time), then fades to the law's output. The predictor's record says ``held_rad`` has been held."""
+        (:mod:`autopilot.rejoin`, the law's blended from the aircraft unless ``blend`` is False; None: at
+        rest at the estimate; ``lead``: still to lead by the predictor's horizon); the elevator is held at
+        ``held_rad`` for ``engage_hold_steps`` (real time), then fades to the law's output. The
+        predictor's record says ``held_rad`` has been held."""
         self.estimator.s_est = np.zeros(N_EST_STATE)
-        self.law.s_ctrl = np.zeros(self.law.s_ctrl.size)
-        if ref is not None:
-            rejoin.seed(self.law.s_ctrl, ref)
+        self.law.s_ctrl = rejoin.fresh_state(self.law.s_ctrl.size, ref, self.failsafe.blend_rad_s * blend)
         if reset_ins:
             self.estimator.s_ins = np.zeros(ins.N_STATE)
         self._applied(held_rad)

@@ -19,6 +19,7 @@ from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.ins import N_STATE as N_INS_STATE
 from autopilot.law import Law
 from autopilot.predictor import RING
+from autopilot.rejoin import BLEND_RAD_S
 from sitl.link import hil
 from sitl.link.hil import M_FX, M_FZ, M_H, M_PITCH, M_Q, M_VD, M_VE, M_VN
 
@@ -90,6 +91,7 @@ class FailsafeState:
     fade_steps: int = 0
     hold_left: int = 0
     flown: tuple[int, float] | None = None  # (time_usec, δ1LR [rad]) the simulator said it holds
+    blend_rad_s: float = BLEND_RAD_S        # ω_b of a rejoin blend (:func:`autopilot.rejoin.blend`; 0: none)
 
     def held_rad(self) -> float:
         """The elevator to hold [rad]: the last one sent, trim before any."""

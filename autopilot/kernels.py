@@ -48,14 +48,14 @@ def controller_step(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: 
     """(new controller state, output vector) of the law for estimate ``est`` and command
     ``h_cmd`` [m]: the reference (:func:`autopilot.control_step.law_reference`), the law's
     ``init`` on its first step, its ``step`` (the :mod:`autopilot.law` interface)."""
-    ref = law_reference(pc, s_ctrl, est, h_cmd)
+    ref = law_reference(pc, s_ctrl, est, h_cmd, period_s)
     n = s_ctrl.size - N_REF
     p = pc[O_LAW:]
     nominal = pc[O_NOM:O_LINK]
     s = s_ctrl[:n]
     if s_ctrl[n + R_INIT] != 1.0:      # 0: fresh, 2: reference seeded (autopilot.rejoin)
-        s = law_init(p, s, est, ref, nominal)
-    ns, out = law_step(p, s, est, ref, nominal, period_s)
+        s = law_init(p, s, est, ref[:4], nominal)
+    ns, out = law_step(p, s, est, ref[:4], nominal, period_s)
     return law_result(s_ctrl, ns, out, est, ref)
 
 

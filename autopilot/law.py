@@ -60,9 +60,12 @@ from sitl.parameters import ParamBlock, ParameterError
 #: The autopilot's slots after each law's state in the controller state vector: the
 #: reference filter [h_d, ḣ_d], the command held since the last step, the initialised flag
 #: (0: the law and the reference start on the next step, the reference at rest at the estimate;
-#: 1: running; 2: the reference written by :func:`autopilot.rejoin.seed`, the law to start).
-R_HD, R_HD_DOT, R_CMD_PREV, R_INIT = range(4)
-N_REF = 4
+#: 1: running; 2: the reference written by :func:`autopilot.rejoin.seed`, the law to start),
+#: and the rejoin blend (:func:`autopilot.rejoin.blend`): the offset [m, m/s] the law's
+#: reference had from the filter's when it began, its rate ω_b [rad/s] and the time since [s]
+#: (all 0: none).
+R_HD, R_HD_DOT, R_CMD_PREV, R_INIT, R_OFF, R_OFF_DOT, R_BLEND, R_BLEND_T = range(8)
+N_REF = 8
 #: ``ref`` input of a law's step.
 REF_HD, REF_HD_DOT, REF_HD_DDOT, REF_CMD = range(4)
 
@@ -230,5 +233,6 @@ def with_gains(law: Law, block: ParamBlock, mav_name: str, value: float) -> Para
     raise ParameterError(f"no parameter named {mav_name!r} in {law.name}")
 
 
-__all__ = ["N_REF", "R_CMD_PREV", "R_HD", "R_HD_DOT", "R_INIT", "REF_CMD", "REF_HD", "REF_HD_DDOT",
-           "REF_HD_DOT", "Law", "LawError", "block_array", "check", "keep_state", "load", "with_gains"]
+__all__ = ["N_REF", "R_BLEND", "R_BLEND_T", "R_CMD_PREV", "R_HD", "R_HD_DOT", "R_INIT", "R_OFF", "R_OFF_DOT",
+           "REF_CMD", "REF_HD", "REF_HD_DDOT", "REF_HD_DOT", "Law", "LawError", "block_array", "check", "keep_state",
+           "load", "with_gains"]

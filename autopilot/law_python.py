@@ -26,13 +26,13 @@ def python_kernels(law: Law) -> SimpleNamespace:
     i_dmu, i_dq = law.disturbance_slots or (-1, -1)
 
     def controller_step(pc, s_ctrl, est, h_cmd, period_s):
-        ref = law_reference(pc, s_ctrl, est, h_cmd)
+        ref = law_reference(pc, s_ctrl, est, h_cmd, period_s)
         n = s_ctrl.size - N_REF
         p, nominal = pc[O_LAW:], pc[O_NOM:O_LINK]
         s = s_ctrl[:n].copy()
         if s_ctrl[n + R_INIT] != 1.0:
-            s = np.asarray(law.init(p, s, est, ref, nominal), dtype=np.float64)
-        ns, out = law.step(p, s, est, ref, nominal, period_s)
+            s = np.asarray(law.init(p, s, est, ref[:4], nominal), dtype=np.float64)
+        ns, out = law.step(p, s, est, ref[:4], nominal, period_s)
         return law_result(s_ctrl, np.asarray(ns, dtype=np.float64), np.array(out, dtype=np.float64), est, ref)
 
     def autopilot_compute(pc, s_est, s_ctrl, m, h_cmd, u_fixed, cmap, period_s, ring, pos, n_pred):

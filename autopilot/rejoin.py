@@ -19,15 +19,30 @@ Either is written into the controller state's reference slots with ``R_INIT`` = 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from autopilot.controller import O_REFZ
-from autopilot.law import N_REF, R_CMD_PREV, R_HD, R_INIT
+from autopilot.law import N_REF, R_BLEND, R_CMD_PREV, R_HD, R_INIT
 from autopilot.reference import reference_step, scheduled_reference
 from sitl.link.units import wire_altitude_m
 
 #: ``R_INIT`` of a reference written by :func:`seed`: the law is still to initialise.
 SEEDED = 2.0
+#: ω_b [rad/s] of the rejoin blend (:func:`blend`), measured in memory (same core, link down
+#: 0.1-1.2 s at t = 15, 30, 50 s; docs/long-flights.md): 6 and 8 diverge after 1.1-1.2 s, 4 flies
+#: but peaks 0.05-0.07 m higher, 5 flies them all (its blend alone asks at most 11.5 m/s²
+#: of a rejoin at 0.62 m and −2 m/s).
+BLEND_RAD_S = 5.0
+#: The longest gap [s] a same-core rejoin blends over with the engagement's short fade (the
+#: swept range); a longer one fades over ``recovery_s`` without a blend, as before (after 1.5 s
+#: the short fade diverged, the long one flew through at 2.3 m).
+BLEND_MAX_GAP_S = 1.2
+#: Below this offset [m] and rate [m/s] the blend is over (set to 0: the law flies the filter's
+#: reference itself again, bit for bit).
+BLEND_END = 1e-6
 
 
 def resumed(law, periods: int) -> np.ndarray | None:
@@ -53,9 +68,43 @@ def scheduled(law, period_us: int, time_usec: int) -> np.ndarray | None:
     return ref[k - 1].copy()
 
 
-def seed(s_ctrl: np.ndarray, ref: np.ndarray) -> None:
-    """Write ``ref`` ([h_d, ḣ_d, command]) into the reference slots of ``s_ctrl`` (in place)."""
+def fresh_state(size: int, ref: np.ndarray | None, blend_rad_s: float) -> np.ndarray:
+    """The controller state (``size`` floats) a re-initialisation starts from: zeros, so the
+    law and its observers restart from the next estimate (its disturbance estimates from 0:
+    keeping the last ones changed the peak after a 1.1 s gap by 3 mm, measured), with the
+    reference seeded from ``ref`` (:func:`seed`; None: at rest at the estimate)."""
+    s = np.zeros(size)
+    if ref is not None:
+        seed(s, ref, blend_rad_s)
+    return s
+
+
+def seed(s_ctrl: np.ndarray, ref: np.ndarray, blend_rad_s: float = 0.0) -> None:
+    """Write ``ref`` ([h_d, ḣ_d, command]) into the reference slots of ``s_ctrl`` (in place);
+    ``blend_rad_s`` > 0: the law's reference starts at the aircraft and blends into it at that
+    rate (:func:`blend_step`)."""
     i = s_ctrl.size - N_REF
     s_ctrl[i + R_HD:i + R_HD + 2] = ref[:2]
     s_ctrl[i + R_CMD_PREV] = ref[2]
     s_ctrl[i + R_INIT] = SEEDED
+    s_ctrl[i + R_BLEND] = blend_rad_s
+
+
+@njit(cache=True)
+def blend(o0: float, o_dot0: float, w: float, t: float) -> tuple[float, float, float, bool]:
+    """(o [m], ȯ [m/s], ö [m/s²], over) of the rejoin blend ``t`` [s] after it began at offset
+    ``o0`` and rate ``o_dot0`` with no relative acceleration: o‴ + 3ω ö + 3ω² ȯ + ω³ o = 0
+    (a triple pole at −ω_b, critically damped: no overshoot of its own, and ö starts at 0 so
+    the law's virtual controls and their differentiators see no step),
+    o(t) = (a + b t + c t²) e^(−ω t), a = o₀, b = ȯ₀ + ω o₀, c = ω ȯ₀ + ω² o₀ / 2.
+    ``over`` once |o| and |ȯ| are below :data:`BLEND_END` after the start."""
+    a = o0
+    b = o_dot0 + w * o0
+    c = w * o_dot0 + 0.5 * w * w * o0
+    e = math.exp(-w * t)
+    poly = a + (b + c * t) * t
+    dpoly = b + 2.0 * c * t
+    o = poly * e
+    od = (dpoly - w * poly) * e
+    odd = (2.0 * c - 2.0 * w * dpoly + w * w * poly) * e
+    return o, od, odd, t > 0.0 and abs(o) < BLEND_END and abs(od) < BLEND_END

@@ -17,7 +17,7 @@ from autopilot.control_step import Fault
 from autopilot.controller import BUILTIN, CUSTOM_KIND, O_LAW, ControllerKind, ControllerParams
 from autopilot.core import AutopilotCore
 from autopilot.differentiator import FTCDParams
-from autopilot.law import LawError, check, load
+from autopilot.law import N_REF, LawError, check, load
 from autopilot.law_kernels import kernels_for
 from autopilot.laws import eso
 from scripts.cli import main as cli_main
@@ -123,7 +123,7 @@ def test_python_law_flies_params_table_and_nan_in_flight_is_the_failsafe(userlaw
     res = fly(short(0.2), nan)      # the law's NaN → the guard holds the last output, re-initialises
     assert np.all(np.isfinite(res.ap[:, sig.DELTA1])) and res.ap[48, sig.FAULT] == 0.0
     assert res.ap[49, sig.FAULT] == float(Fault.NON_FINITE) and res.ap[49, sig.DELTA1] == -0.01
-    assert core.law.s_ctrl.size == 1 + 4
+    assert core.law.s_ctrl.size == 1 + N_REF
 
 
 def test_python_law_flies_as_its_compiled_twin():

@@ -105,3 +105,35 @@ def test_a_stream_back_after_a_replug_fades_from_the_elevator_flown_not_the_trim
     reply = core.receive(_state(t0 + 1_050_000), 2.05)
     assert core.reinits == 2 and _elevator(reply, core) == pytest.approx(flown, abs=1e-6)   # joined, resumed
     assert core.rows[-1][sig.H_D] > h_d_before + 0.5                     # the climb's reference went on
+
+
+def test_the_same_autopilot_after_a_long_gap_rejoins_from_the_aircraft_without_a_second_excursion():
+    """Link down 1.1 s at t = 30 s, the same core: on held controls the aircraft is 0.62 m
+    below the scenario's h_d and sinking at 2 m/s relative to it when the stream is back, and
+    no elevator stops that at once. The law's reference blends from the aircraft into the
+    scenario's (:func:`autopilot.rejoin.blend`): the blend alone, from (−0.62 m, −2 m/s) at
+    ω_b = 5 rad/s, goes 0.25 m further before it turns, so the peak after reconnection may
+    exceed the error at it by that and 0.05 m of the law's lag behind it. Before: a 2 s fade
+    from the held elevator, 1.10 m (0.48 m further); a 0.1 s fade without the blend diverged."""
+    sc = _sc(36.0)
+    got = fly_link(sc, ControllerParams(), LinkFaults(), LinkFaults(), outage_at_s=30.0, outage_s=1.1,
+                   restart=False)
+    assert not got["diverged"] and got["sim_seconds"] == pytest.approx(sc.duration_s)
+    gap = got["outage"]
+    assert got["autopilot_failsafe"]["reinits"] == 1 and got["sim_report"]["held_periods"] >= 1000
+    assert 0.4 < gap["error_at_reconnect_m"] < 0.8                        # the drift is real, and measured
+    assert gap["max_abs_error_after_m"] < gap["error_at_reconnect_m"] + 0.30
+    assert gap["back_in_band_s"] < 1.2                                    # into ±0.2 m within 1.2 s
+    assert got["max_abs_error_after_20s_m"] == pytest.approx(gap["max_abs_error_after_m"])  # nothing worse later
+
+
+def test_a_blend_starts_at_the_aircraft_without_a_step_in_acceleration_and_ends_exactly():
+    o0, od0, w = -0.62, -2.0, rejoin.BLEND_RAD_S
+    o, od, odd, over = rejoin.blend(o0, od0, w, 0.0)
+    assert (o, od, odd, over) == (o0, pytest.approx(od0, abs=1e-12), pytest.approx(0.0, abs=1e-12), False)
+    t = np.arange(0, 4000) * 1e-3
+    traj = np.array([rejoin.blend(o0, od0, w, x)[:3] for x in t])
+    assert np.allclose(np.gradient(traj[:, 0], t)[5:-5], traj[5:-5, 1], atol=1e-4)   # ȯ is o's rate
+    assert np.allclose(np.gradient(traj[:, 1], t)[5:-5], traj[5:-5, 2], atol=1e-3)   # ö is ȯ's
+    assert traj[:, 0].min() == pytest.approx(-0.866, abs=2e-3) and np.all(traj[:, 0] < 0)  # no overshoot
+    assert rejoin.blend(o0, od0, w, 8.0)[3]                              # over: the filter's reference again

@@ -8,7 +8,7 @@ seed, no sockets and no machine load (``saucer-sitl faults --in-memory``).
 from __future__ import annotations
 
 from sitl.flight.link_model import DOWN, UP, RelayCore
-from sitl.flight.tracking import tracking
+from sitl.flight.tracking import after_gap, tracking
 
 
 def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 0.5, loop_delay_us: int = 0,
@@ -29,7 +29,8 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     and the autopilot predicts over D (``LINK_DELAY_MS``); 0: none (the newest actuator flies).
     ``outage_at_s``: the link is down both ways from this simulation time for ``outage_s`` (a
     serial device unplugged and plugged in again); ``restart``: the autopilot died then (it sends
-    nothing) and a fresh core, as a restarted process, gets the states when the link is back.
+    nothing) and a fresh core, as a restarted process, gets the states when the link is back;
+    the result's ``outage`` is :func:`~sitl.flight.tracking.after_gap` at its end.
     """
     import dataclasses
     import heapq
@@ -100,6 +101,8 @@ def fly_link(sc, params, up, down=None, seed: int = 1, stale_timeout_s: float = 
     hist = sim.flown()
     trk = tracking(sc, params, hist)
     lost = trk["max_abs_error_m"] > DIVERGE_ERROR_M     # the processes' bound (sitl.simulator)
+    if outage_at_s is not None:
+        trk["outage"] = after_gap(sc, params, hist, outage_at_s + outage_s)
     return dict(trk, diverged=bool(sim.diverged or sim.k < sc.steps or lost),
                 sim_report={"steps": sim.k, "held_periods": sim.held, "late_replies": sim.late,
                             "duplicate_replies": sim.duplicates, "startup_wait_seconds": t0,
