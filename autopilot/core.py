@@ -329,7 +329,7 @@ class AutopilotCore:
             flown = self.failsafe.flown_rad(time_usec)     # not the trim sent into a dead link
             short = gap_us <= rejoin.BLEND_MAX_GAP_S * 1e6    # blended from the aircraft, the short fade
             self._reinit(self.failsafe.held_rad() if flown is None else flown, why, ref=ref, lead=False, blend=short,
-                         fade_steps=self.failsafe.engage_fade_steps if short else None)
+                         fade_steps=round(rejoin.REJOIN_FADE_S / self.period_s) if short else None)
         elif gap_us > self.period_us:
             self._fly_gap(v, int(round(gap_us / self.period_us)))
         self.estimator.v_last = v

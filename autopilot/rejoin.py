@@ -36,10 +36,15 @@ SEEDED = 2.0
 #: but peaks 0.05-0.07 m higher, 5 flies them all (its blend alone asks at most 11.5 m/s²
 #: of a rejoin at 0.62 m and −2 m/s).
 BLEND_RAD_S = 5.0
-#: The longest gap [s] a same-core rejoin blends over with the engagement's short fade (the
-#: swept range); a longer one fades over ``recovery_s`` without a blend, as before (after 1.5 s
-#: the short fade diverged, the long one flew through at 2.3 m).
-BLEND_MAX_GAP_S = 1.2
+#: The longest gap [s] a same-core rejoin blends over with :data:`REJOIN_FADE_S` (the swept
+#: range, 1.2 s down and the period after it); a longer one fades over ``recovery_s`` without a
+#: blend, as before (after 1.5 s the 0.1 s fade diverged, the 2 s one flew through at 2.3 m).
+BLEND_MAX_GAP_S = 1.25
+#: The fade [s] from the elevator flown to the law's after a blended rejoin, measured: the
+#: engagement's 0.1 s steps the elevator by 0.6 deg in a period after 1 s on trim (the failsafe
+#: tests' bumpless bound is 0.2 deg), 0.3 s keeps to it; the peak after a 1.1 s gap is 0.886 m
+#: at 0.1 s, 0.961 m at 0.3 s, 1.013 m at 0.5 s, 1.102 m with the 2 s fade and no blend.
+REJOIN_FADE_S = 0.3
 #: Below this offset [m] and rate [m/s] the blend is over (set to 0: the law flies the filter's
 #: reference itself again, bit for bit).
 BLEND_END = 1e-6

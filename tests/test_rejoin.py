@@ -112,9 +112,10 @@ def test_the_same_autopilot_after_a_long_gap_rejoins_from_the_aircraft_without_a
     below the scenario's h_d and sinking at 2 m/s relative to it when the stream is back, and
     no elevator stops that at once. The law's reference blends from the aircraft into the
     scenario's (:func:`autopilot.rejoin.blend`): the blend alone, from (−0.62 m, −2 m/s) at
-    ω_b = 5 rad/s, goes 0.25 m further before it turns, so the peak after reconnection may
-    exceed the error at it by that and 0.05 m of the law's lag behind it. Before: a 2 s fade
-    from the held elevator, 1.10 m (0.48 m further); a 0.1 s fade without the blend diverged."""
+    ω_b = 5 rad/s, goes 0.25 m further before it turns, and for the 0.3 s fade the elevator
+    held still flies part of the law's: the peak after reconnection may exceed the error at it
+    by 0.40 m (measured 0.34 m). Before: a 2 s fade from the held elevator and no blend, 1.10 m
+    (0.48 m further); a 0.1 s fade without the blend diverged."""
     sc = _sc(36.0)
     got = fly_link(sc, ControllerParams(), LinkFaults(), LinkFaults(), outage_at_s=30.0, outage_s=1.1,
                    restart=False)
@@ -122,7 +123,7 @@ def test_the_same_autopilot_after_a_long_gap_rejoins_from_the_aircraft_without_a
     gap = got["outage"]
     assert got["autopilot_failsafe"]["reinits"] == 1 and got["sim_report"]["held_periods"] >= 1000
     assert 0.4 < gap["error_at_reconnect_m"] < 0.8                        # the drift is real, and measured
-    assert gap["max_abs_error_after_m"] < gap["error_at_reconnect_m"] + 0.30
+    assert gap["max_abs_error_after_m"] < gap["error_at_reconnect_m"] + 0.40
     assert gap["back_in_band_s"] < 1.2                                    # into ±0.2 m within 1.2 s
     assert got["max_abs_error_after_20s_m"] == pytest.approx(gap["max_abs_error_after_m"])  # nothing worse later
 
