@@ -68,10 +68,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "warmed up) and let it fly when the last one dies: a gap of milliseconds instead of "
                         "a process start (seconds)")
     p.add_argument("--replug-serial-at", type=float, metavar="T",
-                   help="--link pty, fault injection: the simulator's serial device is unplugged at about T s "
+                   help="--link pty, fault injection: a serial device (--replug-end) is unplugged at about T s "
                         "of the flight and plugged back --replug-down later (a USB replug; the relay does it)")
     p.add_argument("--replug-down", type=positive(float), default=1.0, metavar="S",
                    help="--replug-serial-at: how long the device is away [s] (default 1)")
+    p.add_argument("--replug-end", choices=("simulator", "autopilot"), default="simulator",
+                   help="--replug-serial-at: whose serial device is unplugged: the simulator's (default) or the "
+                        "autopilot's (a flight controller's USB; it waits for its device and flies on)")
     p.add_argument("--kill-autopilot-at", type=float, metavar="T",
                    help="fault injection: the autopilot kills itself with SIGKILL at T s of simulated time "
                         "(autopilot --crash-at; a restarted one does not)")
@@ -358,7 +361,8 @@ def run_cli(args) -> int:
             reraise=False, link=args.link, baud=args.baud, usb_frame_ms=args.usb_frame_ms,
             restart_autopilot=args.restart_autopilot, kill_autopilot_at_s=args.kill_autopilot_at,
             peer_timeout_s=args.peer_timeout, autopilot_standby=args.autopilot_standby,
-            replug_serial=None if args.replug_serial_at is None else (args.replug_serial_at, args.replug_down),
+            replug_serial=(None if args.replug_serial_at is None
+                           else (args.replug_serial_at, args.replug_down, args.replug_end)),
             wait=args.wait)
         summary["run_dir"] = str(out)
         summary["loop_delay_ms"] = delay_us * 1e-3 if delay_us else None

@@ -21,12 +21,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "prints their paths for sim --hil and autopilot --hil")
     p.add_argument("--pty-fds", metavar="A,B", help=argparse.SUPPRESS)   # the launcher's inherited masters
     p.add_argument("--replug-at", type=float, metavar="S",
-                   help="--pty: unplug the simulator's end S s after the autopilot's first byte (a USB replug: "
+                   help="--pty: unplug one end (--replug-end) S s after the autopilot's first byte (a USB replug: "
                         "the pty closed, --replug-link removed), plug a new one in --replug-down later")
     p.add_argument("--replug-down", type=float, default=1.0, metavar="S", help="--replug-at: how long unplugged [s]")
+    p.add_argument("--replug-end", choices=("simulator", "autopilot"), default="simulator",
+                   help="--replug-at: which end is unplugged: the simulator's (default) or the autopilot's "
+                        "(a flight controller's USB)")
     p.add_argument("--replug-link", metavar="PATH",
-                   help="--replug-at: the simulator's device, a symlink to its pty the relay keeps pointing at "
-                        "the current one (give sim --hil PATH,BAUD)")
+                   help="--replug-at: the unplugged end's device, a symlink to its pty the relay keeps pointing at "
+                        "the current one (give sim --hil PATH,BAUD, or autopilot --hil PATH,BAUD)")
     p.add_argument("--drop", type=float, default=0.0, help="loss probability per datagram, each direction")
     p.add_argument("--delay-ms", type=float, default=0.0, help="added delay per direction [ms]")
     p.add_argument("--jitter-ms", type=float, default=0.0,
@@ -66,8 +69,9 @@ def run_cli(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         if args.replug_at is not None and not args.replug_link:
-            raise UsageError("--replug-at needs --replug-link PATH (the simulator's stable device name)")
-        replug = (args.replug_at, args.replug_down, args.replug_link) if args.replug_at is not None else None
+            raise UsageError("--replug-at needs --replug-link PATH (the unplugged end's stable device name)")
+        replug = ((args.replug_at, args.replug_down, args.replug_link, args.replug_end)
+                  if args.replug_at is not None else None)
         rep = run_pty_relay(up, down, args.seed, args.report, args.duration, masters, replug)
         if args.json:
             print(json.dumps(rep, sort_keys=True))

@@ -219,10 +219,31 @@ def test_a_serial_device_unplugged_and_plugged_back_is_reopened_and_the_flight_g
     assert "hung up; waiting for the device" in err and "back after" in err and "reopened" in err
     assert "Traceback" not in err
     replug = s["relay_report"]["replugs"][0]
-    assert replug["plugged_s"] - replug["unplugged_s"] >= 0.5
+    assert replug["plugged_s"] - replug["unplugged_s"] >= 0.49     # each end on the relay's poll (0.4999 seen)
     (gap,) = [g for g in s["peer_gaps"] if 28.0 < g["start_s"] < 33.0]   # the replug's (not a stall's)
     assert gap["duration_s"] >= 0.45 and gap["held_steps"] > 0
     assert s["sim_report"]["serial"]["hung_up_times"] == 1
+    assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
+    assert status == 0 and not s["diverged"], err[-3000:]
+
+
+@pytest.mark.e2e
+def test_the_autopilots_own_serial_device_unplugged_and_plugged_back_is_reopened(tmp_path):
+    """The other end: the autopilot's device (a flight controller's USB) goes away at about
+    t = 30 s of a 40 s pty flight and is back 0.5 s later: the autopilot does not stop on the
+    hang-up (it did), it looks for its device again, reopens it and re-engages after its stale
+    stream; the simulator flies the gap on held controls and the flight reaches its end."""
+    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "625", "--duration", "40",
+                          "--replug-serial-at", "30", "--replug-down", "0.5", "--replug-end", "autopilot")
+    assert "autopilot: serial link" in err and "hung up; waiting for the device" in err, err[-3000:]
+    assert "autopilot: serial device" in err and "reopened" in err and "states resumed" in err, err[-3000:]
+    assert "Traceback" not in err
+    replug = s["relay_report"]["replugs"][0]
+    assert replug["plugged_s"] - replug["unplugged_s"] >= 0.49     # each end on the relay's poll (0.4999 seen)
+    assert [g for g in s["peer_gaps"] if 28.0 < g["start_s"] < 33.0 and g["duration_s"] >= 0.45]
+    ap = json.loads((tmp_path / "run" / "autopilot_report.json").read_text())
+    assert ap["serial"]["hung_up_times"] == 1 and ap["serial"]["device"].endswith("autopilot-serial")
+    assert s["sim_report"]["serial"]["hung_up_times"] == 0          # the simulator's end stayed
     assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
 

@@ -9,6 +9,7 @@ the ground stations about drops (:meth:`hil_drop_line`)."""
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import math
 import os
@@ -35,6 +36,8 @@ _clock = time.perf_counter
 #: over a second (measured, a real-time flight beside two CPU-bound processes), which the
 #: law did not survive. Reading one costs ~1 µs.
 HIL_DRAIN_MAX = 1024
+#: A serial device that went away is looked for this often [s] (as the simulator's, sitl/reconnect.py).
+REOPEN_EVERY_S = 0.1
 
 
 class HilReader:
@@ -64,7 +67,10 @@ class HilReader:
         self.crash_at_us = math.inf       # fault injection: SIGKILL itself at this state time (crash_at)
         self.hil_sock = None     # the HIL socket (non-blocking; read from loop.add_reader)
         self.stream = ep.mode == "serial"   # a byte stream: frames come through a parser
-        self.hil_hung_up = False         # the serial device went away
+        self.hil_hung_up = False         # the serial device went away (at least once)
+        self.hil_link_downs = 0          # times it went away (and was looked for again)
+        self.hil_down_report: dict = {}  # its counts when it last went away
+        self._reopener: asyncio.Future | None = None
         self.hil_send_errors = 0
         self.core_s = 0.0        # wall time spent in core.receive for HIL datagrams [s]
 
@@ -158,13 +164,43 @@ class HilReader:
             self.hil_drop_line(line)
 
     def _hang_up(self, exc: Exception) -> None:
-        """The serial device went away (nothing can reach the plant any more): stop reading
-        it and end the process, with its report."""
+        """The serial device went away (a USB replug, the pty's other end closed): stop reading
+        it, close it and look for it again at its path every :data:`REOPEN_EVERY_S`, as a flight
+        controller's USB link comes back after a replug (the simulator's side does the same,
+        :mod:`sitl.reconnect`). The core meanwhile sees a stale stream and holds trim; once
+        states come again it engages as after any stale stream. A device that does not come
+        back is left to ``--idle-exit`` (the launcher's autopilots: 30 s) or the launcher."""
         self._loop.remove_reader(self.hil_sock.fileno())
+        self.hil_down_report = self.hil_sock.report()
+        self.hil_sock.close()
+        self.hil_sock = None
         self.hil_hung_up = True
-        print(f"autopilot: {exc}; stopping", file=sys.stderr, flush=True)
-        if self.stop is not None:
-            self.stop.set()
+        self.hil_link_downs += 1
+        self.last_state_wall = self.last_state_wall or time.monotonic()   # --idle-exit counts from here
+        print(f"autopilot: {exc}; waiting for the device to come back (the stale-stream failsafe holds)",
+              file=sys.stderr, flush=True)
+        self._reopener = asyncio.ensure_future(self._reopen_hil(time.monotonic()))
+
+    async def _reopen_hil(self, since: float) -> None:
+        """Open the serial device again once it is back (same path, a fresh stream parser); the
+        guard and the core keep their state, so the first state back is taken as after a gap."""
+        while self.stop is None or not self.stop.is_set():
+            await asyncio.sleep(REOPEN_EVERY_S)
+            try:
+                sock = endpoints.open_link(self.ep)
+            except endpoints.EndpointError:
+                continue
+            self.hil_sock = sock
+            self._loop.add_reader(sock.fileno(), self.on_hil_readable)
+            print(f"autopilot: serial device {self.ep.device} back after {time.monotonic() - since:.2f} s: reopened",
+                  file=sys.stderr, flush=True)
+            return
+
+    def serial_report(self) -> dict:
+        """The serial link's counts (of the device open now, or as it was when it went away)
+        and how many times it went away."""
+        r = self.hil_sock.report() if self.hil_sock is not None else dict(self.hil_down_report, down=True)
+        return r | {"hung_up_times": self.hil_link_downs}
 
     def _drain_hil(self) -> None:
         """Read what waits (at most HIL_DRAIN_MAX datagrams) and answer the newest sound state.
@@ -281,10 +317,12 @@ class HilReader:
     def _send_hil(self, frame: bytes, addr) -> None:
         try:
             self.hil_sock.sendto(self.guard.seal(frame, time.monotonic()), addr)
+        except AttributeError:    # None: the serial device went away while a state was answered
+            self.hil_send_errors += 1
         except OSError:           # full send buffer: the simulator re-sends its state
             self.hil_send_errors += 1
             if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
                 self.hil_drop_line(line)
 
 
-__all__ = ["HIL_DRAIN_MAX", "HilReader"]
+__all__ = ["HIL_DRAIN_MAX", "REOPEN_EVERY_S", "HilReader"]

@@ -95,7 +95,7 @@ class AutopilotShell(HilReader, GcsTurns, EventApplication):
                 trim = self.core.handle_timer(now)       # stale-stream failsafe (wall clock)
                 if self.journal is not None:
                     self.journal.timer(now, trim)
-                if trim is not None and self.hil_peer is not None:
+                if trim is not None and self.hil_peer is not None and self.hil_sock is not None:   # not unplugged
                     self._send_hil(trim, self.hil_peer)
                 for line in self.core.pop_events():
                     print(f"autopilot: {line}", file=sys.stderr, flush=True)
@@ -108,8 +108,11 @@ class AutopilotShell(HilReader, GcsTurns, EventApplication):
         finally:
             if self._timer is not None:
                 self._timer.cancel()
-            loop.remove_reader(self.hil_sock.fileno())
-            self.hil_sock.close()
+            if self._reopener is not None:
+                self._reopener.cancel()
+            if self.hil_sock is not None:      # None: the serial device went away and is not back
+                loop.remove_reader(self.hil_sock.fileno())
+                self.hil_sock.close()
             for sock in self.gcs_socks:
                 if not self._gcs_paused:
                     loop.remove_reader(sock.fileno())

@@ -171,8 +171,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
                   "superseded": shell.superseded, "reply_latency_ms": shell.reply_latency.summary(),
                   "compiled_after_ready": late, "gc": gc_watch.report(),
                   "failsafe": core.failsafe_report(), "link": core.link_report(), "wait": shell.wait_report()}
-        if shell.stream and shell.hil_sock is not None:
-            report["serial"] = shell.hil_sock.report()
+        if shell.stream:
+            report["serial"] = shell.serial_report()
         if shell.journal is not None:
             report["journal"] = {"file": shell.journal.path.name, "records": shell.journal.records}
         if taps:   # rerun taps: longest uninterrupted send (a piece of a batch) in max_batch_seconds

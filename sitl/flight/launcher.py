@@ -281,7 +281,7 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                     stop_event=None, restart_autopilot: int | None = None,
                     kill_autopilot_at_s: float | None = None,
                     peer_timeout_s: float | None = None, autopilot_standby: bool = False,
-                    replug_serial: tuple[float, float] | None = None,
+                    replug_serial: tuple[float, float] | tuple[float, float, str] | None = None,
                     wait: str = "block") -> tuple[dict, Path, int]:
     """Run both processes; returns (summary metrics, run dir, exit status).
 
@@ -320,9 +320,11 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     (with restarts): the next life is started ahead as a warm spare (``autopilot
     --standby-fd``: imported, kernels loaded, warmed up) and told to fly when the last one dies,
     so the gap is the launcher's poll and the spare's socket, not a process start.
-    ``replug_serial`` (at_s, down_s), ``link`` "pty": the relay unplugs the simulator's end
-    at about ``at_s`` of the flight and plugs a new pty in ``down_s`` later (a USB replug); the
-    simulator's device is then ``RUN_DIR/sim-serial``, a symlink the relay keeps current.
+    ``replug_serial`` (at_s, down_s[, end]), ``link`` "pty": the relay unplugs the simulator's
+    end (or with ``end`` "autopilot" the autopilot's, a flight controller's USB) at about
+    ``at_s`` of the flight and plugs a new pty in ``down_s`` later (a USB replug); that end's
+    device is then ``RUN_DIR/sim-serial`` (``RUN_DIR/autopilot-serial``), a symlink the relay
+    keeps current.
     """
     if link not in ("udp", "pty"):
         raise ValueError(f"link {link!r}: udp or pty")
@@ -355,13 +357,18 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
                           "--usb-frame-ms", repr(usb_frame_ms), "--jitter-order", "fifo",
                           "--report", str(out / "relay_report.json")] + relay_opts
         ap_hil, sim_hil = f"{pb},{baud}", f"{pa},{baud}"
-        if replug_serial is not None:     # a stable name for the simulator's end, as /dev/serial/by-id/…
-            link_path = out / "sim-serial"
+        if replug_serial is not None:     # a stable name for the unplugged end, as /dev/serial/by-id/…
+            at_s, down_s, *end = replug_serial
+            board = end == ["autopilot"]
+            link_path = out / ("autopilot-serial" if board else "sim-serial")
             link_path.unlink(missing_ok=True)
-            link_path.symlink_to(pa)
-            relay_cmd += ["--replug-at", repr(replug_serial[0]), "--replug-down", repr(replug_serial[1]),
-                          "--replug-link", str(link_path)]
-            sim_hil = f"{link_path},{baud}"
+            link_path.symlink_to(pb if board else pa)
+            relay_cmd += ["--replug-at", repr(at_s), "--replug-down", repr(down_s), "--replug-link", str(link_path),
+                          "--replug-end", "autopilot" if board else "simulator"]
+            if board:
+                ap_hil = f"{link_path},{baud}"
+            else:
+                sim_hil = f"{link_path},{baud}"
         ap_peer = None                    # a serial line has one other end: each side binds it
     elif relay is not None:
         rport, ap_peer = free_udp_port(), free_udp_port()   # the relay's listen and upstream ports
@@ -451,8 +458,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
         start("autopilot", first_ap_cmd, env, cpu_=plan.ap_cpu)
         if relay_cmd:
             start("relay", relay_cmd, others_env, signed=False, keep_fds=tuple(pty_fds[0::2]), cpu_=plan.sim_cpu)
-            if replug_serial is not None:   # the relay's master A must be the only one: closing it unplugs
-                os.close(pty_fds.pop(0))
+            if replug_serial is not None:   # the relay's master of that end must be the only one: closing it unplugs
+                os.close(pty_fds.pop(2 if replug_serial[2:] == ("autopilot",) else 0))
         sim = start("simulator", sim_cmd, others_env, cpu_=plan.sim_cpu)
         followers = [follow_lines(p.stderr, bar) for p in procs] if bar else []
         priority = _priority_note(want_nice, procs)

@@ -198,11 +198,13 @@ class PtyRelay(Relay):
 
     def __init__(self, core: RelayCore, masters: tuple[int, int], names: tuple[str, str] = ("A", "B"),
                  replug: tuple[float, float, str] | None = None) -> None:
-        """``replug`` (at_s, down_s, link): a USB replug of the simulator's end (issue 24):
-        ``at_s`` after the autopilot's first byte (its first reply: about simulated time in real
-        time) master A is closed and the symlink ``link`` (the simulator's device, a stable name
-        such as /dev/serial/by-id/…) removed; ``down_s`` later a new pty pair takes its place and
-        ``link`` points at its slave. Bytes meanwhile are lost, as on a cable pulled out."""
+        """``replug`` (at_s, down_s, link[, end]): a USB replug of one end (issue 24), the
+        simulator's (master A, the default) or ``end`` "autopilot" (master B, a flight
+        controller's USB): ``at_s`` after the autopilot's first byte (its first reply: about
+        simulated time in real time) that master is closed and the symlink ``link`` (that end's
+        device, a stable name such as /dev/serial/by-id/…) removed; ``down_s`` later a new pty
+        pair takes its place and ``link`` points at its slave. Bytes meanwhile are lost, as on a
+        cable pulled out."""
         super().__init__(core, ("pty", 0), ("pty", 0))
         self.masters = list(masters)
         self.replug = replug
@@ -267,13 +269,14 @@ class PtyRelay(Relay):
                         self._send(direction, data, now)
 
     def _replug_step(self, fds: dict, now: float) -> None:
-        """Unplug master A at ``at_s``, plug a new pair in ``down_s`` later (``replug``)."""
-        at_s, down_s, link = self.replug
+        """Unplug the end's master at ``at_s``, plug a new pair in ``down_s`` later (``replug``)."""
+        at_s, down_s, link, *end = self.replug
+        i = 1 if end and end[0] == "autopilot" else 0
         t = now - self._first_down
         if not self.replugs and t >= at_s:
-            del fds[self.masters[0]]
-            os.close(self.masters[0])
-            self.masters[0] = -1
+            del fds[self.masters[i]]
+            os.close(self.masters[i])
+            self.masters[i] = -1
             try:
                 os.unlink(link)
             except FileNotFoundError:
@@ -283,8 +286,8 @@ class PtyRelay(Relay):
         elif len(self.replugs) == 1 and "plugged_s" not in self.replugs[0] and t >= at_s + down_s:
             master, slave, path = open_pty_pair()
             os.set_blocking(master, False)
-            self.masters[0], self._spare_slave = master, slave
-            fds[master] = UP
+            self.masters[i], self._spare_slave = master, slave
+            fds[master] = DOWN if i else UP
             tmp = f"{link}.new"
             os.symlink(path, tmp)
             os.replace(tmp, link)
@@ -336,7 +339,10 @@ def run_pty_relay(up: LinkFaults, down: LinkFaults | None = None, seed: int = 0,
     if masters is None:
         (ma, sa, pa), (mb, sb, pb) = open_pty_pair(), open_pty_pair()
         masters, slaves, names = (ma, mb), (sa, sb), (pa, pb)
-        if replug is not None:   # the simulator's stable name for its end (what a USB replug keeps)
+        if replug is not None and replug[3:] == ("autopilot",):   # the autopilot's stable name for its end
+            os.symlink(pb, replug[2])
+            pb = f"{replug[2]} ({pb})"
+        elif replug is not None:   # the simulator's stable name for its end (what a USB replug keeps)
             os.symlink(pa, replug[2])
             pa = f"{replug[2]} ({pa})"
         print(f"relay: serial ends {pa} (simulator) and {pb} (autopilot)", file=sys.stderr, flush=True)
