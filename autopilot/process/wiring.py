@@ -181,8 +181,8 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
         if shell.newest_only:
             report["slow_replies"] = shell.slow_report()
             report["scheduling"] = sched | {"demoted": wait_mod.fifo_demoted}
-        if shell.stream and shell.hil_sock is not None:
-            report["serial"] = shell.hil_sock.report()
+        if shell.stream:
+            report["serial"] = shell.serial_report()
         if shell.journal is not None:
             report["journal"] = {"file": shell.journal.path.name, "records": shell.journal.records}
         if taps:   # rerun taps: longest uninterrupted send (a piece of a batch) in max_batch_seconds
