@@ -48,7 +48,8 @@ PX4_CORES = ("sitl.px4.sim_link", "sitl.px4.airframe", "sitl.px4.gcs", "sitl.px4
 #: goes away and comes back, sitl.reconnect): shells import it, cores not.
 SHELL_SHARED = ("sitl.shell", "sitl.reconnect")
 #: The link's I/O: UDP endpoints, serial devices and how a shell waits on them (imported by shells and the harness).
-LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link", "sitl.link.tcp_link", "sitl.link.wait")
+LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link", "sitl.link.tcp_link", "sitl.link.wait",
+           "sitl.link.deadline")
 #: What the autopilot may import from sitl (the module docstring).
 AUTOPILOT_FROM_SITL = ("sitl.link", "sitl.parameters", "sitl.aircraft", "sitl.scenario", "sitl.numba_cache")
 #: The telemetry a shell may import: its writers.

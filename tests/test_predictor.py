@@ -9,6 +9,7 @@ import pytest
 
 from autopilot.controller import ControllerParams
 from autopilot.core import reference_lead
+from autopilot.law import N_REF, R_CMD_PREV, R_HD, R_HD_DOT, R_INIT
 from autopilot.link_monitor import FAST_REQUESTS, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods, predict
 from autopilot.reference import ReferenceParams, discretise
@@ -60,11 +61,15 @@ def test_reference_lead_steps_the_filter_to_t_plus_the_horizon():
     discretised for n T applied once on the same command."""
     ref = ReferenceParams()
     n, period = 39, 1e-3
-    s = np.array([7.0, 350.0, 0.0, 450.0, 1.0])  # a law's slot, then [h_d, ḣ_d] at rest, the command, init
+    s = np.zeros(1 + N_REF)       # a law's slot, then the reference slots: [h_d, ḣ_d] at rest, the command, init
+    s[0], s[1 + R_HD], s[1 + R_CMD_PREV], s[1 + R_INIT] = 7.0, 350.0, 450.0, 1.0
+    before = s.copy()
     reference_lead(discretise(ref, period), s, n)
     z = discretise(ref, n * period)
     want = [z[0] * 350.0 + z[4] * 450.0, z[2] * 350.0 + z[5] * 450.0]
-    assert s[1:3] == pytest.approx(want, rel=1e-12) and s[0] == 7.0 and s[3] == 450.0
+    assert s[1 + R_HD:1 + R_HD_DOT + 1] == pytest.approx(want, rel=1e-12)
+    rest = [i for i in range(s.size) if i not in (1 + R_HD, 1 + R_HD_DOT)]
+    assert (s[rest] == before[rest]).all()      # the law's slot, the command and the rest untouched
 
 
 def test_horizon_and_margin():
