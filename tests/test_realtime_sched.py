@@ -65,12 +65,11 @@ def policies_while_running(fly: subprocess.Popen) -> dict[str, set[int]]:
     return seen
 
 
-@pytest.mark.e2e
-def test_a_real_time_flights_autopilot_runs_sched_fifo_when_permitted_and_says_so(tmp_path, env):
-    out = tmp_path / "run"
-    fly = subprocess.Popen(cli("fly", "--real-time", "--duration", "4", "--no-gcs", "--json", "--quiet",
-                               "--out", str(out)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                           env=env)
+def fly_watched(env, *args: str) -> tuple[int, dict, str, str]:
+    """``saucer-sitl fly --no-gcs --json --quiet ARGS``, its children's policies watched while it
+    flies (:func:`policies_while_running`): (status, policies seen, stdout, stderr); always reaped."""
+    fly = subprocess.Popen(cli("fly", "--no-gcs", "--json", "--quiet", *args), stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, env=env)
     try:
         seen = policies_while_running(fly)
         stdout, stderr = fly.communicate(timeout=300)
@@ -78,7 +77,14 @@ def test_a_real_time_flights_autopilot_runs_sched_fifo_when_permitted_and_says_s
         if fly.poll() is None:
             fly.kill()
             fly.wait(timeout=30)
-    assert fly.returncode == 0, stderr[-3000:]
+    return fly.returncode, seen, stdout, stderr
+
+
+@pytest.mark.e2e
+def test_a_real_time_flights_autopilot_runs_sched_fifo_when_permitted_and_says_so(tmp_path, env):
+    out = tmp_path / "run"
+    returncode, seen, stdout, stderr = fly_watched(env, "--real-time", "--duration", "4", "--out", str(out))
+    assert returncode == 0, stderr[-3000:]
     summary = json.loads(stdout)
     report = json.loads((out / "autopilot_report.json").read_text())
     sched, sim_sched = summary["process_scheduling"], summary["sim_scheduling"]
@@ -101,17 +107,9 @@ def test_a_real_time_flights_autopilot_runs_sched_fifo_when_permitted_and_says_s
 def test_sched_nice_and_lockstep_never_run_fifo(tmp_path, env):
     for args in (("--real-time", "--sched", "nice"), ()):   # asked not to; lockstep with the default auto
         out = tmp_path / f"run{len(args)}"
-        fly = subprocess.Popen(cli("fly", "--duration", "20" if not args else "3", "--no-gcs", "--json", "--quiet",
-                                   "--out", str(out), *args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, env=env)
-        try:
-            seen = policies_while_running(fly)
-            stdout, stderr = fly.communicate(timeout=300)
-        finally:
-            if fly.poll() is None:
-                fly.kill()
-                fly.wait(timeout=30)
-        assert fly.returncode == 0, stderr[-3000:]
+        returncode, seen, stdout, stderr = fly_watched(env, "--duration", "20" if not args else "3",
+                                                       "--out", str(out), *args)
+        assert returncode == 0, stderr[-3000:]
         assert seen["autopilot"] == {os.SCHED_OTHER} and seen["sim"] <= {os.SCHED_OTHER}, (args, seen)
         summary = json.loads(stdout)
         if args:
