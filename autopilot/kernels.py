@@ -8,6 +8,13 @@ binding below pointed at another law into the kernel cache directory and imports
 each law's step is inlined into its own kernels (numba freezes a global function at
 compile time; a function passed as an argument would be neither inlined nor cached) and
 flies at the built-in laws' speed, with one definition of the loop for all of them.
+
+The three steps between the hot entry (:func:`autopilot_step`) and the law are inlined into
+their callers at numba's IR level (``inline="always"``): a jitted callee is otherwise
+compiled, optimised and machine-coded on its own and then linked into, and optimised again
+with, each caller, so every level of the chain paid for everything beneath it (a cold
+autopilot warm-up took 15-20 % more CPU, measured: issue 20 item 4). Called from Python they
+are still compiled functions of their own.
 """
 
 from __future__ import annotations
@@ -43,7 +50,7 @@ I_DMU, I_DQ = LAW.disturbance_slots or (-1, -1)
 # ---- end of the law binding ---------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def controller_step(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: float, period_s: float):
     """(new controller state, output vector) of the law for estimate ``est`` and command
     ``h_cmd`` [m]: the reference (:func:`autopilot.control_step.law_reference`), the law's
@@ -59,7 +66,7 @@ def controller_step(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: 
     return law_result(s_ctrl, ns, out, est, ref)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def autopilot_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.ndarray, h_cmd: float,
                       u_fixed: np.ndarray, cmap: np.ndarray, period_s: float, ring: np.ndarray, pos: int,
                       n_pred: int):
@@ -72,7 +79,7 @@ def autopilot_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: 
     return s_est, s_ctrl, out, law_controls(out, u_fixed, cmap)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def guarded_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.ndarray, h_cmd: float,
                     u_fixed: np.ndarray, cmap: np.ndarray, period_s: float, ring: np.ndarray, pos: int,
                     n_pred: int):

@@ -8,6 +8,7 @@ import time
 
 from scripts.common import EXIT_OK, UsageError, emit
 from sitl.flight.bench import (
+    DEFAULT_PLACEMENT,
     PLACEMENTS,
     WHAT,
     bench_breakdown,
@@ -63,6 +64,28 @@ def _floor_ratios(res: dict) -> list[str]:
             res.setdefault("floor_ratios_detail", {})[f"{section} {name}"] = r
             out.append(line)
     return out
+
+
+def _acceptance(res: dict) -> list[str]:
+    """Issue 20's acceptance figures for fly's default (signed, ``--wait auto``) from this run:
+    over (blocking one-CPU floor + both cores in memory), aim ≤ 2; over that floor alone,
+    aim ≤ 6; signed over unsigned wall, aim ≤ 1.1 (each where its sections ran)."""
+    d = res.get("floor_ratios_detail", {}).get(f"udp {DEFAULT_PLACEMENT}")
+    acc: dict = {}
+    if d is not None:
+        acc["floor"] = d["one_cpu_floor"]
+        if "floor_plus_cores" in d:
+            acc["floor_plus_cores"] = d["floor_plus_cores"]
+    if "signing" in res:
+        acc["signed_over_unsigned"] = res["signing"]["signed_over_unsigned_wall"]
+    if not acc:
+        return []
+    res["acceptance"] = acc
+    aims = {"floor_plus_cores": ("over floor + cores", 2.0), "floor": ("over the floor", 6.0),
+            "signed_over_unsigned": ("signed/unsigned", 1.1)}
+    return ["  issue 20 acceptance, fly's default: " + "; ".join(
+        f"{aims[k][0]} {v:.2f} (aim ≤ {aims[k][1]:g}: {'met' if v <= aims[k][1] else 'not met'})"
+        for k, v in acc.items())]
 
 
 def run_cli(args) -> int:
@@ -129,11 +152,11 @@ def run_cli(args) -> int:
                          f"transport, scheduling {v['shell_transport_us']:.1f} [{v['wait_policy']}, "
                          f"{v['placement']}]")
         if "inprocess" in res:
-            ratio = res["inprocess"]["mavlink_frames_rtf"] / r["default (auto)"]["rtf"]
+            ratio = res["inprocess"]["mavlink_frames_rtf"] / r[DEFAULT_PLACEMENT]["rtf"]
             lines.append(f"  UDP (default placement)/in-process wall ratio: {ratio:.2f}")
     if "signing" in what:
         r = res["signing"] = bench_signing(sc, args.repeat)
-        lines.append(f"  HIL link signing, two processes, lockstep, default placement: signed RTF "
+        lines.append(f"  HIL link signing, two processes, lockstep, default placement ({r['wait_policy']}): signed RTF "
                      f"{r['signed']['rtf']:.1f} ({r['signed']['us_per_step']:.1f} µs/step) vs unsigned RTF "
                      f"{r['unsigned']['rtf']:.1f} ({r['unsigned']['us_per_step']:.1f} µs/step), signed/unsigned "
                      f"wall {r['signed_over_unsigned_wall']:.3f}")
@@ -159,6 +182,7 @@ def run_cli(args) -> int:
                      f"on/off wall {r['on_over_off_wall']:.3f}")
     if "floor" in res:
         lines += _floor_ratios(res)
+        lines += _acceptance(res)
     res["bench_wall_s"] = time.perf_counter() - t0
     emit(res, args.json, "\n".join(lines))
     return EXIT_OK

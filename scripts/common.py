@@ -90,13 +90,15 @@ def cpu_arg(p: argparse.ArgumentParser) -> None:
 
 def wait_arg(p: argparse.ArgumentParser, launcher: bool = False) -> None:
     """``--wait block|spin|auto``: how a lockstep process waits for the other side's datagram
-    (sitl/link/wait.py; docs/performance.md)."""
-    auto = ("auto: a short ping-pong of the real frames at start-up with each, the faster flies (said on "
-            "stderr and as wait_policy in --json)" if launcher else
+    (sitl/link/wait.py; docs/performance.md). The launcher's default is ``auto`` (it measures
+    both and flies the faster); a process started alone blocks unless told."""
+    auto = ("auto (default): a short ping-pong of the real frames at start-up with each, the faster flies "
+            "(said on stderr and as wait_policy in --json)" if launcher else
             "auto: spin for the first 1000 waits and keep spinning only if most found their datagram")
-    p.add_argument("--wait", choices=("block", "spin", "auto"), default="block",
-                   help="lockstep: block (default) sleeps in the event loop until the next datagram; spin "
-                        "polls the socket up to 200 µs first (pays with the other process on another CPU"
+    p.add_argument("--wait", choices=("block", "spin", "auto"), default="auto" if launcher else "block",
+                   help="lockstep: block" + ("" if launcher else " (default)") + " sleeps in the event loop "
+                        "until the next datagram; spin polls the socket up to 200 µs first (pays with the other "
+                        "process on another CPU"
                         + (": both are then placed on two CPUs when two may be used" if launcher else "")
                         + f"); {auto}. Real time always blocks")
 

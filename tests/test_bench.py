@@ -91,6 +91,6 @@ def test_each_bench_section_runs_to_the_end(what, tmp_path):
             yield x
     assert all(v == v for v in numbers(res[what]))      # no NaN left in a section
     if what in ("udp", "transport"):                    # every placement and waiting policy ran
-        assert set(res[what]) == {"default (auto)", "scheduler", "spin, two CPUs", "wait auto"} | (
+        assert set(res[what]) == {"default (wait auto)", "block, one CPU", "scheduler", "spin, two CPUs"} | (
             {"pinned_cpu0"} if extra else set())
         assert {v["wait_policy"] for v in res[what].values()} <= {"block", "spin"}

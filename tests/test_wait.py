@@ -128,9 +128,9 @@ def _fly(tmp_path, name: str, *extra: str) -> tuple[dict, dict]:
 
 @pytest.mark.e2e
 def test_a_spinning_flight_is_bit_identical_to_a_blocking_one(tmp_path):
-    ref, rb = _fly(tmp_path, "block", "--no-gcs")
+    ref, rb = _fly(tmp_path, "block", "--no-gcs", "--wait", "block")
     spun, rs = _fly(tmp_path, "spin", "--wait", "spin")  # ground-station links on: the spin yields to them
-    auto, ra = _fly(tmp_path, "auto", "--no-gcs", "--wait", "auto")
+    auto, ra = _fly(tmp_path, "auto", "--no-gcs")  # fly's default: --wait auto
     assert rb["summary"]["wait_policy"] == "block" and rb["sim"]["wait"] == {"policy": "block"}
     two = len(os.sched_getaffinity(0)) >= 2
     assert rs["summary"]["wait_policy"] == ("spin" if two else "block")
@@ -139,7 +139,7 @@ def test_a_spinning_flight_is_bit_identical_to_a_blocking_one(tmp_path):
             w = rs[side]["wait"]
             assert w["policy"] == "spin" and w["spin_hits"] + w["spin_misses"] + w["turns_cut"] > 0
         assert rs["autopilot"]["gcs"]["turn_ms"]["n"] > 0  # ground-station turns ran meanwhile
-        assert ra["summary"]["wait"]["probe"]["chose"] == ra["summary"]["wait_policy"]
+        assert ra["summary"]["wait"]["probe"]["chose"] == ra["summary"]["wait_policy"]   # the default probed
     for tables in (spun, auto):
         for f, t in tables.items():
             assert t.column_names == ref[f].column_names

@@ -1,10 +1,10 @@
 """Benchmarks, measured side by side in one run (the machine is shared and noisy).
 
     saucer-sitl bench                     in-process byte path vs compiled loop, per-step
-                                          breakdown, two-process lockstep over UDP (default
-                                          placement: pinned to one CPU, blocking; left to the
-                                          scheduler; spinning on two CPUs; --wait auto's
-                                          choice) with each core's share, and the transport
+                                          breakdown, two-process lockstep over UDP (fly's
+                                          default, --wait auto's choice; pinned to one CPU,
+                                          blocking; left to the scheduler; spinning on two
+                                          CPUs) with each core's share, and the transport
                                           alone (ping-pong through both shells), the same way
     saucer-sitl bench --what udp --pin    also with both processes pinned to CPU 0
     saucer-sitl bench --what stream       the byte-stream receive path (serial links: parser,
@@ -38,10 +38,13 @@ import numpy as np
 
 WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws", "cache")
 #: CPU placements and waiting policies of the two processes compared side by side (name,
-#: launcher ``pin_cpu``, ``wait``): fly's default (blocking, both on the idlest CPU), left to the
-#: scheduler, spinning on two CPUs, and ``--wait auto``'s choice (sitl/flight/wait_probe.py).
-PLACEMENTS = (("default (auto)", "auto", "block"), ("scheduler", None, "block"),
-              ("spin, two CPUs", "auto", "spin"), ("wait auto", "auto", "auto"))
+#: launcher ``pin_cpu``, ``wait``): fly's default (``--wait auto``: the faster of the two below
+#: by a start-up ping-pong, sitl/flight/wait_probe.py), blocking with both on the idlest CPU,
+#: left to the scheduler, and spinning on two CPUs.
+PLACEMENTS = (("default (wait auto)", "auto", "auto"), ("block, one CPU", "auto", "block"),
+              ("scheduler", None, "block"), ("spin, two CPUs", "auto", "spin"))
+#: The name of fly's default among :data:`PLACEMENTS`.
+DEFAULT_PLACEMENT = PLACEMENTS[0][0]
 
 
 def bench_inprocess(sc, repeat: int) -> dict:
@@ -290,8 +293,10 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
 
     from autopilot.controller import ControllerParams
     from sitl.flight.launcher import fly_two_process
+    from sitl.flight.wait_probe import resolve_wait
     from sitl.link import hil
     from sitl.link.hil_link import HilLinkGuard
+    from sitl.link.serial_link import hil_step_bytes
     from sitl.link.signing import Signing
 
     state, _ = _wire_frames()
@@ -310,15 +315,19 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     accept_us = t(lambda: rx.accept(next(it), peer, 0.0))
     plain_us = t(lambda: plain.accept(state, peer, 0.0))
     runs: dict[str, list] = {"signed": [], "unsigned": []}
+    # fly's default placement, chosen once (--wait auto's probe) so both fly the same policy
+    sizes = hil_step_bytes(True)
+    policy = resolve_wait("auto", "auto", False, (sizes["state"], sizes["controls"])).policy.value
     for _ in range(repeat):                             # interleaved: same machine state
         for name in runs:
             with tempfile.TemporaryDirectory() as d:
-                summary, _, status = fly_two_process(sc, ControllerParams(), None, d, hil_signing=name == "signed")
+                summary, _, status = fly_two_process(sc, ControllerParams(), None, d, hil_signing=name == "signed",
+                                                     wait=policy)
                 ap_rep = json.loads((Path(d) / "autopilot_report.json").read_text())
             if status != 0 or ap_rep["hil_link"]["signed"] != (name == "signed"):
                 raise RuntimeError(f"two-process run failed ({name})")
             runs[name].append(summary["wall_seconds"])
-    out = {"seal_us_per_frame": seal_us, "accept_signed_us_per_frame": accept_us,
+    out = {"wait_policy": policy, "seal_us_per_frame": seal_us, "accept_signed_us_per_frame": accept_us,
            "accept_unsigned_us_per_frame": plain_us,
            "added_us_per_step": 2 * (seal_us + accept_us - plain_us)}   # two frames a step, each sealed and accepted
     for name, walls in runs.items():

@@ -400,7 +400,8 @@ def fly_two_process(sc: Scenario, params: ControllerParams, scenario_file: str |
     if plan.policy is Wait.SPIN:        # block is the children's default: their command lines stay
         sim_cmd += ["--wait", "spin"]
         ap_cmd += ["--wait", "spin"]
-    if Wait(wait) is not Wait.BLOCK:
+    # auto is fly's default: real time blocks without a word, a lockstep flight says what it chose
+    if Wait(wait) is Wait.SPIN or (Wait(wait) is Wait.AUTO and not realtime):
         print(f"launcher: --wait {Wait(wait).value}: {plan.note}; {plan.pinning}", file=sys.stderr, flush=True)
     cpu, pinning = (plan.sim_cpu if plan.sim_cpu == plan.ap_cpu else None), plan.pinning
     fifo = resolve_sched(sched, realtime)   # taken once warmed up (a first run's compiles stay SCHED_OTHER)
