@@ -3,7 +3,8 @@
 Two checks per module:
 
 1. Import it in a fresh interpreter and assert that ``asyncio`` and ``rerun`` are absent from
-   ``sys.modules``.
+   ``sys.modules`` (one shared interpreter answers for the modules it finds clean, which a fresh
+   one would too: :func:`probe_imports`).
 2. ``socket`` and ``time`` cannot be checked that way: numpy imports ``time`` and numba
    imports ``socket`` (and ``time``) unavoidably, so they are in ``sys.modules`` whatever the
    core does. Instead the module's own source is parsed and must contain no import of
@@ -46,26 +47,71 @@ importlib.import_module(sys.argv[1])
 print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {names!r})))
 """
 
+# One interpreter importing the modules in turn, a line after each: while none of ``names`` is
+# loaded, a module whose import loads none is as clean as in a fresh interpreter (its whole
+# closure is in ``sys.modules``, and what was there before holds none of them either). It stops
+# at the first module that loads one or fails; that one and the rest get fresh interpreters.
+_SEQUENTIAL_PROBE = """
+import importlib, json, sys, traceback
+for mod in sys.argv[1:]:
+    try:
+        importlib.import_module(mod)
+    except BaseException:
+        print(json.dumps({{"mod": mod, "error": traceback.format_exc()}}), flush=True)
+        break
+    found = sorted(m for m in sys.modules if m.split('.')[0] in {names!r})
+    print(json.dumps({{"mod": mod, "found": found}}), flush=True)
+    if found:
+        break
+"""
+
+
+def _communicate(p: subprocess.Popen) -> tuple[int, str, str]:
+    try:
+        stdout, stderr = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, stdout, stderr
+
+
+def probe_imports(mods: list[str], root: Path, names: tuple[str, ...]) -> dict[str, tuple[int, str, str]]:
+    """``{mod: (exit code, stdout, stderr)}`` of a fresh interpreter importing ``mod`` from ``root``,
+    stdout's last line the JSON list of ``names`` then in ``sys.modules``.
+
+    The modules found clean by one shared interpreter (:data:`_SEQUENTIAL_PROBE`, one numba
+    import instead of one per module: 42 s of CI's setup) get the answer a fresh one gives,
+    ``[]``; from the first that is not, each is probed alone, :data:`PROBES_AT_ONCE` at a time."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    fmt = {"names": set(names)}
+    rc, stdout, _ = _communicate(subprocess.Popen(
+        [sys.executable, "-c", _SEQUENTIAL_PROBE.format(**fmt), *mods], cwd=root, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    clean = []
+    for line in stdout.splitlines():
+        if not line.startswith('{"mod": '):
+            continue                       # a module's own output
+        rec = json.loads(line)
+        if rec.get("found") != []:
+            break
+        clean.append(rec["mod"])
+    out = {mod: (0, json.dumps([]) + "\n", "") for mod in clean}
+    rest = mods[len(clean):]
+    code = _PROBE.format(**fmt)
+    for i in range(0, len(rest), PROBES_AT_ONCE):
+        procs = {mod: subprocess.Popen([sys.executable, "-c", code, mod], cwd=root, env=env,
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for mod in rest[i:i + PROBES_AT_ONCE]}
+        for mod, p in procs.items():
+            out[mod] = _communicate(p)
+    return out
+
 
 @pytest.fixture(scope="module")
 def imported_in_fresh_process():
-    """Start every probe at once (each pays numba's import cost), then collect."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    code = _PROBE.format(names=set(ABSENT_AFTER_IMPORT))
-    out = {}
-    for i in range(0, len(CORE), PROBES_AT_ONCE):
-        procs = {mod: subprocess.Popen([sys.executable, "-c", code, mod], cwd=ROOT, env=env,
-                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                 for mod in CORE[i:i + PROBES_AT_ONCE]}
-        for mod, p in procs.items():
-            try:
-                stdout, stderr = p.communicate(timeout=300)
-            finally:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
-            out[mod] = (p.returncode, stdout, stderr)
-    return out
+    """Every core module's import, as a fresh interpreter sees it (:func:`probe_imports`)."""
+    return probe_imports(list(CORE), ROOT, ABSENT_AFTER_IMPORT)
 
 
 @pytest.mark.parametrize("mod", CORE)
@@ -73,6 +119,33 @@ def test_import_pulls_in_no_event_loop_or_telemetry(mod, imported_in_fresh_proce
     rc, stdout, stderr = imported_in_fresh_process[mod]
     assert rc == 0, stderr
     assert json.loads(stdout.strip().splitlines()[-1]) == []
+
+
+def test_the_shared_probe_finds_each_module_that_pulls_in_an_event_loop(tmp_path):
+    """A module that imports asyncio is found, and so is one after it that does too (probed
+    alone: the shared interpreter already holds asyncio); the clean ones pass, one that fails to
+    import fails."""
+    pid = "import os\nopen(__file__ + '.pid', 'a').write(f'{os.getpid()}\\n')\n"
+    files = {"pkg/__init__.py": "", "pkg/a.py": pid, "pkg/b.py": "def f():\n    pass\nimport asyncio\n",
+             "pkg/c.py": "import pkg.a\n" + pid, "pkg/d.py": "from pkg import b\n", "pkg/e.py": "import pkg.c\n" + pid,
+             "pkg/f.py": "raise ImportError('no')\n", "pkg/g.py": "import asyncio.events\n"}
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    mods = ["pkg", "pkg.a", "pkg.b", "pkg.c", "pkg.d", "pkg.e", "pkg.f", "pkg.g"]
+    got = probe_imports(mods, tmp_path, ABSENT_AFTER_IMPORT)
+    assert set(got) == set(mods)
+    ok = {m for m, (rc, out, _) in got.items() if rc == 0 and json.loads(out.strip().splitlines()[-1]) == []}
+    assert ok == {"pkg", "pkg.a", "pkg.c", "pkg.e"}
+    assert got["pkg.f"][0] != 0 and "ImportError" in got["pkg.f"][2]
+    assert "asyncio" in json.loads(got["pkg.d"][1].strip().splitlines()[-1])
+    # all clean: one interpreter answered for every module (each wrote its pid once, the same)
+    for m in "ace":
+        (tmp_path / "pkg" / f"{m}.py.pid").unlink()
+    got = probe_imports(["pkg.a", "pkg.c", "pkg.e"], tmp_path, ABSENT_AFTER_IMPORT)
+    assert {m for m, (rc, out, _) in got.items() if rc == 0 and out == "[]\n"} == {"pkg.a", "pkg.c", "pkg.e"}
+    pids = {m: (tmp_path / "pkg" / f"{m}.py.pid").read_text().split() for m in "ace"}
+    assert len(set(sum(pids.values(), []))) == 1 and all(len(p) == 1 for p in pids.values()), pids
 
 
 def _imports(tree: ast.AST) -> set[str]:
