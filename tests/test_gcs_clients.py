@@ -70,6 +70,9 @@ async def keep(gen, store, key, fn):
 
 async def main(url):
     async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as m:
+        if url == "later":      # started ahead: up and idle until told where to listen
+            say(ev="ready")
+            url = json.loads(await asyncio.get_running_loop().run_in_executor(None, sys.stdin.readline))["url"]
         await m.add_any_connection(url)
         say(ev="listening")
         system = await m.first_autopilot(timeout_s=60.0)
@@ -222,14 +225,24 @@ class Flight:
                 "report": json.loads((self.out / "autopilot_report.json").read_text())}
 
 
-def mavsdk_client(tmp: Path, procs, env, port: int) -> JsonClient:
+def mavsdk_client(tmp: Path, procs, env, port: int | None) -> JsonClient:
+    """The MAVSDK child listening on ``port``; ``None``: starting, to :func:`mavsdk_listen` later."""
     path = tmp / "mavsdk_client.py"
     path.write_text(MAVSDK_CLIENT)
-    c = JsonClient(path, f"udpin://127.0.0.1:{port}", procs, env, tmp / "mavsdk.err")
-    # its server started and listening (importing mavsdk and starting mavsdk_server took over
-    # 30 s on a loaded machine): a lockstep flight flown after this is seen from its start
-    assert c.reply(180).get("ev") == "listening"
+    c = JsonClient(path, "later" if port is None else f"udpin://127.0.0.1:{port}", procs, env, tmp / "mavsdk.err")
+    if port is not None:
+        # its server started and listening (importing mavsdk and starting mavsdk_server took over
+        # 30 s on a loaded machine): a lockstep flight flown after this is seen from its start
+        assert c.reply(180).get("ev") == "listening"
     return c
+
+
+def mavsdk_listen(c: JsonClient, port: int) -> None:
+    """A client started with ``port=None`` (once up) opens its connection now (a ground station joining)."""
+    assert c.reply(180).get("ev") == "ready"
+    c.p.stdin.write(json.dumps({"url": f"udpin://127.0.0.1:{port}"}) + "\n")
+    c.p.stdin.flush()
+    assert c.reply(30).get("ev") == "listening"
 
 
 def follows_reference_filter(ap: np.ndarray, j: int, cmd: float, params: ControllerParams, period_s: float):
@@ -518,15 +531,18 @@ def test_clients_installed():
 
 
 def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_it(tmp_path, procs, env):
-    """Real time, 40 s of the paper's scenario (its uncertainty and disturbances): at t ≈ 5 s
+    """Real time, 30 s of the paper's scenario (its uncertainty and disturbances): at t ≈ 5 s
     MAVSDK and MAVProxy connect (a parameter download each, a parameter set each, a new
     altitude target of 460 m from MAVSDK). Before issue 10 the autopilot stalled up to
     ~60 ms here and the flight could diverge; the law now rides through such stalls
     (gaps stepped through, newest state only, nice -10)."""
-    duration = 40.0     # the clients join at ~5 s; on a loaded machine they take longer to
-                        # download and set (12.7 s seen, 26.6 s at load 11), and the flight
+    duration = 30.0     # the clients join at ~5 s; on a loaded machine they take longer to
+                        # download and set (12.7 s seen, 26.6 s at load 11, MAVSDK's own start-up
+                        # of up to 30 s included then; it is started ahead now), and the flight
                         # must outlast that
     p_mp, p_sdk = launcher.free_udp_port(), launcher.free_udp_port()
+    # MAVSDK starting beside the flight's warm-up (its start-up is not the join), connecting at ~5 s
+    client = mavsdk_client(tmp_path, procs, env, None)
     out = tmp_path / "run"
     fly = subprocess.Popen(cli("fly", "--real-time", "--duration", repr(duration), "--out", str(out), "--json",
                                "--gcs", f"udpout:127.0.0.1:{p_mp}", "--gcs", f"udpout:127.0.0.1:{p_sdk}"),
@@ -549,7 +565,7 @@ def test_mavsdk_and_mavproxy_join_a_real_time_flight_mid_way_without_disturbing_
     time.sleep(max(0.0, t0 + 3.5 - time.monotonic()))
     mp = mavproxy(tmp_path, p_mp, procs, env)               # slow to start: connects at ~5 s
     time.sleep(max(0.0, t0 + 4.5 - time.monotonic()))
-    client = mavsdk_client(tmp_path, procs, env, p_sdk)
+    mavsdk_listen(client, p_sdk)
     assert client.reply(30).get("ev") == "connected"
     allp = client.ask(op="params")
     mp.expect(rf"Received {N_PARAMS} parameters", timeout=30)
