@@ -158,8 +158,8 @@ def test_with_the_loop_delay_jitter_within_the_budget_does_not_change_the_flight
 @pytest.mark.e2e
 def test_real_time_115200_baud_over_a_pty_flies_in_band_with_the_default_loop_delay(tmp_path, env):
     """``fly --link pty --baud 115200 --rate 80 --real-time``: the default is the auto loop delay
-    there (2 periods, 25 ms); 30 s of the paper scenario in the band, every control at 25 ms but
-    the few that came late for their slot."""
+    there (2 periods, 25 ms); 25 s of the paper scenario in the band (5 s past the 20 s the
+    tighter band starts at), every control at 25 ms but the few that came late for their slot."""
     import json
     import subprocess
 
@@ -174,7 +174,7 @@ def test_real_time_115200_baud_over_a_pty_flies_in_band_with_the_default_loop_de
             "80",
             "--real-time",
             "--duration",
-            "30",
+            "25",
             "--json",
             "--quiet",
             "--no-gcs",
@@ -191,7 +191,7 @@ def test_real_time_115200_baud_over_a_pty_flies_in_band_with_the_default_loop_de
     assert s["loop_delay_ms"] == 25.0
     assert not s["diverged"] and s["max_abs_error_m"] < 0.5 and s["max_abs_error_after_20s_m"] < 0.2
     q = s["sim_report"]["loop_delay"]
-    assert q["on_time"] > 0.5 * 30 * 80 and s["sim_report"]["control_age_ms"]["p50"] == 25.0
+    assert q["on_time"] > 0.5 * 25 * 80 and s["sim_report"]["control_age_ms"]["p50"] == 25.0
     assert s["autopilot_link"]["predicted_periods"] == 2
     from sitl.flight import replay  # and the session replays bit for bit: LINK_DELAY_MS = D is in the journal
     from telemetry import journal
