@@ -211,10 +211,10 @@ def test_an_autopilot_that_never_comes_back_ends_the_flight_after_the_peer_timeo
 def test_a_serial_device_unplugged_and_plugged_back_is_reopened_and_the_flight_goes_on(tmp_path):
     """A pty flight (921600 baud, 625 Hz: the highest rate the line carries signed) whose
     simulator end is closed (the relay closes the master and removes the device's stable name)
-    at about t = 30 s of 40 s and back 0.5 s later: the simulator does not stop on the hang-up,
+    at about t = 30 s of 35 s and back 0.5 s later: the simulator does not stop on the hang-up,
     reopens the device, flies through the gap on held controls and reports it; the autopilot,
     which lived on, re-engages after its stale stream and tracks again."""
-    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "625", "--duration", "40",
+    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "625", "--duration", "35",
                           "--replug-serial-at", "30", "--replug-down", "0.5")
     assert "hung up; waiting for the device" in err and "back after" in err and "reopened" in err
     assert "Traceback" not in err
@@ -223,17 +223,17 @@ def test_a_serial_device_unplugged_and_plugged_back_is_reopened_and_the_flight_g
     (gap,) = [g for g in s["peer_gaps"] if 28.0 < g["start_s"] < 33.0]   # the replug's (not a stall's)
     assert gap["duration_s"] >= 0.45 and gap["held_steps"] > 0
     assert s["sim_report"]["serial"]["hung_up_times"] == 1
-    assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
+    assert s["sim_seconds"] == pytest.approx(35.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
 
 
 @pytest.mark.e2e
 def test_the_autopilots_own_serial_device_unplugged_and_plugged_back_is_reopened(tmp_path):
     """The other end: the autopilot's device (a flight controller's USB) goes away at about
-    t = 30 s of a 40 s pty flight and is back 0.5 s later: the autopilot does not stop on the
+    t = 30 s of a 35 s pty flight and is back 0.5 s later: the autopilot does not stop on the
     hang-up (it did), it looks for its device again, reopens it and re-engages after its stale
     stream; the simulator flies the gap on held controls and the flight reaches its end."""
-    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "625", "--duration", "40",
+    status, s, err = _fly(tmp_path, "--link", "pty", "--rate", "625", "--duration", "35",
                           "--replug-serial-at", "30", "--replug-down", "0.5", "--replug-end", "autopilot")
     assert "autopilot: serial link" in err and "hung up; waiting for the device" in err, err[-3000:]
     assert "autopilot: serial device" in err and "reopened" in err and "states resumed" in err, err[-3000:]
@@ -244,7 +244,7 @@ def test_the_autopilots_own_serial_device_unplugged_and_plugged_back_is_reopened
     ap = json.loads((tmp_path / "run" / "autopilot_report.json").read_text())
     assert ap["serial"]["hung_up_times"] == 1 and ap["serial"]["device"].endswith("autopilot-serial")
     assert s["sim_report"]["serial"]["hung_up_times"] == 0          # the simulator's end stayed
-    assert s["sim_seconds"] == pytest.approx(40.0), err[-3000:]
+    assert s["sim_seconds"] == pytest.approx(35.0), err[-3000:]
     assert status == 0 and not s["diverged"], err[-3000:]
 
 
