@@ -248,9 +248,10 @@ def test_interrupt_guard_holds_a_signal_handled_inside_a_record_until_it_is_comp
 
 
 def test_interrupted_campaign_resumes_where_it_stopped(tmp_path, env, procs):
-    # 384 flights: long enough (about a minute even on an idle machine) that the interrupt
-    # lands mid-campaign, wherever the first rows appear
-    spec = _tiny(tmp_path, duration=15.0, draws=64)
+    # 384 flights: enough that the interrupt lands mid-campaign, wherever the first rows
+    # appear (it lands a few flights after the third row; the 5 s flights, each past the
+    # scenario's pulse at 1 s, take seconds in all where 15 s ones took a minute to resume)
+    spec = _tiny(tmp_path, duration=5.0, draws=64)
     n = 384
     out = tmp_path / "run"
     p = subprocess.Popen(cli("campaign", str(spec), "--out", str(out), "--workers", "2", "--quiet",
