@@ -29,7 +29,7 @@ from sitl.aircraft import (
     derivatives_in_wind,
     specific_force_body,
 )
-from sitl.integrators import rk4_integrator
+from sitl.integrators import rk4_integrator_exo
 
 #: Default maximum physics step [s].
 H_MAX_S = 1e-3
@@ -41,16 +41,28 @@ N_TRUTH = 11
 
 
 @njit(cache=True)
+def exogenous(t: float, p: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float, float]:
+    """(d_μ_ext [rad/s], d_q_ext [rad/s²], u_g, w_g [m/s], q_g [rad/s]) at t: the plant's inputs
+    from outside, functions of time alone (:func:`sitl.disturbances.evaluate`, :func:`wind_at`)."""
+    d_mu, d_q = disturbances.evaluate(w, t, p[P_IY])
+    u_g, w_g, q_g = wind_at(w, t)
+    return d_mu, d_q, u_g, w_g, q_g
+
+
+@njit(cache=True)
+def model_rhs_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray, e) -> np.ndarray:
+    """:func:`model_rhs` with its inputs from outside ``e`` = :func:`exogenous` (t, p, w) given."""
+    if w.size > disturbances.table_end(w):
+        return derivatives_in_wind(t, x, u, p, e[0], e[1], e[2], e[3], e[4])
+    return derivatives(t, x, u, p, e[0], e[1])
+
+
+@njit(cache=True)
 def model_rhs(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray) -> np.ndarray:
     """f(t, x, u, p, w): the aircraft with the scenario's disturbances ``w`` evaluated at t;
     the wind of :mod:`sitl.turbulence` when ``w`` carries its table (calm air: the plant of
     :func:`sitl.aircraft.derivatives` exactly, not the wind model with zeros)."""
-    d_mu, d_q = disturbances.evaluate(w, t, p[P_IY])
-    j = disturbances.table_end(w)
-    if w.size > j:
-        u_g, w_g, q_g = turbulence.evaluate(w, j, t)
-        return derivatives_in_wind(t, x, u, p, d_mu, d_q, u_g, w_g, q_g)
-    return derivatives(t, x, u, p, d_mu, d_q)
+    return model_rhs_at(t, x, u, p, w, exogenous(t, p, w))
 
 
 @njit(cache=True)
@@ -68,8 +80,9 @@ def substeps(period_s: float, h_max_s: float) -> int:
     return max(1, int(math.ceil(period_s / h_max_s - 1e-9)))
 
 
-#: RK4 with the aircraft model bound (cacheable, unlike a function argument).
-_, _integrate = rk4_integrator(model_rhs)
+#: RK4 with the aircraft model bound (cacheable, unlike a function argument), the
+#: disturbances and wind evaluated once per stage time.
+_, _integrate = rk4_integrator_exo(model_rhs_at, exogenous)
 
 
 @njit(cache=True)
@@ -77,8 +90,30 @@ def plant_step(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndar
                period_s: float, h_max_s: float) -> np.ndarray:
     """State at t + period_s with ``u`` held (zero-order hold) from t."""
     n = substeps(period_s, h_max_s)
+    return _integrate(t, apply_input(x, u, p), period_s / n, n, u, p, w, exogenous(t, p, w))[0]
+
+
+@njit(cache=True)
+def truth_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
+             p_nominal: np.ndarray, e) -> np.ndarray:
+    """:func:`truth` with ``e`` = :func:`exogenous` (t, p, w) given."""
     x0 = apply_input(x, u, p)
-    return _integrate(t, x0, period_s / n, n, u, p, w)
+    xdot = model_rhs_at(t, x0, u, p, w, e)
+    f_mu, phi2, f_q, phi4 = control_model(p_nominal, x0[MU], x0[THETA], x0[Q])
+    fx, fz = specific_force_body(p, x0, xdot[MU])
+    out = np.empty(N_TRUTH)
+    out[TRUTH_D_MU] = xdot[MU] - f_mu - phi2 * x0[THETA]
+    out[TRUTH_D_Q] = xdot[Q] - f_q - phi4 * x0[DELTA1]
+    out[TRUTH_DMU_EXT] = e[0]
+    out[TRUTH_DQ_EXT] = e[1]
+    out[TRUTH_MU_DOT] = xdot[MU]
+    out[TRUTH_Q_DOT] = xdot[Q]
+    out[TRUTH_FX] = fx
+    out[TRUTH_FZ] = fz
+    out[TRUTH_U_G] = e[2]
+    out[TRUTH_W_G] = e[3]
+    out[TRUTH_Q_G] = e[4]
+    return out
 
 
 @njit(cache=True)
@@ -88,25 +123,18 @@ def truth(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
     nominal model ``p_nominal`` (d_μ = μ̇ − f_μ − φ2 θ, d_q = q̇ − f − φ4 δ1LR, δ1LR the
     applied deflection), the external parts alone, μ̇, q̇, the specific force and the wind
     (u_g, w_g, q_g of :mod:`sitl.turbulence`; its effect is inside d_μ, d_q)."""
-    x0 = apply_input(x, u, p)
-    xdot = model_rhs(t, x0, u, p, w)
-    f_mu, phi2, f_q, phi4 = control_model(p_nominal, x0[MU], x0[THETA], x0[Q])
-    d_mu_ext, d_q_ext = disturbances.evaluate(w, t, p[P_IY])
-    fx, fz = specific_force_body(p, x0, xdot[MU])
-    out = np.empty(N_TRUTH)
-    out[TRUTH_D_MU] = xdot[MU] - f_mu - phi2 * x0[THETA]
-    out[TRUTH_D_Q] = xdot[Q] - f_q - phi4 * x0[DELTA1]
-    out[TRUTH_DMU_EXT] = d_mu_ext
-    out[TRUTH_DQ_EXT] = d_q_ext
-    out[TRUTH_MU_DOT] = xdot[MU]
-    out[TRUTH_Q_DOT] = xdot[Q]
-    out[TRUTH_FX] = fx
-    out[TRUTH_FZ] = fz
-    u_g, w_g, q_g = wind_at(w, t)
-    out[TRUTH_U_G] = u_g
-    out[TRUTH_W_G] = w_g
-    out[TRUTH_Q_G] = q_g
-    return out
+    return truth_at(t, x, u, p, w, p_nominal, exogenous(t, p, w))
+
+
+@njit(cache=True)
+def advance(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray, p_nominal: np.ndarray,
+            period_s: float, h_max_s: float, e):
+    """(:func:`truth` at t, :func:`plant_step` from t, t_end, :func:`exogenous` at t_end) with
+    ``e`` = :func:`exogenous` (t, p, w) given: one evaluation of the disturbances serves both,
+    and the last stage's serves a caller whose next time is t_end (the same float)."""
+    n = substeps(period_s, h_max_s)
+    x_next, t_end, e_end = _integrate(t, apply_input(x, u, p), period_s / n, n, u, p, w, e)
+    return truth_at(t, x, u, p, w, p_nominal, e), x_next, t_end, e_end
 
 
 def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: float,
@@ -121,4 +149,5 @@ def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: floa
     return x
 
 
-__all__ = ["plant_step", "truth", "model_rhs", "wind_at", "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]
+__all__ = ["plant_step", "truth", "truth_at", "advance", "exogenous", "model_rhs", "model_rhs_at", "wind_at",
+           "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]

@@ -43,8 +43,9 @@ from sitl.plant import (
     TRUTH_Q_G,
     TRUTH_U_G,
     TRUTH_W_G,
+    advance,
+    exogenous,
     initial_state,
-    plant_step,
     truth,
 )
 from sitl.scenario import Scenario
@@ -78,8 +79,7 @@ def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nd
                 pn: np.ndarray, period_us: int, h_max: float):
     """(history row at t, state at t + T) with ``u`` held over the period."""
     t = t_us * 1e-6
-    tr = truth(t, x, u, p, w, pn)
-    x_next = plant_step(t, x, u, p, w, period_us * 1e-6, h_max)
+    tr, x_next, _, _ = advance(t, x, u, p, w, pn, period_us * 1e-6, h_max, exogenous(t, p, w))
     row = np.empty(hc.N_SIM)
     row[hc.C_T] = t
     row[hc.C_H] = x[H]
