@@ -70,7 +70,10 @@ def _sum_sines(w: np.ndarray, start: int, n: int, t: float) -> float:
     s = 0.0
     for i in range(n):
         j = start + 4 * i
-        s += w[j] * math.exp(-w[j + 1] * t) * math.sin(w[j + 2] * t + w[j + 3])
+        if w[j + 1] == 0.0:     # e^(−0·t) is exactly 1 (t finite): the same float without the exp
+            s += w[j] * math.sin(w[j + 2] * t + w[j + 3])
+        else:
+            s += w[j] * math.exp(-w[j + 1] * t) * math.sin(w[j + 2] * t + w[j + 3])
     return s
 
 

@@ -18,7 +18,9 @@ from sitl.aircraft import (
     DELTA1,
     MU,
     N_STATE,
+    P_DE_LIM,
     P_IY,
+    P_TAU,
     THETA,
     U_DELTA1,
     H,
@@ -94,6 +96,15 @@ def plant_step(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndar
 
 
 @njit(cache=True)
+def applied_elevator(x_next: np.ndarray, u: np.ndarray, p: np.ndarray) -> float:
+    """Deflection flown over the period: the saturated command (no lag) or the servo state."""
+    if p[P_TAU] > 0.0:
+        return x_next[DELTA1]
+    lim = p[P_DE_LIM]
+    return min(max(u[U_DELTA1], -lim), lim)
+
+
+@njit(cache=True)
 def truth_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
              p_nominal: np.ndarray, e) -> np.ndarray:
     """:func:`truth` with ``e`` = :func:`exogenous` (t, p, w) given."""
@@ -150,4 +161,4 @@ def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: floa
 
 
 __all__ = ["plant_step", "truth", "truth_at", "advance", "exogenous", "model_rhs", "model_rhs_at", "wind_at",
-           "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]
+           "applied_elevator", "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]

@@ -26,7 +26,7 @@ from numba import njit
 
 from sitl import history as hc
 from sitl import sensors
-from sitl.aircraft import DELTA1, MU, P_DE_LIM, P_TAU, P_V, THETA, TRACK, U_DELTA1, U_DELTA2, U_DELTA3, H, Q
+from sitl.aircraft import MU, P_V, THETA, TRACK, U_DELTA2, U_DELTA3, H, Q
 from sitl.link import hil
 from sitl.link.failure_command import decode_inject
 from sitl.loop_delay import ControlQueue, control_age_report
@@ -44,9 +44,11 @@ from sitl.plant import (
     TRUTH_U_G,
     TRUTH_W_G,
     advance,
+    applied_elevator,
     exogenous,
     initial_state,
     truth,
+    truth_at,
 )
 from sitl.scenario import Scenario
 from sitl.sensor_failures import SensorFailures, sense_failing
@@ -58,19 +60,10 @@ DIVERGE_ALPHA_RAD = math.pi / 2
 
 
 @njit(cache=True)
-def applied_elevator(x_next: np.ndarray, u: np.ndarray, p: np.ndarray) -> float:
-    """Deflection flown over the period: the saturated command (no lag) or the servo state."""
-    if p[P_TAU] > 0.0:
-        return x_next[DELTA1]
-    lim = p[P_DE_LIM]
-    return min(max(u[U_DELTA1], -lim), lim)
-
-
-@njit(cache=True)
 def sim_sense(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np.ndarray,
-              pn: np.ndarray, geo: np.ndarray):
-    """HIL_STATE field values at t (the accelerometer sees the actuator held so far)."""
-    tr = truth(t_us * 1e-6, x, u_prev, p, w, pn)
+              pn: np.ndarray, geo: np.ndarray, e=None):
+    """HIL_STATE field values at t (the accelerometer sees the actuator held so far); ``e``: exogenous(t)."""
+    tr = truth_at(t_us * 1e-6, x, u_prev, p, w, pn, exogenous(t_us * 1e-6, p, w) if e is None else e)
     return sensors.state_to_wire(t_us, x, x[TRACK], p[P_V], tr[TRUTH_FX], tr[TRUTH_FZ], geo)
 
 
@@ -78,8 +71,15 @@ def sim_sense(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np
 def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                 pn: np.ndarray, period_us: int, h_max: float):
     """(history row at t, state at t + T) with ``u`` held over the period."""
+    return sim_advance_at(t_us, x, u, p, w, pn, period_us, h_max, exogenous(t_us * 1e-6, p, w))[:2]
+
+
+@njit(cache=True)
+def sim_advance_at(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
+                   pn: np.ndarray, period_us: int, h_max: float, e):
+    """:func:`sim_advance` from ``e`` = :func:`sitl.plant.exogenous` (t), then the plant's (t_end, e_end)."""
     t = t_us * 1e-6
-    tr, x_next, _, _ = advance(t, x, u, p, w, pn, period_us * 1e-6, h_max, exogenous(t, p, w))
+    tr, x_next, t_end, e_end = advance(t, x, u, p, w, pn, period_us * 1e-6, h_max, e)
     row = np.empty(hc.N_SIM)
     row[hc.C_T] = t
     row[hc.C_H] = x[H]
@@ -97,7 +97,7 @@ def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nd
     row[hc.C_U_G] = tr[TRUTH_U_G]
     row[hc.C_W_G] = tr[TRUTH_W_G]
     row[hc.C_Q_G] = tr[TRUTH_Q_G]
-    return row, x_next
+    return row, x_next, t_end, e_end
 
 
 @njit(cache=True)

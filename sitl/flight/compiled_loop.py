@@ -15,8 +15,9 @@ from autopilot import signals as sig
 from autopilot.estimator import N_STATE as N_EST_STATE
 from autopilot.law import N_REF
 from sitl.link import hil
+from sitl.plant import exogenous
 from sitl.scenario import command_at
-from sitl.simulator import diverged, sim_advance, sim_sense
+from sitl.simulator import diverged, sim_advance_at, sim_sense
 from telemetry import history as hc
 
 # ---- law binding: kernels_for() rewrites these lines for each law --------------------------
@@ -44,12 +45,14 @@ def run_loop(pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_max
     u[3] = u_fixed[2]
     period = period_us * 1e-6
     n = steps
+    t_end, e_end = -1.0, exogenous(0.0, p, w)    # the plant's last stage (time, disturbances there)
     for k in range(steps):
         t_us = k * period_us
         t = t_us * 1e-6
+        e = e_end if t == t_end else exogenous(t, p, w)    # the same float: the same disturbances
         h_cmd = command_at(cmds, t, x0[0])
         if wire:
-            f = sim_sense(t_us, x, u, p, w, pn, geo)
+            f = sim_sense(t_us, x, u, p, w, pn, geo, e)
             m = hil.state_measurement(f)
             s_est, s_ctrl, out, c = autopilot_compute(pc, s_est, s_ctrl, m, h_cmd, u_fixed, cmap, period,
                                                       ring, 0, 0)
@@ -61,7 +64,7 @@ def run_loop(pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_max
             u[1] = u_fixed[0]
             u[2] = u_fixed[1]
             u[3] = u_fixed[2]
-        row, x = sim_advance(t_us, x, u, p, w, pn, period_us, h_max)
+        row, x, t_end, e_end = sim_advance_at(t_us, x, u, p, w, pn, period_us, h_max, e)
         sim[k] = row
         ap[k] = out
         if diverged(x, out[sig.H_D]):
