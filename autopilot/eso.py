@@ -51,7 +51,7 @@ ESO_Q_SECTION5 = ESOParams(1.5, 10.0, 0.5, 0.1, 0.02)
 P_W1, P_W2, P_W3, P_S1, P_S2 = range(5)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def correction(p: np.ndarray, e: float) -> tuple[float, float]:
     """Injection terms of Eq. (7): (added to x̂̇, d̂̇) for estimation error e = x − x̂."""
     w1, w2, w3, s1, s2 = p[P_W1], p[P_W2], p[P_W3], p[P_S1], p[P_S2]
@@ -61,7 +61,7 @@ def correction(p: np.ndarray, e: float) -> tuple[float, float]:
     return cx, cd
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def eso_step(p: np.ndarray, s: np.ndarray, x0: float, x1: float, drift0: float, drift1: float,
              period_s: float, n: int) -> np.ndarray:
     """Advance over one period from measured x0 (drift0 = f + φu) to x1 (drift1).

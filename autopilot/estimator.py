@@ -62,13 +62,13 @@ class EstimatorParams(ParamBlock):
 P_KH, P_KHI, P_KMU, P_WC, P_WA, P_USE_ACC, P_G = range(7)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def path_angle(vn: float, ve: float, vd: float) -> float:
     """Flight-path angle μ = atan2(−v_d, |v_h|) [rad] from NED velocity."""
     return math.atan2(-vd, math.sqrt(vn * vn + ve * ve))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def path_angle_rate(g: float, v: float, theta: float, mu: float, fx: float, fz: float) -> float:
     """μ̇ [rad/s] from body specific force (fx, fz) [m/s²], pitch θ and current μ (wings level)."""
     c = math.cos(theta)
@@ -78,7 +78,7 @@ def path_angle_rate(g: float, v: float, theta: float, mu: float, fx: float, fz: 
     return (a_up * math.cos(mu) - a_h * math.sin(mu)) / v
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def estimator_step(p: np.ndarray, s: np.ndarray, m: np.ndarray, v: float,
                    period_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(new state, estimate [h, μ, θ, q]) after measurement ``m``; V [m/s] known airspeed."""

@@ -158,7 +158,7 @@ class INSParams(ParamBlock):
 N_PARAMS = 17
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _initialise(p: np.ndarray, imu: np.ndarray, v_m_s: float) -> np.ndarray:
     """State at the first IMU sample (module docstring: initial alignment)."""
     s = np.zeros(N_STATE)
@@ -181,7 +181,7 @@ def _initialise(p: np.ndarray, imu: np.ndarray, v_m_s: float) -> np.ndarray:
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _scalar_update(s: np.ndarray, hrow: np.ndarray, innovation: float, r: float) -> np.ndarray:
     """Kalman update of x and P in ``s`` (in place) by one scalar measurement with row
     ``hrow`` (length N_X), innovation z − H x and variance r; returns the correction K y."""
@@ -197,7 +197,7 @@ def _scalar_update(s: np.ndarray, hrow: np.ndarray, innovation: float, r: float)
     return dx
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ins_imu(p: np.ndarray, s: np.ndarray, imu: np.ndarray, g: float, v_m_s: float,
             period_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(new state, measurement [h, v_n, v_e, v_d, θ, q, f_x, f_z]) after one HIL_SENSOR
@@ -270,7 +270,7 @@ def ins_imu(p: np.ndarray, s: np.ndarray, imu: np.ndarray, g: float, v_m_s: floa
     return out, measurement(out)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _book_correction(s: np.ndarray, dx: np.ndarray) -> None:
     """Add correction ``dx`` of [h, v_h, v_d] to the running sum (in place): the ring keeps
     each sample minus the sum at that time, so ring + sum now is the past as the current
@@ -280,7 +280,7 @@ def _book_correction(s: np.ndarray, dx: np.ndarray) -> None:
     s[S_CORR + R_VD] += dx[X_VD]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def delayed(s: np.ndarray, back: int) -> np.ndarray:
     """[h, v_h, v_d] ``back`` samples ago (≤ RING − 1), with every correction made since."""
     j = S_RING + 3 * ((int(s[S_K]) - back) % RING)
@@ -290,7 +290,7 @@ def delayed(s: np.ndarray, back: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def measurement(s: np.ndarray) -> np.ndarray:
     """The estimator's measurement vector [h, v_n, v_e, v_d, θ, q, f_x, f_z] of INS state ``s``."""
     m = np.empty(N_MEAS)
@@ -305,7 +305,7 @@ def measurement(s: np.ndarray) -> np.ndarray:
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ins_gps(p: np.ndarray, s: np.ndarray, gps: np.ndarray, period_s: float) -> np.ndarray:
     """State after one HIL_GPS fix ``gps`` (GPS_* layout, SI) arriving now, taken as
     measured ``INS_GPS_DELAY`` earlier (rounded to samples of ``period_s``). No fix, or

@@ -43,7 +43,7 @@ I_DMU, I_DQ = LAW.disturbance_slots or (-1, -1)
 # ---- end of the law binding ---------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def controller_step(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: float, period_s: float):
     """(new controller state, output vector) of the law for estimate ``est`` and command
     ``h_cmd`` [m]: the reference (:func:`autopilot.control_step.law_reference`), the law's
@@ -59,7 +59,7 @@ def controller_step(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: 
     return law_result(s_ctrl, ns, out, est, ref)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def autopilot_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.ndarray, h_cmd: float,
                       u_fixed: np.ndarray, cmap: np.ndarray, period_s: float, ring: np.ndarray, pos: int,
                       n_pred: int):
@@ -72,7 +72,7 @@ def autopilot_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: 
     return s_est, s_ctrl, out, law_controls(out, u_fixed, cmap)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def guarded_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.ndarray, h_cmd: float,
                     u_fixed: np.ndarray, cmap: np.ndarray, period_s: float, ring: np.ndarray, pos: int,
                     n_pred: int):
@@ -83,7 +83,7 @@ def guarded_compute(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np
     return s_est, s_ctrl, out, controls, fault
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.ndarray, t: float,
                    cmds: np.ndarray, h0: float, h_cmd_override: float, u_fixed: np.ndarray, cmap: np.ndarray,
                    period_s: float, buf: np.ndarray, time_usec: int, seq: int, wire: np.ndarray,
@@ -115,7 +115,7 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
     return out, n, fault
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def autopilot_sensor_step(pc: np.ndarray, s_ins: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray,
                           imu: np.ndarray, t: float, cmds: np.ndarray, h0: float, h_cmd_override: float,
                           u_fixed: np.ndarray, cmap: np.ndarray, period_s: float, buf: np.ndarray,

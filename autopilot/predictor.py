@@ -73,7 +73,7 @@ P_DELAY_MS, P_USE_DHAT, P_UNCERT = range(3)
 _H, _MU, _TH, _Q = range(4)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rhs(nominal: np.ndarray, x: np.ndarray, delta: float, d_mu: float, d_q: float) -> np.ndarray:
     """Eq. (2) with the disturbances held: d/dt [h, μ, θ, q]."""
     f_mu, phi2, f_q, phi4 = control_model(nominal, x[_MU], x[_TH], x[_Q])
@@ -85,7 +85,7 @@ def _rhs(nominal: np.ndarray, x: np.ndarray, delta: float, d_mu: float, d_q: flo
     return dx
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def predict(nominal: np.ndarray, est: np.ndarray, ring: np.ndarray, pos: int, n: int, period_s: float,
             d_mu: float, d_q: float) -> np.ndarray:
     """Estimate [h, μ, θ, q] at t_k → prediction at t_k + n T.

@@ -26,7 +26,7 @@ class Geodesy(ParamBlock):
     heading_rad: float = param(0.0, -math.pi, math.pi, "rad", "track heading (0 = north)", "SIM_HDG")
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def velocity_ned(v_m_s: float, mu: float, hdg: float) -> tuple[float, float, float]:
     """Velocity [m/s NED] of airspeed ``v_m_s`` at flight-path angle ``mu`` along heading
     ``hdg`` [rad] (no wind, wings level)."""
@@ -34,7 +34,7 @@ def velocity_ned(v_m_s: float, mu: float, hdg: float) -> tuple[float, float, flo
     return vh * math.cos(hdg), vh * math.sin(hdg), -v_m_s * math.sin(mu)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def lat_lon_deg(north_m: float, east_m: float, geo: np.ndarray) -> tuple[float, float]:
     """Latitude, longitude [deg] of a point ``north_m``, ``east_m`` from the start (flat
     earth, sphere of EARTH_RADIUS_M; ``geo`` = :meth:`Geodesy.to_array`)."""

@@ -25,7 +25,7 @@ def rk4_integrator(f):
     """(``step(t, x, h, u, p, w)``, ``integrate(t0, x, h, n, u, p, w)``) for the model ``f``
     (a numba function), compiled once per model and cached on disk."""
 
-    @njit(cache=True)
+    @njit(cache=True, error_model="numpy")
     def step(t: float, x: np.ndarray, h: float, u: np.ndarray, p: np.ndarray,
              w: np.ndarray) -> np.ndarray:
         """One classical RK4 step of size ``h`` [s] from (t, x)."""
@@ -35,7 +35,7 @@ def rk4_integrator(f):
         k4 = f(t + h, x + h * k3, u, p, w)
         return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
-    @njit(cache=True)
+    @njit(cache=True, error_model="numpy")
     def integrate(t0: float, x: np.ndarray, h: float, n: int, u: np.ndarray, p: np.ndarray,
                   w: np.ndarray) -> np.ndarray:
         """``n`` RK4 steps of size ``h`` from (t0, x); times are t0 + i h (no accumulated drift)."""
@@ -48,42 +48,55 @@ def rk4_integrator(f):
 
 @functools.cache
 def rk4_integrator_exo(f, g):
-    """(``step(t, x, h, u, p, w, e)``, ``integrate(t0, x, h, n, u, p, w, e0)``): RK4 as
-    :func:`rk4_integrator` for a model ``f(t, x, u, p, w, e)`` whose inputs from outside
-    ``e = g(t, p, w)`` (disturbances, wind) depend on time alone. ``g`` is evaluated once per
-    distinct stage time (k2 and k3 share t + h/2; a step's t + h is the next one's start when
-    the two times are the same float), so the flight is bit for bit that of
-    ``rk4_integrator(lambda t, x, u, p, w: f(t, x, u, p, w, g(t, p, w)))``, with half the
-    evaluations of ``g`` (its sines and exponentials were a quarter of the plant's cost)."""
+    """``integrate(t0, x, h, n, u, p, w, e0)``: RK4 as :func:`rk4_integrator` for a model
+    ``f(xdot, t, x, u, p, w, e)`` that writes ẋ into ``xdot`` and whose inputs from outside
+    ``e = g(t, p, w)`` (disturbances, wind) depend on time alone.
 
-    @njit(cache=True)
-    def step(t: float, x: np.ndarray, h: float, u: np.ndarray, p: np.ndarray, w: np.ndarray, e):
-        """One classical RK4 step of size ``h`` [s] from (t, x), ``e`` = g(t, p, w): (x(t + h),
-        t + h, g(t + h, p, w))."""
-        th = t + 0.5 * h
-        eh = g(th, p, w)
-        t1 = t + h
-        e1 = g(t1, p, w)
-        k1 = f(t, x, u, p, w, e)
-        k2 = f(th, x + 0.5 * h * k1, u, p, w, eh)
-        k3 = f(th, x + 0.5 * h * k2, u, p, w, eh)
-        k4 = f(t1, x + h * k3, u, p, w, e1)
-        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), t1, e1
+    For speed, measured (sitl/flight/bench.py: allocations and their reference counts were a
+    third of the compiled plant): the stages share four buffers allocated once per call, and
+    ``g`` is evaluated once per distinct stage time (k2 and k3 share t + h/2; a step's t + h
+    is the next one's start when the two are the same float). The arithmetic is the classical
+    step's, term for term in the same order, so the result is bit for bit that of
+    ``rk4_integrator`` on ``f(t, x, u, p, w, g(t, p, w))``."""
 
-    @njit(cache=True)
+    @njit(cache=True, error_model="numpy")
     def integrate(t0: float, x: np.ndarray, h: float, n: int, u: np.ndarray, p: np.ndarray, w: np.ndarray, e0):
         """``n`` RK4 steps of size ``h`` from (t0, x), ``e0`` = g(t0, p, w); times are t0 + i h
         (no accumulated drift). Returns (x, t_end, g(t_end, p, w)), t_end the last step's t + h."""
+        m = x.size
+        xs = x.copy()
+        k = np.empty(m)
+        acc = np.empty(m)
+        y = np.empty(m)
         e = e0
         t_end = t0
         for i in range(n):
-            ti = t0 + i * h
-            if i > 0 and ti != t_end:
-                e = g(ti, p, w)
-            x, t_end, e = step(ti, x, h, u, p, w, e)
-        return x, t_end, e
+            t = t0 + i * h
+            if i > 0 and t != t_end:
+                e = g(t, p, w)
+            th = t + 0.5 * h
+            eh = g(th, p, w)
+            t_end = t + h
+            e1 = g(t_end, p, w)
+            f(k, t, xs, u, p, w, e)                     # x + (h/6)(k1 + 2 k2 + 2 k3 + k4), summed in that order
+            for j in range(m):
+                acc[j] = k[j]
+                y[j] = xs[j] + 0.5 * h * k[j]
+            f(k, th, y, u, p, w, eh)
+            for j in range(m):
+                acc[j] = acc[j] + 2.0 * k[j]
+                y[j] = xs[j] + 0.5 * h * k[j]
+            f(k, th, y, u, p, w, eh)
+            for j in range(m):
+                acc[j] = acc[j] + 2.0 * k[j]
+                y[j] = xs[j] + h * k[j]
+            f(k, t_end, y, u, p, w, e1)
+            for j in range(m):
+                xs[j] = xs[j] + (h / 6.0) * (acc[j] + k[j])
+            e = e1
+        return xs, t_end, e
 
-    return step, integrate
+    return integrate
 
 
 def rk4_step(f, t: float, x: np.ndarray, h: float, u: np.ndarray, p: np.ndarray,

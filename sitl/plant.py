@@ -27,8 +27,8 @@ from sitl.aircraft import (
     Q,
     apply_input,
     control_model,
-    derivatives,
-    derivatives_in_wind,
+    derivatives_in_wind_into,
+    derivatives_into,
     specific_force_body,
 )
 from sitl.integrators import rk4_integrator_exo
@@ -42,7 +42,7 @@ H_MAX_S = 1e-3
 N_TRUTH = 11
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def exogenous(t: float, p: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float, float]:
     """(d_μ_ext [rad/s], d_q_ext [rad/s²], u_g, w_g [m/s], q_g [rad/s]) at t: the plant's inputs
     from outside, functions of time alone (:func:`sitl.disturbances.evaluate`, :func:`wind_at`)."""
@@ -51,15 +51,23 @@ def exogenous(t: float, p: np.ndarray, w: np.ndarray) -> tuple[float, float, flo
     return d_mu, d_q, u_g, w_g, q_g
 
 
-@njit(cache=True)
-def model_rhs_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray, e) -> np.ndarray:
-    """:func:`model_rhs` with its inputs from outside ``e`` = :func:`exogenous` (t, p, w) given."""
+@njit(cache=True, error_model="numpy")
+def model_rhs_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
+                   e) -> np.ndarray:
+    """:func:`model_rhs` with its inputs from outside ``e`` = :func:`exogenous` (t, p, w) given,
+    written into ``xdot`` (returned)."""
     if w.size > disturbances.table_end(w):
-        return derivatives_in_wind(t, x, u, p, e[0], e[1], e[2], e[3], e[4])
-    return derivatives(t, x, u, p, e[0], e[1])
+        return derivatives_in_wind_into(xdot, t, x, u, p, e[0], e[1], e[2], e[3], e[4])
+    return derivatives_into(xdot, t, x, u, p, e[0], e[1])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def model_rhs_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray, e) -> np.ndarray:
+    """:func:`model_rhs_into` into a new array."""
+    return model_rhs_into(np.empty(N_STATE), t, x, u, p, w, e)
+
+
+@njit(cache=True, error_model="numpy")
 def model_rhs(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray) -> np.ndarray:
     """f(t, x, u, p, w): the aircraft with the scenario's disturbances ``w`` evaluated at t;
     the wind of :mod:`sitl.turbulence` when ``w`` carries its table (calm air: the plant of
@@ -67,7 +75,7 @@ def model_rhs(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarr
     return model_rhs_at(t, x, u, p, w, exogenous(t, p, w))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def wind_at(w: np.ndarray, t: float) -> tuple[float, float, float]:
     """(u_g, w_g, q_g) the plant flies in at t [m/s, m/s, rad/s] (zeros in calm air)."""
     j = disturbances.table_end(w)
@@ -76,7 +84,7 @@ def wind_at(w: np.ndarray, t: float) -> tuple[float, float, float]:
     return 0.0, 0.0, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def substeps(period_s: float, h_max_s: float) -> int:
     """Number of physics sub-steps for one control period."""
     return max(1, int(math.ceil(period_s / h_max_s - 1e-9)))
@@ -84,10 +92,10 @@ def substeps(period_s: float, h_max_s: float) -> int:
 
 #: RK4 with the aircraft model bound (cacheable, unlike a function argument), the
 #: disturbances and wind evaluated once per stage time.
-_, _integrate = rk4_integrator_exo(model_rhs_at, exogenous)
+_integrate = rk4_integrator_exo(model_rhs_into, exogenous)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def plant_step(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                period_s: float, h_max_s: float) -> np.ndarray:
     """State at t + period_s with ``u`` held (zero-order hold) from t."""
@@ -95,7 +103,7 @@ def plant_step(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndar
     return _integrate(t, apply_input(x, u, p), period_s / n, n, u, p, w, exogenous(t, p, w))[0]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def applied_elevator(x_next: np.ndarray, u: np.ndarray, p: np.ndarray) -> float:
     """Deflection flown over the period: the saturated command (no lag) or the servo state."""
     if p[P_TAU] > 0.0:
@@ -104,11 +112,17 @@ def applied_elevator(x_next: np.ndarray, u: np.ndarray, p: np.ndarray) -> float:
     return min(max(u[U_DELTA1], -lim), lim)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def truth_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
              p_nominal: np.ndarray, e) -> np.ndarray:
     """:func:`truth` with ``e`` = :func:`exogenous` (t, p, w) given."""
-    x0 = apply_input(x, u, p)
+    return _truth_applied(t, apply_input(x, u, p), u, p, w, p_nominal, e)
+
+
+@njit(cache=True, error_model="numpy")
+def _truth_applied(t: float, x0: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
+                   p_nominal: np.ndarray, e) -> np.ndarray:
+    """:func:`truth_at` from the state with the input applied (:func:`sitl.aircraft.apply_input`)."""
     xdot = model_rhs_at(t, x0, u, p, w, e)
     f_mu, phi2, f_q, phi4 = control_model(p_nominal, x0[MU], x0[THETA], x0[Q])
     fx, fz = specific_force_body(p, x0, xdot[MU])
@@ -127,7 +141,7 @@ def truth_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarra
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def truth(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
           p_nominal: np.ndarray) -> np.ndarray:
     """Ground truth at (t, x) under input u: compound disturbances of Eq. (2) against the
@@ -137,15 +151,16 @@ def truth(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
     return truth_at(t, x, u, p, w, p_nominal, exogenous(t, p, w))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def advance(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray, p_nominal: np.ndarray,
             period_s: float, h_max_s: float, e):
     """(:func:`truth` at t, :func:`plant_step` from t, t_end, :func:`exogenous` at t_end) with
     ``e`` = :func:`exogenous` (t, p, w) given: one evaluation of the disturbances serves both,
     and the last stage's serves a caller whose next time is t_end (the same float)."""
     n = substeps(period_s, h_max_s)
-    x_next, t_end, e_end = _integrate(t, apply_input(x, u, p), period_s / n, n, u, p, w, e)
-    return truth_at(t, x, u, p, w, p_nominal, e), x_next, t_end, e_end
+    x0 = apply_input(x, u, p)
+    x_next, t_end, e_end = _integrate(t, x0, period_s / n, n, u, p, w, e)
+    return _truth_applied(t, x0, u, p, w, p_nominal, e), x_next, t_end, e_end
 
 
 def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: float,
@@ -160,5 +175,6 @@ def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: floa
     return x
 
 
-__all__ = ["plant_step", "truth", "truth_at", "advance", "exogenous", "model_rhs", "model_rhs_at", "wind_at",
+__all__ = ["plant_step", "truth", "truth_at", "advance", "exogenous", "model_rhs", "model_rhs_at",
+           "model_rhs_into", "wind_at",
            "applied_elevator", "initial_state", "substeps", "H_MAX_S", "U_DELTA1"]

@@ -128,7 +128,7 @@ class Scenario:
 _DEFAULT = Scenario()   # what from_dict gives a key the file leaves out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def command_at(cmds: np.ndarray, t: float, h0: float) -> float:
     """Altitude commanded at t [s] by the schedule rows [t_s, altitude_m] of
     :meth:`Scenario.command_array` [m] (h0 before the first)."""

@@ -67,7 +67,7 @@ from sitl.parameters import ParamBlock, ParameterError, param
 G0_M_S2 = hil.G0_M_S2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def state_to_wire(t_us: int, x: np.ndarray, track_m: float, v_m_s: float, fx: float, fz: float,
                   geo: np.ndarray):
     """Plant state → HIL_STATE field values (wire units, already quantised), in field order:
@@ -239,25 +239,25 @@ N_GPS_TRUTH = 6
 
 # ---------------------------------------------------------------- atmosphere
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def isa_pressure_pa(h_m: float) -> float:
     """ISA static pressure at geopotential altitude ``h_m`` (troposphere) [Pa]."""
     return ISA_P0_PA * (1.0 - ISA_LAPSE_K_M * h_m / ISA_T0_K) ** ISA_EXPONENT
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def isa_altitude_m(p_pa: float) -> float:
     """Pressure altitude of static pressure ``p_pa`` [m]: the inverse of :func:`isa_pressure_pa`."""
     return ISA_T0_K / ISA_LAPSE_K_M * (1.0 - (p_pa / ISA_P0_PA) ** (1.0 / ISA_EXPONENT))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def isa_temperature_k(h_m: float) -> float:
     """ISA temperature at ``h_m`` [K]."""
     return ISA_T0_K - ISA_LAPSE_K_M * h_m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def isa_density_kg_m3(h_m: float) -> float:
     """ISA air density at ``h_m`` [kg/m³] (ideal gas, p / (R T))."""
     return isa_pressure_pa(h_m) / (ISA_R_J_KG_K * isa_temperature_k(h_m))
@@ -265,7 +265,7 @@ def isa_density_kg_m3(h_m: float) -> float:
 
 # ---------------------------------------------------------------- models
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def field_body(n: float, e: float, d: float, theta: float, psi: float) -> tuple[float, float, float]:
     """A NED vector in body FRD axes at pitch ``theta``, yaw ``psi`` [rad], roll 0:
     b = R_y(θ)ᵀ R_z(ψ)ᵀ v (R_nb = R_z(ψ) R_y(θ) R_x(0))."""
@@ -276,7 +276,7 @@ def field_body(n: float, e: float, d: float, theta: float, psi: float) -> tuple[
     return ct * x1 - st * d, y1, st * x1 + ct * d
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sensor_sample(ps: np.ndarray, s: np.ndarray, z: np.ndarray, h_m: float, theta: float,
                   q_rad_s: float, fx: float, fz: float, v_air_m_s: float, psi: float, dt_s: float):
     """One HIL_SENSOR sample and the sensor state after it → (float64[N_IMU], state).
@@ -319,7 +319,7 @@ def sensor_sample(ps: np.ndarray, s: np.ndarray, z: np.ndarray, h_m: float, thet
     return out, nxt
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gps_truth(x: np.ndarray, v_air_m_s: float, psi: float) -> np.ndarray:
     """The delay line's row of the plant state ``x``: north, east [m from the start along the
     track], altitude [m], velocity NED [m/s] (:func:`sitl.geodesy.velocity_ned`)."""
@@ -334,7 +334,7 @@ def gps_truth(x: np.ndarray, v_air_m_s: float, psi: float) -> np.ndarray:
     return row
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gps_fix(ps: np.ndarray, row: np.ndarray, zg: np.ndarray, geo: np.ndarray) -> np.ndarray:
     """A HIL_GPS fix (float64[N_GPS]) of the delayed truth ``row`` plus white noise (``zg``:
     N_ZG standard normals); eph, epv report the noise σ [m]."""
@@ -354,7 +354,7 @@ def gps_fix(ps: np.ndarray, row: np.ndarray, zg: np.ndarray, geo: np.ndarray) ->
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def hold_slow(imu: np.ndarray, s: np.ndarray, fields: int) -> None:
     """The sensors slower than the step (:data:`SLOW_FIELDS`): a sensor new in ``fields``
     (its fields_updated bits set) has its sample kept in ``s`` (X_HOLD…); one not due has the
@@ -370,7 +370,7 @@ def hold_slow(imu: np.ndarray, s: np.ndarray, fields: int) -> None:
     imu[hil.IMU_FIELDS] = fields
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sense_step(ps: np.ndarray, s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
                k: int, gps_due: bool, latency_steps: int, x: np.ndarray, fx: float, fz: float,
                v_air_m_s: float, geo: np.ndarray, dt_s: float, fields: int = hil.UPDATED_ALL):
@@ -411,7 +411,7 @@ R_T, R_IMU, R_GPS_NEW, R_GPS = 0, 1, 1 + hil.N_IMU, 2 + hil.N_IMU
 assert SENSOR_ROW == N_SENSOR_COLUMNS and SENSOR_COLUMNS[R_GPS_NEW] == "gps_new"   # sitl.history's table
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sensor_row_into(row: np.ndarray, t_us: int, imu: np.ndarray, gps: np.ndarray, gps_sent: bool,
                     last_gps: np.ndarray) -> None:
     """One row of the sensors history (:data:`SENSOR_ROW` columns) in place; ``last_gps``

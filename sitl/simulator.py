@@ -59,7 +59,7 @@ DIVERGE_ERROR_M = 100.0
 DIVERGE_ALPHA_RAD = math.pi / 2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_sense(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np.ndarray,
               pn: np.ndarray, geo: np.ndarray, e=None):
     """HIL_STATE field values at t (the accelerometer sees the actuator held so far); ``e``: exogenous(t)."""
@@ -67,14 +67,14 @@ def sim_sense(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np
     return sensors.state_to_wire(t_us, x, x[TRACK], p[P_V], tr[TRUTH_FX], tr[TRUTH_FZ], geo)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_advance(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                 pn: np.ndarray, period_us: int, h_max: float):
     """(history row at t, state at t + T) with ``u`` held over the period."""
     return sim_advance_at(t_us, x, u, p, w, pn, period_us, h_max, exogenous(t_us * 1e-6, p, w))[:2]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_advance_at(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                    pn: np.ndarray, period_us: int, h_max: float, e):
     """:func:`sim_advance` from ``e`` = :func:`sitl.plant.exogenous` (t), then the plant's (t_end, e_end)."""
@@ -100,7 +100,7 @@ def sim_advance_at(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np
     return row, x_next, t_end, e_end
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _fly_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                 pn: np.ndarray, period_us: int, h_max: float, row: np.ndarray) -> bool:
     """:func:`sim_advance` with the history row and the new state written into ``row`` and
@@ -114,7 +114,7 @@ def _fly_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nd
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                pn: np.ndarray, geo: np.ndarray, period_us: int, h_max: float, row: np.ndarray,
                buf: np.ndarray, ids: np.ndarray):
@@ -132,7 +132,7 @@ def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nda
     return hil.state_frame_into(buf, fields, ids[0] + 1, ids[1], ids[2], ids[3]), bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_take_and_fly(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: np.ndarray,
                      p: np.ndarray, w: np.ndarray, pn: np.ndarray, geo: np.ndarray,
                      period_us: int, h_max: float, row: np.ndarray, buf: np.ndarray, ids: np.ndarray):
@@ -142,7 +142,7 @@ def sim_take_and_fly(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: np.ndarr
     return sim_period(ids[0] * period_us, x, u, p, w, pn, geo, period_us, h_max, row, buf, ids)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_sense_sensors(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarray, w: np.ndarray,
                       pn: np.ndarray, geo: np.ndarray, ps: np.ndarray, s: np.ndarray, ring: np.ndarray,
                       z: np.ndarray, zg: np.ndarray, k: int, gps_due: bool, latency_steps: int,
@@ -163,7 +163,7 @@ def sim_sense_sensors(t_us: int, x: np.ndarray, u_prev: np.ndarray, p: np.ndarra
     return hil.sensor_frame_into(buf, t_us, imu, 0, seq, sysid, compid, incompat), n_gps
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_period_sensors(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                        pn: np.ndarray, geo: np.ndarray, period_us: int, h_max: float, row: np.ndarray,
                        ps: np.ndarray, s: np.ndarray, ring: np.ndarray, z: np.ndarray, zg: np.ndarray,
@@ -179,7 +179,7 @@ def sim_period_sensors(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w
     return n, n_gps, bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sim_take_and_fly_sensors(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: np.ndarray,
                              p: np.ndarray, w: np.ndarray, pn: np.ndarray, geo: np.ndarray,
                              period_us: int, h_max: float, row: np.ndarray, ps: np.ndarray,
@@ -192,7 +192,7 @@ def sim_take_and_fly_sensors(x: np.ndarray, u: np.ndarray, c: np.ndarray, cmap: 
                               z, zg, gps_due, latency_steps, buf, buf_gps, ids, seq, fields, srow, last_gps)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def diverged(x: np.ndarray, h_d: float) -> bool:
     """Non-finite state, |h − h_d| > 100 m or |α| > 90°."""
     for i in range(x.size):

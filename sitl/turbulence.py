@@ -183,7 +183,7 @@ def _factor(cov: np.ndarray) -> np.ndarray:
     return vecs * np.sqrt(np.clip(vals, 0.0, None))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _recur(phi: np.ndarray, lq: np.ndarray, x0: np.ndarray, z: np.ndarray, c: np.ndarray) -> np.ndarray:
     n, m = z.shape
     out = np.empty((n, c.shape[0]))
@@ -321,7 +321,7 @@ class Wind:
         return np.concatenate([[float(n), dt_s], s.ravel()])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def evaluate(w: np.ndarray, start: int, t: float) -> tuple[float, float, float]:
     """(u_g, w_g, q_g) at t from the table at ``w[start:]``, linear between samples (held
     beyond the last)."""

@@ -98,7 +98,7 @@ S_XI_H, S_XI_MU, S_XI_TH, S_XI_Q, S_DMU, S_DQ, S_INIT = range(6, 13)
 N_STATE = 13
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step(p: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray, nominal: np.ndarray,
          period_s: float):
     """(new state, outputs) of one control period (the :mod:`autopilot.law` interface)."""

@@ -46,7 +46,7 @@ _SIZES = (len(LawParams.table()), len(ESOParams.table()), len(ESOParams.table())
 P_LAW, P_EMU, P_EQ, P_FTCD, N_P = (int(o) for o in np.concatenate([[0], np.cumsum(_SIZES)]))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step(p: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray, nominal: np.ndarray,
          period_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(new state, output vector of :mod:`autopilot.signals`) for estimate ``est`` and

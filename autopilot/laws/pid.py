@@ -64,7 +64,7 @@ S_IG, S_IQ, S_SAT, S_INIT = range(4)
 N_STATE = 4
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step(pp: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray, nominal: np.ndarray,
          period_s: float):
     """(new state, outputs) of one control period (the :mod:`autopilot.law` interface)."""

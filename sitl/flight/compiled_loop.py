@@ -28,7 +28,7 @@ N_CTRL_STATE = LAW.n_state + N_REF
 # ---- end of the law binding ---------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def run_loop(pc, p, pn, w, x0, cmds, geo, cmap, u_fixed, period_us, steps, h_max, wire):
     """The whole flight in one compiled loop (:func:`sitl.flight.in_process.fly_compiled`):
     simulator histories, autopilot outputs, diverged. ``wire``: quantised as the frames are;

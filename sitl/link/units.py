@@ -61,7 +61,7 @@ U32 = 4294967295.0
 MG_PER_M_S2 = 1000.0 / G0_M_S2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def round_wire(v: float, lo: float, hi: float) -> int:
     """``v`` rounded half away from zero and clamped to [lo, hi]; NaN → 0, ±inf → hi / lo."""
     if not math.isfinite(v):
@@ -79,13 +79,13 @@ def wire_altitude_m(alt_m: float) -> float:
     return round_wire(alt_m * 1000.0, -I32, I32) * 1e-3
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def f32(v: float) -> float:
     """``v`` as the float32 the wire carries (as a float64)."""
     return float(np.float32(v))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def state_fields(t_us: int, roll: float, pitch: float, yaw: float, p: float, q: float, r: float,
                  lat_deg: float, lon_deg: float, alt_m: float, vn: float, ve: float, vd: float,
                  fx: float, fy: float, fz: float):
@@ -102,7 +102,7 @@ def state_fields(t_us: int, roll: float, pitch: float, yaw: float, p: float, q: 
             round_wire(fz * MG_PER_M_S2, -I16, I16))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def wire_to_measurement(pitch: float, pitchspeed: float, alt_mm: int, vx_cm_s: int, vy_cm_s: int,
                         vz_cm_s: int, xacc_mg: int, zacc_mg: int) -> np.ndarray:
     """HIL_STATE fields → estimator measurement (M_*: [h, v_n, v_e, v_d, θ, q, f_x, f_z], SI)."""
@@ -118,21 +118,21 @@ def wire_to_measurement(pitch: float, pitchspeed: float, alt_mm: int, vx_cm_s: i
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def state_measurement(f) -> np.ndarray:
     """The estimator measurement of the 16 HIL_STATE fields ``f`` (HS_*; :func:`wire_to_measurement`)."""
     return wire_to_measurement(f[HS_PITCH], f[HS_PITCHSPEED], f[HS_ALT], f[HS_VX], f[HS_VY], f[HS_VZ],
                                f[HS_XACC], f[HS_ZACC])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _norm(v: float, lim: float, lo: float) -> float:
     if math.isnan(v):
         return 0.0
     return f32(min(max(v / lim, lo), 1.0))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def actuators_to_controls(u: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """Effector commands [δ1, δ2, δ3 rad, throttle] → 16 normalised float32 controls."""
     c = np.zeros(16)
@@ -143,7 +143,7 @@ def actuators_to_controls(u: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     return c
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def controls_to_actuators(c: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """16 controls → effector commands [δ1, δ2, δ3 rad, throttle]; NaN → 0, clamped."""
     u = np.zeros(4)
@@ -158,7 +158,7 @@ def controls_to_actuators(c: np.ndarray, cmap: np.ndarray) -> np.ndarray:
 
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gps_to_wire(v: np.ndarray):
     """Decoded HIL_GPS vector (float64[N_GPS], SI) → the integer wire fields (lat, lon [degE7],
     alt [mm], eph, epv [cm], vel [cm/s], vn, ve, vd [cm/s], cog [cdeg], fix_type, satellites),
