@@ -35,13 +35,13 @@ class LawParams(ParamBlock):
     elevator_limit_rad: float = param(ELEVATOR_LIMIT_RAD, 0.01, 1.5, "rad", "commanded |δ1LR| limit", "BS_DE_LIM")
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def mu_r(k1: float, v: float, z_h: float, h_d_dot: float) -> float:
     """Eq. (9): flight-path-angle virtual control [rad]."""
     return -(k1 / v + 0.5) * z_h + h_d_dot / v
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def theta_r(k2: float, lambda1: float, v: float, phi2: float, z_mu: float, f_mu: float,
             d_mu_hat: float, x_mu_r: float) -> float:
     """Eq. (16): pitch-angle virtual control [rad]."""
@@ -49,13 +49,13 @@ def theta_r(k2: float, lambda1: float, v: float, phi2: float, z_mu: float, f_mu:
     return (-z_mu * gain - f_mu - d_mu_hat + x_mu_r) / phi2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def q_r(k3: float, lambda1: float, z_theta: float, x_theta_r: float) -> float:
     """Eq. (23): pitch-rate virtual control [rad/s]."""
     return -z_theta * (k3 + lambda1 * lambda1 + 1.0) + x_theta_r
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def elevator(k4: float, phi4: float, z_q: float, f_q: float, d_q_hat: float, x_q_r: float) -> float:
     """Eq. (29): elevator δ1LR [rad] before saturation."""
     return (-z_q * (k4 + 1.0) - f_q - d_q_hat + x_q_r) / phi4

@@ -22,7 +22,7 @@ def discretise(omega_rad_s: float, zeta: float, period_s: float) -> np.ndarray:
     return np.concatenate([e[:2, :2].ravel(), e[:2, 2]])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def filter_step(zoh: np.ndarray, s: np.ndarray, u: float) -> np.ndarray:
     out = np.empty(2)
     out[0] = zoh[0] * s[0] + zoh[1] * s[1] + zoh[4] * u

@@ -27,7 +27,7 @@ from sitl.link.hil import M_H, M_VD, M_VE, M_VN
 from sitl.scenario import Scenario
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def estimate_ahead(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.ndarray, period_s: float,
                    ring: np.ndarray, pos: int, n_pred: int, i_dmu: int, i_dq: int):
     """(estimator state, estimate [h, μ, θ, q]) for measurement ``m``. With ``n_pred`` > 0
@@ -45,7 +45,7 @@ def estimate_ahead(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, m: np.
     return s_est, est
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def law_reference(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: float, period_s: float) -> np.ndarray:
     """[h_d, ḣ_d, ḧ_d, h_cmd] the law's step takes as ``ref`` (:mod:`autopilot.law`), then the
     filter's [h_d, ḣ_d]: the reference filter (its state
@@ -83,7 +83,7 @@ def law_reference(pc: np.ndarray, s_ctrl: np.ndarray, est: np.ndarray, h_cmd: fl
     return ref
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def law_result(s_ctrl: np.ndarray, ns: np.ndarray, out: np.ndarray, est: np.ndarray, ref: np.ndarray):
     """(controller state, outputs) after the law's step: its new state ``ns``, then the
     reference slots (``ref`` of :func:`law_reference`; the blend ends with its offset); the
@@ -110,7 +110,7 @@ def law_result(s_ctrl: np.ndarray, ns: np.ndarray, out: np.ndarray, est: np.ndar
     return full, out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def effector_controls(delta_rad: float, u_fixed: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """The 16 normalised controls of elevator ``delta_rad`` [rad] and the scenario's fixed
     effectors ``u_fixed`` ([δ2LR, δ3, throttle]) through the channel map
@@ -123,7 +123,7 @@ def effector_controls(delta_rad: float, u_fixed: np.ndarray, cmap: np.ndarray) -
     return hil.actuators_to_controls(cmd, cmap)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def law_controls(out: np.ndarray, u_fixed: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """The 16 normalised controls for the law's elevator (:func:`effector_controls`)."""
     return effector_controls(out[sig.DELTA1], u_fixed, cmap)

@@ -195,7 +195,7 @@ def state_size(params: ControllerParams) -> int:
     return params.flying_law().n_state + N_REF
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def estimate(pc: np.ndarray, s_est: np.ndarray, meas: np.ndarray, period_s: float):
     """Estimator step with the configured gains and the nominal airspeed."""
     return estimator_step(pc[O_EST:O_NOM], s_est, meas, pc[O_NOM + P_V], period_s)

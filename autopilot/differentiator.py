@@ -49,7 +49,7 @@ class FTCDParams(ParamBlock):
 P_EPS_B, P_BETA, P_EPS, P_SUBSTEPS, P_SCHEME = range(5)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sig(a: float, p: float) -> float:
     if a > 0.0:
         return a ** p
@@ -58,12 +58,12 @@ def _sig(a: float, p: float) -> float:
     return 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sat(a: float, b: float) -> float:
     return min(max(a, -b), b)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sig_pair(a: float, beta: float) -> tuple[float, float]:
     """(sig(a)^β, sig(a)^(2−β)) with one pow: |a|^(2−β) = |a|² / |a|^β."""
     if a == 0.0:
@@ -76,7 +76,7 @@ def _sig_pair(a: float, beta: float) -> tuple[float, float]:
     return -mb, -m2b
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def acceleration(p: np.ndarray, x1: float, x2: float, r: float) -> float:
     """ẋ2 of Lemma 1 at (x1, x2) for input r."""
     beta = p[P_BETA]
@@ -87,7 +87,7 @@ def acceleration(p: np.ndarray, x1: float, x2: float, r: float) -> float:
     return (-_sat(_sig(phi, beta / (2.0 - beta)), eb) - _sat(sb, eb)) / (eps * eps)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _implicit_residual(p: np.ndarray, v: float, x1: float, x2: float, r1: float, h: float) -> float:
     # F(v) = ε² (v − x2) / h + sat(sig(φ(v))^(β/(2−β))) + sat(sig(εv)^β), φ(v) = x1 + h v − r1 + ...
     # strictly increasing in v; its root is x2 at the end of the implicit step.
@@ -99,7 +99,7 @@ def _implicit_residual(p: np.ndarray, v: float, x1: float, x2: float, r1: float,
     return eps * eps * (v - x2) / h + _sat(_sig(phi, beta / (2.0 - beta)), eb) + _sat(sb, eb)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def implicit_euler_step(p: np.ndarray, x1: float, x2: float, r1: float, h: float,
                         guess: float) -> tuple[float, float]:
     """Backward-Euler step: x1⁺ = x1 + h x2⁺, x2⁺ = x2 + h ẋ2(x1⁺, x2⁺, r1).

@@ -51,7 +51,7 @@ ESO_Q_SECTION5 = ESOParams(1.5, 10.0, 0.5, 0.1, 0.02)
 P_W1, P_W2, P_W3, P_S1, P_S2 = range(5)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def correction(p: np.ndarray, e: float) -> tuple[float, float]:
     """Injection terms of Eq. (7): (added to x̂̇, d̂̇) for estimation error e = x − x̂."""
     w1, w2, w3, s1, s2 = p[P_W1], p[P_W2], p[P_W3], p[P_S1], p[P_S2]

@@ -62,13 +62,13 @@ class EstimatorParams(ParamBlock):
 P_KH, P_KHI, P_KMU, P_WC, P_WA, P_USE_ACC, P_G = range(7)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def path_angle(vn: float, ve: float, vd: float) -> float:
     """Flight-path angle μ = atan2(−v_d, |v_h|) [rad] from NED velocity."""
     return math.atan2(-vd, math.sqrt(vn * vn + ve * ve))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def path_angle_rate(g: float, v: float, theta: float, mu: float, fx: float, fz: float) -> float:
     """μ̇ [rad/s] from body specific force (fx, fz) [m/s²], pitch θ and current μ (wings level)."""
     c = math.cos(theta)

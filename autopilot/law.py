@@ -74,7 +74,7 @@ class LawError(ParameterError):
     """A law that cannot fly: the message says what to fix (exit status 2 on the command line)."""
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def keep_state(p: np.ndarray, s: np.ndarray, est: np.ndarray, ref: np.ndarray,
                nominal: np.ndarray) -> np.ndarray:
     """The default ``init``: the zero state as it is (the law initialises in its first step)."""

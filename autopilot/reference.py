@@ -36,7 +36,7 @@ def discretise(p: ReferenceParams, period_s: float) -> np.ndarray:
     return np.concatenate([e[:2, :2].ravel(), e[:2, 2]])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def reference_step(phi_gamma: np.ndarray, s: np.ndarray, h_cmd: float) -> np.ndarray:
     """[h_d, ḣ_d] one period later with ``h_cmd`` held."""
     out = np.empty(2)
@@ -45,7 +45,7 @@ def reference_step(phi_gamma: np.ndarray, s: np.ndarray, h_cmd: float) -> np.nda
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def reference_advance(phi_gamma: np.ndarray, s: np.ndarray, h_cmd_prev: float, h_m: float,
                       first: bool) -> np.ndarray:
     """[h_d, ḣ_d] of this control step: at rest at the measured altitude ``h_m`` on the first

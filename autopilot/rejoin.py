@@ -95,7 +95,7 @@ def seed(s_ctrl: np.ndarray, ref: np.ndarray, blend_rad_s: float = 0.0) -> None:
     s_ctrl[i + R_BLEND] = blend_rad_s
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def blend(o0: float, o_dot0: float, w: float, t: float) -> tuple[float, float, float, bool]:
     """(o [m], ȯ [m/s], ö [m/s²], over) of the rejoin blend ``t`` [s] after it began at offset
     ``o0`` and rate ``o_dot0`` with no relative acceleration: o‴ + 3ω ö + 3ω² ȯ + ω³ o = 0

@@ -112,14 +112,14 @@ def applied_elevator(x_next: np.ndarray, u: np.ndarray, p: np.ndarray) -> float:
     return min(max(u[U_DELTA1], -lim), lim)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def truth_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
              p_nominal: np.ndarray, e) -> np.ndarray:
     """:func:`truth` with ``e`` = :func:`exogenous` (t, p, w) given."""
     return _truth_applied(t, apply_input(x, u, p), u, p, w, p_nominal, e)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _truth_applied(t: float, x0: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                    p_nominal: np.ndarray, e) -> np.ndarray:
     """:func:`truth_at` from the state with the input applied (:func:`sitl.aircraft.apply_input`)."""

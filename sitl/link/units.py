@@ -118,7 +118,7 @@ def wire_to_measurement(pitch: float, pitchspeed: float, alt_mm: int, vx_cm_s: i
     return m
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def state_measurement(f) -> np.ndarray:
     """The estimator measurement of the 16 HIL_STATE fields ``f`` (HS_*; :func:`wire_to_measurement`)."""
     return wire_to_measurement(f[HS_PITCH], f[HS_PITCHSPEED], f[HS_ALT], f[HS_VX], f[HS_VY], f[HS_VZ],
@@ -132,7 +132,7 @@ def _norm(v: float, lim: float, lo: float) -> float:
     return f32(min(max(v / lim, lo), 1.0))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def actuators_to_controls(u: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """Effector commands [δ1, δ2, δ3 rad, throttle] → 16 normalised float32 controls."""
     c = np.zeros(16)
@@ -143,7 +143,7 @@ def actuators_to_controls(u: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     return c
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def controls_to_actuators(c: np.ndarray, cmap: np.ndarray) -> np.ndarray:
     """16 controls → effector commands [δ1, δ2, δ3 rad, throttle]; NaN → 0, clamped."""
     u = np.zeros(4)
