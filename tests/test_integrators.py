@@ -98,3 +98,28 @@ def test_nonzero_start_time_is_used():
     # Starting at t0 = 1 from the exact state must still track the exact solution
     # (a model that ignored t0 would follow the forcing shifted by 1 s).
     assert _forced_error(1e-3, t0=1.0, t_end=2.0) < 1e-12
+
+
+@pytest.mark.parametrize("scenario", ["paper_section5.toml", "paper_section5_turbulence.toml"])
+def test_plant_integrator_is_the_classical_rk4_to_the_bit(scenario):
+    """The plant's RK4 (disturbances once per stage time, shared buffers,
+    sitl.integrators.rk4_integrator_exo) gives the classical step's floats exactly, over sub-steps
+    whose end times are and are not the next start's float."""
+    from importlib import resources
+
+    from sitl import plant
+    from sitl import scenario as scn
+    from sitl.integrators import rk4_integrator
+    from sitl.plant import _integrate, exogenous, model_rhs
+
+    sc = scn.load(resources.files("sitl.scenarios").joinpath(scenario))
+    p, w = sc.aircraft.to_array(), sc.plant_w()
+    x = plant.initial_state(sc.h0_m, 0.01, sc.alpha0_rad, 0.02)
+    u = np.array([-0.03, 0.01, 0.02, 0.5])
+    _, classical = rk4_integrator(model_rhs)
+    for t0 in (0.0, 0.003, 59.9995, 61.234):
+        for n in (1, 3, 7):
+            h = 1e-3 / n
+            ours, t_end, e_end = _integrate(t0, x, h, n, u, p, w, exogenous(t0, p, w))
+            assert ours.tobytes() == classical(t0, x, h, n, u, p, w).tobytes()
+            assert t_end == t0 + (n - 1) * h + h and e_end == exogenous(t_end, p, w)
