@@ -133,13 +133,13 @@ R2D = 180.0 / math.pi
 _D0_DEG = 1.0
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _abs_smooth_deg(delta_rad: float) -> float:
     d = delta_rad * R2D
     return math.sqrt(d * d + _D0_DEG * _D0_DEG) - _D0_DEG
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def coupling_coefficients(p: np.ndarray, d1: float, d2: float, d3: float) -> tuple[float, float]:
     """(ΔC_Lδ, ΔC_mδ) of Section 2 in the default smooth form (module docstring)."""
     a2 = _abs_smooth_deg(d2)
@@ -150,7 +150,7 @@ def coupling_coefficients(p: np.ndarray, d1: float, d2: float, d3: float) -> tup
     return p[P_CPL] * dcl, p[P_CPL] * dcm
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def air_loads(p: np.ndarray, v_air: float, alpha: float, q_air: float, d1: float, d2: float,
               d3: float) -> tuple[float, float]:
     """L [N] and M [N m] of Section 2 at airspeed ``v_air`` [m/s], angle of attack ``alpha``
@@ -165,14 +165,14 @@ def air_loads(p: np.ndarray, v_air: float, alpha: float, q_air: float, d1: float
     return lift, qs * c * cm
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def lift_and_moment(p: np.ndarray, mu: float, theta: float, q: float, d1: float, d2: float,
                     d3: float) -> tuple[float, float]:
     """L [N] and M [N m] of Section 2 in still air (airspeed V, α = θ − μ, rate q)."""
     return air_loads(p, p[P_V], theta - mu, q, d1, d2, d3)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _rates(xdot: np.ndarray, x: np.ndarray, u: np.ndarray, p: np.ndarray, lift_normal: float, moment: float,
            d_mu_ext: float, d_q_ext: float) -> np.ndarray:
     """ẋ of Eq. (1) from the lift normal to the path [N] and the pitching moment [N m], written
@@ -204,7 +204,7 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray,
     return derivatives_into(np.empty(N_STATE), t, x, u, p, d_mu_ext, d_q_ext)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def derivatives_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray,
                      d_mu_ext: float, d_q_ext: float) -> np.ndarray:
     """:func:`derivatives` written into ``xdot`` (returned)."""
@@ -212,7 +212,7 @@ def derivatives_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.ndarray, p
     return _rates(xdot, x, u, p, lift, moment, d_mu_ext, d_q_ext)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def air_data(p: np.ndarray, x: np.ndarray, u_g: float, w_g: float) -> tuple[float, float]:
     """(airspeed V_a [m/s], Δα = α − α_a [rad]) in a wind of along-track ``u_g`` (+ forward)
     and vertical ``w_g`` (+ down) [m/s] (earth axes, :mod:`sitl.turbulence`).
@@ -237,7 +237,7 @@ def derivatives_in_wind(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, d
     return derivatives_in_wind_into(np.empty(N_STATE), t, x, u, p, d_mu_ext, d_q_ext, u_g, w_g, q_g)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def derivatives_in_wind_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray,
                              d_mu_ext: float, d_q_ext: float, u_g: float, w_g: float, q_g: float) -> np.ndarray:
     """:func:`derivatives` in moving air: the loads at airspeed V_a, α_a = α − Δα and
@@ -251,7 +251,7 @@ def derivatives_in_wind_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.nd
     return _rates(xdot, x, u, p, lift * math.cos(dalpha), moment, d_mu_ext, d_q_ext)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def apply_input(x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
     """State at the start of a hold period: with no servo lag the elevator jumps to the
     (saturated) command; with a lag it keeps its state and is driven by ``derivatives``."""
@@ -262,7 +262,7 @@ def apply_input(x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
     return y
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def specific_force_body(p: np.ndarray, x: np.ndarray, mu_dot: float) -> tuple[float, float]:
     """Accelerometer reading (specific force) in body x, z [m/s²] for wings-level flight.
 
@@ -278,7 +278,7 @@ def specific_force_body(p: np.ndarray, x: np.ndarray, mu_dot: float) -> tuple[fl
     return fx, fz
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def control_model(p: np.ndarray, mu: float, theta: float, q: float) -> tuple[float, float, float, float]:
     """Terms of the control-oriented model, Eq. (2): (f_μ, φ2, f_θ,μ,q, φ4).
 

@@ -65,7 +65,7 @@ PAPER_SECTION5 = Disturbances(
 )
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _sum_sines(w: np.ndarray, start: int, n: int, t: float) -> float:
     s = 0.0
     for i in range(n):
@@ -77,7 +77,7 @@ def _sum_sines(w: np.ndarray, start: int, n: int, t: float) -> float:
     return s
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def evaluate(w: np.ndarray, t: float, iy_kg_m2: float) -> tuple[float, float]:
     """(d_μ_ext [rad/s], d_q_ext [rad/s²]) at time t, pulse included (active on [t0, t0+Δ))."""
     n_mu = int(w[0])
@@ -90,7 +90,7 @@ def evaluate(w: np.ndarray, t: float, iy_kg_m2: float) -> tuple[float, float]:
     return d_mu, d_q
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def table_end(w: np.ndarray) -> int:
     """Index just past this module's table in ``w`` (where a wind table would start)."""
     return 2 + 4 * (int(w[0]) + int(w[1])) + 3

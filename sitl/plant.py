@@ -42,7 +42,7 @@ H_MAX_S = 1e-3
 N_TRUTH = 11
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def exogenous(t: float, p: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float, float]:
     """(d_μ_ext [rad/s], d_q_ext [rad/s²], u_g, w_g [m/s], q_g [rad/s]) at t: the plant's inputs
     from outside, functions of time alone (:func:`sitl.disturbances.evaluate`, :func:`wind_at`)."""
@@ -51,7 +51,7 @@ def exogenous(t: float, p: np.ndarray, w: np.ndarray) -> tuple[float, float, flo
     return d_mu, d_q, u_g, w_g, q_g
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def model_rhs_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                    e) -> np.ndarray:
     """:func:`model_rhs` with its inputs from outside ``e`` = :func:`exogenous` (t, p, w) given,
@@ -61,7 +61,7 @@ def model_rhs_into(xdot: np.ndarray, t: float, x: np.ndarray, u: np.ndarray, p: 
     return derivatives_into(xdot, t, x, u, p, e[0], e[1])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def model_rhs_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray, e) -> np.ndarray:
     """:func:`model_rhs_into` into a new array."""
     return model_rhs_into(np.empty(N_STATE), t, x, u, p, w, e)
@@ -75,7 +75,7 @@ def model_rhs(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarr
     return model_rhs_at(t, x, u, p, w, exogenous(t, p, w))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def wind_at(w: np.ndarray, t: float) -> tuple[float, float, float]:
     """(u_g, w_g, q_g) the plant flies in at t [m/s, m/s, rad/s] (zeros in calm air)."""
     j = disturbances.table_end(w)
