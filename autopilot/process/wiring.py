@@ -34,7 +34,7 @@ from telemetry import rundir
 DEFAULT_GCS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 _clock = time.perf_counter
 #: A first run's compile of one flight's autopilot kernels on 2 cores, roughly [s] (measured: docs/first-run.md).
-COLD_COMPILE_S = "30-60"
+COLD_COMPILE_S = "20-40"
 
 
 def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_dir: str | None = None,

@@ -153,7 +153,8 @@ def _two_idlest(sample_s: float = 0.1) -> tuple[list[int], dict[int, float]]:
     time.sleep(sample_s)
     b, dt = _cpu_idle_ticks(), time.monotonic() - t0
     hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    idle = {c: (b[c] - a[c]) / (hz * dt) for c in allowed if c in a and c in b}
+    # jiffies are coarse (a tick of 1/HZ): 11 in a 0.1 s window read 110 %, so at most all of it
+    idle = {c: min((b[c] - a[c]) / (hz * dt), 1.0) for c in allowed if c in a and c in b}
     return sorted(allowed, key=lambda c: (-idle.get(c, -1.0), -c)), idle
 
 
