@@ -107,6 +107,7 @@ class SimulatorShell(Reconnect):
         self.local_port = local_port
         self.taps = list(taps)   # telemetry observers: tap.on_step(core) after each step; tap.close()
         self.tlog = None         # telemetry.tlog.TlogWriter: every HIL frame, both directions
+        self._unlogged: list[bytes] | None = None   # frames sent whose log waits (_took_actuator)
         self.hist = None         # telemetry.history_stream.HistoryStream: the history, chunk by chunk
         self.sensors_hist = None  # sensors mode: the sensors history (sensors.parquet), alongside
         self.hist_chunk = 0      # rows per chunk written to it
@@ -170,7 +171,8 @@ class SimulatorShell(Reconnect):
                   file=sys.stderr, flush=True)
 
     def _send(self, frame: bytes) -> None:
-        """Send one frame to the peer now (if known) and log it."""
+        """Send one frame to the peer now (if known) and log it (or, while :attr:`_unlogged`
+        is a list, leave the log of it to :meth:`_took_actuator`, after the frame that caused it)."""
         if self.peer is None or self.sock is None:
             return
         frame = self.guard.seal(frame, time.monotonic())   # signed as it leaves (a re-send anew)
@@ -181,7 +183,10 @@ class SimulatorShell(Reconnect):
             if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
                 print(line, file=sys.stderr, flush=True)
         if self.tlog is not None:
-            self.tlog.write(frame)
+            if self._unlogged is not None:
+                self._unlogged.append(frame)
+            else:
+                self.tlog.write(frame)
 
     def _on_readable(self) -> None:
         """The HIL socket is readable: take one datagram (the loop calls again while more wait).
@@ -236,27 +241,44 @@ class SimulatorShell(Reconnect):
             self.receive_errors += 1
             log.error("receive path error (dropped): %r", exc)
             return
-        if self.tlog is not None:   # before the next state is logged; refused ones up to a budget
+        if core.replies != replies:     # an actuator taken: the next state goes out first, the
+            self._took_actuator(data, addr, k)   # logs and observers after (off the hand-over)
+            return
+        if self.tlog is not None:   # refused ones up to a budget
             if core.last_drop is None:
                 self.tlog.write_datagram(data)
             else:
                 self.tlog.write_dropped(data)
-        if core.replies == replies:     # not an actuator: a TIMESYNC answer may be due now
+        self._send_due()                # not an actuator: a TIMESYNC answer may be due now
+        if core.last_drop is not None:
+            line = self.burst.note(core.last_drop.value, time.monotonic())
+            if line:
+                print(line, file=sys.stderr, flush=True)
+        elif self.ep.mode == "in" and self.peer is None:   # udpin: learn the peer from a heartbeat
+            self.peer = addr
+            self._bound(addr, "its heartbeat")
+
+    def _took_actuator(self, data: bytes, addr, k_before: int) -> None:
+        """The core took ``data`` as the actuator: send what is due (lockstep: the next state)
+        at once, then log ``data`` and what was sent, in that order (the log's order is the
+        flight's), and run the observers. Nothing here changes what is computed or sent; the
+        other side's step runs meanwhile (issue 20: a lockstep step's median 4 µs shorter,
+        measured within one flight by switching the order every 500 steps)."""
+        core = self.core
+        self._unlogged = []
+        try:
             self._send_due()
-            if core.last_drop is not None:
-                line = self.burst.note(core.last_drop.value, time.monotonic())
-                if line:
-                    print(line, file=sys.stderr, flush=True)
-            elif self.ep.mode == "in" and self.peer is None:   # udpin: learn the peer from a heartbeat
-                self.peer = addr
-                self._bound(addr, "its heartbeat")
-            return
+        finally:
+            sent, self._unlogged = self._unlogged, None
+        if self.tlog is not None:
+            self.tlog.write_datagram(data)
+            for frame in sent:
+                self.tlog.write(frame)
         self._bound(addr, "first actuator taken")
         self.last_progress_wall = time.monotonic()
         if core.gaps.count != self.gaps_seen:
             self._peer_back()
-        self._stepped(k)
-        self._send_due()
+        self._stepped(k_before)
         if core.done:
             self._finish()
         elif self.realtime:
