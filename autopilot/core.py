@@ -145,9 +145,10 @@ class AutopilotCore:
         self.law = LawState(params, params.kind_value, params.flatten(self.period_s), sc.command_array(), sc.h0_m,
                             np.array([sc.delta2_rad, sc.delta3_rad, sc.throttle]), law, kernels_for(law),
                             np.zeros(state_size(params)))
-        # the hot kernels: through numba's dispatcher until they have run with this flight's
-        # argument types, then their entry points (sitl.kernel_entry); (law kernels, step)
+        # the hot kernels: through numba's dispatcher until their first call has typed them,
+        # then their entry points (sitl.kernel_entry); the step's as (law kernels, entry point)
         self._decode_state, self._decode_sensor, self._hot = hil.decode_state, hil.decode_sensor_frame, None
+        self._decode_bound = False
         self._set_delay(self._configured_delay_s())
 
     # read views into the state objects, under the names the harness, the shell and the tests read
@@ -246,7 +247,10 @@ class AutopilotCore:
         """
         if self.sensors:
             return self._receive_sensors(data, now)
-        code, time_usec, v = self._decode_state(data, self.sim_sysid, self.sim_compid, self.signed)
+        args = (data, self.sim_sysid, self.sim_compid, self.signed)
+        code, time_usec, v = self._decode_state(*args)
+        if not self._decode_bound:
+            self._decode_bound, self._decode_state = True, entry_point(hil.decode_state, args)
         if code:
             return self._not_a_sample(code, data, v, now)
         return self._on_sample(time_usec, v, now)
@@ -254,7 +258,10 @@ class AutopilotCore:
     def _receive_sensors(self, data: bytes, now: float | None) -> bytes | None:
         """Sensors mode: a HIL_SENSOR is a sample (answered, as a state is); a HIL_GPS goes
         into the INS unanswered; a reset bit after the first sample re-initialises."""
-        code, msgid, time_usec, v = self._decode_sensor(data, self.sim_sysid, self.sim_compid, self.signed)
+        args = (data, self.sim_sysid, self.sim_compid, self.signed)
+        code, msgid, time_usec, v = self._decode_sensor(*args)
+        if not self._decode_bound:
+            self._decode_bound, self._decode_sensor = True, entry_point(hil.decode_sensor_frame, args)
         if code:
             return self._not_a_sample(code, data, v, now)
         if msgid == hil.HIL_GPS.msgid:
@@ -414,19 +421,16 @@ class AutopilotCore:
         else:                    # the first step of these kernels: bound once it has run
             step = kernels.autopilot_sensor_step if self.sensors else kernels.autopilot_step
         if self.sensors:
-            res = step(
-                law.pc, est.s_ins, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s,
-                law.cmds, law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec,
-                self.seq, self._wire, pred.ring, pred.pos, pred.n_pred, fade_w, fs.fade_from, held)
+            args = (law.pc, est.s_ins, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s,
+                    law.cmds, law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec,
+                    self.seq, self._wire, pred.ring, pred.pos, pred.n_pred, fade_w, fs.fade_from, held)
         else:
-            res = step(
-                law.pc, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s, law.cmds,
-                law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec, self.seq,
-                self._wire, pred.ring, pred.pos, pred.n_pred, fade_w, fs.fade_from, held)
+            args = (law.pc, est.s_est, law.s_ctrl, v, time_usec * 1e-6 + pred.delay_s, law.cmds,
+                    law.h0, h_override, law.u_fixed, self.cmap, self.period_s, self._buf, time_usec, self.seq,
+                    self._wire, pred.ring, pred.pos, pred.n_pred, fade_w, fs.fade_from, held)
+        res = step(*args)
         if hot is None or hot[0] is not kernels:
-            self._hot = (kernels, entry_point(step))
-            self._decode_state = entry_point(hil.decode_state)
-            self._decode_sensor = entry_point(hil.decode_sensor_frame)
+            self._hot = (kernels, entry_point(step, args))
         if pred.lead_pending and not res[2]:
             reference_lead(law.pc[O_REFZ:O_REFZ + 6], law.s_ctrl, pred.lead_pending)
             pred.lead_pending = 0

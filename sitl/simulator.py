@@ -258,9 +258,10 @@ class SimulatorCore:
         self.autopilot_compid, self.signed, self.lockstep = autopilot_compid, signed, lockstep
         self.k = 0
         self.seq = 0
-        # the hot kernels, through numba's dispatcher until the first step has typed them
+        # the hot kernels, through numba's dispatcher until their first call has typed them
         # (then their entry points: sitl.kernel_entry)
-        self._decode, self._take_and_fly, self._hot = hil.decode_controls, sim_take_and_fly, False
+        self._decode, self._take_and_fly = hil.decode_controls, sim_take_and_fly
+        self._decode_bound = self._fly_bound = False
         self.u = np.array([0.0, sc.delta2_rad, sc.delta3_rad, sc.throttle])
         self.store = hc.RowStore(self.steps, hc.N_SIM)   # rows committed as written, given back once streamed
         self.history = self.store.rows
@@ -432,7 +433,10 @@ class SimulatorCore:
         replayed one is STALE_TIME, except another copy of the reply last taken (the answer to
         a re-sent state), which is counted in ``duplicates``.
         """
-        code, time_usec, controls = self._decode(data, self.autopilot_sysid, self.autopilot_compid, self.signed)
+        args = (data, self.autopilot_sysid, self.autopilot_compid, self.signed)
+        code, time_usec, controls = self._decode(*args)
+        if not self._decode_bound:
+            self._decode_bound, self._decode = True, entry_point(hil.decode_controls, args)
         if code:
             data = hil.without_signature(data) if self.signed else data   # the cold paths parse it unsigned
             if code == hil.C_UNKNOWN_MSG and self.failures is not None:
@@ -470,9 +474,11 @@ class SimulatorCore:
                 su.last_gps)
             self._stepped_sensors(n, n_gps, bad)
         elif self.lockstep:
-            n, bad = self._take_and_fly(self.x, self.u, controls, self.cmap, self.p, self.w, self.pn,
-                                      self.geo, self.period_us, self.h_max_s, self.history[self.k],
-                                      self._buf, self._ids)
+            args = (self.x, self.u, controls, self.cmap, self.p, self.w, self.pn, self.geo, self.period_us,
+                    self.h_max_s, self.history[self.k], self._buf, self._ids)
+            n, bad = self._take_and_fly(*args)
+            if not self._fly_bound:
+                self._fly_bound, self._take_and_fly = True, entry_point(sim_take_and_fly, args)
             self._stepped(n, bad)
         elif self.queue is not None and self.queue.flown_us >= 0:
             self.queue.push(time_usec, controls)   # flies at its slot (advance_holding)
@@ -567,9 +573,6 @@ class SimulatorCore:
         self.seq += 1
         if bad:
             self.diverged = True
-        if not self._hot:      # both kernels have run with this flight's argument types
-            self._hot = True
-            self._decode, self._take_and_fly = entry_point(hil.decode_controls), entry_point(sim_take_and_fly)
 
     def _fly_failing(self, z: np.ndarray, zg: np.ndarray, due: bool, fields: int) -> bool:
         """Sensors mode, a failure in force at the next step: the period flown by the same
