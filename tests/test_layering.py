@@ -12,7 +12,8 @@ The rules:
   ``sitl`` module imports no ``autopilot`` module;
 * the autopilot imports from ``sitl`` only the link (``sitl.link``), the parameter blocks
   (``sitl.parameters``), the aircraft's nominal model (``sitl.aircraft``) and the scenario's
-  schedule (``sitl.scenario``), and ``sitl.numba_cache``, which every package runs first;
+  schedule (``sitl.scenario``), ``sitl.numba_cache``, which every package runs first, and
+  ``sitl.kernel_entry``, how both cores call their compiled kernels past numba's dispatcher;
 * a shell (the I/O wrapper of a core: :data:`SHELLS`) imports neither ``scripts``, the
   harness, nor another shell; of ``telemetry`` only the writers (tlog, journal, run
   directory), which is how a process records what it does;
@@ -51,7 +52,8 @@ SHELL_SHARED = ("sitl.shell", "sitl.reconnect")
 LINK_IO = ("sitl.link.endpoints", "sitl.link.serial_link", "sitl.link.tcp_link", "sitl.link.wait",
            "sitl.link.deadline")
 #: What the autopilot may import from sitl (the module docstring).
-AUTOPILOT_FROM_SITL = ("sitl.link", "sitl.parameters", "sitl.aircraft", "sitl.scenario", "sitl.numba_cache")
+AUTOPILOT_FROM_SITL = ("sitl.link", "sitl.parameters", "sitl.aircraft", "sitl.scenario", "sitl.numba_cache",
+                       "sitl.kernel_entry")
 #: The telemetry a shell may import: its writers.
 TELEMETRY_WRITERS = ("telemetry.tlog", "telemetry.journal", "telemetry.rundir")
 SHARED_CLI = ("scripts", "scripts.common")     # the package and the shared module
