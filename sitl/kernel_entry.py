@@ -9,7 +9,10 @@ dispatcher itself calls): the same machine code on the same arguments, bit-ident
 the typing. The cores bind it after the first call of each hot kernel; the arguments of
 those calls are the cores' own arrays and numbers and the datagram's bytes, whose types do
 not change during a flight (a buffer of another kind, a ``bytearray``, is read as the bytes
-are). Measured (issue 20): the in-memory lockstep step of both cores 25.9 → 23.5 µs; in a
+are). An argument of another type is converted as numba unboxes it, where the dispatcher would
+have compiled another version: exact for an integer where a float was typed, truncated for a
+float where an integer was, which no hot call passes (their integers are counters, ids and
+times in µs, always ``int``). Measured (issue 20): the in-memory lockstep step of both cores 25.9 → 23.5 µs; in a
 two-process flight switching between the two every 500 steps, the step's median 4 µs shorter
 (3 flights).
 """
