@@ -42,3 +42,18 @@ def took(sim, data: bytes, now: float | None = None) -> bool:
     n = sim.replies
     sim.receive(data, now)
     return sim.replies == n + 1
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``-n 2 --dist loadfile``: whole modules per worker, so a module's
+    fixtures are set up once), hand out the modules with the most end-to-end runs first, so
+    the long ones do not end up alone at the tail; within a module, the order is kept."""
+    if not hasattr(config, "workerinput"):
+        return
+    e2e: dict[str, int] = {}
+    first: dict[str, int] = {}
+    for i, item in enumerate(items):
+        path = item.nodeid.split("::", 1)[0]
+        first.setdefault(path, i)
+        e2e[path] = e2e.get(path, 0) + (item.get_closest_marker("e2e") is not None)
+    items.sort(key=lambda it: (-e2e[p := it.nodeid.split("::", 1)[0]], first[p]))
