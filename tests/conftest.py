@@ -45,9 +45,9 @@ def took(sim, data: bytes, now: float | None = None) -> bool:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (``-n 2 --dist loadfile``: whole modules per worker, so a module's
-    fixtures are set up once), hand out the modules with the most end-to-end runs first, so
-    the long ones do not end up alone at the tail; within a module, the order is kept."""
+    """Under a pytest-xdist worker (``addopts`` in pyproject.toml: whole modules per worker),
+    hand out the modules with the most end-to-end runs first, so the long ones do not end up
+    alone at the tail; within a module, the order is kept."""
     if not hasattr(config, "workerinput"):
         return
     e2e: dict[str, int] = {}
