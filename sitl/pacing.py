@@ -117,14 +117,16 @@ class Pacer:
         return int(round((self.k0 * self.period_s + (now - self.t0) * self.pacing.speed) * 1e9))
 
     def report(self) -> dict:
-        """Real time: slips, catch-up, skipped states and tick lateness percentiles [ms]."""
+        """Real time: slips, catch-up, skipped states and tick lateness [ms]: percentiles, max and
+        the last tick's (``last``: the flight's drift from the wall clock at its end is the time
+        slipped plus this, nothing else; how late the last tick ran is the machine's, not the clock's)."""
         r = {"speed": self.pacing.speed, "slips": self.slips, "states_skipped": self.states_skipped,
              "catchup_ticks": self.catchup_ticks, "max_catchup_s": self.pacing.max_catchup_s,
              "slipped_ms": self.slipped_s * 1e3}
         if self.lateness_s:
             lat = np.array(self.lateness_s) * 1e3
             r["lateness_ms"] = ({f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99, 99.9)}
-                                | {"max": float(lat.max())})
+                                | {"max": float(lat.max()), "last": float(lat[-1])})
         return r
 
 

@@ -161,14 +161,20 @@ def test_real_time_clock_catches_up_after_a_stall_and_re_bases_after_a_long_one(
     port = launcher.free_udp_port()
     ap = subprocess.Popen(cli("autopilot", "--hil", f"udpin:127.0.0.1:{port}", "--duration", "4",
                               "--scenario", str(calm), "--no-lockstep-flag", "--no-gcs"),
-                          stderr=subprocess.DEVNULL, env=env)
+                          stderr=subprocess.PIPE, text=True, env=env)
     procs.append(ap)
+    # the simulator starts once the autopilot has warmed up (its link line comes after): from a
+    # cold kernel cache the autopilot compiles for tens of seconds, and the stall below must
+    # fall in the flight, not in the simulator's wait for its first reply
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and ap.poll() is None and "HIL link" not in ap.stderr.readline():
+        pass
     sim = subprocess.Popen(cli("sim", "--hil", f"udpout:127.0.0.1:{port}", "--duration", "4", "--real-time",
                                "--scenario", str(calm), "--max-catchup", "0.5", "--out", str(tmp_path)),
                            stderr=subprocess.PIPE, text=True, env=env)
     procs.append(sim)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and "real time" not in sim.stderr.readline():
+    # its link line, printed once it has compiled (the compile note also says "real time")
+    while time.monotonic() < deadline and sim.poll() is None and "HIL link" not in sim.stderr.readline():
         pass
     time.sleep(2.0)                       # start-up done, the clock is running
     sim.send_signal(signal.SIGSTOP)
@@ -178,12 +184,18 @@ def test_real_time_clock_catches_up_after_a_stall_and_re_bases_after_a_long_one(
     assert sim.returncode == 0, err
     rep = json.loads((tmp_path / "sim_report.json").read_text())
     assert rep["steps"] == 4000 and rep["slips"] == slips
+    # the clock loses nothing but the slips: its drift at the end is the time slipped plus how
+    # late the last tick ran (the machine's scheduling, which a busy machine makes tens of ms:
+    # under three test workers it was 27 ms), and that last tick was not itself a slip
+    clock = {k: rep[k] for k in ("drift_ms", "slipped_ms", "slips", "catchup_ticks", "lateness_ms")}
+    last_ms = rep["lateness_ms"]["last"]
+    assert 0.0 <= last_ms < 500.0, clock                          # --max-catchup 0.5
+    assert rep["drift_ms"] == pytest.approx(rep["slipped_ms"] + last_ms, abs=3), clock
     if slips:
-        assert rep["slipped_ms"] == pytest.approx(stall_s * 1e3, abs=150)
-        assert rep["drift_ms"] == pytest.approx(rep["slipped_ms"], abs=10)
+        assert rep["slipped_ms"] == pytest.approx(stall_s * 1e3, abs=150), clock
     else:
-        assert rep["catchup_ticks"] >= 0.8 * stall_s * 1000      # the missed ticks, flown late
-        assert abs(rep["drift_ms"]) < 10
+        assert rep["catchup_ticks"] >= 0.8 * stall_s * 1000, clock   # the missed ticks, flown late
+        assert rep["slipped_ms"] == 0.0, clock
 
 
 class FakeAutopilot:
