@@ -3,8 +3,11 @@ arithmetic, a real pseudo-terminal as the device, refusals with exit status 2, a
 processes flying over a pty pair (``fly --link pty``; those are marked e2e)."""
 
 import dataclasses
+import fcntl
 import os
+import struct
 import subprocess
+import termios
 import time
 import tty
 
@@ -124,6 +127,10 @@ def test_serial_link_gives_whole_frames_from_split_and_glued_reads(pty_pair):
                 got.append(link.recvfrom(2048))
             except BlockingIOError:
                 time.sleep(0.01)
+        if len(got) < len(frames):      # say where the bytes are: read and unparsed, or still in the kernel
+            waiting = struct.unpack("i", fcntl.ioctl(link.fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+            pytest.fail(f"{len(got)} of {len(frames)} frames in 5 s: the link read {link.rx_bytes} of "
+                        f"{len(stream)} bytes, {waiting} still in the kernel, parser {link.parser.counters()}")
         assert [f for f, _ in got] == frames
         assert {a for _, a in got} == {(path, 921600)}
         assert not link.pending
