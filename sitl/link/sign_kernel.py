@@ -1,0 +1,220 @@
+"""The MAVLink 2 signature inside the compiled kernels: SHA-256(key ‖ frame)[:6] (sans-IO).
+
+:func:`seal_into` fills the 13-byte block of a frame the compiled encoders framed signed
+(:func:`sitl.link.codec._finish_frame` leaves it zeroed) in the same compiled call that
+framed it: link id, timestamp max(last + 1, clock) and the signature, the block
+:meth:`sitl.link.signing.Signing.fill_signature` writes, byte for byte. The key and the
+stamps are a core's ``SIG_WORDS`` int64 words (:func:`sig_words`), the last ones of the array
+its step kernel already takes; a link id below 0 means no key: the block stays zeroed for
+the link guard to fill in Python.
+
+SHA-256 here is the x86 SHA extensions' (``llvm.x86.sha256rnds2``/``msg1``/``msg2``, Intel's
+instruction sequence) where the CPU has them (``HAS_SHA_NI``, from LLVM's host features;
+numba's cache keys kernels on the CPU's features, so a cache is never loaded on a CPU it does
+not fit), else FIPS 180-4's loop compiled plainly. Both equal hashlib's
+(tests/test_sign_kernel.py).
+
+Why (issue 20 item 1, signed within 1.1x of unsigned): in a lockstep flight the four signature
+operations of a step cost 36 us of a 68 us unsigned step; 20 us the SHA-256 calls from Python
+and 16 us the Python around them (session 14's note). In a kernel a signature of a 2-block
+frame costs 0.24 us (SHA-NI; 0.97 us the plain loop).
+"""
+
+from __future__ import annotations
+
+import llvmlite.binding as _llvm
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from sitl.link.framing import SIGNATURE_LEN
+
+# FIPS 180-4 4.2.2 and 5.3.3
+K = [0x428a2f98, 0x71374491, 0xb5c0fbcf, 0xe9b5dba5, 0x3956c25b, 0x59f111f1, 0x923f82a4, 0xab1c5ed5,
+     0xd807aa98, 0x12835b01, 0x243185be, 0x550c7dc3, 0x72be5d74, 0x80deb1fe, 0x9bdc06a7, 0xc19bf174,
+     0xe49b69c1, 0xefbe4786, 0x0fc19dc6, 0x240ca1cc, 0x2de92c6f, 0x4a7484aa, 0x5cb0a9dc, 0x76f988da,
+     0x983e5152, 0xa831c66d, 0xb00327c8, 0xbf597fc7, 0xc6e00bf3, 0xd5a79147, 0x06ca6351, 0x14292967,
+     0x27b70a85, 0x2e1b2138, 0x4d2c6dfc, 0x53380d13, 0x650a7354, 0x766a0abb, 0x81c2c92e, 0x92722c85,
+     0xa2bfe8a1, 0xa81a664b, 0xc24b8b70, 0xc76c51a3, 0xd192e819, 0xd6990624, 0xf40e3585, 0x106aa070,
+     0x19a4c116, 0x1e376c08, 0x2748774c, 0x34b0bcb5, 0x391c0cb3, 0x4ed8aa4a, 0x5b9cca4f, 0x682e6ff3,
+     0x748f82ee, 0x78a5636f, 0x84c87814, 0x8cc70208, 0x90befffa, 0xa4506ceb, 0xbef9a3f7, 0xc67178f2]
+K_ARR = np.array(K, np.uint32)
+H0 = np.array([0x6a09e667, 0xbb67ae85, 0x3c6ef372, 0xa54ff53a, 0x510e527f, 0x9b05688c, 0x1f83d9ab, 0x5be0cd19],
+              np.uint32)
+HAS_SHA_NI = bool(_llvm.get_host_cpu_features().get("sha", False))
+
+#: The signing words at the end of a core's int64 array: link id (< 0: no key here), the
+#: clock [10 µs ticks, set by the shell before each call], the last timestamp stamped, the
+#: key as four little-endian words.
+SIG_LINK, SIG_CLOCK, SIG_LAST, SIG_KEY = 0, 1, 2, 3
+SIG_WORDS = 7
+
+
+def sig_words(key: bytes | None, link_id: int = 0) -> np.ndarray:
+    """The ``SIG_WORDS`` words for ``key`` (None: none, the guard fills the block)."""
+    w = np.zeros(SIG_WORDS, np.int64)
+    w[SIG_LINK], w[SIG_LAST] = (-1, -1) if key is None else (link_id & 0xFF, -1)
+    if key is not None:
+        w[SIG_KEY:] = np.frombuffer(bytes(key), np.int64)
+    return w
+
+
+I32 = ir.IntType(32)
+V4 = ir.VectorType(I32, 4)
+
+
+def I32C(v):
+    return ir.Constant(I32, v)
+
+def _vec(vals):
+    return ir.Constant(V4, [ir.Constant(I32, v) for v in vals])
+
+def _shuf(builder, a, b, idx):
+    return builder.shuffle_vector(a, b, ir.Constant(ir.VectorType(I32, 4), [ir.Constant(I32, i) for i in idx]))
+
+def _shuffle_epi32(builder, x, imm):
+    return _shuf(builder, x, x, [(imm >> (2 * i)) & 3 for i in range(4)])
+
+def _alignr(builder, a, b, nbytes):      # _mm_alignr_epi8(a, b, n): (b ‖ a) >> n bytes
+    s = nbytes // 4
+    return _shuf(builder, b, a, [s + i for i in range(4)])
+
+@intrinsic
+def _compress_ni(typingctx, state, buf, off):
+    """state (uint32[8], in place) ← one SHA-256 block compression of buf[off:off+64], with
+    the SHA extensions (Intel's sequence: state as ABEF/CDGH, four rounds per group)."""
+    sig = types.void(state, buf, off)
+
+    def codegen(context, builder, signature, args):
+        st_arr, bf_arr, offv = args
+        st = cgutils.create_struct_proxy(signature.args[0])(context, builder, value=st_arr).data
+        bf = cgutils.create_struct_proxy(signature.args[1])(context, builder, value=bf_arr).data
+        mod = builder.module
+        rnds2 = cgutils.get_or_insert_function(mod, ir.FunctionType(V4, [V4, V4, V4]), "llvm.x86.sha256rnds2")
+        msg1 = cgutils.get_or_insert_function(mod, ir.FunctionType(V4, [V4, V4]), "llvm.x86.sha256msg1")
+        msg2 = cgutils.get_or_insert_function(mod, ir.FunctionType(V4, [V4, V4]), "llvm.x86.sha256msg2")
+        bswap = cgutils.get_or_insert_function(mod, ir.FunctionType(V4, [V4]), "llvm.bswap.v4i32")
+        vp = V4.as_pointer()
+        sp = builder.bitcast(st, vp)
+        lo = builder.load(sp, align=4)
+        hi = builder.load(builder.gep(sp, [I32C(1)]), align=4)
+        tmp = _shuffle_epi32(builder, lo, 0xB1)            # CDAB
+        hi = _shuffle_epi32(builder, hi, 0x1B)             # EFGH
+        s0 = _alignr(builder, tmp, hi, 8)                  # ABEF
+        s1 = _shuf(builder, hi, tmp, [0, 1, 6, 7])         # CDGH (blend 0xF0)
+        abef, cdgh = s0, s1
+        base = builder.gep(bf, [offv])
+        w = []
+        for g in range(16):
+            if g < 4:
+                p = builder.bitcast(builder.gep(base, [ir.Constant(ir.IntType(64), 16 * g)]), vp)
+                wg = builder.call(bswap, [builder.load(p, align=1)])
+            else:
+                t = builder.call(msg1, [w[g - 4], w[g - 3]])
+                t = builder.add(t, _alignr(builder, w[g - 1], w[g - 2], 4))
+                wg = builder.call(msg2, [t, w[g - 1]])
+            w.append(wg)
+            m = builder.add(wg, _vec(K[4 * g:4 * g + 4]))
+            s1 = builder.call(rnds2, [s1, s0, m])
+            m = _shuffle_epi32(builder, m, 0x0E)
+            s0 = builder.call(rnds2, [s0, s1, m])
+        s0 = builder.add(s0, abef)
+        s1 = builder.add(s1, cdgh)
+        tmp = _shuffle_epi32(builder, s0, 0x1B)            # FEBA
+        s1 = _shuffle_epi32(builder, s1, 0xB1)             # DCHG
+        lo = _shuf(builder, tmp, s1, [0, 1, 6, 7])         # DCBA
+        hi = _alignr(builder, s1, tmp, 8)                  # HGFE
+        builder.store(lo, sp, align=4)
+        builder.store(hi, builder.gep(sp, [I32C(1)]), align=4)
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@njit(inline="always")
+def _rotr(x, n):
+    return np.uint32(((x >> np.uint32(n)) | (x << np.uint32(32 - n))) & np.uint32(0xFFFFFFFF))
+
+@njit(cache=True)
+def _compress_portable(h, blk, off):
+    """h (uint32[8], in place) ← one block compression of blk[off:off+64] (FIPS 180-4 6.2.2)."""
+    w = np.empty(64, np.uint32)
+    for t in range(16):
+        j = off + 4 * t
+        w[t] = ((np.uint32(blk[j]) << np.uint32(24)) | (np.uint32(blk[j + 1]) << np.uint32(16))
+                | (np.uint32(blk[j + 2]) << np.uint32(8)) | np.uint32(blk[j + 3]))
+    for t in range(16, 64):
+        x = w[t - 15]
+        y = w[t - 2]
+        s0 = _rotr(x, 7) ^ _rotr(x, 18) ^ (x >> np.uint32(3))
+        s1 = _rotr(y, 17) ^ _rotr(y, 19) ^ (y >> np.uint32(10))
+        w[t] = np.uint32((w[t-16] + s0 + w[t-7] + s1) & 0xFFFFFFFF)
+    a, b, c, d, e, f, g, hh = h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]
+    for t in range(64):
+        S1 = _rotr(e, 6) ^ _rotr(e, 11) ^ _rotr(e, 25)
+        ch = np.uint32((e & f) ^ (~e & g) & 0xFFFFFFFF)
+        t1 = np.uint32((hh + S1 + ch + K_ARR[t] + w[t]) & 0xFFFFFFFF)
+        S0 = _rotr(a, 2) ^ _rotr(a, 13) ^ _rotr(a, 22)
+        mj = (a & b) ^ (a & c) ^ (b & c)
+        t2 = np.uint32((S0 + mj) & 0xFFFFFFFF)
+        hh, g, f, e = g, f, e, np.uint32((d + t1) & 0xFFFFFFFF)
+        d, c, b, a = c, b, a, np.uint32((t1 + t2) & 0xFFFFFFFF)
+    h[0] += a
+    h[1] += b
+    h[2] += c
+    h[3] += d
+    h[4] += e
+    h[5] += f
+    h[6] += g
+    h[7] += hh
+
+
+
+_compress_block = _compress_ni if HAS_SHA_NI else _compress_portable
+
+
+@njit(cache=True)
+def signature_into(key, frame, n, out, at):
+    """out[at:at+6] = SHA-256(key ‖ frame[:n])[:6] (the MAVLink 2 signature)."""
+    total = key.size + n
+    nblk = (total + 9 + 63) // 64
+    blk = np.zeros(nblk * 64, np.uint8)
+    blk[:key.size] = key
+    blk[key.size:total] = frame[:n]
+    blk[total] = 0x80
+    bits = total * 8
+    for i in range(8):
+        blk[nblk * 64 - 1 - i] = (bits >> (8 * i)) & 0xFF
+    h = H0.copy()
+    for b in range(nblk):
+        _compress_block(h, blk, b * 64)
+    for i in range(6):
+        out[at + i] = (h[i // 4] >> np.uint32(24 - 8 * (i % 4))) & np.uint32(0xFF)
+
+
+@njit(cache=True)
+def seal_into(buf, n, words):
+    """Fill the zeroed signature block ending ``buf[:n]`` (a frame framed signed) with the key
+    in the last SIG_WORDS of ``words``; returns the timestamp stamped, or -1 (no key: the
+    block stays zeroed)."""
+    sig = words[words.size - SIG_WORDS:]
+    link = sig[SIG_LINK]
+    if link < 0:
+        return -1
+    ts = max(sig[SIG_LAST] + 1, sig[SIG_CLOCK])
+    sig[SIG_LAST] = ts
+    at = n - SIGNATURE_LEN
+    buf[at] = link
+    for i in range(6):
+        buf[at + 1 + i] = (ts >> (8 * i)) & 0xFF
+    key = np.empty(32, np.uint8)
+    for i in range(4):
+        w = sig[SIG_KEY + i]
+        for j in range(8):
+            key[8 * i + j] = (w >> (8 * j)) & 0xFF
+    signature_into(key, buf, n - 6, buf, n - 6)
+    return ts
+
+
+__all__ = ["HAS_SHA_NI", "SIG_WORDS", "seal_into", "sig_words", "signature_into"]

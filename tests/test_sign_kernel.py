@@ -1,0 +1,57 @@
+"""The compiled MAVLink 2 signature (sitl/link/sign_kernel.py) equals hashlib's and Signing's."""
+import hashlib
+import os
+
+import numpy as np
+import pytest
+
+from sitl.link import sign_kernel
+from sitl.link.sign_kernel import signature_into
+
+
+@pytest.mark.parametrize("n", list(range(0, 140)) + [1000])
+def test_the_compiled_signature_is_sha256s(n):
+    key = os.urandom(32)
+    msg = os.urandom(n)
+    k, m = np.frombuffer(key, np.uint8), np.frombuffer(msg, np.uint8) if n else np.zeros(0, np.uint8)
+    want = hashlib.sha256(key + msg).digest()[:6]
+    out = np.zeros(8, np.uint8)
+    signature_into(k, m, n, out, 2)
+    assert out[2:].tobytes() == want
+
+
+@pytest.mark.parametrize("n", [0, 23, 24, 31, 32, 87, 88, 1000])
+def test_the_plain_loop_of_cpus_without_sha_extensions_is_sha256(n):
+    # run on every CPU (on one with SHA-NI the kernels use the extensions instead)
+    key, msg = os.urandom(32), os.urandom(n)
+    total = 32 + n
+    blk = np.frombuffer(key + msg + b"\x80" + bytes((55 - total) % 64) + (total * 8).to_bytes(8, "big"), np.uint8)
+    h = sign_kernel.H0.copy()
+    for off in range(0, blk.size, 64):
+        sign_kernel._compress_portable(h, blk, off)
+    assert h.astype(">u4").tobytes() == hashlib.sha256(key + msg).digest()
+
+
+def test_a_frame_sealed_in_a_kernel_is_the_frame_signing_fills_byte_for_byte():
+    from sitl.link import hil
+    from sitl.link.signing import Signing, Verdict
+
+    key = os.urandom(32)
+    room = hil.encode_hil_actuator_controls(123456, np.linspace(-1, 1, 16), 1, 1, 7, 1, 1)
+    room = hil.with_signed_flag(room) + bytes(13)
+    signing = Signing(key, unix_offset_s=1.7e9)
+    now = 5.0
+    want = signing.fill_signature(room, now, link_id=3)
+    words = np.concatenate([np.arange(5), sign_kernel.sig_words(key, 3)])
+    words[-sign_kernel.SIG_WORDS + 1] = signing.clock(now)       # SIG_CLOCK
+    buf = np.frombuffer(room, np.uint8).copy()
+    ts = sign_kernel.seal_into(buf, buf.size, words)
+    assert buf.tobytes() == want
+    assert ts == int.from_bytes(want[-12:-6], "little")
+    assert Signing(key, unix_offset_s=1.7e9).check(want, now) is Verdict.OK
+    # the next one is stamped later even when the clock has not moved (strictly increasing)
+    assert sign_kernel.seal_into(buf, buf.size, words) == ts + 1
+    # no key: the block stays zeroed, for the link guard
+    plain = np.frombuffer(room, np.uint8).copy()
+    assert sign_kernel.seal_into(plain, plain.size, sign_kernel.sig_words(None)) == -1
+    assert plain.tobytes() == room
