@@ -57,7 +57,7 @@ from autopilot.link_monitor import TIMESYNC_RATE_HZ, LinkMonitor
 from autopilot.predictor import RING, delay_margin_s, delay_periods
 from autopilot.sensor_health import SensorHealth
 from sitl.kernel_entry import entry_point
-from sitl.link import framing, hil
+from sitl.link import framing, hil, sign_kernel
 from sitl.scenario import Scenario, command_at
 
 #: Failsafe event lines kept for the shell between two :meth:`AutopilotCore.pop_events`.
@@ -119,7 +119,10 @@ class AutopilotCore:
         self.cmap = (channel_map or hil.ChannelMap()).to_array()
         self.sysid, self.compid, self.sim_sysid, self.sim_compid = sysid, compid, sim_sysid, sim_compid
         self.flags, self.signed = hil.FLAG_LOCKSTEP if lockstep else 0, signed
-        self._wire = np.array([hil.MODE_ARMED_HIL, self.flags, sysid, compid, hil.IFLAG_SIGNED * signed], np.int64)
+        # the reply's framing, then the signing words its kernel signs it with once the HIL
+        # link's guard has given them a key (signing_words; none: the guard fills the block)
+        self._wire = np.concatenate([np.array([hil.MODE_ARMED_HIL, self.flags, sysid, compid,
+                                               hil.IFLAG_SIGNED * signed], np.int64), sign_kernel.sig_words(None)])
         self._buf = np.empty(hil.FRAME_MAX, np.uint8)
         self._out: list[bytes] = []            # frames for the shell to send besides replies
         self.seq = 0
@@ -199,6 +202,11 @@ class AutopilotCore:
         """Fly to ``alt_m`` [m] from the next control step on, instead of the scenario's
         schedule (None: the schedule again); a ground station's altitude target."""
         self.law.h_cmd_override = alt_m
+
+    def signing_words(self) -> np.ndarray:
+        """The signing words (a view) the reply's kernel signs with: for
+        :meth:`sitl.link.hil_link.HilLinkGuard.attach_core` (a signed core only)."""
+        return self._wire[-sign_kernel.SIG_WORDS:]
 
     def supersedable_time(self, data: bytes) -> int | None:
         """The time_usec of ``data`` if it is a sample a newer one of the same wake-up may

@@ -38,6 +38,7 @@ from autopilot.estimator import P_G
 from autopilot.law import N_REF, R_INIT
 from sitl.aircraft import P_V
 from sitl.link import hil
+from sitl.link.sign_kernel import seal_into
 from sitl.scenario import command_at
 
 # ---- law binding: kernels_for() rewrites these lines for each law --------------------------
@@ -99,7 +100,8 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
     """One control step from HIL_STATE wire fields ``v`` (float64[16], wire order) to the
     framed reply, in one compiled call (the hot path): :func:`sitl.hil.wire_to_measurement`,
     :func:`command_at` (``h_cmd_override`` NaN: the schedule), :func:`guarded_compute` and
-    :func:`sitl.hil.controls_frame_into` (``wire`` = [mode, flags, sysid, compid, incompat]).
+    :func:`sitl.hil.controls_frame_into` (``wire`` = [mode, flags, sysid, compid, incompat] and
+    the signing words :func:`sitl.link.sign_kernel.seal_into` signs the reply with).
     ``t`` [s] is the time the command schedule is read at (the state's time plus the
     predicted horizon). The reply carries :func:`autopilot.control_step.sent_controls`
     (``fade_w``, ``fade_from``, ``held_rad``: the failsafe's hold and fade, and the elevator a
@@ -119,6 +121,8 @@ def autopilot_step(pc: np.ndarray, s_est: np.ndarray, s_ctrl: np.ndarray, v: np.
     s_ctrl[:] = s_c
     controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
     n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3], wire[4])
+    if wire[4] & hil.IFLAG_SIGNED:
+        seal_into(buf, n, wire)      # signed here if the link gave the core its key (sign_kernel)
     return out, n, fault
 
 
@@ -145,6 +149,8 @@ def autopilot_sensor_step(pc: np.ndarray, s_ins: np.ndarray, s_est: np.ndarray, 
     s_ctrl[:] = s_c
     controls = sent_controls(out, controls, fault, fade_w, fade_from, held_rad, u_fixed, cmap)
     n = hil.controls_frame_into(buf, time_usec, controls, wire[0], wire[1], seq, wire[2], wire[3], wire[4])
+    if wire[4] & hil.IFLAG_SIGNED:
+        seal_into(buf, n, wire)      # signed here if the link gave the core its key (sign_kernel)
     return out, n, fault
 
 

@@ -160,8 +160,13 @@ def run_cli(args) -> int:
                      f"{r['signed']['rtf']:.1f} ({r['signed']['us_per_step']:.1f} µs/step) vs unsigned RTF "
                      f"{r['unsigned']['rtf']:.1f} ({r['unsigned']['us_per_step']:.1f} µs/step), signed/unsigned "
                      f"wall {r['signed_over_unsigned_wall']:.3f}")
-        lines.append(f"  per frame [µs]: seal {r['seal_us_per_frame']:.2f}, accept signed "
-                     f"{r['accept_signed_us_per_frame']:.2f} (unsigned {r['accept_unsigned_us_per_frame']:.2f}); "
+        lines.append(f"  per frame [µs]: signed in the step kernel {r['kernel_seal_us_per_frame']:.2f} "
+                     f"(through a dispatcher; SHA-NI {r['sha_ni']}), "
+                     f"passed by the guard {r['guard_seal_us_per_frame']:.2f}, "
+                     f"filled by the guard when sent again {r['fill_us_per_frame']:.2f}; accept signed "
+                     f"{r['accept_signed_us_per_frame']:.2f} (checked in Python "
+                     f"{r['accept_signed_python_us_per_frame']:.2f}; "
+                     f"unsigned {r['accept_unsigned_us_per_frame']:.2f}); "
                      f"added per step (2 frames) {r['added_us_per_step']:.2f}")
     if "transport" in what:
         r = res["transport"] = bench_transport(min(sc.steps, 20000), args.repeat, placements)

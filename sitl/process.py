@@ -552,6 +552,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if signed else None, link_id=hil.SIM_COMPID,
                          rebind_after_s=REBIND_AFTER_S, signed_core=signed)
+    guard.attach_core(core.signing_words())   # signed: the state's kernel signs it
     shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
                            guard=guard, local_port=local_port, peer_timeout_s=peer_timeout_s, wait=Wait(wait))
     shell.sock, shell.sched = link, sched

@@ -28,8 +28,9 @@ from sitl import history as hc
 from sitl import sensors
 from sitl.aircraft import MU, P_V, THETA, TRACK, U_DELTA2, U_DELTA3, H, Q
 from sitl.kernel_entry import entry_point
-from sitl.link import hil
+from sitl.link import hil, sign_kernel
 from sitl.link.failure_command import decode_inject
+from sitl.link.sign_kernel import seal_into
 from sitl.loop_delay import ControlQueue, control_age_report
 from sitl.pacing import Pacer, Pacing
 from sitl.peer_gaps import PeerGaps
@@ -122,7 +123,8 @@ def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nda
     """One period flown and the next HIL_STATE framed, in one compiled call (the hot path).
 
     :func:`sim_advance` from (t, x) with ``u`` held, then :func:`sim_sense` at t + T framed
-    with sequence number k + 1 (``ids`` = [t / T, sysid, compid]) into ``buf``. The history
+    with sequence number k + 1 (``ids`` = [t / T, sysid, compid, incompat] and the signing
+    words :func:`sitl.link.sign_kernel.seal_into` signs it with) into ``buf``. The history
     row, the new state and the frame are written into ``row``, ``x`` and ``buf`` in place:
     output arguments, against the house style, because boxing fresh arrays per step costs
     more than the plant itself here (measured, sitl/flight/bench.py). Returns (frame length,
@@ -130,7 +132,10 @@ def sim_period(t_us: int, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.nda
     """
     bad = _fly_period(t_us, x, u, p, w, pn, period_us, h_max, row)
     fields = sim_sense(t_us + period_us, x, u, p, w, pn, geo)
-    return hil.state_frame_into(buf, fields, ids[0] + 1, ids[1], ids[2], ids[3]), bad
+    n = hil.state_frame_into(buf, fields, ids[0] + 1, ids[1], ids[2], ids[3])
+    if ids[3] & hil.IFLAG_SIGNED:
+        seal_into(buf, n, ids)       # signed here if the link gave the core its key (sign_kernel)
+    return n, bad
 
 
 @njit(cache=True, error_model="numpy")
@@ -276,8 +281,11 @@ class SimulatorCore:
         self._taken_us = -1      # time_usec of the last actuator taken
         self._frame: bytes | None = None    # HIL_STATE of the current step, once framed
         self._buf = np.empty(hil.FRAME_MAX, np.uint8)   # the compiled step frames into it
-        # [k, sysid, compid, incompat flags framed: signed, a zeroed signature block the guard fills]
-        self._ids = np.array([0, sysid, compid, hil.IFLAG_SIGNED if signed else 0], dtype=np.int64)
+        # [k, sysid, compid, incompat flags: signed, framed with a zeroed signature block], then
+        # the signing words the state's kernel signs it with once the HIL link's guard has given
+        # them a key (signing_words; none: the guard fills the block)
+        self._ids = np.concatenate([np.array([0, sysid, compid, hil.IFLAG_SIGNED if signed else 0], dtype=np.int64),
+                                    sign_kernel.sig_words(None)])
         self.timesync_answered = 0   # TIMESYNC requests answered
         self._outbox: list[bytes] = []   # TIMESYNC answers the shell has not sent yet
         self._send_due = False           # the current step's frames are to be sent (drained)
@@ -386,6 +394,11 @@ class SimulatorCore:
             p.states_skipped += 1
         else:
             self._send_due = True
+
+    def signing_words(self) -> np.ndarray:
+        """The signing words (a view) the state's kernel signs with: for
+        :meth:`sitl.link.hil_link.HilLinkGuard.attach_core` (a signed core only)."""
+        return self._ids[-sign_kernel.SIG_WORDS:]
 
     def datagrams_to_send(self) -> list[bytes]:
         """What the shell sends now, oldest first: TIMESYNC answers due, then the current

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mav
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from sitl import scenario
-from sitl.link import hil
+from sitl.link import hil, sign_kernel
 from sitl.link.hil_link import HilLinkGuard, LinkDrop
 from sitl.link.signing import Signing
 from sitl.simulator import SimulatorCore
@@ -173,3 +173,79 @@ def test_sealed_actuator_frames_are_what_pymavlink_verifies():
         assert msg is not None and msg.get_type() == "HIL_ACTUATOR_CONTROLS" and msg.get_signed()
         assert list(msg.controls[:2]) == [0.25, -0.5]
     assert parser.signing.goodsig_count == 3 and parser.signing.badsig_count == 0
+
+
+def test_signed_cores_sign_in_their_kernels_and_fly_as_unsigned_ones_bit_for_bit():
+    # the processes' wiring: signed cores attached to their guards; their step kernels sign what
+    # they frame, the guards pass those on and fill anything else (a repeated reply, the first
+    # state framed in Python) on the same stamp counter: every frame verifies and none is a replay
+    sc = dataclasses.replace(scenario.load(), duration_s=0.5)
+    sim0, ap0, _, _ = fly_through_guards(sc, None, spoof=False)
+    sim = SimulatorCore(sc, signed=True)
+    ap = AutopilotCore(ControllerParams(), sc, signed=True)
+    g_sim = HilLinkGuard(AP, Signing(KEY, unix_offset_s=OFFSET), 200, signed_core=True)
+    g_ap = HilLinkGuard(SIM, Signing(KEY, unix_offset_s=OFFSET), 1, signed_core=True)
+    g_sim.attach_core(sim.signing_words())
+    g_ap.attach_core(ap.signing_words())
+    now, repeats = 100.0, 0
+    while not sim.done:
+        now += 1e-4
+        state = g_ap.accept(g_sim.seal(sim.state_frame(), now), SIM, now)
+        reply = ap.receive(state, now)
+        if sim.k % 100 == 7:                 # a state re-sent: the same reply, sent again
+            again = g_ap.accept(g_sim.seal(sim.state_frame(), now), SIM, now)
+            assert ap.receive(again, now) == reply
+            assert g_sim.accept(g_ap.seal(reply, now), AP, now) is not None
+            repeats += 1
+        assert took(sim, g_sim.accept(g_ap.seal(reply, now), AP, now))
+    assert np.array_equal(sim.flown(), sim0) and np.array_equal(ap.history(), ap0)
+    assert g_sim.counts() == g_ap.counts() == {}
+    assert g_ap.kernel_sealed == sc.steps             # every reply but the repeats left as its kernel signed it
+    assert g_sim.kernel_sealed >= sc.steps - repeats - 1
+    # a frame the kernel signed verifies with pymavlink (an independent implementation)
+    m = mav.MAVLink(None)
+    m.signing.secret_key, m.signing.sign_outgoing = KEY, False
+    m.signing.allow_unsigned_callback = None
+    msg = m.parse_char(bytearray(g_ap.seal(ap.receive(g_ap.accept(g_sim.seal(sim.state_frame(), now), SIM, now),
+                                                      now), now)))
+    assert msg is not None and m.signing.goodsig_count == 1
+
+
+def test_an_attached_guard_verifies_in_its_kernel_with_signings_verdicts_frame_for_frame():
+    # one guard checks in Python (Signing.check), the other attached to a core: the stream it
+    # follows checked in one compiled call, any other stream in Python, which it then follows.
+    # The same frames in the same order get the same verdicts and counts, streams switching.
+    rng = np.random.default_rng(7)
+    frame = a_state()
+    senders = [guard(link_id=0), guard(link_id=9), guard(OTHER, link_id=0)]   # the last: wrong key
+    sent: list[bytes] = []
+    python = HilLinkGuard(SIM, Signing(KEY, unix_offset_s=OFFSET), 1, signed_core=True)
+    attached = HilLinkGuard(SIM, Signing(KEY, unix_offset_s=OFFSET), 1, signed_core=True)
+    words = np.zeros(3 + sign_kernel.SIG_WORDS, np.int64)
+    attached.attach_core(words[3:])
+    now = 100.0
+    for _ in range(600):
+        now += 0.001
+        pick = rng.integers(0, 10)
+        if pick < 5 or not sent:
+            data = senders[0].seal(frame, now)                  # the peer's stream, in order
+        elif pick == 5:
+            data = senders[1].seal(frame, now)                  # the peer on another link id
+        elif pick == 6:
+            data = senders[2].seal(frame, now)                  # forged
+        elif pick == 7:
+            data = sent[rng.integers(0, len(sent))]              # replayed
+        elif pick == 8:
+            altered = bytearray(senders[0].seal(frame, now))
+            altered[rng.integers(0, len(altered))] ^= 1 << rng.integers(0, 8)
+            data = bytes(altered)
+        else:
+            data = frame if rng.integers(0, 2) else guard(link_id=5).seal(frame, now - 120.0)   # unsigned, stale
+        sent.append(data)
+        want, got = python.accept(data, SIM, now), attached.accept(data, SIM, now)
+        assert got == want and attached.last_drop is python.last_drop
+        assert words[3 + sign_kernel.SIG_CLOCK] == python.signing.clock(now)     # for the kernel's stamps
+    assert attached.counts() == python.counts()
+    assert set(python.counts()) == {"replayed", "unsigned", "bad_signature", "stale_signature"}
+    # the kernel's check and Python's agree on a bytearray too (no compiled entry for it)
+    assert attached.accept(bytearray(senders[0].seal(frame, now + 1)), SIM, now + 1) is not None

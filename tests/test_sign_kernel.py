@@ -55,3 +55,29 @@ def test_a_frame_sealed_in_a_kernel_is_the_frame_signing_fills_byte_for_byte():
     plain = np.frombuffer(room, np.uint8).copy()
     assert sign_kernel.seal_into(plain, plain.size, sign_kernel.sig_words(None)) == -1
     assert plain.tobytes() == room
+
+
+def test_the_compiled_check_gives_signings_verdicts_for_the_stream_it_follows():
+    from sitl.link import hil
+    from sitl.link.signing import Signing
+
+    key = os.urandom(32)
+    signing = Signing(key, unix_offset_s=1.7e9)
+    room = hil.with_signed_flag(hil.encode_hil_actuator_controls(1, np.zeros(16), 1, 1, 7, 1, 1)) + bytes(13)
+    a, b = signing.fill_signature(room, 5.0, link_id=3), signing.fill_signature(room, 5.0, link_id=3)
+    rx = sign_kernel.rx_words(key)
+    assert sign_kernel.verify_frame(rx, a) == sign_kernel.V_OTHER_STREAM     # follows none yet
+    rx[sign_kernel.RX_STREAM] = 3 << 16 | a[5] << 8 | a[6]
+    assert sign_kernel.verify_frame(rx, a) == sign_kernel.V_OK
+    assert rx[sign_kernel.RX_LAST] == int.from_bytes(a[-12:-6], "little")
+    assert sign_kernel.verify_frame(rx, a) == sign_kernel.V_REPLAYED         # not newer
+    assert sign_kernel.verify_frame(rx, b) == sign_kernel.V_OK               # newer
+    assert sign_kernel.verify_frame(rx, hil.encode_hil_actuator_controls(1, np.zeros(16), 1, 1, 7, 1, 1)) \
+        == sign_kernel.V_UNSIGNED
+    assert sign_kernel.verify_frame(rx, b[:20]) == sign_kernel.V_UNSIGNED     # too short for a block
+    for i in range(len(b)):                 # any bit altered, the signature or what it covers
+        bad = bytearray(b)
+        bad[i] ^= 0x10
+        assert sign_kernel.verify_frame(rx, bytes(bad)) != sign_kernel.V_OK, i
+    other = Signing(os.urandom(32), unix_offset_s=1.7e9).fill_signature(room, 9.0, link_id=3)
+    assert sign_kernel.verify_frame(rx, other) == sign_kernel.V_BAD_SIGNATURE

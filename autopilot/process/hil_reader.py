@@ -288,7 +288,7 @@ class HilReader:
             if reply:
                 self._send_hil(reply, addr)
             if journal is not None:
-                journal.receive(now, data, reply)
+                journal.receive(now, data, self.guard.as_framed(reply))
             return
         if reply:  # a reply to a new or repeated state
             self.last_state_wall = now
@@ -302,7 +302,7 @@ class HilReader:
             if dt > SLOW_REPLY_S and self.newest_only:
                 self._note_slow(dt, _thread_time() - self._c_wake)
             if journal is not None:
-                journal.receive(now, data, reply)
+                journal.receive(now, data, self.guard.as_framed(reply))
             if not self.core.lockstep:             # TIMESYNC requests (after the reply)
                 for frame in self.core.datagrams_to_send():
                     self._send_hil(frame, addr)

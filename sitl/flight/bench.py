@@ -284,9 +284,15 @@ def floor_placement(cpus: dict, policy: str = "block") -> str:
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
     (default placement), interleaved; and per frame [µs], what a side adds for one frame it
-    sends (:meth:`sitl.link.hil_link.HilLinkGuard.seal`: a signed core's HIL_STATE, framed with
-    the flag and room for the block, filled with one hash) and one it receives (``accept``:
-    peer, signature with one hash, stream; the frame goes to the signed core as it came),
+    sends and one it receives. Sending: the step kernel signs the frame it framed
+    (:func:`sitl.link.sign_kernel.seal_into`, timed here through its dispatcher: in the
+    processes it runs inside the step's compiled call, without one), then
+    :meth:`sitl.link.hil_link.HilLinkGuard.seal` passes it on (``guard_seal``: is it newer
+    than what was sent); a frame sent again, or framed in Python, is filled by the guard
+    (``fill``, one hash from Python). Receiving: ``accept`` of a guard attached to its core
+    (peer, then signature and stream in one compiled call:
+    :func:`sitl.link.sign_kernel.verify_frame`; the frame goes to the signed core as it came)
+    and, for comparison, of one checking in Python (:meth:`sitl.link.signing.Signing.check`),
     against ``accept`` unsigned (peer only)."""
     import json
     import os
@@ -294,7 +300,7 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     from autopilot.controller import ControllerParams
     from sitl.flight.launcher import fly_two_process
     from sitl.flight.wait_probe import resolve_wait
-    from sitl.link import hil
+    from sitl.link import hil, sign_kernel
     from sitl.link.hil_link import HilLinkGuard
     from sitl.link.serial_link import hil_step_bytes
     from sitl.link.signing import Signing
@@ -309,10 +315,26 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     def t(fn) -> float:
         return statistics.median(timeit.repeat(fn, number=n, repeat=5)) / n * 1e6
 
-    seal_us = t(lambda: tx.seal(room, 0.0))
+    seal_us = t(lambda: tx.seal(room, 0.0))          # the guard's fill (no core attached)
+    words = np.concatenate([np.zeros(4, np.int64), sign_kernel.sig_words(key, 0)])
+    buf = np.frombuffer(room, np.uint8).copy()
+    kernel_us = t(lambda: sign_kernel.seal_into(buf, buf.size, words))
+    frames = []
+    for _ in range(5 * n + 10):                        # kernel-signed, each newer than the last
+        sign_kernel.seal_into(buf, buf.size, words)
+        frames.append(buf.tobytes())
+    attached = HilLinkGuard(peer, Signing(key), signed_core=True)
+    attached.attach_core(np.zeros(sign_kernel.SIG_WORDS, np.int64))
+    fresh = iter(frames)
+    guard_seal_us = t(lambda: attached.seal(next(fresh), 0.0))
     sealed = [tx.seal(room, 0.0) for _ in range(5 * n + 10)]   # fresh timestamps: none is a replay
     it = iter(sealed)
     accept_us = t(lambda: rx.accept(next(it), peer, 0.0))
+    checker = HilLinkGuard(peer, Signing(key), signed_core=True)     # attached: the compiled check
+    checker.attach_core(np.zeros(sign_kernel.SIG_WORDS, np.int64))
+    it = iter(sealed)
+    checker.accept(next(it), peer, 0.0)                # the first frame of a stream: in Python
+    check_us = t(lambda: checker.accept(next(it), peer, 0.0))
     plain_us = t(lambda: plain.accept(state, peer, 0.0))
     runs: dict[str, list] = {"signed": [], "unsigned": []}
     # fly's default placement, chosen once (--wait auto's probe) so both fly the same policy
@@ -327,9 +349,12 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
             if status != 0 or ap_rep["hil_link"]["signed"] != (name == "signed"):
                 raise RuntimeError(f"two-process run failed ({name})")
             runs[name].append(summary["wall_seconds"])
-    out = {"wait_policy": policy, "seal_us_per_frame": seal_us, "accept_signed_us_per_frame": accept_us,
+    out = {"wait_policy": policy, "sha_ni": sign_kernel.HAS_SHA_NI, "kernel_seal_us_per_frame": kernel_us,
+           "guard_seal_us_per_frame": guard_seal_us, "fill_us_per_frame": seal_us,
+           "accept_signed_us_per_frame": check_us, "accept_signed_python_us_per_frame": accept_us,
            "accept_unsigned_us_per_frame": plain_us,
-           "added_us_per_step": 2 * (seal_us + accept_us - plain_us)}   # two frames a step, each sealed and accepted
+           # two frames a step, each signed in its kernel, passed by its guard and accepted
+           "added_us_per_step": 2 * (kernel_us + guard_seal_us + check_us - plain_us)}
     for name, walls in runs.items():
         w = statistics.median(walls)
         out[name] = {"wall_s": w, "rtf": sc.duration_s / w, "us_per_step": w / sc.steps * 1e6}

@@ -21,8 +21,15 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
   decoders skip the checked block) it reaches the core as it came, else as the unsigned frame
   it carried (:func:`sitl.link.hil.without_signature`). Every outgoing frame is signed as it
   leaves (a re-sent state gets a new timestamp, so it is not a replay); a signed core's
-  compiled encoders frame with the flag and room for the block, which is filled in place of
-  the zeros (:meth:`sitl.link.signing.Signing.fill_signature`): one SHA-256 a frame each way,
+  compiled encoders frame with the flag and room for the block. Attached to the core
+  (:meth:`HilLinkGuard.attach_core`, the processes), its step kernel fills the block in the
+  call that framed the frame (:mod:`sitl.link.sign_kernel`), and the guard passes on a frame
+  newer than anything it sent; anything else (a repeated reply, a re-sent state) it fills
+  itself, stamped on the kernel's counter (:meth:`sitl.link.signing.Signing.fill_at`; not
+  attached: :meth:`sitl.link.signing.Signing.fill_signature`). Attached, it also checks the
+  peer's stream in one compiled call (:func:`sitl.link.sign_kernel.verify_frame`: signature,
+  then the timestamp against the stream's last), and any other stream, or a first frame, in
+  Python (:meth:`sitl.link.signing.Signing.check`), which it then follows: one SHA-256 a frame each way,
   nothing re-framed. Frames framed unsigned (TIMESYNC, forwarded commands) get the flag's
   CRC patch first (:func:`sitl.link.hil.with_signed_flag`).
 
@@ -44,11 +51,13 @@ from __future__ import annotations
 import enum
 from collections import Counter
 
-from sitl.link import hil
-from sitl.link.framing import IFLAG_SIGNED
-from sitl.link.signing import Signing, Verdict
+from sitl.kernel_entry import entry_point
+from sitl.link import hil, sign_kernel
+from sitl.link.framing import IFLAG_SIGNED, SIGNATURE_LEN
+from sitl.link.signing import EPOCH_2015_UNIX_S, TICKS_PER_S, Signing, Verdict
 
 _SIGNED_BYTE = bytes((IFLAG_SIGNED,))   # incompat_flags of a frame framed signed (with room)
+_ROOM = bytes(SIGNATURE_LEN)            # a signature block before it is filled
 
 
 class LinkDrop(enum.Enum):
@@ -63,6 +72,10 @@ class LinkDrop(enum.Enum):
 
 _DROP_OF_VERDICT = {Verdict.UNSIGNED: LinkDrop.UNSIGNED, Verdict.BAD_SIGNATURE: LinkDrop.BAD_SIGNATURE,
                     Verdict.REPLAYED: LinkDrop.REPLAYED, Verdict.STALE: LinkDrop.STALE_SIGNATURE}
+
+
+_VERDICT_OF_CODE = {sign_kernel.V_UNSIGNED: Verdict.UNSIGNED, sign_kernel.V_BAD_SIGNATURE: Verdict.BAD_SIGNATURE,
+                    sign_kernel.V_REPLAYED: Verdict.REPLAYED}
 
 
 def _address(addr) -> tuple[str, int]:
@@ -91,11 +104,50 @@ class HilLinkGuard:
         self.rejected: Counter = Counter()
         self.last_drop: LinkDrop | None = None
         self.first_wrong_peer: tuple[str, int] | None = None   # for the report
+        self.kernel_words = None       # a signed core's signing words (attach_core), else None
+        self.sent_ts = 0               # timestamp of the last frame sealed (attached: on the wire)
+        self.kernel_sealed = 0         # frames that left signed by the kernel that framed them
+
+    def attach_core(self, words) -> None:
+        """Let a signed core's step kernels sign what they frame (:mod:`sitl.link.sign_kernel`):
+        ``words`` is the core's view of its SIG_WORDS signing words, which this writes the key
+        and link id into, keeps the clock word of at each datagram accepted, and shares the
+        stamp counter with (a frame this side fills in Python is stamped after the kernel's)."""
+        if self.signing is None or not self.signed_core:
+            return
+        words[:] = sign_kernel.sig_words(self.signing.key_bytes(), self.link_id)
+        self.kernel_words = words
+        self._rx = sign_kernel.rx_words(self.signing.key_bytes())
+        sign_kernel.verify_frame(self._rx, b"")         # compiled (or loaded) now; V_UNSIGNED
+        self._verify = entry_point(sign_kernel.verify_frame, (self._rx, b""))   # bytes: no typing per call
+        self._unix_offset_s = self.signing.unix_offset_s
+
+    def _check(self, data: bytes, now: float) -> Verdict:
+        """:meth:`Signing.check` when attached: the followed stream verified in a compiled call
+        (:func:`sitl.link.sign_kernel.verify_frame`), any other in Python (:meth:`_check_other`)."""
+        code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
+        return Verdict.OK if code == 0 else self._check_other(code, data, now)
+
+    def _check_other(self, code: int, data: bytes, now: float) -> Verdict:
+        """The verdict on a frame the compiled check did not pass: its verdict, or for another
+        stream (a first frame, a peer's new link id) Python's, which then becomes the stream
+        followed (the one followed so far handed to Python's table with its last timestamp)."""
+        rx = self._rx
+        if code != sign_kernel.V_OTHER_STREAM:
+            return _VERDICT_OF_CODE[code]
+        streams = self.signing.streams
+        if rx[0] >= 0:                      # the followed stream's last timestamp, for Python's check
+            streams[(int(rx[0]) >> 16, int(rx[0]) >> 8 & 0xFF, int(rx[0]) & 0xFF)] = int(rx[1])
+        verdict = self.signing.check(data, now)
+        if verdict is Verdict.OK:           # follow this stream from now on
+            rx[0] = data[-SIGNATURE_LEN] << 16 | data[5] << 8 | data[6]
+            rx[1] = int.from_bytes(data[-12:-6], "little")
+        return verdict
 
     def accept(self, data: bytes, addr, now: float) -> bytes | None:
         """The frame for the core, or None (refused: counted, ``last_drop`` says why)."""
         if self.peer is not None and (addr[0] != self.peer[0] or addr[1] != self.peer[1]):
-            if self._may_rebind(now) and self.signing.check(data, now) is Verdict.OK:
+            if self._may_rebind(now) and self._check_any(data, now) is Verdict.OK:
                 self.peer = _address(addr)       # the peer came back from another address
                 self.rebinds.append(self.peer)
                 self.last_heard = now
@@ -108,12 +160,27 @@ class HilLinkGuard:
             self.last_drop = None
             self.last_heard = now
             return data
+        words = self.kernel_words
+        if words is not None:               # attached: the peer's stream verified in one compiled call
+            words[1] = int((now + self._unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)   # Signing.clock(now):
+            # the clock the core's kernel stamps with
+            code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
+            if code:
+                verdict = self._check_other(code, data, now)
+                if verdict is not Verdict.OK:
+                    return self._refuse(_DROP_OF_VERDICT[verdict])
+            self.last_drop = None
+            self.last_heard = now
+            return data
         verdict = self.signing.check(data, now)
         if verdict is not Verdict.OK:
             return self._refuse(_DROP_OF_VERDICT[verdict])
         self.last_drop = None
         self.last_heard = now
         return data if self.signed_core else hil.without_signature(data)
+
+    def _check_any(self, data: bytes, now: float) -> Verdict:
+        return self.signing.check(data, now) if self.kernel_words is None else self._check(data, now)
 
     def _may_rebind(self, now: float) -> bool:
         """A signed link's handshake-bound peer silent for ``rebind_after_s`` (module docstring)."""
@@ -133,9 +200,32 @@ class HilLinkGuard:
         signing = self.signing
         if signing is None:
             return frame
-        if frame[2:3] == _SIGNED_BYTE:     # framed signed, the block zeroed (a signed core's frames)
-            return signing.fill_signature(frame, now, self.link_id)
-        return signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
+        words = self.kernel_words
+        if words is None:
+            if frame[2:3] == _SIGNED_BYTE:     # framed signed, the block zeroed (a signed core's frames)
+                return signing.fill_signature(frame, now, self.link_id)
+            return signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
+        if frame[2:3] == _SIGNED_BYTE:
+            ts = int.from_bytes(frame[-12:-6], "little")
+            if ts > self.sent_ts:              # signed by the kernel that framed it, newer than
+                self.sent_ts = ts              # anything sent: it goes as it is
+                self.kernel_sealed += 1
+                return frame
+        else:                                  # framed unsigned (TIMESYNC, forwarded commands)
+            frame = hil.with_signed_flag(frame) + _ROOM
+        # a zeroed block, or a kernel's frame sent again (a repeated reply, a re-sent state):
+        # stamped after everything sent, on the counter the kernel stamps with
+        ts = max(int(words[2]) + 1, signing.clock(now))
+        words[2] = self.sent_ts = ts
+        return signing.fill_at(frame, ts, self.link_id)
+
+    def as_framed(self, frame: bytes) -> bytes:
+        """``frame`` as a core without the key frames it: a block its kernel signed zeroed
+        again (the journal's record, which a replay reproduces bit for bit: the signature is
+        the link's, its key and clock in no journal)."""
+        if self.kernel_words is None or frame[2:3] != _SIGNED_BYTE:
+            return frame
+        return frame[:-SIGNATURE_LEN] + _ROOM
 
     def _refuse(self, kind: LinkDrop) -> None:
         self.rejected[kind] += 1
@@ -150,6 +240,7 @@ class HilLinkGuard:
         return {"peer": None if self.peer is None else f"{self.peer[0]}:{self.peer[1]}",
                 "bound_by": self.bound_by, "signed": self.signing is not None,
                 "key_fingerprint": None if self.signing is None else self.signing.fingerprint,
+                "kernel_sealed": self.kernel_sealed,
                 "rejected": self.counts(), "rebound_to": [f"{h}:{p}" for h, p in self.rebinds],
                 "first_wrong_peer": None if self.first_wrong_peer is None else
                 f"{self.first_wrong_peer[0]}:{self.first_wrong_peer[1]}"}

@@ -14,10 +14,15 @@ numba's cache keys kernels on the CPU's features, so a cache is never loaded on 
 not fit), else FIPS 180-4's loop compiled plainly. Both equal hashlib's
 (tests/test_sign_kernel.py).
 
-Why (issue 20 item 1, signed within 1.1x of unsigned): in a lockstep flight the four signature
-operations of a step cost 36 us of a 68 us unsigned step; 20 us the SHA-256 calls from Python
-and 16 us the Python around them (session 14's note). In a kernel a signature of a 2-block
-frame costs 0.24 us (SHA-NI; 0.97 us the plain loop).
+:func:`verify_frame` is :meth:`sitl.link.signing.Signing.check` for the one stream a guard
+attached to its core follows (:meth:`sitl.link.hil_link.HilLinkGuard.attach_core`), in one
+compiled call; any other stream, or a first frame, the guard checks in Python.
+
+Why (issue 20, signed within 1.1x of unsigned): in memory, the two cores through two guards
+(docs/performance.md § HIL link signing), signing added 12.4 us a step with the hashes called
+from Python and 4.6 us with them here; a signature of a 2-block frame costs 0.24 us
+(SHA-NI; 0.97 us the plain loop), the compiled check through its entry point 0.73 us against
+2.6 us for Signing.check.
 """
 
 from __future__ import annotations
@@ -181,7 +186,9 @@ def signature_into(key, frame, n, out, at):
     nblk = (total + 9 + 63) // 64
     blk = np.zeros(nblk * 64, np.uint8)
     blk[:key.size] = key
-    blk[key.size:total] = frame[:n]
+    k = key.size
+    for i in range(n):                 # (a loop: frame may be bytes, which numba cannot slice-assign)
+        blk[k + i] = frame[i]
     blk[total] = 0x80
     bits = total * 8
     for i in range(8):
@@ -217,4 +224,51 @@ def seal_into(buf, n, words):
     return ts
 
 
-__all__ = ["HAS_SHA_NI", "SIG_WORDS", "seal_into", "sig_words", "signature_into"]
+#: A guard's receive words (:func:`rx_words`): the stream it follows, link id << 16 | system
+#: id << 8 | component id (-1: none yet), that stream's last timestamp, the key as four words.
+RX_STREAM, RX_LAST, RX_KEY = 0, 1, 2
+RX_WORDS = 6
+#: :func:`verify_frame`'s codes; OTHER_STREAM: a stream it does not follow (the guard decides).
+V_OK, V_UNSIGNED, V_BAD_SIGNATURE, V_OTHER_STREAM, V_REPLAYED = 0, 1, 2, 3, 4
+
+
+def rx_words(key: bytes) -> np.ndarray:
+    """The ``RX_WORDS`` receive words for ``key``, following no stream yet."""
+    w = np.zeros(RX_WORDS, np.int64)
+    w[RX_STREAM], w[RX_LAST] = -1, -1
+    w[RX_KEY:] = np.frombuffer(bytes(key), np.int64)
+    return w
+
+
+@njit(cache=True)
+def verify_frame(rx, frame):
+    """:meth:`sitl.link.signing.Signing.check` for the one stream ``rx`` follows, compiled: a
+    frame (CRC checked) is V_UNSIGNED (no block), V_BAD_SIGNATURE, V_OTHER_STREAM, V_REPLAYED
+    (its timestamp not newer than the stream's last) or V_OK (``rx``'s last timestamp advanced)."""
+    n = len(frame)
+    if n < 12 + 13 or frame[0] != 0xFD or (frame[2] & 1) == 0:
+        return V_UNSIGNED
+    key = np.empty(32, np.uint8)
+    for i in range(4):
+        w = rx[RX_KEY + i]
+        for j in range(8):
+            key[8 * i + j] = (w >> (8 * j)) & 0xFF
+    sig = np.empty(6, np.uint8)
+    signature_into(key, frame, n - 6, sig, 0)
+    for i in range(6):
+        if sig[i] != frame[n - 6 + i]:
+            return V_BAD_SIGNATURE
+    stream = (np.int64(frame[n - 13]) << 16) | (np.int64(frame[5]) << 8) | np.int64(frame[6])
+    if stream != rx[RX_STREAM]:
+        return V_OTHER_STREAM
+    ts = np.int64(0)
+    for i in range(6):
+        ts |= np.int64(frame[n - 12 + i]) << (8 * i)
+    if ts <= rx[RX_LAST]:
+        return V_REPLAYED
+    rx[RX_LAST] = ts
+    return V_OK
+
+
+__all__ = ["HAS_SHA_NI", "RX_WORDS", "SIG_WORDS", "V_OK", "V_OTHER_STREAM", "rx_words", "seal_into",
+           "sig_words", "signature_into", "verify_frame"]

@@ -164,6 +164,17 @@ class Signing:
         head = frame[:-SIGNATURE_LEN] + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
         return head + _frame_sha256(self._key + head).digest()[:6]
 
+    def fill_at(self, frame: bytes, ts: int, link_id: int = 0) -> bytes:
+        """``frame`` (framed signed, its block zeroed or to be replaced) with its block filled
+        at timestamp ``ts``: the stamp is the caller's (a HIL link guard sharing its counter
+        with a kernel that signs, :meth:`sitl.link.hil_link.HilLinkGuard.attach_core`)."""
+        head = frame[:-SIGNATURE_LEN] + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
+        return head + _frame_sha256(self._key + head).digest()[:6]
+
+    def key_bytes(self) -> bytes:
+        """The key, for a compiled kernel that signs with it (never for a log or a message)."""
+        return self._key
+
     def setup_encoder(self, encoder, link_id: int) -> None:
         """Make a pymavlink ``MAVLink`` encoder sign what it packs as ``link_id``."""
         encoder.signing.secret_key = self._key
