@@ -48,7 +48,10 @@ K = [0x428a2f98, 0x71374491, 0xb5c0fbcf, 0xe9b5dba5, 0x3956c25b, 0x59f111f1, 0x9
 K_ARR = np.array(K, np.uint32)
 H0 = np.array([0x6a09e667, 0xbb67ae85, 0x3c6ef372, 0xa54ff53a, 0x510e527f, 0x9b05688c, 0x1f83d9ab, 0x5be0cd19],
               np.uint32)
-HAS_SHA_NI = bool(_llvm.get_host_cpu_features().get("sha", False))
+try:
+    HAS_SHA_NI = bool(_llvm.get_host_cpu_features().get("sha", False))
+except RuntimeError:        # LLVM cannot list this host's features: the plain loop
+    HAS_SHA_NI = False
 
 #: The signing words at the end of a core's int64 array: link id (< 0: no key here), the
 #: clock [10 µs ticks, set by the shell before each call], the last timestamp stamped, the
