@@ -29,6 +29,7 @@ from sitl.px4 import airframe
 from sitl.px4.airframe import Px4ChannelMap, channel_map, px4_channel_map
 from sitl.px4.paths import bin_dir, gcs_port, px4_dir, sim_port
 from sitl.px4.sim_link import MODE_ARMED, Px4SimLink, restamp
+from sitl.px4.ulog import read_estimates
 from sitl.sensors import SensorSuite, isa_density_kg_m3
 
 PX4 = px4_dir()
@@ -483,7 +484,10 @@ def test_real_px4_flies_our_sim_in_lockstep_and_ekf2_aligns(tmp_path):
         att, pos = [], []
         t0 = time.time()
         last_hb = 0.0
-        while time.time() - t0 < 120 and (not pos or pos[-1][0] < 25_000):
+        # until 25 s on PX4's clock and 20 of each after 15 s (lockstep runs PX4 faster than
+        # the wall: this process, starved under load, may miss stretches of the stream, below)
+        while time.time() - t0 < 120 and (not pos or pos[-1][0] < 25_000 or sum(t > 15_000 for t, _ in pos) < 20
+                                          or sum(t > 15_000 for t, _ in att) < 20):
             if time.time() - last_hb > 0.5:                  # PX4's GCS link answers the sender
                 gcs.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 last_hb = time.time()
@@ -496,7 +500,16 @@ def test_real_px4_flies_our_sim_in_lockstep_and_ekf2_aligns(tmp_path):
                 pos.append((m.time_boot_ms, m.alt * 1e-3))
         assert pos, (f"no GLOBAL_POSITION_INT ({len(att)} ATTITUDE): EKF2 gave no position; PX4 said "
                      f"{(tmp_path / 'px4.log').read_bytes()[-3000:].decode(errors='replace')}")
-        first_pos_s = pos[0][0] * 1e-3
+        _stop_px4(bin_, n, px4, env)                        # its log closed, then read
+        px4 = None
+        ulogs = sorted((work / "log").glob("**/*.ulg"))
+        assert ulogs, f"PX4 wrote no log in {work / 'log'}"
+        # when EKF2 first had a global position, from PX4's own log: the first GLOBAL_POSITION_INT
+        # this client hears can be much later (a CI run: 26.6 s heard against 5.3 s in the log,
+        # the client starved while lockstep ran PX4 ahead and its socket buffer overflowed)
+        est = read_estimates(ulogs[-1])
+        assert "alt_m" in est, f"EKF2 published no vehicle_global_position in {ulogs[-1]}"
+        first_pos_s = float(est["alt_m"][0][0]) * 1e-6
         late = [(t, p) for t, p in att if t > 15_000]
         late_alt = [a for t, a in pos if t > 15_000]
         assert late and late_alt
@@ -507,7 +520,9 @@ def test_real_px4_flies_our_sim_in_lockstep_and_ekf2_aligns(tmp_path):
         b = SensorSuite(sc0.sensors, 4000, sc0.geodesy.to_array(), np.array([sc0.h0_m, 0, 0, 0, 0, 0])).state
         g, th = hil.G0_M_S2, sc0.alpha0_rad
         tilt_deg = math.degrees(math.atan2(g * math.sin(th) + b[0], g * math.cos(th) - b[2]) - th)
-        print(json.dumps({"instance": n, "first_global_position_s": first_pos_s, "bias_tilt_deg": tilt_deg,
+        print(json.dumps({"instance": n, "first_global_position_s": first_pos_s,
+                          "first_heard_s": pos[0][0] * 1e-3, "late_samples": [len(late), len(late_alt)],
+                          "bias_tilt_deg": tilt_deg,
                           "pitch_err_deg": [float(pitch_err.mean()), float(np.abs(pitch_err).max())],
                           "alt_err_m": [float(alt_err.mean()), float(np.abs(alt_err).max())]}))
         assert first_pos_s < 15.0
