@@ -122,12 +122,6 @@ class HilLinkGuard:
         self._verify = entry_point(sign_kernel.verify_frame, (self._rx, b""))   # bytes: no typing per call
         self._unix_offset_s = self.signing.unix_offset_s
 
-    def _check(self, data: bytes, now: float) -> Verdict:
-        """:meth:`Signing.check` when attached: the followed stream verified in a compiled call
-        (:func:`sitl.link.sign_kernel.verify_frame`), any other in Python (:meth:`_check_other`)."""
-        code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
-        return Verdict.OK if code == 0 else self._check_other(code, data, now)
-
     def _check_other(self, code: int, data: bytes, now: float) -> Verdict:
         """The verdict on a frame the compiled check did not pass: its verdict, or for another
         stream (a first frame, a peer's new link id) Python's, which then becomes the stream
@@ -162,8 +156,8 @@ class HilLinkGuard:
             return data
         words = self.kernel_words
         if words is not None:               # attached: the peer's stream verified in one compiled call
-            words[1] = int((now + self._unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)   # Signing.clock(now):
-            # the clock the core's kernel stamps with
+            # the clock the core's kernel stamps with: Signing.clock(now), inline
+            words[1] = int((now + self._unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)
             code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
             if code:
                 verdict = self._check_other(code, data, now)
@@ -180,7 +174,11 @@ class HilLinkGuard:
         return data if self.signed_core else hil.without_signature(data)
 
     def _check_any(self, data: bytes, now: float) -> Verdict:
-        return self.signing.check(data, now) if self.kernel_words is None else self._check(data, now)
+        """:meth:`Signing.check`; attached, as :meth:`accept` checks (the compiled call first)."""
+        if self.kernel_words is None:
+            return self.signing.check(data, now)
+        code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
+        return Verdict.OK if code == 0 else self._check_other(code, data, now)
 
     def _may_rebind(self, now: float) -> bool:
         """A signed link's handshake-bound peer silent for ``rebind_after_s`` (module docstring)."""

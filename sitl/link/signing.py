@@ -160,14 +160,13 @@ class Signing:
         if clock > ts:
             ts = clock
         self._sent[link_id] = ts
-        # link id and timestamp as one little-endian 7-byte number: per frame, one int op
-        head = frame[:-SIGNATURE_LEN] + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
-        return head + _frame_sha256(self._key + head).digest()[:6]
+        return self.fill_at(frame, ts, link_id)
 
     def fill_at(self, frame: bytes, ts: int, link_id: int = 0) -> bytes:
         """``frame`` (framed signed, its block zeroed or to be replaced) with its block filled
-        at timestamp ``ts``: the stamp is the caller's (a HIL link guard sharing its counter
-        with a kernel that signs, :meth:`sitl.link.hil_link.HilLinkGuard.attach_core`)."""
+        at timestamp ``ts``: the stamp is the caller's (:meth:`fill_signature`; a HIL link guard
+        sharing its counter with a kernel that signs, :meth:`sitl.link.hil_link.HilLinkGuard.attach_core`)."""
+        # link id and timestamp as one little-endian 7-byte number: per frame, one int op
         head = frame[:-SIGNATURE_LEN] + (ts << 8 | (link_id & 0xFF)).to_bytes(7, "little")
         return head + _frame_sha256(self._key + head).digest()[:6]
 
