@@ -111,6 +111,21 @@ def test_fields_updated_as_px4_reads_them(sc):
         assert all(s.fields_updated & m == m for m in masks.values())
 
 
+def test_the_free_run_step_that_hears_the_first_reply_is_not_a_stall(sc):
+    # PX4's first reply answers an earlier step, late (a loaded machine): the step it came in
+    # was paced on the wall clock, not waited for, so going on without its reply is no stall
+    link = Px4SimLink(sc, fixed_map())
+    link.frames()
+    link.step()
+    link.frames()                                            # 8000, sent in the free run
+    assert link.receive(reply(4000)) and link.lockstep_ready and not link.answered
+    link.step()
+    assert link.report()["reply_stalls"] == 0
+    link.frames()                                            # 12000, sent in lockstep: waited for
+    link.step()
+    assert link.report()["reply_stalls"] == 1
+
+
 def test_lockstep_waits_for_the_reply_echoing_the_step(sc):
     link = Px4SimLink(sc, fixed_map())
     assert not link.lockstep_ready

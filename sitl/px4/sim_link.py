@@ -189,6 +189,7 @@ class Px4SimLink:
         self.armed_dead_steps = 0            # armed replies with the elevator output still 0
         self.stale = Counter()                   # replies not for this step, by kind
         self.reply_stalls = 0                    # steps gone on without their reply
+        self._waited = False                     # this step's frames went out in lockstep (waited for)
         self.from_px4 = Counter()
         self.sent = Counter()
         self._frames: list[bytes] | None = None
@@ -233,6 +234,7 @@ class Px4SimLink:
         """This step's frames, in order (same bytes when asked again)."""
         if self._frames is None:
             self._frames = self._make_frames()
+            self._waited = self.lockstep_ready   # the shell waits for this step's reply
         return self._frames
 
     def _make_frames(self) -> list[bytes]:
@@ -366,7 +368,9 @@ class Px4SimLink:
     def step(self) -> None:
         """Go to the next wire step: in the held phase, start the flight after the first armed
         reply; in flight, fly the period with PX4's newest controls (held when none came)."""
-        if not self.answered and self.lockstep_ready:
+        # a stall: a step sent in lockstep gone on without its reply (not the free-run step
+        # during which PX4's first, late reply came: that one was paced, not waited for)
+        if not self.answered and self._waited:
             self.reply_stalls += 1
         if self.core is None:
             if self.armed and (self.controls[self.cmap.elevator] != 0.0
