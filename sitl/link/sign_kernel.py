@@ -203,6 +203,17 @@ def signature_into(key, frame, n, out, at):
         out[at + i] = (h[i // 4] >> np.uint32(24 - 8 * (i % 4))) & np.uint32(0xFF)
 
 
+@njit(inline="always")
+def _key_of(words, at):
+    """The 32-byte key kept as four little-endian int64 words from ``words[at]``."""
+    key = np.empty(32, np.uint8)
+    for i in range(4):
+        w = words[at + i]
+        for j in range(8):
+            key[8 * i + j] = (w >> (8 * j)) & 0xFF
+    return key
+
+
 @njit(cache=True)
 def seal_into(buf, n, words):
     """Fill the zeroed signature block ending ``buf[:n]`` (a frame framed signed) with the key
@@ -218,12 +229,7 @@ def seal_into(buf, n, words):
     buf[at] = link
     for i in range(6):
         buf[at + 1 + i] = (ts >> (8 * i)) & 0xFF
-    key = np.empty(32, np.uint8)
-    for i in range(4):
-        w = sig[SIG_KEY + i]
-        for j in range(8):
-            key[8 * i + j] = (w >> (8 * j)) & 0xFF
-    signature_into(key, buf, n - 6, buf, n - 6)
+    signature_into(_key_of(sig, SIG_KEY), buf, n - 6, buf, n - 6)
     return ts
 
 
@@ -251,11 +257,7 @@ def verify_frame(rx, frame):
     n = len(frame)
     if n < 12 + 13 or frame[0] != 0xFD or (frame[2] & 1) == 0:
         return V_UNSIGNED
-    key = np.empty(32, np.uint8)
-    for i in range(4):
-        w = rx[RX_KEY + i]
-        for j in range(8):
-            key[8 * i + j] = (w >> (8 * j)) & 0xFF
+    key = _key_of(rx, RX_KEY)
     sig = np.empty(6, np.uint8)
     signature_into(key, frame, n - 6, sig, 0)
     for i in range(6):
