@@ -203,10 +203,15 @@ def test_lockstep_over_a_pty_line_at_921600_baud_is_bit_identical_to_the_in_proc
 @pytest.mark.e2e
 def test_real_time_paper_scenario_over_a_pty_line_at_the_highest_rate_it_carries(tmp_path):
     """921600 baud carries 625 Hz signed (800 Hz unsigned; not 1 kHz): the paper's Section 5 in
-    real time over the line, within the paper's band (max |h - h_d| < 0.5 m, < 0.2 m after 20 s)."""
+    real time over the line, within the paper's band (max |h - h_d| < 0.5 m, < 0.2 m after 20 s).
+
+    Flown to t = 66 s: the start, the decaying sines and the 10 N·m pulse at 60-60.5 s with its
+    recovery; what follows is the sines' steady state (in memory at 625 Hz the largest error
+    after 20 s is 2.6 mm at 60.2 s, 2.4 mm after 66 s), and the 34 s it would add are a worker's
+    wall time, not a harder test (test_loop_delay flies another real-time pty line)."""
     rate = highest_round_rate_hz(rate_limit_hz(921600, signed=True))
     assert rate == 625
-    sc = paper(rate_hz=rate)
+    sc = paper(66.0, rate_hz=rate)
     summary, out, status = launcher.fly_two_process(sc, ControllerParams(), None, str(tmp_path / "rt"),
                                                     realtime=True, timeout_s=20.0, link="pty", baud=921600)
     assert status == 0, {k: summary.get(k) for k in ("diverged", "max_abs_error_m", "sim_report")}
