@@ -45,15 +45,23 @@ def took(sim, data: bytes, now: float | None = None) -> bool:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Under a pytest-xdist worker (``addopts`` in pyproject.toml: whole modules per worker),
-    hand out the modules with the most end-to-end runs first, so the long ones do not end up
-    alone at the tail; within a module, the order is kept."""
+    """Under pytest-xdist (``addopts`` in pyproject.toml: whole modules per worker, xdist's
+    own reordering by test count off), hand out the modules longest first, by their measured
+    seconds (``tests/module_seconds.json``, :mod:`module_seconds`; an unmeasured module estimated
+    from its end-to-end tests), so no long module is left alone at the tail; within a module,
+    the order is kept."""
     if not hasattr(config, "workerinput"):
         return
+    from module_seconds import estimate, load
+
+    measured = load()
+    tests: dict[str, int] = {}
     e2e: dict[str, int] = {}
     first: dict[str, int] = {}
     for i, item in enumerate(items):
         path = item.nodeid.split("::", 1)[0]
         first.setdefault(path, i)
+        tests[path] = tests.get(path, 0) + 1
         e2e[path] = e2e.get(path, 0) + (item.get_closest_marker("e2e") is not None)
-    items.sort(key=lambda it: (-e2e[p := it.nodeid.split("::", 1)[0]], first[p]))
+    seconds = {p: measured.get(p, estimate(tests[p], e2e[p])) for p in tests}
+    items.sort(key=lambda it: (-seconds[p := it.nodeid.split("::", 1)[0]], first[p]))
