@@ -44,6 +44,34 @@ def took(sim, data: bytes, now: float | None = None) -> bool:
     return sim.replies == n + 1
 
 
+def pytest_sessionstart(session):
+    """The README's test command (the whole suite, on a cold kernel cache: a fresh clone, or
+    the first run after an edit of the kernels) compiles every kernel once, before the workers
+    start, with ``saucer-sitl warm --all`` (both CPUs, about a minute). Otherwise the first
+    tests of both workers each start processes that compile the same kernels side by side, and
+    a test waiting for a peer's start-up waits for that. A warm that fails leaves the tests to
+    compile for themselves, as they can."""
+    config = session.config
+    if hasattr(config, "workerinput") or config.option.collectonly:
+        return
+    if config.args_source != pytest.Config.ArgsSource.TESTPATHS:
+        return                                  # chosen tests: they compile what they need
+    from sitl import numba_cache
+
+    if not numba_cache.is_cold():
+        return
+    tr = config.pluginmanager.get_plugin("terminalreporter")
+    say = tr.write_line if tr else print
+    say(f"conftest: cold kernel cache ({os.environ.get('NUMBA_CACHE_DIR')}): saucer-sitl warm --all first")
+    try:
+        r = subprocess.run(cli("warm", "--all", "--json"), cwd=REPO, capture_output=True, text=True, timeout=900,
+                           env=dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")))
+        say(f"conftest: warm {'done' if r.returncode == 0 else f'failed (exit {r.returncode})'}: "
+            + (r.stderr.strip().splitlines() or [""])[-1])
+    except subprocess.TimeoutExpired:
+        say("conftest: warm took over 900 s; the tests compile for themselves")
+
+
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (``addopts`` in pyproject.toml: whole modules per worker, xdist's
     own reordering by test count off), hand out the modules longest first, by their measured
