@@ -87,7 +87,7 @@ def acceleration(p: np.ndarray, x1: float, x2: float, r: float) -> float:
     return (-_sat(_sig(phi, beta / (2.0 - beta)), eb) - _sat(sb, eb)) / (eps * eps)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _implicit_residual(p: np.ndarray, v: float, x1: float, x2: float, r1: float, h: float) -> float:
     # F(v) = ε² (v − x2) / h + sat(sig(φ(v))^(β/(2−β))) + sat(sig(εv)^β), φ(v) = x1 + h v − r1 + ...
     # strictly increasing in v; its root is x2 at the end of the implicit step.
@@ -99,7 +99,10 @@ def _implicit_residual(p: np.ndarray, v: float, x1: float, x2: float, r1: float,
     return eps * eps * (v - x2) / h + _sat(_sig(phi, beta / (2.0 - beta)), eb) + _sat(sb, eb)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+# implicit_euler_step and its residual are calls, not inlined (numba's IR inlining of the
+# root finder into ftcd_step was 5 s of the autopilot's 30 s first compile; LLVM still
+# inlines what pays: the flights are bit-identical and the step no slower, measured)
+@njit(cache=True, error_model="numpy")
 def implicit_euler_step(p: np.ndarray, x1: float, x2: float, r1: float, h: float,
                         guess: float) -> tuple[float, float]:
     """Backward-Euler step: x1⁺ = x1 + h x2⁺, x2⁺ = x2 + h ẋ2(x1⁺, x2⁺, r1).
