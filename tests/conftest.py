@@ -29,11 +29,16 @@ def procs():
             p.wait(timeout=5)
 
 
-@pytest.fixture(scope="session")
-def env():
+def repo_env() -> dict[str, str]:
+    """This environment with the repository first on PYTHONPATH (for child processes)."""
     e = dict(os.environ)
     e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
     return e
+
+
+@pytest.fixture(scope="session")
+def env():
+    return repo_env()
 
 
 def took(sim, data: bytes, now: float | None = None) -> bool:
@@ -65,7 +70,7 @@ def pytest_sessionstart(session):
     say(f"conftest: cold kernel cache ({os.environ.get('NUMBA_CACHE_DIR')}): saucer-sitl warm --all first")
     try:
         r = subprocess.run(cli("warm", "--all", "--json"), cwd=REPO, capture_output=True, text=True, timeout=900,
-                           env=dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")))
+                           env=repo_env())
         say(f"conftest: warm {'done' if r.returncode == 0 else f'failed (exit {r.returncode})'}: "
             + (r.stderr.strip().splitlines() or [""])[-1])
     except subprocess.TimeoutExpired:
