@@ -7,8 +7,16 @@ the link is). ``block``: both wait in ``epoll`` for each datagram, as the shells
 do, both pinned to one CPU (``fly``'s lockstep default); ``spin``: both poll with the shells'
 own :class:`sitl.link.wait.Spinner` (falling back to ``epoll`` when a spin runs out), one
 process on each of two CPUs. Interleaved rounds, the best of each; the faster policy flies.
-Echo sides: what the probe compares is the hand-over, not the cores' work (which spinning on
-two CPUs makes cheaper too, docs/performance.md: it is not credited here). ~2 × 0.1 s.
+
+Each side does a stand-in for its core's step between a datagram and its answer
+(:func:`stand_in_step`: a write to every cache line of 256 KiB, ~6 µs warm), because what
+spinning on two CPUs saves is not only the hand-over: a core that slept in ``epoll`` runs about
+twice as long on waking (caches, TLB and predictors cold after the CPU idled or ran other work,
+docs/performance.md "Why the cores cost more inside the processes"). With echo sides the probe
+saw only the hand-over (block 22-26, spin 13-23 µs a round trip with both CPUs idle, a near tie
+in one launch of six) and once chose block for a flight that spun at 74 µs a step against
+173 µs blocking; with the stand-in the gap is 44-48 against 30-35 µs, and with the other CPU
+busy the probe still chooses block (46-53 against 74-85 µs). ~2 × 0.15 s.
 """
 
 from __future__ import annotations
@@ -19,6 +27,8 @@ import select
 import socket
 import time
 
+import numpy as np
+
 from sitl.link.wait import Spinner, Wait
 
 #: Round trips per round, and rounds per policy (interleaved).
@@ -27,6 +37,15 @@ ROUNDS = 2
 WARM = 200
 #: A side that hears nothing this long gives up (the probe never hangs a launch) [s].
 TIMEOUT_S = 2.0
+#: The stand-in core's working set [bytes] (the 256 KiB walk of bench --what cache: a core
+#: step touches about as much, interpreter and compiled code included).
+STAND_IN_BYTES = 256 * 1024
+_LINE_INTS = 64 // 4   # int32 per 64-byte cache line
+
+
+def stand_in_step(work: np.ndarray) -> None:
+    """One stand-in core step: a write to each cache line of ``work`` (int32, STAND_IN_BYTES)."""
+    work[::_LINE_INTS] += 1
 
 
 def _recv(sock: socket.socket, ep, spinner: Spinner | None) -> bytes:
@@ -47,8 +66,9 @@ def _recv(sock: socket.socket, ep, spinner: Spinner | None) -> bytes:
 
 
 def pingpong(policy: Wait, n: int, size_ab: int, size_ba: int, cpu_a: int, cpu_b: int) -> float:
-    """µs per round trip of ``n`` round trips (after WARM), ``policy`` on both sides; CPUs
-    -1: not pinned. The parent's affinity is restored afterwards."""
+    """µs per round trip of ``n`` round trips (after WARM), ``policy`` on both sides, each side
+    a :func:`stand_in_step` per datagram; CPUs -1: not pinned. The parent's affinity is
+    restored afterwards."""
     a, b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     a.bind(("127.0.0.1", 0))
     b.bind(("127.0.0.1", 0))
@@ -58,6 +78,7 @@ def pingpong(policy: Wait, n: int, size_ab: int, size_ba: int, cpu_a: int, cpu_b
     b.setblocking(False)
     pa, pb = b"\x55" * size_ab, b"\x55" * size_ba
     spin = policy is Wait.SPIN
+    work = np.zeros(STAND_IN_BYTES // 4, np.int32)
     pid = os.fork()
     if pid == 0:  # pragma: no cover - the child
         try:
@@ -68,6 +89,7 @@ def pingpong(policy: Wait, n: int, size_ab: int, size_ba: int, cpu_a: int, cpu_b
             sp = Spinner() if spin else None
             for _ in range(n + WARM):
                 _recv(b, ep, sp)
+                stand_in_step(work)
                 b.send(pb)
         finally:
             os._exit(0)
@@ -81,10 +103,12 @@ def pingpong(policy: Wait, n: int, size_ab: int, size_ba: int, cpu_a: int, cpu_b
         for _ in range(WARM):
             a.send(pa)
             _recv(a, ep, sp)
+            stand_in_step(work)
         t0 = time.perf_counter()
         for _ in range(n):
             a.send(pa)
             _recv(a, ep, sp)
+            stand_in_step(work)
         w = time.perf_counter() - t0
     finally:
         os.sched_setaffinity(0, old)
@@ -221,9 +245,9 @@ def resolve_wait(
 
 def _figures(r: dict) -> str:
     return (
-        f"ping-pong of the link's frames: block {r['block_us']:.1f} µs, spin {r['spin_us']:.1f} µs "
-        f"per round trip, {r['probe_seconds']:.1f} s"
+        f"ping-pong of the link's frames with a stand-in step: block {r['block_us']:.1f} µs, "
+        f"spin {r['spin_us']:.1f} µs per round trip, {r['probe_seconds']:.1f} s"
     )
 
 
-__all__ = ["ROUNDS", "ROUND_TRIPS", "WaitPlan", "choose", "pingpong", "resolve_wait"]
+__all__ = ["ROUNDS", "ROUND_TRIPS", "STAND_IN_BYTES", "WaitPlan", "choose", "pingpong", "resolve_wait", "stand_in_step"]
