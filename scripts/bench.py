@@ -20,6 +20,7 @@ from sitl.flight.bench import (
     bench_transport,
     bench_udp,
 )
+from sitl.flight.bench_acceptance import bench_acceptance
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -69,22 +70,36 @@ def _floor_ratios(res: dict) -> list[str]:
 def _acceptance(res: dict) -> list[str]:
     """Issue 20's acceptance figures for fly's default (signed, ``--wait auto``) from this run:
     over (blocking one-CPU floor + both cores in memory), aim ≤ 2; over that floor alone,
-    aim ≤ 6; signed over unsigned wall, aim ≤ 1.1 (each where its sections ran)."""
+    aim ≤ 6; signed over unsigned wall, aim ≤ 1.1. From the ``acceptance`` section where it
+    ran (round by round, :mod:`sitl.flight.bench_acceptance`), else from the sections that ran
+    (``floor``, ``breakdown``, ``udp``, ``signing``: figures measured minutes apart)."""
+    if "acceptance" in res:
+        a = res["acceptance"]
+        acc = {k: a[k] for k in ("over_floor_plus_cores", "over_floor", "signed_over_unsigned")}
+        res["acceptance_figures"] = acc | {"from": "acceptance rounds"}
+        return _aims_line(acc, f"medians of {len(a['rounds'])} rounds")
     d = res.get("floor_ratios_detail", {}).get(f"udp {DEFAULT_PLACEMENT}")
     acc: dict = {}
     if d is not None:
-        acc["floor"] = d["one_cpu_floor"]
         if "floor_plus_cores" in d:
-            acc["floor_plus_cores"] = d["floor_plus_cores"]
+            acc["over_floor_plus_cores"] = d["floor_plus_cores"]
+        acc["over_floor"] = d["one_cpu_floor"]
     if "signing" in res:
         acc["signed_over_unsigned"] = res["signing"]["signed_over_unsigned_wall"]
     if not acc:
         return []
-    res["acceptance"] = acc
-    aims = {"floor_plus_cores": ("over floor + cores", 2.0), "floor": ("over the floor", 6.0),
-            "signed_over_unsigned": ("signed/unsigned", 1.1)}
-    return ["  issue 20 acceptance, fly's default: " + "; ".join(
-        f"{aims[k][0]} {v:.2f} (aim ≤ {aims[k][1]:g}: {'met' if v <= aims[k][1] else 'not met'})"
+    res["acceptance_figures"] = acc | {"from": "sections"}
+    return _aims_line(acc, "from the sections")
+
+
+#: Issue 20's aims: key -> (label, aim).
+AIMS = {"over_floor_plus_cores": ("over floor + cores", 2.0), "over_floor": ("over the floor", 6.0),
+        "signed_over_unsigned": ("signed/unsigned", 1.1)}
+
+
+def _aims_line(acc: dict, how: str) -> list[str]:
+    return [f"  issue 20 acceptance, fly's default ({how}): " + "; ".join(
+        f"{AIMS[k][0]} {v:.2f} (aim ≤ {AIMS[k][1]:g}: {'met' if v <= AIMS[k][1] else 'not met'})"
         for k, v in acc.items())]
 
 
@@ -154,12 +169,22 @@ def run_cli(args) -> int:
         if "inprocess" in res:
             ratio = res["inprocess"]["mavlink_frames_rtf"] / r[DEFAULT_PLACEMENT]["rtf"]
             lines.append(f"  UDP (default placement)/in-process wall ratio: {ratio:.2f}")
+    if "acceptance" in what:
+        r = res["acceptance"] = bench_acceptance(sc, args.repeat)
+        for i, x in enumerate(r["rounds"]):
+            lines.append(f"  acceptance round {i + 1} ({x['wait_policy']}): floor {x['floor_us']:.2f}, cores in memory "
+                         f"{x['cores_us']:.1f}, signed {x['signed_us_per_step']:.1f}, unsigned "
+                         f"{x['unsigned_us_per_step']:.1f} µs/step: over the floor {x['over_floor']:.2f}, over "
+                         f"floor + cores {x['over_floor_plus_cores']:.2f}, signed/unsigned "
+                         f"{x['signed_over_unsigned']:.3f}")
     if "signing" in what:
         r = res["signing"] = bench_signing(sc, args.repeat)
         lines.append(f"  HIL link signing, two processes, lockstep, default placement ({r['wait_policy']}): signed RTF "
                      f"{r['signed']['rtf']:.1f} ({r['signed']['us_per_step']:.1f} µs/step) vs unsigned RTF "
                      f"{r['unsigned']['rtf']:.1f} ({r['unsigned']['us_per_step']:.1f} µs/step), signed/unsigned "
-                     f"wall {r['signed_over_unsigned_wall']:.3f}")
+                     f"wall {r['signed_over_unsigned_wall']:.3f} (median of {len(r['pair_ratios'])} adjacent pairs: "
+                     f"{' '.join(f'{x:.2f}' for x in r['pair_ratios'])}; medians' ratio "
+                     f"{r['signed_over_unsigned_median_walls']:.3f})")
         lines.append(f"  per frame [µs]: signed in the step kernel {r['kernel_seal_us_per_frame']:.2f} "
                      f"(through a dispatcher; SHA-NI {r['sha_ni']}), "
                      f"passed by the guard {r['guard_seal_us_per_frame']:.2f}, "
@@ -187,7 +212,7 @@ def run_cli(args) -> int:
                      f"on/off wall {r['on_over_off_wall']:.3f}")
     if "floor" in res:
         lines += _floor_ratios(res)
-        lines += _acceptance(res)
+    lines += _acceptance(res)
     res["bench_wall_s"] = time.perf_counter() - t0
     emit(res, args.json, "\n".join(lines))
     return EXIT_OK

@@ -56,8 +56,29 @@ def test_bench_cli_prints_each_figure_over_the_floor(capsys):
     assert len(lines) == 3 and "15.0x" in lines[0] and "[spin]" in lines[2]
 
 
+
+def test_acceptance_line_comes_from_the_rounds_when_they_ran_else_from_the_sections():
+    from scripts import bench
+    from sitl.flight.bench_acceptance import rounds
+
+    assert [rounds(r) for r in (0, 1, 3)] == [3, 3, 7]       # odd: the median is one round's
+    derived = {"floor_ratios_detail": {f"udp {bench.DEFAULT_PLACEMENT}": {"one_cpu_floor": 6.5,
+                                                                         "floor_plus_cores": 1.9}},
+               "signing": {"signed_over_unsigned_wall": 1.05}}
+    line = bench._acceptance(derived)[0]
+    assert "from the sections" in line and "over the floor 6.50 (aim ≤ 6: not met)" in line
+    assert "over floor + cores 1.90 (aim ≤ 2: met)" in line and "signed/unsigned 1.05 (aim ≤ 1.1: met)" in line
+    assert derived["acceptance_figures"]["from"] == "sections"
+    both = dict(derived, acceptance={"over_floor": 4.0, "over_floor_plus_cores": 2.2, "signed_over_unsigned": 1.2,
+                                     "rounds": [{}] * 3})
+    line = bench._acceptance(both)[0]        # the rounds win over the sections
+    assert "medians of 3 rounds" in line and "over the floor 4.00 (aim ≤ 6: met)" in line
+    assert "over floor + cores 2.20 (aim ≤ 2: not met)" in line and "signed/unsigned 1.20 (aim ≤ 1.1: not met)" in line
+    assert bench._acceptance({}) == []
+
 #: Each ``bench --what`` section's key in the JSON (the section's name, but for the floor's ratios).
-SECTIONS = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws", "cache")
+SECTIONS = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "acceptance", "transport", "telemetry",
+            "laws", "cache")
 
 
 def test_every_bench_section_is_tested():

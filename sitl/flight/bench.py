@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "transport", "telemetry", "laws", "cache")
+WHAT = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "acceptance", "transport", "telemetry", "laws",
+        "cache")
 #: CPU placements and waiting policies of the two processes compared side by side (name,
 #: launcher ``pin_cpu``, ``wait``): fly's default (``--wait auto``: the faster of the two below
 #: by a start-up ping-pong, sitl/flight/wait_probe.py), blocking with both on the idlest CPU,
@@ -283,7 +284,8 @@ def floor_placement(cpus: dict, policy: str = "block") -> str:
 
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
-    (default placement), interleaved; and per frame [µs], what a side adds for one frame it
+    (default placement), :func:`signing_pairs` adjacent pairs, signed over unsigned wall the
+    median of the pairs' ratios; and per frame [µs], what a side adds for one frame it
     sends and one it receives. Sending: the step kernel signs the frame it framed
     (:func:`sitl.link.sign_kernel.seal_into`, timed here through its dispatcher: in the
     processes it runs inside the step's compiled call, without one), then
@@ -340,8 +342,8 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     # fly's default placement, chosen once (--wait auto's probe) so both fly the same policy
     sizes = hil_step_bytes(True)
     policy = resolve_wait("auto", "auto", False, (sizes["state"], sizes["controls"])).policy.value
-    for _ in range(repeat):                             # interleaved: same machine state
-        for name in runs:
+    for i in range(signing_pairs(repeat)):              # adjacent pairs, the order alternated
+        for name in (("signed", "unsigned") if i % 2 == 0 else ("unsigned", "signed")):
             with tempfile.TemporaryDirectory() as d:
                 summary, _, status = fly_two_process(sc, ControllerParams(), None, d, hil_signing=name == "signed",
                                                      wait=policy)
@@ -349,6 +351,7 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
             if status != 0 or ap_rep["hil_link"]["signed"] != (name == "signed"):
                 raise RuntimeError(f"two-process run failed ({name})")
             runs[name].append(summary["wall_seconds"])
+    ratios = sorted(a / b for a, b in zip(runs["signed"], runs["unsigned"], strict=True))
     out = {"wait_policy": policy, "sha_ni": sign_kernel.HAS_SHA_NI, "kernel_seal_us_per_frame": kernel_us,
            "guard_seal_us_per_frame": guard_seal_us, "fill_us_per_frame": seal_us,
            "accept_signed_us_per_frame": check_us, "accept_signed_python_us_per_frame": accept_us,
@@ -358,8 +361,18 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     for name, walls in runs.items():
         w = statistics.median(walls)
         out[name] = {"wall_s": w, "rtf": sc.duration_s / w, "us_per_step": w / sc.steps * 1e6}
-    out["signed_over_unsigned_wall"] = out["signed"]["wall_s"] / out["unsigned"]["wall_s"]
+    out["signed_over_unsigned_wall"] = statistics.median(ratios)
+    out["pair_ratios"] = ratios
+    out["signed_over_unsigned_median_walls"] = out["signed"]["wall_s"] / out["unsigned"]["wall_s"]
     return out
+
+
+def signing_pairs(repeat: int) -> int:
+    """Signed/unsigned flight pairs of ``bench --what signing``: 2 × repeat + 1. The same
+    command's flights differ by up to 2x in speed from one to the next (docs/performance.md),
+    against the few µs a step signing costs, so the ratio is the median over adjacent pairs
+    (their order alternated), not of two medians of three."""
+    return 2 * max(repeat, 1) + 1
 
 
 # ------------------------------------------------------------- transport alone (ping-pong)
