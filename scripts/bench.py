@@ -172,8 +172,10 @@ def run_cli(args) -> int:
     if "acceptance" in what:
         r = res["acceptance"] = bench_acceptance(sc, args.repeat)
         for i, x in enumerate(r["rounds"]):
-            lines.append(f"  acceptance round {i + 1} ({x['wait_policy']}): floor {x['floor_us']:.2f}, cores in memory "
-                         f"{x['cores_us']:.1f}, signed {x['signed_us_per_step']:.1f}, unsigned "
+            probe = "" if x["probe_us"] is None else (f", probe block {x['probe_us']['block_us']:.1f} / spin "
+                                                      f"{x['probe_us']['spin_us']:.1f} µs")
+            lines.append(f"  acceptance round {i + 1} ({x['wait_policy']}{probe}): floor {x['floor_us']:.2f}, "
+                         f"cores in memory {x['cores_us']:.1f}, signed {x['signed_us_per_step']:.1f}, unsigned "
                          f"{x['unsigned_us_per_step']:.1f} µs/step: over the floor {x['over_floor']:.2f}, over "
                          f"floor + cores {x['over_floor_plus_cores']:.2f}, signed/unsigned "
                          f"{x['signed_over_unsigned']:.3f}")

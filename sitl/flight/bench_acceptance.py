@@ -96,12 +96,14 @@ def bench_acceptance(sc, repeat: int) -> dict:
         for i in range(n_rounds):
             floor = _floor_us(exe, sizes)
             cores = cores_us()
-            policy = resolve_wait("auto", "auto", False, (probe_sizes["state"], probe_sizes["controls"])).policy.value
+            plan = resolve_wait("auto", "auto", False, (probe_sizes["state"], probe_sizes["controls"]))
+            policy = plan.policy.value
             flights = {}
             for signed in ((True, False) if i % 2 == 0 else (False, True)):
                 flights[signed] = flight_us(signed, policy)
             out_rounds.append({
                 "floor_us": floor, "cores_us": cores, "wait_policy": policy,
+                "probe_us": None if plan.probe is None else {k: plan.probe[k] for k in ("block_us", "spin_us")},
                 "signed_us_per_step": flights[True], "unsigned_us_per_step": flights[False],
                 "over_floor": flights[True] / floor, "over_floor_plus_cores": flights[True] / (floor + cores),
                 "signed_over_unsigned": flights[True] / flights[False],
