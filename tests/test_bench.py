@@ -56,7 +56,6 @@ def test_bench_cli_prints_each_figure_over_the_floor(capsys):
     assert len(lines) == 3 and "15.0x" in lines[0] and "[spin]" in lines[2]
 
 
-
 def test_acceptance_line_comes_from_the_rounds_when_they_ran_else_from_the_sections():
     from scripts import bench
     from sitl.flight.bench_acceptance import rounds

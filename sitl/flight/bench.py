@@ -284,8 +284,10 @@ def floor_placement(cpus: dict, policy: str = "block") -> str:
 
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
-    (default placement), :func:`signing_pairs` adjacent pairs, signed over unsigned wall the
-    median of the pairs' ratios; and per frame [µs], what a side adds for one frame it
+    (default placement), 2 × repeat + 1 adjacent pairs (:func:`sitl.flight.bench_acceptance.rounds`;
+    the order alternated), signed over unsigned wall the median of the pairs' ratios (the same
+    command's flights differ by up to 2x from one launch to the next, against the few µs a step
+    signing costs); and per frame [µs], what a side adds for one frame it
     sends and one it receives. Sending: the step kernel signs the frame it framed
     (:func:`sitl.link.sign_kernel.seal_into`, timed here through its dispatcher: in the
     processes it runs inside the step's compiled call, without one), then
@@ -300,6 +302,7 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     import os
 
     from autopilot.controller import ControllerParams
+    from sitl.flight.bench_acceptance import rounds
     from sitl.flight.launcher import fly_two_process
     from sitl.flight.wait_probe import resolve_wait
     from sitl.link import hil, sign_kernel
@@ -342,7 +345,7 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     # fly's default placement, chosen once (--wait auto's probe) so both fly the same policy
     sizes = hil_step_bytes(True)
     policy = resolve_wait("auto", "auto", False, (sizes["state"], sizes["controls"])).policy.value
-    for i in range(signing_pairs(repeat)):              # adjacent pairs, the order alternated
+    for i in range(rounds(repeat)):                     # adjacent pairs, the order alternated
         for name in (("signed", "unsigned") if i % 2 == 0 else ("unsigned", "signed")):
             with tempfile.TemporaryDirectory() as d:
                 summary, _, status = fly_two_process(sc, ControllerParams(), None, d, hil_signing=name == "signed",
@@ -365,14 +368,6 @@ def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     out["pair_ratios"] = ratios
     out["signed_over_unsigned_median_walls"] = out["signed"]["wall_s"] / out["unsigned"]["wall_s"]
     return out
-
-
-def signing_pairs(repeat: int) -> int:
-    """Signed/unsigned flight pairs of ``bench --what signing``: 2 × repeat + 1. The same
-    command's flights differ by up to 2x in speed from one to the next (docs/performance.md),
-    against the few µs a step signing costs, so the ratio is the median over adjacent pairs
-    (their order alternated), not of two medians of three."""
-    return 2 * max(repeat, 1) + 1
 
 
 # ------------------------------------------------------------- transport alone (ping-pong)

@@ -34,7 +34,8 @@ CORE_REPEATS = 3
 
 
 def rounds(repeat: int) -> int:
-    """Rounds for ``--repeat``: 2 × repeat + 1 (an odd count: the median is a round's)."""
+    """Rounds for ``--repeat``: 2 × repeat + 1 (an odd count: the median is a round's); also
+    the signed/unsigned pairs of ``bench --what signing``."""
     return 2 * max(repeat, 1) + 1
 
 
