@@ -60,7 +60,7 @@ def test_acceptance_line_comes_from_the_rounds_when_they_ran_else_from_the_secti
     from scripts import bench
     from sitl.flight.bench_acceptance import rounds
 
-    assert [rounds(r) for r in (0, 1, 3)] == [3, 3, 7]       # odd: the median is one round's
+    assert [rounds(r) for r in (0, 1, 4)] == [1, 1, 7]       # odd: the median is one round's
     derived = {"floor_ratios_detail": {f"udp {bench.DEFAULT_PLACEMENT}": {"one_cpu_floor": 6.5,
                                                                          "floor_plus_cores": 1.9}},
                "signing": {"signed_over_unsigned_wall": 1.05}}

@@ -284,7 +284,7 @@ def floor_placement(cpus: dict, policy: str = "block") -> str:
 
 def bench_signing(sc, repeat: int, n: int = 20000) -> dict:
     """Signed vs unsigned HIL link: lockstep flights through the two real processes
-    (default placement), 2 × repeat + 1 adjacent pairs (:func:`sitl.flight.bench_acceptance.rounds`;
+    (default placement), 2 × repeat − 1 adjacent pairs (:func:`sitl.flight.bench_acceptance.rounds`;
     the order alternated), signed over unsigned wall the median of the pairs' ratios (the same
     command's flights differ by up to 2x from one launch to the next, against the few µs a step
     signing costs); and per frame [µs], what a side adds for one frame it

@@ -34,9 +34,10 @@ CORE_REPEATS = 3
 
 
 def rounds(repeat: int) -> int:
-    """Rounds for ``--repeat``: 2 × repeat + 1 (an odd count: the median is a round's); also
-    the signed/unsigned pairs of ``bench --what signing``."""
-    return 2 * max(repeat, 1) + 1
+    """Rounds for ``--repeat``: 2 × repeat − 1 (an odd count: the median is a round's; one
+    for ``--repeat 1``, as every section runs once then); also the signed/unsigned pairs of
+    ``bench --what signing``."""
+    return 2 * max(repeat, 1) - 1
 
 
 def _floor_us(exe: Path | None, sizes: tuple[int, int]) -> float:
