@@ -211,6 +211,24 @@ def test_signed_cores_sign_in_their_kernels_and_fly_as_unsigned_ones_bit_for_bit
     assert msg is not None and m.signing.goodsig_count == 1
 
 
+def test_the_clock_an_attached_core_stamps_with_is_unix_time_once_the_shell_sets_it():
+    # the shells set signing's Unix offset as the link opens, after the core was attached: the
+    # clock word the core's kernel stamps with follows it (it had kept the offset of attach
+    # time, 0: every kernel stamp was the last one + 1, a stream falling behind the clock)
+    from sitl.link.endpoints import Endpoint, prepare_hil_guard
+    from sitl.link.signing import EPOCH_2015_UNIX_S, TICKS_PER_S
+
+    sender, g = guard(link_id=0), HilLinkGuard(SIM, Signing(KEY), 1, signed_core=True)
+    words = np.zeros(sign_kernel.SIG_WORDS, np.int64)
+    g.attach_core(words)
+    prepare_hil_guard(g, Endpoint("in", "127.0.0.1", 0))
+    assert g.signing.unix_offset_s > 1.5e9           # set now: Unix time minus the monotonic clock
+    sender.set_unix_offset(g.signing.unix_offset_s)   # the peer's shell does the same
+    now = 100.0
+    assert g.accept(sender.seal(a_state(), now), SIM, now) is not None
+    unix = now + g.signing.unix_offset_s
+    assert words[sign_kernel.SIG_CLOCK] == int((unix - EPOCH_2015_UNIX_S) * TICKS_PER_S)
+
 def test_an_attached_guard_verifies_in_its_kernel_with_signings_verdicts_frame_for_frame():
     # one guard checks in Python (Signing.check), the other attached to a core: the stream it
     # follows checked in one compiled call, any other stream in Python, which it then follows.

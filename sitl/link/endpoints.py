@@ -205,6 +205,6 @@ def prepare_hil_guard(guard: HilLinkGuard, ep: Endpoint | SerialEndpoint) -> Non
     """Before the HIL link opens: signing timestamps are Unix time (the offset from the
     monotonic clock, set once), and a serial device binds its one other end."""
     if guard.signing is not None:
-        guard.signing.unix_offset_s = time.time() - time.monotonic()
+        guard.set_unix_offset(time.time() - time.monotonic())
     if ep.mode == "serial" and guard.peer is None:   # a cable has one other end
         guard.peer, guard.bound_by = (ep.device, ep.baud), "serial device"

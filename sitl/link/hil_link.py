@@ -122,6 +122,12 @@ class HilLinkGuard:
         self._verify = entry_point(sign_kernel.verify_frame, (self._rx, b""))   # bytes: no typing per call
         self._unix_offset_s = self.signing.unix_offset_s
 
+    def set_unix_offset(self, offset_s: float) -> None:
+        """Signing's Unix time = ``now`` + ``offset_s`` (the shell sets it as the link opens),
+        for the guard's own stamps and for the clock word an attached core's kernel stamps with."""
+        self.signing.unix_offset_s = offset_s
+        self._unix_offset_s = offset_s
+
     def _check_other(self, code: int, data: bytes, now: float) -> Verdict:
         """The verdict on a frame the compiled check did not pass: its verdict, or for another
         stream (a first frame, a peer's new link id) Python's, which then becomes the stream
