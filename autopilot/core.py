@@ -152,6 +152,9 @@ class AutopilotCore:
         # then their entry points (sitl.kernel_entry); the step's as (law kernels, entry point)
         self._decode_state, self._decode_sensor, self._hot = hil.decode_state, hil.decode_sensor_frame, None
         self._decode_bound = False
+        # signed: the reply its step kernel framed and signed last, until the guard sent it
+        # (sitl.link.hil_link.HilLinkGuard.is_fresh)
+        self.kernel_frame: list = [None] if signed else None
         self._set_delay(self._configured_delay_s())
 
     # read views into the state objects, under the names the harness, the shell and the tests read
@@ -364,6 +367,8 @@ class AutopilotCore:
         self.rows.append(out)
         self.times_us.append(time_usec)
         reply = self._buf[:n].tobytes()   # framed once, by the compiled step (held and fading too)
+        if self.kernel_frame is not None:
+            self.kernel_frame[0] = reply
         self.seq = (self.seq + 1) & 0xFF
         self.last_time_usec = time_usec
         self.last_reply = reply

@@ -175,13 +175,18 @@ class SimulatorShell(Reconnect):
         is a list, leave the log of it to :meth:`_took_actuator`, after the frame that caused it)."""
         if self.peer is None or self.sock is None:
             return
-        frame = self.guard.seal(frame, time.monotonic())   # signed as it leaves (a re-send anew)
+        guard = self.guard
+        fresh = guard.is_fresh(frame)   # the state its kernel just signed: as it is, booked after
+        if not fresh:
+            frame = guard.seal(frame, time.monotonic())   # signed as it leaves (a re-send anew)
         try:
             self.sock.sendto(frame, self.peer)
         except OSError:       # a full send buffer, a pending ICMP error: lockstep re-sends
             self.send_errors += 1
             if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
                 print(line, file=sys.stderr, flush=True)
+        if fresh:
+            guard.sent_fresh()
         if self.tlog is not None:
             if self._unlogged is not None:
                 self._unlogged.append(frame)
@@ -552,7 +557,7 @@ def run_simulator(sc: Scenario, hil_spec: str, *, realtime: bool = False, speed:
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          Signing(hil_key) if signed else None, link_id=hil.SIM_COMPID,
                          rebind_after_s=REBIND_AFTER_S, signed_core=signed)
-    guard.attach_core(core.signing_words())   # signed: the state's kernel signs it
+    guard.attach_core(core.signing_words(), core.kernel_frame)   # signed: the state's kernel signs it
     shell = SimulatorShell(core, ep, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s, taps=taps,
                            guard=guard, local_port=local_port, peer_timeout_s=peer_timeout_s, wait=Wait(wait))
     shell.sock, shell.sched = link, sched

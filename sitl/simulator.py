@@ -267,6 +267,9 @@ class SimulatorCore:
         # (then their entry points: sitl.kernel_entry)
         self._decode, self._take_and_fly = hil.decode_controls, sim_take_and_fly
         self._decode_bound = self._fly_bound = False
+        # signed, HIL_STATE: the state its step kernel framed and signed last, until the guard
+        # sent it (sitl.link.hil_link.HilLinkGuard.is_fresh); sensors mode frames two a call
+        self.kernel_frame: list | None = [None] if signed and self.protocol is not hil.Protocol.SENSORS else None
         self.u = np.array([0.0, sc.delta2_rad, sc.delta3_rad, sc.throttle])
         self.store = hc.RowStore(self.steps, hc.N_SIM)   # rows committed as written, given back once streamed
         self.history = self.store.rows
@@ -581,6 +584,8 @@ class SimulatorCore:
     def _stepped(self, n: int, bad: bool) -> None:
         """The period is flown; ``self._buf[:n]`` holds the next step's HIL_STATE."""
         self._frame = self._buf[:n].tobytes()
+        if self.kernel_frame is not None:
+            self.kernel_frame[0] = self._frame
         self.k += 1
         self._ids[0] = self.k
         self.seq += 1

@@ -229,6 +229,56 @@ def test_the_clock_an_attached_core_stamps_with_is_unix_time_once_the_shell_sets
     unix = now + g.signing.unix_offset_s
     assert words[sign_kernel.SIG_CLOCK] == int((unix - EPOCH_2015_UNIX_S) * TICKS_PER_S)
 
+def _as_shells_send(g: HilLinkGuard, frame: bytes, now: float) -> bytes:
+    """What the shells put on the wire (sitl/process.py ``_send``, the autopilot's
+    ``_send_hil``): the frame its kernel just signed as it is, booked after; else sealed."""
+    if g.is_fresh(frame):
+        g.sent_fresh()
+        return frame
+    return g.seal(frame, now)
+
+
+def test_a_frame_its_kernel_just_signed_goes_as_it_is_and_anything_stamped_since_goes_through_seal():
+    # the shells send the frame a core's kernel signed in its last call without the seal check
+    # (the bookkeeping after the send): only while nothing was stamped since and it was not sent
+    # yet. A TIMESYNC answer stamped between framing and sending, a re-sent state and a repeated
+    # reply go through seal and are stamped anew: every frame verifies, none is a replay.
+    sc = dataclasses.replace(scenario.load(), duration_s=0.5)
+    sim0, ap0, _, _ = fly_through_guards(sc, None, spoof=False)
+    sim = SimulatorCore(sc, signed=True)
+    ap = AutopilotCore(ControllerParams(), sc, signed=True)
+    g_sim = HilLinkGuard(AP, Signing(KEY, unix_offset_s=OFFSET), 200, signed_core=True)
+    g_ap = HilLinkGuard(SIM, Signing(KEY, unix_offset_s=OFFSET), 1, signed_core=True)
+    g_sim.attach_core(sim.signing_words(), sim.kernel_frame)
+    g_ap.attach_core(ap.signing_words(), ap.kernel_frame)
+    now, fresh, stamped_between, repeats = 100.0, 0, 0, 0
+    while not sim.done:
+        now += 1e-4
+        frame = sim.state_frame()
+        if sim.k % 50 == 3:                  # a TIMESYNC answer stamped first: the state is no longer the newest
+            answer = g_sim.seal(hil.encode_timesync(1, 2, 0, hil.SIM_SYSID, hil.SIM_COMPID), now)
+            assert g_ap.accept(answer, SIM, now) is not None
+            assert not g_sim.is_fresh(frame)
+            stamped_between += 1
+        fresh += g_sim.is_fresh(frame)
+        state = g_ap.accept(_as_shells_send(g_sim, frame, now), SIM, now)
+        assert state is not None, g_ap.counts()
+        reply = ap.receive(state, now)
+        if sim.k % 100 == 7:                 # a state re-sent, its reply sent twice
+            assert not g_sim.is_fresh(frame)
+            again = g_ap.accept(_as_shells_send(g_sim, sim.state_frame(), now), SIM, now)
+            assert ap.receive(again, now) == reply
+            assert g_sim.accept(_as_shells_send(g_ap, reply, now), AP, now) is not None
+            assert not g_ap.is_fresh(reply)
+            repeats += 1
+        assert took(sim, g_sim.accept(_as_shells_send(g_ap, reply, now), AP, now))
+    assert np.array_equal(sim.flown(), sim0) and np.array_equal(ap.history(), ap0)
+    assert g_sim.counts() == g_ap.counts() == {}
+    assert g_ap.kernel_sealed == sc.steps and repeats and stamped_between
+    # every state the kernel framed went as it is but the first (framed in Python) and those
+    # a TIMESYNC answer was stamped before
+    assert fresh == g_sim.kernel_sealed == sc.steps - 1 - stamped_between
+
 def test_an_attached_guard_verifies_in_its_kernel_with_signings_verdicts_frame_for_frame():
     # one guard checks in Python (Signing.check), the other attached to a core: the stream it
     # follows checked in one compiled call, any other stream in Python, which it then follows.

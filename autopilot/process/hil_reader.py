@@ -358,14 +358,18 @@ class HilReader:
         self.hist_next_us = (core.last_time_usec // self.hist_chunk_us + 1) * self.hist_chunk_us
 
     def _send_hil(self, frame: bytes, addr) -> None:
+        guard = self.guard
+        fresh = guard.is_fresh(frame)   # the reply its kernel just signed: as it is, booked after
         try:
-            self.hil_sock.sendto(self.guard.seal(frame, time.monotonic()), addr)
+            self.hil_sock.sendto(frame if fresh else guard.seal(frame, time.monotonic()), addr)
         except AttributeError:    # None: the serial device went away while a state was answered
             self.hil_send_errors += 1
         except OSError:           # full send buffer: the simulator re-sends its state
             self.hil_send_errors += 1
             if self.stream and (line := self.tx_burst.note("serial line saturated", time.monotonic())):
                 self.hil_drop_line(line)
+        if fresh:
+            guard.sent_fresh()
 
 
 __all__ = ["HIL_DRAIN_MAX", "REOPEN_EVERY_S", "HilReader"]

@@ -105,7 +105,7 @@ def run_autopilot(params: ControllerParams, sc: Scenario, hil_spec: str, *, out_
     taps = taps_factory(core) if taps_factory else []
     guard = HilLinkGuard(None if hil_peer is None else endpoints.resolve(*hil_peer),
                          sgn.Signing(hil_key) if signed else None, link_id=hil.AUTOPILOT_COMPID, signed_core=signed)
-    guard.attach_core(core.signing_words())   # signed: the reply's kernel signs it
+    guard.attach_core(core.signing_words(), core.kernel_frame)   # signed: the reply's kernel signs it
     shell = AutopilotShell(core, ep, idle_exit_s, taps, gcs=station, gcs_endpoints=gcs_eps, param_file=pfile,
                            newest_only=not lockstep, expected_states=sc.steps, guard=guard,
                            wait=Wait(wait))

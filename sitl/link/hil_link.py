@@ -107,12 +107,15 @@ class HilLinkGuard:
         self.kernel_words = None       # a signed core's signing words (attach_core), else None
         self.sent_ts = 0               # timestamp of the last frame sealed (attached: on the wire)
         self.kernel_sealed = 0         # frames that left signed by the kernel that framed them
+        self._kernel_frame = None      # attached: the core's slot of the frame its kernel signed last
 
-    def attach_core(self, words) -> None:
+    def attach_core(self, words, kernel_frame: list | None = None) -> None:
         """Let a signed core's step kernels sign what they frame (:mod:`sitl.link.sign_kernel`):
         ``words`` is the core's view of its SIG_WORDS signing words, which this writes the key
         and link id into, keeps the clock word of at each datagram accepted, and shares the
-        stamp counter with (a frame this side fills in Python is stamped after the kernel's)."""
+        stamp counter with (a frame this side fills in Python is stamped after the kernel's).
+        ``kernel_frame``: the core's one-slot list where it puts each frame its kernel framed
+        and signed in one call (one frame a call), for :meth:`is_fresh`."""
         if self.signing is None or not self.signed_core:
             return
         words[:] = sign_kernel.sig_words(self.signing.key_bytes(), self.link_id)
@@ -121,6 +124,7 @@ class HilLinkGuard:
         sign_kernel.verify_frame(self._rx, b"")         # compiled (or loaded) now; V_UNSIGNED
         self._verify = entry_point(sign_kernel.verify_frame, (self._rx, b""))   # bytes: no typing per call
         self._unix_offset_s = self.signing.unix_offset_s
+        self._kernel_frame = kernel_frame
 
     def set_unix_offset(self, offset_s: float) -> None:
         """Signing's Unix time = ``now`` + ``offset_s`` (the shell sets it as the link opens),
@@ -199,6 +203,20 @@ class HilLinkGuard:
         self.bound_by = "handshake"
         return True
 
+    def is_fresh(self, frame: bytes) -> bool:
+        """True: ``frame`` is the one the core's kernel signed last, not sent yet, and nothing
+        was stamped since, so it is newer than anything sent and goes on the wire as it is,
+        without :meth:`seal`; the shell calls :meth:`sent_fresh` after sending it (the
+        bookkeeping off the hand-over). Anything else goes through :meth:`seal`."""
+        slot = self._kernel_frame
+        return slot is not None and slot[0] is frame and self.sent_ts > 0   # the first frame: seal's check
+
+    def sent_fresh(self) -> None:
+        """The fresh frame (:meth:`is_fresh`) went out: sent again, it is stamped anew."""
+        self._kernel_frame[0] = None
+        self.sent_ts = int(self.kernel_words[sign_kernel.SIG_LAST])   # its stamp: nothing stamped since
+        self.kernel_sealed += 1
+
     def seal(self, frame: bytes, now: float) -> bytes:
         """``frame`` as it goes on the wire: signed (a new timestamp each time) or as it is."""
         signing = self.signing
@@ -209,6 +227,9 @@ class HilLinkGuard:
             if frame[2:3] == _SIGNED_BYTE:     # framed signed, the block zeroed (a signed core's frames)
                 return signing.fill_signature(frame, now, self.link_id)
             return signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
+        slot = self._kernel_frame
+        if slot is not None and slot[0] is frame:   # sent through here: not fresh any more
+            slot[0] = None
         if frame[2:3] == _SIGNED_BYTE:
             ts = int.from_bytes(frame[-12:-6], "little")
             if ts > self.sent_ts:              # signed by the kernel that framed it, newer than
@@ -221,6 +242,8 @@ class HilLinkGuard:
         # stamped after everything sent, on the counter the kernel stamps with
         ts = max(int(words[2]) + 1, signing.clock(now))
         words[2] = self.sent_ts = ts
+        if slot is not None:                   # a kernel frame not sent yet is older than this now
+            slot[0] = None
         return signing.fill_at(frame, ts, self.link_id)
 
     def as_framed(self, frame: bytes) -> bytes:
