@@ -24,7 +24,10 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
   compiled encoders frame with the flag and room for the block. Attached to the core
   (:meth:`HilLinkGuard.attach_core`, the processes), its step kernel fills the block in the
   call that framed the frame (:mod:`sitl.link.sign_kernel`), and the guard passes on a frame
-  newer than anything it sent; anything else (a repeated reply, a re-sent state) it fills
+  newer than anything it sent. The frame the kernel signed in its last call, while nothing was
+  stamped since and it was not sent yet, the shells send without :meth:`HilLinkGuard.seal`
+  (:meth:`HilLinkGuard.is_fresh`, then :meth:`HilLinkGuard.sent_fresh` after the send: the
+  bookkeeping off the hand-over, 3 µs a lockstep step); anything else (a repeated reply, a re-sent state) it fills
   itself, stamped on the kernel's counter (:meth:`sitl.link.signing.Signing.fill_at`; not
   attached: :meth:`sitl.link.signing.Signing.fill_signature`). Attached, it also checks the
   peer's stream in one compiled call (:func:`sitl.link.sign_kernel.verify_frame`: signature,
