@@ -175,18 +175,25 @@ def test_sealed_actuator_frames_are_what_pymavlink_verifies():
     assert parser.signing.goodsig_count == 3 and parser.signing.badsig_count == 0
 
 
-def test_signed_cores_sign_in_their_kernels_and_fly_as_unsigned_ones_bit_for_bit():
-    # the processes' wiring: signed cores attached to their guards; their step kernels sign what
-    # they frame, the guards pass those on and fill anything else (a repeated reply, the first
-    # state framed in Python) on the same stamp counter: every frame verifies and none is a replay
+def _signed_cores_attached(fresh: bool):
+    """The processes' wiring in memory: a 0.5 s scenario, the unsigned flight's histories, two
+    signed cores attached to their guards (``fresh``: with their kernel-frame slots, as the
+    shells attach them)."""
     sc = dataclasses.replace(scenario.load(), duration_s=0.5)
     sim0, ap0, _, _ = fly_through_guards(sc, None, spoof=False)
     sim = SimulatorCore(sc, signed=True)
     ap = AutopilotCore(ControllerParams(), sc, signed=True)
     g_sim = HilLinkGuard(AP, Signing(KEY, unix_offset_s=OFFSET), 200, signed_core=True)
     g_ap = HilLinkGuard(SIM, Signing(KEY, unix_offset_s=OFFSET), 1, signed_core=True)
-    g_sim.attach_core(sim.signing_words())
-    g_ap.attach_core(ap.signing_words())
+    g_sim.attach_core(sim.signing_words(), sim.kernel_frame if fresh else None)
+    g_ap.attach_core(ap.signing_words(), ap.kernel_frame if fresh else None)
+    return sc, sim0, ap0, sim, ap, g_sim, g_ap
+
+def test_signed_cores_sign_in_their_kernels_and_fly_as_unsigned_ones_bit_for_bit():
+    # the processes' wiring: signed cores attached to their guards; their step kernels sign what
+    # they frame, the guards pass those on and fill anything else (a repeated reply, the first
+    # state framed in Python) on the same stamp counter: every frame verifies and none is a replay
+    sc, sim0, ap0, sim, ap, g_sim, g_ap = _signed_cores_attached(fresh=False)
     now, repeats = 100.0, 0
     while not sim.done:
         now += 1e-4
@@ -243,14 +250,7 @@ def test_a_frame_its_kernel_just_signed_goes_as_it_is_and_anything_stamped_since
     # (the bookkeeping after the send): only while nothing was stamped since and it was not sent
     # yet. A TIMESYNC answer stamped between framing and sending, a re-sent state and a repeated
     # reply go through seal and are stamped anew: every frame verifies, none is a replay.
-    sc = dataclasses.replace(scenario.load(), duration_s=0.5)
-    sim0, ap0, _, _ = fly_through_guards(sc, None, spoof=False)
-    sim = SimulatorCore(sc, signed=True)
-    ap = AutopilotCore(ControllerParams(), sc, signed=True)
-    g_sim = HilLinkGuard(AP, Signing(KEY, unix_offset_s=OFFSET), 200, signed_core=True)
-    g_ap = HilLinkGuard(SIM, Signing(KEY, unix_offset_s=OFFSET), 1, signed_core=True)
-    g_sim.attach_core(sim.signing_words(), sim.kernel_frame)
-    g_ap.attach_core(ap.signing_words(), ap.kernel_frame)
+    sc, sim0, ap0, sim, ap, g_sim, g_ap = _signed_cores_attached(fresh=True)
     now, fresh, stamped_between, repeats = 100.0, 0, 0, 0
     while not sim.done:
         now += 1e-4
