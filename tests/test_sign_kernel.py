@@ -6,18 +6,23 @@ import numpy as np
 import pytest
 
 from sitl.link import sign_kernel
-from sitl.link.sign_kernel import signature_into
+from sitl.link.framing import FRAME_MAX
+from sitl.link.sign_kernel import SIG_KEY, SIG_SCRATCH, SIG_WORDS, sig_words, signature_in
 
 
-@pytest.mark.parametrize("n", list(range(0, 140)) + [1000])
-def test_the_compiled_signature_is_sha256s(n):
+@pytest.mark.parametrize("n", list(range(0, 140)) + [FRAME_MAX - 7, FRAME_MAX - 6])
+def test_the_compiled_signature_is_sha256s_in_its_scratch_words(n):
+    # up to the longest frame's signed bytes, hashed in the words' scratch (nothing allocated)
     key = os.urandom(32)
     msg = os.urandom(n)
-    k, m = np.frombuffer(key, np.uint8), np.frombuffer(msg, np.uint8) if n else np.zeros(0, np.uint8)
+    m = np.frombuffer(msg, np.uint8) if n else np.zeros(0, np.uint8)
     want = hashlib.sha256(key + msg).digest()[:6]
+    words = np.concatenate([np.full(3, 7), sig_words(key), np.full(2, 7)])   # the words beside stay as they are
+    words[3 + SIG_SCRATCH:3 + SIG_WORDS] = -1      # what a longer frame's hash may have left there
     out = np.zeros(8, np.uint8)
-    signature_into(k, m, n, out, 2)
+    signature_in(words, 3 + SIG_KEY, 3 + SIG_SCRATCH, m, n, out, 2)
     assert out[2:].tobytes() == want
+    assert (words[:3] == 7).all() and (words[3 + SIG_WORDS:] == 7).all()
 
 
 @pytest.mark.parametrize("n", [0, 23, 24, 31, 32, 87, 88, 1000])
@@ -55,6 +60,10 @@ def test_a_frame_sealed_in_a_kernel_is_the_frame_signing_fills_byte_for_byte():
     plain = np.frombuffer(room, np.uint8).copy()
     assert sign_kernel.seal_into(plain, plain.size, sign_kernel.sig_words(None)) == -1
     assert plain.tobytes() == room
+    # words too few to hold signing words (a caller's mistake): nothing signed, nothing written past them
+    few = np.zeros(sign_kernel.SIG_WORDS - 1, np.int64)
+    assert sign_kernel.seal_into(plain, plain.size, few) == -1
+    assert plain.tobytes() == room and not few.any()
 
 
 def test_the_compiled_check_gives_signings_verdicts_for_the_stream_it_follows():
@@ -81,3 +90,7 @@ def test_the_compiled_check_gives_signings_verdicts_for_the_stream_it_follows():
         assert sign_kernel.verify_frame(rx, bytes(bad)) != sign_kernel.V_OK, i
     other = Signing(os.urandom(32), unix_offset_s=1.7e9).fill_signature(room, 9.0, link_id=3)
     assert sign_kernel.verify_frame(rx, other) == sign_kernel.V_BAD_SIGNATURE
+    before = rx.copy()                      # longer than any frame: Python's check decides, nothing written
+    assert sign_kernel.verify_frame(rx, b + bytes(FRAME_MAX)) == sign_kernel.V_OTHER_STREAM
+    assert (rx == before).all()
+    assert sign_kernel.verify_frame(rx[:-1].copy(), b) == sign_kernel.V_OTHER_STREAM   # too few words

@@ -104,7 +104,7 @@ def bench_breakdown(sc, n: int = 20000) -> dict:
                                            ap.cmap, ap.period_s, ap._ring, 0, 0))
     plant = (t(lambda: sim_advance(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.period_us, sim.h_max_s))
              + t(lambda: sim_sense(sim.t_us, sim.x, sim.u, sim.p, sim.w, sim.pn, sim.geo)))
-    ids = np.array([sim.k, 1, 200])
+    ids = sim._ids.copy()            # [k, sysid, compid, flags] and the signing words (no key)
     copies = t(lambda: (x.copy(), s_est.copy(), s_ctrl.copy()))
     sim_kernel = t(lambda: sim_take_and_fly(x.copy(), u, c, sim.cmap, sim.p, sim.w, sim.pn, sim.geo,
                                             sim.period_us, sim.h_max_s, row, buf, ids)) - copies / 3

@@ -22,7 +22,9 @@ Why (issue 20, signed within 1.1x of unsigned): in memory, the two cores through
 (docs/performance.md § HIL link signing), signing added 12.4 us a step with the hashes called
 from Python and 4.6 us with them here; a signature of a 2-block frame costs 0.24 us
 (SHA-NI; 0.97 us the plain loop), the compiled check through its entry point 0.73 us against
-2.6 us for Signing.check.
+2.6 us for Signing.check. The hash works in scratch words after the key (SCRATCH_WORDS, in a
+core's signing words and a guard's receive words) and allocates nothing: about 1 us a
+lockstep step shorter in flight (0.6-1.2 us, six flights toggling it every 500 steps).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from sitl.link.framing import SIGNATURE_LEN
+from sitl.link.framing import FRAME_MAX, SIGNATURE_LEN
 
 # FIPS 180-4 4.2.2 and 5.3.3
 K = [0x428a2f98, 0x71374491, 0xb5c0fbcf, 0xe9b5dba5, 0x3956c25b, 0x59f111f1, 0x923f82a4, 0xab1c5ed5,
@@ -53,11 +55,17 @@ try:
 except RuntimeError:        # LLVM cannot list this host's features: the plain loop
     HAS_SHA_NI = False
 
+#: Room for a hash with nothing allocated (:func:`signature_in`), after the key in a core's
+#: signing words and in a guard's receive words: the padded key ‖ frame, 5 blocks (the longest
+#: MAVLink 2 frame signs 274 bytes: 32 + 274 + 9 < 320), then the state (8 uint32).
+SCRATCH_BLOCKS = 5
+SCRATCH_WORDS = SCRATCH_BLOCKS * 8 + 4
+assert 32 + FRAME_MAX - 6 + 9 <= SCRATCH_BLOCKS * 64
 #: The signing words at the end of a core's int64 array: link id (< 0: no key here), the
 #: clock [10 µs ticks, set by the shell before each call], the last timestamp stamped, the
-#: key as four little-endian words.
-SIG_LINK, SIG_CLOCK, SIG_LAST, SIG_KEY = 0, 1, 2, 3
-SIG_WORDS = 7
+#: key as four little-endian words, the hash's scratch.
+SIG_LINK, SIG_CLOCK, SIG_LAST, SIG_KEY, SIG_SCRATCH = 0, 1, 2, 3, 7
+SIG_WORDS = SIG_SCRATCH + SCRATCH_WORDS
 
 
 def sig_words(key: bytes | None, link_id: int = 0) -> np.ndarray:
@@ -65,7 +73,7 @@ def sig_words(key: bytes | None, link_id: int = 0) -> np.ndarray:
     w = np.zeros(SIG_WORDS, np.int64)
     w[SIG_LINK], w[SIG_LAST] = (-1, -1) if key is None else (link_id & 0xFF, -1)
     if key is not None:
-        w[SIG_KEY:] = np.frombuffer(bytes(key), np.int64)
+        w[SIG_KEY:SIG_KEY + 4] = np.frombuffer(bytes(key), np.int64)
     return w
 
 
@@ -182,36 +190,41 @@ def _compress_portable(h, blk, off):
 _compress_block = _compress_ni if HAS_SHA_NI else _compress_portable
 
 
-@njit(cache=True)
-def signature_into(key, frame, n, out, at):
-    """out[at:at+6] = SHA-256(key ‖ frame[:n])[:6] (the MAVLink 2 signature)."""
-    total = key.size + n
+@njit(inline="always")
+def _hash_in(words, key_at, scratch_at, frame, n):
+    """SHA-256(key ‖ frame[:n]), ``n`` ≤ FRAME_MAX - 6, with the key the four little-endian
+    int64 words at ``words[key_at]`` and the SCRATCH_WORDS at ``words[scratch_at]`` for the
+    padded message and the state, which it returns (uint32[8], a view): nothing allocated
+    (FIPS 180-4 5.1.1; an allocation a hash cost 0.2-0.3 us a check, and about 1 us a
+    lockstep step in flight, docs/performance.md)."""
+    total = 32 + n
     nblk = (total + 9 + 63) // 64
-    blk = np.zeros(nblk * 64, np.uint8)
-    blk[:key.size] = key
-    k = key.size
+    blk = words[scratch_at:scratch_at + SCRATCH_BLOCKS * 8].view(np.uint8)
+    h = words[scratch_at + SCRATCH_BLOCKS * 8:scratch_at + SCRATCH_WORDS].view(np.uint32)
+    key = words[key_at:key_at + 4].view(np.uint8)
+    for i in range(32):
+        blk[i] = key[i]
     for i in range(n):                 # (a loop: frame may be bytes, which numba cannot slice-assign)
-        blk[k + i] = frame[i]
+        blk[32 + i] = frame[i]
     blk[total] = 0x80
+    for i in range(total + 1, nblk * 64 - 8):
+        blk[i] = 0
     bits = total * 8
     for i in range(8):
         blk[nblk * 64 - 1 - i] = (bits >> (8 * i)) & 0xFF
-    h = H0.copy()
+    for i in range(8):
+        h[i] = H0[i]
     for b in range(nblk):
         _compress_block(h, blk, b * 64)
+    return h
+
+
+@njit(cache=True)
+def signature_in(words, key_at, scratch_at, frame, n, out, at):
+    """out[at:at+6] = SHA-256(key ‖ frame[:n])[:6], the MAVLink 2 signature (:func:`_hash_in`)."""
+    h = _hash_in(words, key_at, scratch_at, frame, n)
     for i in range(6):
         out[at + i] = (h[i // 4] >> np.uint32(24 - 8 * (i % 4))) & np.uint32(0xFF)
-
-
-@njit(inline="always")
-def _key_of(words, at):
-    """The 32-byte key kept as four little-endian int64 words from ``words[at]``."""
-    key = np.empty(32, np.uint8)
-    for i in range(4):
-        w = words[at + i]
-        for j in range(8):
-            key[8 * i + j] = (w >> (8 * j)) & 0xFF
-    return key
 
 
 @njit(cache=True)
@@ -219,6 +232,8 @@ def seal_into(buf, n, words):
     """Fill the zeroed signature block ending ``buf[:n]`` (a frame framed signed) with the key
     in the last SIG_WORDS of ``words``; returns the timestamp stamped, or -1 (no key: the
     block stays zeroed)."""
+    if words.size < SIG_WORDS or n > FRAME_MAX:     # no signing words (or no frame): the guard's
+        return -1
     sig = words[words.size - SIG_WORDS:]
     link = sig[SIG_LINK]
     if link < 0:
@@ -229,14 +244,15 @@ def seal_into(buf, n, words):
     buf[at] = link
     for i in range(6):
         buf[at + 1 + i] = (ts >> (8 * i)) & 0xFF
-    signature_into(_key_of(sig, SIG_KEY), buf, n - 6, buf, n - 6)
+    signature_in(sig, SIG_KEY, SIG_SCRATCH, buf, n - 6, buf, n - 6)
     return ts
 
 
 #: A guard's receive words (:func:`rx_words`): the stream it follows, link id << 16 | system
-#: id << 8 | component id (-1: none yet), that stream's last timestamp, the key as four words.
-RX_STREAM, RX_LAST, RX_KEY = 0, 1, 2
-RX_WORDS = 6
+#: id << 8 | component id (-1: none yet), that stream's last timestamp, the key as four words,
+#: the hash's scratch.
+RX_STREAM, RX_LAST, RX_KEY, RX_SCRATCH = 0, 1, 2, 6
+RX_WORDS = RX_SCRATCH + SCRATCH_WORDS
 #: :func:`verify_frame`'s codes; OTHER_STREAM: a stream it does not follow (the guard decides).
 V_OK, V_UNSIGNED, V_BAD_SIGNATURE, V_OTHER_STREAM, V_REPLAYED = 0, 1, 2, 3, 4
 
@@ -245,7 +261,7 @@ def rx_words(key: bytes) -> np.ndarray:
     """The ``RX_WORDS`` receive words for ``key``, following no stream yet."""
     w = np.zeros(RX_WORDS, np.int64)
     w[RX_STREAM], w[RX_LAST] = -1, -1
-    w[RX_KEY:] = np.frombuffer(bytes(key), np.int64)
+    w[RX_KEY:RX_KEY + 4] = np.frombuffer(bytes(key), np.int64)
     return w
 
 
@@ -253,15 +269,16 @@ def rx_words(key: bytes) -> np.ndarray:
 def verify_frame(rx, frame):
     """:meth:`sitl.link.signing.Signing.check` for the one stream ``rx`` follows, compiled: a
     frame (CRC checked) is V_UNSIGNED (no block), V_BAD_SIGNATURE, V_OTHER_STREAM, V_REPLAYED
-    (its timestamp not newer than the stream's last) or V_OK (``rx``'s last timestamp advanced)."""
+    (its timestamp not newer than the stream's last) or V_OK (``rx``'s last timestamp advanced);
+    a datagram longer than one frame is V_OTHER_STREAM, for Python's check."""
     n = len(frame)
     if n < 12 + 13 or frame[0] != 0xFD or (frame[2] & 1) == 0:
         return V_UNSIGNED
-    key = _key_of(rx, RX_KEY)
-    sig = np.empty(6, np.uint8)
-    signature_into(key, frame, n - 6, sig, 0)
+    if n > FRAME_MAX or rx.size < RX_WORDS:
+        return V_OTHER_STREAM
+    h = _hash_in(rx, RX_KEY, RX_SCRATCH, frame, n - 6)
     for i in range(6):
-        if sig[i] != frame[n - 6 + i]:
+        if ((h[i // 4] >> np.uint32(24 - 8 * (i % 4))) & np.uint32(0xFF)) != frame[n - 6 + i]:
             return V_BAD_SIGNATURE
     stream = (np.int64(frame[n - 13]) << 16) | (np.int64(frame[5]) << 8) | np.int64(frame[6])
     if stream != rx[RX_STREAM]:
@@ -276,4 +293,4 @@ def verify_frame(rx, frame):
 
 
 __all__ = ["HAS_SHA_NI", "RX_WORDS", "SIG_WORDS", "V_OK", "V_OTHER_STREAM", "rx_words", "seal_into",
-           "sig_words", "signature_into", "verify_frame"]
+           "sig_words", "signature_in", "verify_frame"]
