@@ -99,4 +99,4 @@ def run_cli(args) -> int:
                           "link": link,
                           "seed": args.seed, "duration_s": sc.duration_s, "rows": rows}, sort_keys=True, default=str))
     clean = [r for r in rows if r["loss_pct"] == 0 and r["delay_ms"] == 0 and not r["jitter_ms"] and not r["baud"]]
-    return EXIT_FAILED if any(r.get("diverged") for r in clean) else EXIT_OK
+    return EXIT_FAILED if any(r.get("diverged") or r.get("completed") is False for r in clean) else EXIT_OK

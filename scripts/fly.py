@@ -277,7 +277,7 @@ def run_px4(args, sc) -> int:
                                                   instance=args.px4_instance, realtime=args.real_time,
                                                   speed=args.speed, timeout_s=args.timeout, px4_params=params)
     except px4i.Px4Error as exc:
-        emit({"stopped": str(exc), "diverged": True}, args.json, f"saucer-sitl fly: {exc}")
+        emit({"stopped": str(exc), "completed": False, "diverged": False}, args.json, f"saucer-sitl fly: {exc}")
         return EXIT_FAILED
     if "stopped" in summary:
         emit(summary, args.json, f"saucer-sitl fly --autopilot px4: {summary['stopped']}; run dir {out}")

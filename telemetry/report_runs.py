@@ -69,6 +69,8 @@ class _Run:
             s += f" ({extra})"
         if self.diverged:
             s += f" — diverged at t = {self.t_end:.2f} s"
+        elif self.metrics.get("stopped"):         # a flight stopped early (sitl.flight.stopped)
+            s += f" — stopped at t = {self.t_end:.2f} s"
         return s
 
 

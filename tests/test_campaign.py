@@ -345,6 +345,36 @@ def test_two_process_mode_matches_in_process(tmp_path):
 
 
 @pytest.mark.e2e
+def test_a_two_process_case_whose_flight_stopped_early_is_an_error_row_not_a_result(tmp_path, monkeypatch):
+    """A child that ends early (killed, crashed) stops the flight (sitl.flight.stopped): the
+    histories it left are cut short, so the case is an error row saying why, never ok or
+    diverged on part of a flight. The flight here is real; only its end is reported stopped."""
+    from sitl.flight import launcher
+
+    real = launcher.fly_two_process
+
+    def stopped_early(*a, **k):
+        summary, out, _ = real(*a, **k)
+        assert not rundir_missing(out)          # the histories are there: read, they would pass
+        return ({"interrupted": None, "stopped": "autopilot ended early (killed by SIGKILL)", "completed": False,
+                 "diverged": False, "sim_seconds": summary["sim_seconds"]}, out, 1)
+
+    monkeypatch.setattr(launcher, "fly_two_process", stopped_early)
+    doc = {"campaign": {"name": "stopped", "envelope_bucket_s": 0.1, "mode": "two-process"},
+           "grid": {"controller": "eso", "duration_s": 1.0}}
+    res = cp.run_campaign(cp.from_dict(doc, "<test>"), tmp_path / "c", workers=1, report=False)
+    row = json.loads((tmp_path / "c" / "results.jsonl").read_text())
+    assert res["status_counts"]["error"] == 1 and sum(res["status_counts"].values()) == 1, res
+    assert row["status"] == "error" and "autopilot ended early (killed by SIGKILL)" in row["error"], row
+
+
+def rundir_missing(out) -> list[str]:
+    from telemetry import rundir
+
+    return rundir.missing_histories(out)
+
+
+@pytest.mark.e2e
 def test_a_changed_gain_flies_the_same_in_process_and_over_udp(tmp_path):
     """param.* in two-process mode: the launcher hands the autopilot child exactly the parameters
     resolved in the parent (issue 14), so each gain gives the in-process flight, and the gains

@@ -132,7 +132,8 @@ def test_both_children_killed_outright_leave_histories_report_and_one_line(tmp_p
     assert len(sim) >= 7000 and sim[-1, hc.C_T] >= 7.0 - 1e-9            # at least 7 s of both
     assert t[-1] >= 7_000_000 - 1000 and len(ap) == len(t)
     assert np.array_equal(np.round(sim[:, hc.C_T] * 1e3), np.arange(len(sim)))   # every row, in order
-    assert json.loads((out / "metrics.json").read_text())["diverged"] is True
+    facts = json.loads((out / "metrics.json").read_text())    # stopped, not diverged: it flew in band
+    assert facts["completed"] is False and facts["diverged"] is False and "ended early" in facts["stopped"]
     r = subprocess.run(cli("report", str(out), "--out", str(tmp_path / "rep")), env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -101,7 +101,7 @@ def _fly_px4(spec: CaseSpec, sc) -> tuple[np.ndarray, np.ndarray, bool, dict]:
                                                   stop_grace_s=0.0, stop_event=executors.worker_stop_event(),
                                                   reraise=True)
         px = summary.get("px4", {})
-        if rundir.missing_histories(out):   # PX4 or the simulator failed before a flight (an error row)
+        if "stopped" in summary or rundir.missing_histories(out):   # PX4 or the simulator failed (an error row)
             raise RuntimeError(f"PX4 flight failed (exit {status}): {summary.get('stopped')}")
         _, sim = rundir.read_sim(out)
         _, ap, _ = rundir.read_autopilot(out)
@@ -132,6 +132,8 @@ def _fly_two_process(spec: CaseSpec, sc, params):
                                                    child_args=(["--protocol", spec.protocol]
                                                                if spec.protocol != "state" else None),
                                                    stop_event=executors.worker_stop_event())
+        if "stopped" in summary:           # a child ended early: an error row, not a divergence
+            raise RuntimeError(f"two-process flight stopped: {summary['stopped']}")
         _, sim = rundir.read_sim(out)
         _, ap, _ = rundir.read_autopilot(out)
     return sim, ap, bool(summary["diverged"])

@@ -53,6 +53,8 @@ def case_row(loss_pct: float, delay_ms: float, speed: float, summary: dict | Non
     steps = max(int(rep.get("steps", 0)), 1)
     row.update({k: summary.get(k) for k in ("max_abs_error_m", "max_abs_error_after_20s_m", "rms_error_m",
                                            "max_abs_elevator_deg", "diverged", "sim_seconds")})
+    if "stopped" in summary:        # ended early (a child died, a signal): not a flight that held
+        row.update(completed=False, error=summary["stopped"])
     row.update({
         "held_pct": 100.0 * rep.get("held_periods", 0) / steps,
         "late_replies": rep.get("late_replies"),

@@ -295,7 +295,7 @@ def fly_px4(sc: Scenario, scenario_file: str | None, out_dir: str | None, *, px4
                  # PX4's process lifetime on the wall clock [Unix s]: started, and stopped by us
                  "alive_unix": px4_alive_unix}
     if interrupted or failure:
-        summary = {"interrupted": interrupted, "stopped": interrupted or failure, "diverged": True,
+        summary = {"interrupted": interrupted, "stopped": interrupted or failure, "completed": False, "diverged": False,
                    "wall_seconds": wall, "run_dir": str(out), "autopilot": "px4", "px4": px4_facts,
                    "sim_seconds": 0.0}
         if interrupted and reraise:

@@ -69,7 +69,10 @@ def stopped_summary(out: Path, sc: Scenario, interrupted: str | None, early, nam
     print(f"launcher: {why}: flew {steps} of {sc.steps} steps ({steps * sc.period_us * 1e-6:.3f} of "
           f"{sc.duration_s:g} s simulated) in {wall:.1f} s; kept {text}; run directory as the processes "
           f"left it: {out}", file=sys.stderr, flush=True)
-    summary = {"interrupted": interrupted, "stopped": why, "diverged": True, "steps": steps,
+    # not a finished flight ("completed": false, and fly's status not 0), but no divergence
+    # either unless the simulator saw one before the stop
+    summary = {"interrupted": interrupted, "stopped": why, "completed": False,
+               "diverged": bool(rep.get("diverged", False)), "steps": steps,
                "sim_seconds": steps * sc.period_us * 1e-6, "wall_seconds": wall, "run_dir": str(out),
                "sim_report": rep, "mode": "two processes", "processes": 2, "kept": facts,
                "killed": [names[p.pid] for p in killed]}
