@@ -74,23 +74,26 @@ def test_the_compiled_check_gives_signings_verdicts_for_the_stream_it_follows():
     signing = Signing(key, unix_offset_s=1.7e9)
     room = hil.with_signed_flag(hil.encode_hil_actuator_controls(1, np.zeros(16), 1, 1, 7, 1, 1)) + bytes(13)
     a, b = signing.fill_signature(room, 5.0, link_id=3), signing.fill_signature(room, 5.0, link_id=3)
-    rx = sign_kernel.rx_words(key)
-    assert sign_kernel.verify_frame(rx, a) == sign_kernel.V_OTHER_STREAM     # follows none yet
-    rx[sign_kernel.RX_STREAM] = 3 << 16 | a[5] << 8 | a[6]
-    assert sign_kernel.verify_frame(rx, a) == sign_kernel.V_OK
-    assert rx[sign_kernel.RX_LAST] == int.from_bytes(a[-12:-6], "little")
-    assert sign_kernel.verify_frame(rx, a) == sign_kernel.V_REPLAYED         # not newer
-    assert sign_kernel.verify_frame(rx, b) == sign_kernel.V_OK               # newer
-    assert sign_kernel.verify_frame(rx, hil.encode_hil_actuator_controls(1, np.zeros(16), 1, 1, 7, 1, 1)) \
-        == sign_kernel.V_UNSIGNED
-    assert sign_kernel.verify_frame(rx, b[:20]) == sign_kernel.V_UNSIGNED     # too short for a block
+    rx = sign_kernel.sig_words(key, 5)      # a core's signing words, which the check shares
+    v = sign_kernel.verify_frame
+    assert v(rx, a, 12.9) == sign_kernel.V_OTHER_STREAM         # follows none yet
+    assert rx[sign_kernel.SIG_CLOCK] == 12                      # the clock set, truncated, whatever the frame
+    rx[sign_kernel.SIG_RX_STREAM] = 3 << 16 | a[5] << 8 | a[6]
+    assert v(rx, a, 0.0) == sign_kernel.V_OK
+    assert rx[sign_kernel.SIG_RX_LAST] == int.from_bytes(a[-12:-6], "little")
+    assert v(rx, a, 0.0) == sign_kernel.V_REPLAYED              # not newer
+    assert v(rx, b, 0.0) == sign_kernel.V_OK                    # newer
+    assert v(rx, hil.encode_hil_actuator_controls(1, np.zeros(16), 1, 1, 7, 1, 1), 0.0) == sign_kernel.V_UNSIGNED
+    assert v(rx, b[:20], 0.0) == sign_kernel.V_UNSIGNED          # too short for a block
     for i in range(len(b)):                 # any bit altered, the signature or what it covers
         bad = bytearray(b)
         bad[i] ^= 0x10
-        assert sign_kernel.verify_frame(rx, bytes(bad)) != sign_kernel.V_OK, i
+        assert v(rx, bytes(bad), 0.0) != sign_kernel.V_OK, i
     other = Signing(os.urandom(32), unix_offset_s=1.7e9).fill_signature(room, 9.0, link_id=3)
-    assert sign_kernel.verify_frame(rx, other) == sign_kernel.V_BAD_SIGNATURE
+    assert v(rx, other, 0.0) == sign_kernel.V_BAD_SIGNATURE
+    # the stamps the core's kernel signs with are the check's neighbours, never touched by it
+    assert (rx[sign_kernel.SIG_LINK], rx[sign_kernel.SIG_LAST]) == (5, -1)
     before = rx.copy()                      # longer than any frame: Python's check decides, nothing written
-    assert sign_kernel.verify_frame(rx, b + bytes(FRAME_MAX)) == sign_kernel.V_OTHER_STREAM
+    assert v(rx, b + bytes(FRAME_MAX), 0.0) == sign_kernel.V_OTHER_STREAM
     assert (rx == before).all()
-    assert sign_kernel.verify_frame(rx[:-1].copy(), b) == sign_kernel.V_OTHER_STREAM   # too few words
+    assert v(rx[:-1].copy(), b, 0.0) == sign_kernel.V_OTHER_STREAM   # too few words

@@ -30,8 +30,9 @@ clock [s]); a test flies two cores through two guards in memory with literal tim
   bookkeeping off the hand-over, 3 µs a lockstep step); anything else (a repeated reply, a re-sent state) it fills
   itself, stamped on the kernel's counter (:meth:`sitl.link.signing.Signing.fill_at`; not
   attached: :meth:`sitl.link.signing.Signing.fill_signature`). Attached, it also checks the
-  peer's stream in one compiled call (:func:`sitl.link.sign_kernel.verify_frame`: signature,
-  then the timestamp against the stream's last), and any other stream, or a first frame, in
+  peer's stream in one compiled call (:func:`sitl.link.sign_kernel.verify_frame`: the clock
+  word the kernel stamps with set, the signature, then the timestamp against the stream's
+  last, which it keeps in the core's signing words too), and any other stream, or a first frame, in
   Python (:meth:`sitl.link.signing.Signing.check`), which it then follows: one SHA-256 a frame each way,
   nothing re-framed. Frames framed unsigned (TIMESYNC, forwarded commands) get the flag's
   CRC patch first (:func:`sitl.link.hil.with_signed_flag`).
@@ -77,6 +78,7 @@ _DROP_OF_VERDICT = {Verdict.UNSIGNED: LinkDrop.UNSIGNED, Verdict.BAD_SIGNATURE: 
                     Verdict.REPLAYED: LinkDrop.REPLAYED, Verdict.STALE: LinkDrop.STALE_SIGNATURE}
 
 
+_RX_STREAM, _RX_LAST = sign_kernel.SIG_RX_STREAM, sign_kernel.SIG_RX_LAST   # the stream the check follows
 _VERDICT_OF_CODE = {sign_kernel.V_UNSIGNED: Verdict.UNSIGNED, sign_kernel.V_BAD_SIGNATURE: Verdict.BAD_SIGNATURE,
                     sign_kernel.V_REPLAYED: Verdict.REPLAYED}
 
@@ -123,9 +125,8 @@ class HilLinkGuard:
             return
         words[:] = sign_kernel.sig_words(self.signing.key_bytes(), self.link_id)
         self.kernel_words = words
-        self._rx = sign_kernel.rx_words(self.signing.key_bytes())
-        sign_kernel.verify_frame(self._rx, b"")         # compiled (or loaded) now; V_UNSIGNED
-        self._verify = entry_point(sign_kernel.verify_frame, (self._rx, b""))   # bytes: no typing per call
+        sign_kernel.verify_frame(words, b"", 0.0)        # compiled (or loaded) now; V_UNSIGNED
+        self._verify = entry_point(sign_kernel.verify_frame, (words, b"", 0.0))   # bytes: no typing per call
         self._unix_offset_s = self.signing.unix_offset_s
         self._kernel_frame = kernel_frame
 
@@ -139,16 +140,17 @@ class HilLinkGuard:
         """The verdict on a frame the compiled check did not pass: its verdict, or for another
         stream (a first frame, a peer's new link id) Python's, which then becomes the stream
         followed (the one followed so far handed to Python's table with its last timestamp)."""
-        rx = self._rx
+        rx = self.kernel_words
         if code != sign_kernel.V_OTHER_STREAM:
             return _VERDICT_OF_CODE[code]
         streams = self.signing.streams
-        if rx[0] >= 0:                      # the followed stream's last timestamp, for Python's check
-            streams[(int(rx[0]) >> 16, int(rx[0]) >> 8 & 0xFF, int(rx[0]) & 0xFF)] = int(rx[1])
+        stream = int(rx[_RX_STREAM])
+        if stream >= 0:                     # the followed stream's last timestamp, for Python's check
+            streams[(stream >> 16, stream >> 8 & 0xFF, stream & 0xFF)] = int(rx[_RX_LAST])
         verdict = self.signing.check(data, now)
         if verdict is Verdict.OK:           # follow this stream from now on
-            rx[0] = data[-SIGNATURE_LEN] << 16 | data[5] << 8 | data[6]
-            rx[1] = int.from_bytes(data[-12:-6], "little")
+            rx[_RX_STREAM] = data[-SIGNATURE_LEN] << 16 | data[5] << 8 | data[6]
+            rx[_RX_LAST] = int.from_bytes(data[-12:-6], "little")
         return verdict
 
     def accept(self, data: bytes, addr, now: float) -> bytes | None:
@@ -169,9 +171,9 @@ class HilLinkGuard:
             return data
         words = self.kernel_words
         if words is not None:               # attached: the peer's stream verified in one compiled call
-            # the clock the core's kernel stamps with: Signing.clock(now), inline
-            words[1] = int((now + self._unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)
-            code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
+            # with the clock the core's kernel stamps with set in the same call: Signing.clock(now)
+            code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(
+                words, data, (now + self._unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)
             if code:
                 verdict = self._check_other(code, data, now)
                 if verdict is not Verdict.OK:
@@ -190,7 +192,8 @@ class HilLinkGuard:
         """:meth:`Signing.check`; attached, as :meth:`accept` checks (the compiled call first)."""
         if self.kernel_words is None:
             return self.signing.check(data, now)
-        code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(self._rx, data)
+        code = (self._verify if data.__class__ is bytes else sign_kernel.verify_frame)(
+            self.kernel_words, data, (now + self._unix_offset_s - EPOCH_2015_UNIX_S) * TICKS_PER_S)
         return Verdict.OK if code == 0 else self._check_other(code, data, now)
 
     def _may_rebind(self, now: float) -> bool:

@@ -23,7 +23,7 @@ Why (issue 20, signed within 1.1x of unsigned): in memory, the two cores through
 from Python and 4.6 us with them here; a signature of a 2-block frame costs 0.24 us
 (SHA-NI; 0.97 us the plain loop), the compiled check through its entry point 0.73 us against
 2.6 us for Signing.check. The hash works in scratch words after the key (SCRATCH_WORDS, in a
-core's signing words and a guard's receive words) and allocates nothing: about 1 us a
+core's signing words, which the guard's check shares) and allocates nothing: about 1 us a
 lockstep step shorter in flight (0.6-1.2 us, six flights toggling it every 500 steps).
 """
 
@@ -55,23 +55,27 @@ try:
 except RuntimeError:        # LLVM cannot list this host's features: the plain loop
     HAS_SHA_NI = False
 
-#: Room for a hash with nothing allocated (:func:`signature_in`), after the key in a core's
-#: signing words and in a guard's receive words: the padded key ‖ frame, 5 blocks (the longest
+#: Room for a hash with nothing allocated (:func:`signature_in`), at the end of a core's
+#: signing words: the padded key ‖ frame, 5 blocks (the longest
 #: MAVLink 2 frame signs 274 bytes: 32 + 274 + 9 < 320), then the state (8 uint32).
 SCRATCH_BLOCKS = 5
 SCRATCH_WORDS = SCRATCH_BLOCKS * 8 + 4
 assert 32 + FRAME_MAX - 6 + 9 <= SCRATCH_BLOCKS * 64
 #: The signing words at the end of a core's int64 array: link id (< 0: no key here), the
-#: clock [10 µs ticks, set by the shell before each call], the last timestamp stamped, the
-#: key as four little-endian words, the hash's scratch.
-SIG_LINK, SIG_CLOCK, SIG_LAST, SIG_KEY, SIG_SCRATCH = 0, 1, 2, 3, 7
+#: clock [10 µs ticks, which :func:`verify_frame` sets as each datagram is accepted], the last
+#: timestamp stamped, the key as four little-endian words; then what the link guard's check
+#: follows: the peer's stream, link id << 16 | system id << 8 | component id (-1: none yet),
+#: and that stream's last timestamp; then the hash's scratch (shared: one call at a time).
+SIG_LINK, SIG_CLOCK, SIG_LAST, SIG_KEY, SIG_RX_STREAM, SIG_RX_LAST, SIG_SCRATCH = 0, 1, 2, 3, 7, 8, 9
 SIG_WORDS = SIG_SCRATCH + SCRATCH_WORDS
 
 
 def sig_words(key: bytes | None, link_id: int = 0) -> np.ndarray:
-    """The ``SIG_WORDS`` words for ``key`` (None: none, the guard fills the block)."""
+    """The ``SIG_WORDS`` words for ``key`` (None: none, the guard fills the block), following
+    no stream yet."""
     w = np.zeros(SIG_WORDS, np.int64)
     w[SIG_LINK], w[SIG_LAST] = (-1, -1) if key is None else (link_id & 0xFF, -1)
+    w[SIG_RX_STREAM] = w[SIG_RX_LAST] = -1
     if key is not None:
         w[SIG_KEY:SIG_KEY + 4] = np.frombuffer(bytes(key), np.int64)
     return w
@@ -248,49 +252,42 @@ def seal_into(buf, n, words):
     return ts
 
 
-#: A guard's receive words (:func:`rx_words`): the stream it follows, link id << 16 | system
-#: id << 8 | component id (-1: none yet), that stream's last timestamp, the key as four words,
-#: the hash's scratch.
-RX_STREAM, RX_LAST, RX_KEY, RX_SCRATCH = 0, 1, 2, 6
-RX_WORDS = RX_SCRATCH + SCRATCH_WORDS
 #: :func:`verify_frame`'s codes; OTHER_STREAM: a stream it does not follow (the guard decides).
 V_OK, V_UNSIGNED, V_BAD_SIGNATURE, V_OTHER_STREAM, V_REPLAYED = 0, 1, 2, 3, 4
 
 
-def rx_words(key: bytes) -> np.ndarray:
-    """The ``RX_WORDS`` receive words for ``key``, following no stream yet."""
-    w = np.zeros(RX_WORDS, np.int64)
-    w[RX_STREAM], w[RX_LAST] = -1, -1
-    w[RX_KEY:RX_KEY + 4] = np.frombuffer(bytes(key), np.int64)
-    return w
-
-
 @njit(cache=True)
-def verify_frame(rx, frame):
-    """:meth:`sitl.link.signing.Signing.check` for the one stream ``rx`` follows, compiled: a
-    frame (CRC checked) is V_UNSIGNED (no block), V_BAD_SIGNATURE, V_OTHER_STREAM, V_REPLAYED
-    (its timestamp not newer than the stream's last) or V_OK (``rx``'s last timestamp advanced);
-    a datagram longer than one frame is V_OTHER_STREAM, for Python's check."""
+def verify_frame(words, frame, clock):
+    """Set the clock word to ``clock`` [ticks, truncated], then
+    :meth:`sitl.link.signing.Signing.check` for the one stream the signing words ``words``
+    follow, compiled: a frame (CRC checked) is V_UNSIGNED (no block), V_BAD_SIGNATURE,
+    V_OTHER_STREAM, V_REPLAYED (its timestamp not newer than the stream's last) or V_OK (the
+    stream's last timestamp advanced); a datagram longer than one frame is V_OTHER_STREAM, for
+    Python's check. (The clock in the same call: a store from Python cost 0.5-0.8 us a step.)"""
+    if words.size < SIG_WORDS:
+        return V_OTHER_STREAM
+    rx = words[words.size - SIG_WORDS:]
+    rx[SIG_CLOCK] = np.int64(clock)
     n = len(frame)
     if n < 12 + 13 or frame[0] != 0xFD or (frame[2] & 1) == 0:
         return V_UNSIGNED
-    if n > FRAME_MAX or rx.size < RX_WORDS:
+    if n > FRAME_MAX:
         return V_OTHER_STREAM
-    h = _hash_in(rx, RX_KEY, RX_SCRATCH, frame, n - 6)
+    h = _hash_in(rx, SIG_KEY, SIG_SCRATCH, frame, n - 6)
     for i in range(6):
         if ((h[i // 4] >> np.uint32(24 - 8 * (i % 4))) & np.uint32(0xFF)) != frame[n - 6 + i]:
             return V_BAD_SIGNATURE
     stream = (np.int64(frame[n - 13]) << 16) | (np.int64(frame[5]) << 8) | np.int64(frame[6])
-    if stream != rx[RX_STREAM]:
+    if stream != rx[SIG_RX_STREAM]:
         return V_OTHER_STREAM
     ts = np.int64(0)
     for i in range(6):
         ts |= np.int64(frame[n - 12 + i]) << (8 * i)
-    if ts <= rx[RX_LAST]:
+    if ts <= rx[SIG_RX_LAST]:
         return V_REPLAYED
-    rx[RX_LAST] = ts
+    rx[SIG_RX_LAST] = ts
     return V_OK
 
 
-__all__ = ["HAS_SHA_NI", "RX_WORDS", "SIG_WORDS", "V_OK", "V_OTHER_STREAM", "rx_words", "seal_into",
+__all__ = ["HAS_SHA_NI", "SIG_WORDS", "V_OK", "V_OTHER_STREAM", "seal_into",
            "sig_words", "signature_in", "verify_frame"]
