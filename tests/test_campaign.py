@@ -350,12 +350,13 @@ def test_a_two_process_case_whose_flight_stopped_early_is_an_error_row_not_a_res
     histories it left are cut short, so the case is an error row saying why, never ok or
     diverged on part of a flight. The flight here is real; only its end is reported stopped."""
     from sitl.flight import launcher
+    from telemetry import rundir
 
     real = launcher.fly_two_process
 
     def stopped_early(*a, **k):
         summary, out, _ = real(*a, **k)
-        assert not rundir_missing(out)          # the histories are there: read, they would pass
+        assert not rundir.missing_histories(out)    # the histories are there: read, they would pass
         return ({"interrupted": None, "stopped": "autopilot ended early (killed by SIGKILL)", "completed": False,
                  "diverged": False, "sim_seconds": summary["sim_seconds"]}, out, 1)
 
@@ -366,12 +367,6 @@ def test_a_two_process_case_whose_flight_stopped_early_is_an_error_row_not_a_res
     row = json.loads((tmp_path / "c" / "results.jsonl").read_text())
     assert res["status_counts"]["error"] == 1 and sum(res["status_counts"].values()) == 1, res
     assert row["status"] == "error" and "autopilot ended early (killed by SIGKILL)" in row["error"], row
-
-
-def rundir_missing(out) -> list[str]:
-    from telemetry import rundir
-
-    return rundir.missing_histories(out)
 
 
 @pytest.mark.e2e
