@@ -20,7 +20,7 @@ from sitl.flight.bench import (
     bench_transport,
     bench_udp,
 )
-from sitl.flight.bench_acceptance import bench_acceptance
+from sitl.flight.bench_acceptance import RATIOS, bench_acceptance, verdict
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,8 +76,11 @@ def _acceptance(res: dict) -> list[str]:
     if "acceptance" in res:
         a = res["acceptance"]
         acc = {k: a[k] for k in ("over_floor_plus_cores", "over_floor", "signed_over_unsigned")}
-        res["acceptance_figures"] = acc | {"from": "acceptance rounds"}
-        return _aims_line(acc, f"medians of {len(a['rounds'])} rounds")
+        intervals = a.get("intervals", {})
+        res["acceptance_figures"] = acc | {"from": "acceptance rounds", "intervals": intervals,
+                                           "verdicts": {k: verdict(intervals.get(k), v, AIMS[k][1])
+                                                        for k, v in acc.items()}}
+        return _aims_line(acc, f"medians of {len(a['rounds'])} rounds", intervals)
     d = res.get("floor_ratios_detail", {}).get(f"udp {DEFAULT_PLACEMENT}")
     acc: dict = {}
     if d is not None:
@@ -88,19 +91,25 @@ def _acceptance(res: dict) -> list[str]:
         acc["signed_over_unsigned"] = res["signing"]["signed_over_unsigned_wall"]
     if not acc:
         return []
-    res["acceptance_figures"] = acc | {"from": "sections"}
-    return _aims_line(acc, "from the sections")
+    res["acceptance_figures"] = acc | {"from": "sections",
+                                       "verdicts": {k: verdict(None, v, AIMS[k][1]) for k, v in acc.items()}}
+    return _aims_line(acc, "from the sections", {})
 
 
 #: Issue 20's aims: key -> (label, aim).
-AIMS = {"over_floor_plus_cores": ("over floor + cores", 2.0), "over_floor": ("over the floor", 6.0),
-        "signed_over_unsigned": ("signed/unsigned", 1.1)}
+AIMS = {k: (label, RATIOS[k]) for k, label in (("over_floor_plus_cores", "over floor + cores"),
+                                                ("over_floor", "over the floor"),
+                                                ("signed_over_unsigned", "signed/unsigned"))}
 
 
-def _aims_line(acc: dict, how: str) -> list[str]:
-    return [f"  issue 20 acceptance, fly's default ({how}): " + "; ".join(
-        f"{AIMS[k][0]} {v:.2f} (aim ≤ {AIMS[k][1]:g}: {'met' if v <= AIMS[k][1] else 'not met'})"
-        for k, v in acc.items())]
+def _aims_line(acc: dict, how: str, intervals: dict) -> list[str]:
+    """The acceptance line: each median, its interval where the rounds gave one
+    (:func:`sitl.flight.bench_acceptance.median_interval`) and its verdict."""
+    def one(k: str, v: float) -> str:
+        iv = intervals.get(k)
+        span = "" if iv is None else f" [{iv[0]:.2f}-{iv[1]:.2f}, {iv[2]:.0%}]"
+        return f"{AIMS[k][0]} {v:.2f}{span} (aim ≤ {AIMS[k][1]:g}: {verdict(iv, v, AIMS[k][1])})"
+    return [f"  issue 20 acceptance, fly's default ({how}): " + "; ".join(one(k, v) for k, v in acc.items())]
 
 
 def run_cli(args) -> int:

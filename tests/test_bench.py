@@ -75,6 +75,47 @@ def test_acceptance_line_comes_from_the_rounds_when_they_ran_else_from_the_secti
     assert "over floor + cores 2.20 (aim ≤ 2: not met)" in line and "signed/unsigned 1.20 (aim ≤ 1.1: not met)" in line
     assert bench._acceptance({}) == []
 
+def test_the_median_interval_is_the_order_statistics_whose_exact_coverage_is_at_least_the_minimum():
+    import itertools
+
+    from sitl.flight.bench_acceptance import MIN_COVERAGE, median_interval
+
+    assert median_interval([1.0, 2.0]) is None
+    for n in (3, 5, 7, 9, 13):
+        xs = [10.0 - i for i in range(n)]               # given unsorted
+        lo, hi, coverage = median_interval(xs)
+        k = sorted(xs).index(lo) + 1
+        assert hi == sorted(xs)[n - k]
+        # coverage by counting: the median lies in [x_(k), x_(n+1-k)] unless k or more of n
+        # fair draws fall on one side of it
+        outcomes = list(itertools.product((0, 1), repeat=n))
+        inside = sum(k <= sum(o) <= n - k for o in outcomes) / len(outcomes)
+        assert coverage == inside >= MIN_COVERAGE
+        if k + 1 <= (n + 1) // 2:                        # the next one in is under the minimum
+            assert sum(k + 1 <= sum(o) <= n - k - 1 for o in outcomes) / len(outcomes) < MIN_COVERAGE
+    assert median_interval(range(1, 8))[:2] == (2, 6)   # 7 rounds: the 2nd and the 6th, 87.5 %
+
+
+def test_a_verdict_is_undecided_when_the_interval_straddles_the_aim():
+    from scripts import bench
+    from sitl.flight.bench_acceptance import verdict
+
+    assert verdict((1.0, 1.08, 0.9), 1.05, 1.1) == "met"
+    assert verdict((1.12, 1.3, 0.9), 1.2, 1.1) == "not met"
+    assert verdict((0.98, 1.2, 0.9), 1.05, 1.1) == "undecided"
+    assert [verdict(None, m, 1.1) for m in (1.05, 1.2)] == ["met", "not met"]
+    res = {"acceptance": {"over_floor": 4.0, "over_floor_plus_cores": 1.9, "signed_over_unsigned": 1.15,
+                          "rounds": [{}] * 7, "intervals": {"over_floor": (3.5, 4.5, 0.875),
+                                                            "over_floor_plus_cores": (1.7, 2.2, 0.875),
+                                                            "signed_over_unsigned": (1.12, 1.2, 0.875)}}}
+    line = bench._acceptance(res)[0]
+    assert "over the floor 4.00 [3.50-4.50, 88%] (aim ≤ 6: met)" in line
+    assert "over floor + cores 1.90 [1.70-2.20, 88%] (aim ≤ 2: undecided)" in line
+    assert "signed/unsigned 1.15 [1.12-1.20, 88%] (aim ≤ 1.1: not met)" in line
+    assert res["acceptance_figures"]["verdicts"] == {"over_floor": "met", "over_floor_plus_cores": "undecided",
+                                                     "signed_over_unsigned": "not met"}
+
+
 #: Each ``bench --what`` section's key in the JSON (the section's name, but for the floor's ratios).
 SECTIONS = ("floor", "inprocess", "breakdown", "stream", "udp", "signing", "acceptance", "transport", "telemetry",
             "laws", "cache")

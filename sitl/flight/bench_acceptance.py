@@ -14,12 +14,19 @@ launch to the next, and the floor and the cores move with the host too (docs/per
 in one ``bench`` run the floor was 14.4 µs, in the next 20.6). A ratio of two figures measured
 minutes apart in separate sections carries both drifts; a ratio of figures measured seconds
 apart carries less, and the median of several rounds sheds an outlier round.
+
+Each median comes with a distribution-free interval (:func:`median_interval`, exact coverage
+from the binomial) and a verdict against its aim (:func:`verdict`): met, not met, or
+undecided when the interval straddles the aim. Why: six runs of the same build in ten minutes
+gave signed/unsigned 1.03-1.25 and over floor + cores 1.75-2.17 (round ratios 0.85-1.35),
+so a median alone on one side of an aim 5-10 % away says little (docs/performance.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import statistics
 import subprocess
 import tempfile
@@ -31,6 +38,37 @@ FLOOR_ROUND_TRIPS = 10_000
 #: Lockstep steps of each round's in-memory timing of the cores (median of CORE_REPEATS).
 CORE_STEPS = 2000
 CORE_REPEATS = 3
+#: The ratios each round gives, aim for each (issue 20): ``bench``'s acceptance line.
+RATIOS = {"over_floor_plus_cores": 2.0, "over_floor": 6.0, "signed_over_unsigned": 1.1}
+
+
+#: The least coverage of :func:`median_interval` (an order-statistic interval's is exact).
+MIN_COVERAGE = 0.75
+
+
+def median_interval(values) -> tuple[float, float, float] | None:
+    """A distribution-free confidence interval for the median of the population ``values``
+    were drawn from: (x_(k), x_(n+1-k), coverage) of the sorted values, with the largest k
+    whose coverage 1 - 2 P(Binomial(n, 1/2) < k) is at least :data:`MIN_COVERAGE` (7 rounds:
+    the 2nd and 6th, 87.5 %). None for fewer than 3 values. No assumption on the spread's
+    shape: a flight here is up to 2x slower from one launch to the next, one-sidedly."""
+    xs = sorted(values)
+    n = len(xs)
+    best = None
+    for k in range(1, (n + 1) // 2 + 1):
+        below = sum(math.comb(n, i) for i in range(k)) / 2 ** n     # P(B < k)
+        coverage = 1.0 - 2.0 * below
+        if coverage < MIN_COVERAGE:
+            break
+        best = (xs[k - 1], xs[n - k], coverage)
+    return best
+
+
+def verdict(interval: tuple[float, float, float] | None, median: float, aim: float) -> str:
+    """"met" (the interval is at or under ``aim``), "not met" (over it) or "undecided" (it
+    straddles ``aim``: this run cannot tell); without an interval, the median's side."""
+    lo, hi = (median, median) if interval is None else interval[:2]
+    return "met" if hi <= aim else ("not met" if lo > aim else "undecided")
 
 
 def rounds(repeat: int) -> int:
@@ -113,9 +151,11 @@ def bench_acceptance(sc, repeat: int) -> dict:
     keys = ("over_floor", "over_floor_plus_cores", "signed_over_unsigned", "floor_us", "cores_us",
             "signed_us_per_step", "unsigned_us_per_step")
     out: dict = {k: statistics.median(r[k] for r in out_rounds) for k in keys}
+    out["intervals"] = {k: median_interval([r[k] for r in out_rounds]) for k in RATIOS}
     out["floor_kind"] = "c" if exe is not None else "python"
     out["rounds"] = out_rounds
     return out
 
 
-__all__ = ["CORE_REPEATS", "CORE_STEPS", "FLOOR_ROUND_TRIPS", "bench_acceptance", "rounds"]
+__all__ = ["CORE_REPEATS", "CORE_STEPS", "FLOOR_ROUND_TRIPS", "MIN_COVERAGE", "RATIOS", "bench_acceptance",
+           "median_interval", "rounds", "verdict"]
