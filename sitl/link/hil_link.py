@@ -110,9 +110,11 @@ class HilLinkGuard:
         self.last_drop: LinkDrop | None = None
         self.first_wrong_peer: tuple[str, int] | None = None   # for the report
         self.kernel_words = None       # a signed core's signing words (attach_core), else None
-        self.sent_ts = 0               # timestamp of the last frame sealed (attached: on the wire)
+        self.sent_ts = 0               # timestamp of the last frame sealed (attached: on the wire;
+                                       # a fresh one's booked lazily, _book_fresh)
         self.kernel_sealed = 0         # frames that left signed by the kernel that framed them
         self._kernel_frame = None      # attached: the core's slot of the frame its kernel signed last
+        self._sent_fresh = None        # the last frame sent fresh, its stamp not in sent_ts yet
 
     def attach_core(self, words, kernel_frame: list | None = None) -> None:
         """Let a signed core's step kernels sign what they frame (:mod:`sitl.link.sign_kernel`):
@@ -218,10 +220,18 @@ class HilLinkGuard:
         return slot is not None and slot[0] is frame and self.sent_ts > 0   # the first frame: seal's check
 
     def sent_fresh(self) -> None:
-        """The fresh frame (:meth:`is_fresh`) went out: sent again, it is stamped anew."""
-        self._kernel_frame[0] = None
-        self.sent_ts = int(self.kernel_words[sign_kernel.SIG_LAST])   # its stamp: nothing stamped since
+        """The fresh frame (:meth:`is_fresh`) went out: sent again, it is stamped anew. Its
+        stamp joins ``sent_ts`` when :meth:`seal` next needs it (:meth:`_book_fresh`): reading
+        it here cost 0.3-0.4 µs a frame, every step, for a figure only a re-send reads."""
+        slot = self._kernel_frame
+        self._sent_fresh, slot[0] = slot[0], None
         self.kernel_sealed += 1
+
+    def _book_fresh(self) -> None:
+        """``sent_ts`` with the stamp of the last fresh frame sent (:meth:`sent_fresh`)."""
+        frame, self._sent_fresh = self._sent_fresh, None
+        if frame is not None:
+            self.sent_ts = max(self.sent_ts, int.from_bytes(frame[-12:-6], "little"))
 
     def seal(self, frame: bytes, now: float) -> bytes:
         """``frame`` as it goes on the wire: signed (a new timestamp each time) or as it is."""
@@ -233,6 +243,7 @@ class HilLinkGuard:
             if frame[2:3] == _SIGNED_BYTE:     # framed signed, the block zeroed (a signed core's frames)
                 return signing.fill_signature(frame, now, self.link_id)
             return signing.sign_frame(hil.with_signed_flag(frame), now, self.link_id)
+        self._book_fresh()
         slot = self._kernel_frame
         if slot is not None and slot[0] is frame:   # sent through here: not fresh any more
             slot[0] = None
