@@ -75,6 +75,7 @@ def test_acceptance_line_comes_from_the_rounds_when_they_ran_else_from_the_secti
     assert "over floor + cores 2.20 (aim ≤ 2: not met)" in line and "signed/unsigned 1.20 (aim ≤ 1.1: not met)" in line
     assert bench._acceptance({}) == []
 
+
 def test_the_median_interval_is_the_order_statistics_whose_exact_coverage_is_at_least_the_minimum():
     import itertools
 

@@ -65,8 +65,9 @@ def median_interval(values) -> tuple[float, float, float] | None:
 
 
 def verdict(interval: tuple[float, float, float] | None, median: float, aim: float) -> str:
-    """"met" (the interval is at or under ``aim``), "not met" (over it) or "undecided" (it
-    straddles ``aim``: this run cannot tell); without an interval, the median's side."""
+    """The verdict on a median against ``aim``: "met" (its interval at or under the aim), "not
+    met" (over it) or "undecided" (straddling it: this run cannot tell); without an interval,
+    the median's own side."""
     lo, hi = (median, median) if interval is None else interval[:2]
     return "met" if hi <= aim else ("not met" if lo > aim else "undecided")
 
