@@ -13,7 +13,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl import board
 from sitl.board import BoardLink, Schedule, parse_channel_map
 from sitl.boards.px4_standin import StandinCore, bytewise_int
+from sitl.flight import launcher
 from sitl.link import hil
 from sitl.parameters import ParameterError
 from telemetry import history as hc
@@ -279,18 +279,12 @@ def test_standin_parameters_are_read_listed_and_set():
 
 # ---------------------------------------------------------------- e2e: sim, stand-in, ground station
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.e2e
 def test_the_simulator_drives_a_standin_px4_board_over_a_pty(tmp_path, env, procs):
     master, slave = os.openpty()
     tty.setraw(slave)
     path = os.ttyname(slave)
-    port = _free_udp_port()
+    port = launcher.free_udp_port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
     elevator = 0.2          # the stand-in flies a constant elevator: no pitch damping, a trim
     try:

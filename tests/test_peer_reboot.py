@@ -20,6 +20,7 @@ import pytest
 from autopilot.controller import ControllerParams
 from autopilot.core import AutopilotCore
 from sitl import scenario
+from sitl.flight import launcher
 from sitl.link.hil_link import HilLinkGuard, LinkDrop
 from sitl.link.signing import Signing
 from sitl.peer_gaps import GAP_MIN_S, PeerGaps
@@ -257,15 +258,12 @@ def test_an_autopilot_restarted_by_hand_with_the_same_key_is_taken_back_through_
     signature check (its wall-clock timestamps continue the dead one's stream): no frame of
     it is refused, and the gap is reported closed."""
     import signal
-    import socket
     import time
 
     key = tmp_path / "hil.key"
     key.write_text("reboot-by-hand\n")
     key.chmod(0o600)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = launcher.free_udp_port()       # for the autopilot to bind once it has warmed up
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     cli = [sys.executable, "-m", "scripts.cli"]
     ap_cmd = cli + ["autopilot", "--hil", f"udpin:127.0.0.1:{port}", "--no-lockstep-flag", "--no-gcs",

@@ -117,6 +117,55 @@ def test_real_time_mode_follows_the_wall_clock(tmp_path):
         assert summary["process_priority"] == "nice -10" or "CAP_SYS_NICE" in summary["process_priority"]
 
 
+def test_a_port_chosen_for_a_child_is_free_and_under_the_kernels_ephemeral_range(monkeypatch):
+    # the kernel hands ports of its ephemeral range to every socket bound to port 0 (a
+    # ground-station link, another test's process): a port chosen there for a child to bind
+    # seconds later could be gone by then (EADDRINUSE in a CI run)
+    import socket
+
+    lo, hi = launcher._chosen_port_range()
+    if hi == 0:
+        pytest.skip("no ephemeral range to read here")
+    first = int(launcher._EPHEMERAL_RANGE.read_text().split()[0])
+    assert 1024 <= lo < hi == first
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        assert not lo <= taken.getsockname()[1] < hi      # the kernel's picks are above
+    busy = _bound_in(lo, hi)                              # someone holds this one
+    with busy:
+        free = _bound_in(busy.getsockname()[1] + 1, hi)
+        free_port = free.getsockname()[1]
+        free.close()
+        picks = iter([busy.getsockname()[1], busy.getsockname()[1], free_port])
+
+        class Picks:
+            def randrange(self, a, b):
+                assert (a, b) == (lo, hi)
+                return next(picks)
+
+        monkeypatch.setattr(launcher.random, "SystemRandom", Picks)
+        assert launcher.free_udp_port() == free_port      # the busy one twice, then the free one
+    monkeypatch.undo()
+    for _ in range(20):
+        port = launcher.free_udp_port()
+        assert lo <= port < hi
+        _bound_in(port, port + 1).close()                 # free
+
+
+def _bound_in(lo: int, hi: int):
+    """A UDP socket bound to the first port of [lo, hi) free on 127.0.0.1."""
+    import socket
+
+    for port in range(lo, hi):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("127.0.0.1", port))
+            return s
+        except OSError:
+            s.close()
+    raise AssertionError(f"no free port in [{lo}, {hi})")
+
+
 def test_niceness_choice():
     assert launcher.resolve_nice("auto", realtime=True) == launcher.REAL_TIME_NICE == -10
     assert launcher.resolve_nice("auto", realtime=False) is None       # lockstep left alone

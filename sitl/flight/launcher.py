@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -49,8 +50,38 @@ from telemetry import metrics as tm
 from telemetry import rundir
 from telemetry.progress import Progress, follow_lines
 
+#: How many ports below the kernel's ephemeral range :func:`free_udp_port` picks from.
+CHOSEN_PORTS = 12000
+_EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+
+
+def _chosen_port_range() -> tuple[int, int]:
+    """[lo, hi) under Linux's ephemeral range (``ip_local_port_range``), or (0, 0) where it
+    cannot be read or leaves no room above 1024."""
+    try:
+        first = int(_EPHEMERAL_RANGE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0, 0
+    lo = max(1024, first - CHOSEN_PORTS)
+    return (lo, first) if first - lo >= 1000 else (0, 0)
+
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on ``host`` now, for a process started later (seconds later, after its
+    warm-up) to bind. Picked at random under the kernel's ephemeral range where it has one: a
+    port the kernel assigned (bind to 0) was free only until the next socket anyone bound to
+    port 0 (a ground-station link, another test's process) drew it, which took the simulator's
+    port once in a CI run (EADDRINUSE, 2026-12-25). Elsewhere, the kernel's pick."""
+    lo, hi = _chosen_port_range()
+    rng = random.SystemRandom()
+    for _ in range(64 if hi > lo else 0):
+        port = rng.randrange(lo, hi)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:          # taken: another
+                continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((host, 0))
         return s.getsockname()[1]
