@@ -122,10 +122,15 @@ def test_a_port_chosen_for_a_child_is_free_and_under_the_kernels_ephemeral_range
     # ground-station link, another test's process): a port chosen there for a child to bind
     # seconds later could be gone by then (EADDRINUSE in a CI run)
     import socket
+    from pathlib import Path
 
+    with monkeypatch.context() as m:      # no range to read: the kernel's pick, free now
+        m.setattr(launcher, "_EPHEMERAL_RANGE", Path("/nonexistent/ip_local_port_range"))
+        assert launcher._chosen_port_range() == (0, 0)
+        _bound_in(p := launcher.free_udp_port(), p + 1).close()
     lo, hi = launcher._chosen_port_range()
-    if hi == 0:
-        pytest.skip("no ephemeral range to read here")
+    if hi == 0:                           # (not Linux: nothing more to check)
+        return
     first = int(launcher._EPHEMERAL_RANGE.read_text().split()[0])
     assert 1024 <= lo < hi == first
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
