@@ -58,7 +58,7 @@ from collections import Counter
 from sitl.kernel_entry import entry_point
 from sitl.link import hil, sign_kernel
 from sitl.link.framing import IFLAG_SIGNED, SIGNATURE_LEN
-from sitl.link.signing import EPOCH_2015_UNIX_S, TICKS_PER_S, Signing, Verdict
+from sitl.link.signing import EPOCH_2015_UNIX_S, TICKS_PER_S, Signing, Verdict, frame_timestamp
 
 _SIGNED_BYTE = bytes((IFLAG_SIGNED,))   # incompat_flags of a frame framed signed (with room)
 _ROOM = bytes(SIGNATURE_LEN)            # a signature block before it is filled
@@ -152,7 +152,7 @@ class HilLinkGuard:
         verdict = self.signing.check(data, now)
         if verdict is Verdict.OK:           # follow this stream from now on
             rx[_RX_STREAM] = data[-SIGNATURE_LEN] << 16 | data[5] << 8 | data[6]
-            rx[_RX_LAST] = int.from_bytes(data[-12:-6], "little")
+            rx[_RX_LAST] = frame_timestamp(data)
         return verdict
 
     def accept(self, data: bytes, addr, now: float) -> bytes | None:
@@ -231,7 +231,7 @@ class HilLinkGuard:
         """``sent_ts`` with the stamp of the last fresh frame sent (:meth:`sent_fresh`)."""
         frame, self._sent_fresh = self._sent_fresh, None
         if frame is not None:
-            self.sent_ts = max(self.sent_ts, int.from_bytes(frame[-12:-6], "little"))
+            self.sent_ts = max(self.sent_ts, frame_timestamp(frame))
 
     def seal(self, frame: bytes, now: float) -> bytes:
         """``frame`` as it goes on the wire: signed (a new timestamp each time) or as it is."""
@@ -248,7 +248,7 @@ class HilLinkGuard:
         if slot is not None and slot[0] is frame:   # sent through here: not fresh any more
             slot[0] = None
         if frame[2:3] == _SIGNED_BYTE:
-            ts = int.from_bytes(frame[-12:-6], "little")
+            ts = frame_timestamp(frame)
             if ts > self.sent_ts:              # signed by the kernel that framed it, newer than
                 self.sent_ts = ts              # anything sent: it goes as it is
                 self.kernel_sealed += 1

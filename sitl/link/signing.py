@@ -48,7 +48,7 @@ except ImportError:  # pragma: no cover - other Pythons (3.12 names it _sha2)
     except ImportError:
         _frame_sha256 = hashlib.sha256
 
-__all__ = ["Signing", "Verdict", "SigningKeyError", "parse_key", "fingerprint", "timestamp_of",
+__all__ = ["Signing", "Verdict", "SigningKeyError", "parse_key", "fingerprint", "timestamp_of", "frame_timestamp",
            "KEY_ENV", "EPOCH_2015_UNIX_S"]
 
 KEY_ENV = "SAUCER_SITL_SIGNING_KEY"
@@ -102,6 +102,11 @@ def timestamp_of(unix_s: float) -> int:
     return max(int((unix_s - EPOCH_2015_UNIX_S) * TICKS_PER_S), 0)
 
 
+def frame_timestamp(frame: bytes) -> int:
+    """The timestamp in a signed frame's signature block (6 bytes, little-endian, after the link id)."""
+    return int.from_bytes(frame[-12:-6], "little")
+
+
 class Signing:
     """Verifies incoming frames and signs outgoing ones with one key, on every link."""
 
@@ -129,7 +134,7 @@ class Signing:
         if not hmac.compare_digest(expected, frame[-6:]):
             return Verdict.BAD_SIGNATURE
         stream = (frame[-SIGNATURE_LEN], frame[5], frame[6])
-        ts = int.from_bytes(frame[-12:-6], "little")
+        ts = frame_timestamp(frame)
         last = self.streams.get(stream)
         if last is not None and ts <= last:
             return Verdict.REPLAYED
