@@ -53,7 +53,9 @@ def rk4_integrator_exo(f, g):
     ``e = g(t, p, w)`` (disturbances, wind) depend on time alone.
 
     For speed, measured (sitl/flight/bench.py: allocations and their reference counts were a
-    third of the compiled plant): the stages share four buffers allocated once per call, and
+    third of the compiled plant): the stages share one buffer allocated once per call (the
+    state, the stage derivative, its weighted sum and the stage point: four slices of it; an
+    allocation is about 33 ns of a 2.6 µs compiled-loop step, so four cost 0.1 µs), and
     ``g`` is evaluated once per distinct stage time (k2 and k3 share t + h/2; a step's t + h
     is the next one's start when the two are the same float). The arithmetic is the classical
     step's, term for term in the same order, so the result is bit for bit that of
@@ -64,10 +66,13 @@ def rk4_integrator_exo(f, g):
         """``n`` RK4 steps of size ``h`` from (t0, x), ``e0`` = g(t0, p, w); times are t0 + i h
         (no accumulated drift). Returns (x, t_end, g(t_end, p, w)), t_end the last step's t + h."""
         m = x.size
-        xs = x.copy()
-        k = np.empty(m)
-        acc = np.empty(m)
-        y = np.empty(m)
+        ws = np.empty(4 * m)             # state, stage derivative, weighted sum, stage point
+        xs = ws[:m]
+        for j in range(m):
+            xs[j] = x[j]
+        k = ws[m:2 * m]
+        acc = ws[2 * m:3 * m]
+        y = ws[3 * m:]
         e = e0
         t_end = t0
         for i in range(n):
