@@ -55,7 +55,7 @@ def rk4_integrator_exo(f, g):
     For speed, measured (sitl/flight/bench.py: allocations and their reference counts were a
     third of the compiled plant): the stages share one buffer allocated once per call (the
     state, the stage derivative, its weighted sum and the stage point: four slices of it; an
-    allocation is about 33 ns of a 2.6 µs compiled-loop step, so four cost 0.1 µs), and
+    allocation is about 33 ns of a 2.6 µs compiled-loop step: three fewer took 0.1 µs off), and
     ``g`` is evaluated once per distinct stage time (k2 and k3 share t + h/2; a step's t + h
     is the next one's start when the two are the same float). The arithmetic is the classical
     step's, term for term in the same order, so the result is bit for bit that of
