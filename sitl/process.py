@@ -394,6 +394,7 @@ class SimulatorShell(Reconnect):
         """Call the core's :meth:`~sitl.simulator.SimulatorCore.handle_timer` at its
         :meth:`~sitl.simulator.SimulatorCore.get_timer`, and send what it hands out."""
         core = self.core
+        t_tick = None                          # when the last tick was handled
         while not core.done and not self.finished.done():
             when = core.get_timer()
             if when is None or not await self._sleep_until(when):
@@ -401,11 +402,14 @@ class SimulatorShell(Reconnect):
                     await asyncio.sleep(self.resend_s)
                 continue
             k = core.k
-            core.handle_timer(_clock())
+            t_tick = _clock()
+            core.handle_timer(t_tick)
             self._stepped(k)
             self._send_due()
         if self.realtime and core.pacer.started:
-            self.wall_s = _clock() - core.pacer.started_s
+            # at the last tick, the flight's end: not after the history chunk and the send that
+            # follow it, which a busy machine can preempt for milliseconds (4.8 ms in a CI run)
+            self.wall_s = (_clock() if t_tick is None else t_tick) - core.pacer.started_s
             self.drift_s = self.wall_s * core.pacer.pacing.speed - core.k * core.period_us * 1e-6
         self._finish()
 
