@@ -48,7 +48,7 @@ def rk4_integrator(f):
 
 @functools.cache
 def rk4_integrator_exo(f, g):
-    """``integrate(t0, x, h, n, u, p, w, e0)``: RK4 as :func:`rk4_integrator` for a model
+    """``integrate(t0, x, h, n, u, p, w, e0, k0=None)``: RK4 as :func:`rk4_integrator` for a model
     ``f(xdot, t, x, u, p, w, e)`` that writes ẋ into ``xdot`` and whose inputs from outside
     ``e = g(t, p, w)`` (disturbances, wind) depend on time alone.
 
@@ -59,12 +59,18 @@ def rk4_integrator_exo(f, g):
     ``g`` is evaluated once per distinct stage time (k2 and k3 share t + h/2; a step's t + h
     is the next one's start when the two are the same float). The arithmetic is the classical
     step's, term for term in the same order, so the result is bit for bit that of
-    ``rk4_integrator`` on ``f(t, x, u, p, w, g(t, p, w))``."""
+    ``rk4_integrator`` on ``f(t, x, u, p, w, g(t, p, w))``.
+
+    ``k0``: the first stage's derivative f(t0, x, u, p, w, e0), when the caller has it (the
+    plant's truth at t0 needs the same one, :func:`sitl.plant.advance`): copied, not computed
+    again (f is a function of its arguments alone, so the floats are the same)."""
 
     @njit(cache=True, error_model="numpy")
-    def integrate(t0: float, x: np.ndarray, h: float, n: int, u: np.ndarray, p: np.ndarray, w: np.ndarray, e0):
-        """``n`` RK4 steps of size ``h`` from (t0, x), ``e0`` = g(t0, p, w); times are t0 + i h
-        (no accumulated drift). Returns (x, t_end, g(t_end, p, w)), t_end the last step's t + h."""
+    def integrate(t0: float, x: np.ndarray, h: float, n: int, u: np.ndarray, p: np.ndarray, w: np.ndarray, e0,
+                  k0=None):
+        """``n`` RK4 steps of size ``h`` from (t0, x), ``e0`` = g(t0, p, w), ``k0`` (or None)
+        f there; times are t0 + i h (no accumulated drift). Returns (x, t_end, g(t_end, p, w)),
+        t_end the last step's t + h."""
         m = x.size
         ws = np.empty(4 * m)             # state, stage derivative, weighted sum, stage point
         xs = ws[:m]
@@ -83,7 +89,13 @@ def rk4_integrator_exo(f, g):
             eh = g(th, p, w)
             t_end = t + h
             e1 = g(t_end, p, w)
-            f(k, t, xs, u, p, w, e)                     # x + (h/6)(k1 + 2 k2 + 2 k3 + k4), summed in that order
+            if i > 0:                                   # x + (h/6)(k1 + 2 k2 + 2 k3 + k4), summed in that order
+                f(k, t, xs, u, p, w, e)
+            elif k0 is None:
+                f(k, t, xs, u, p, w, e)
+            else:
+                for j in range(m):
+                    k[j] = k0[j]
             for j in range(m):
                 acc[j] = k[j]
                 y[j] = xs[j] + 0.5 * h * k[j]

@@ -123,7 +123,12 @@ def truth_at(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarra
 def _truth_applied(t: float, x0: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray,
                    p_nominal: np.ndarray, e) -> np.ndarray:
     """:func:`truth_at` from the state with the input applied (:func:`sitl.aircraft.apply_input`)."""
-    xdot = model_rhs_at(t, x0, u, p, w, e)
+    return _truth_of(x0, model_rhs_at(t, x0, u, p, w, e), p, p_nominal, e)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _truth_of(x0: np.ndarray, xdot: np.ndarray, p: np.ndarray, p_nominal: np.ndarray, e) -> np.ndarray:
+    """:func:`_truth_applied` from the model's derivative ``xdot`` there."""
     f_mu, phi2, f_q, phi4 = control_model(p_nominal, x0[MU], x0[THETA], x0[Q])
     fx, fz = specific_force_body(p, x0, xdot[MU])
     out = np.empty(N_TRUTH)
@@ -156,11 +161,13 @@ def advance(t: float, x: np.ndarray, u: np.ndarray, p: np.ndarray, w: np.ndarray
             period_s: float, h_max_s: float, e):
     """(:func:`truth` at t, :func:`plant_step` from t, t_end, :func:`exogenous` at t_end) with
     ``e`` = :func:`exogenous` (t, p, w) given: one evaluation of the disturbances serves both,
-    and the last stage's serves a caller whose next time is t_end (the same float)."""
+    and the last stage's serves a caller whose next time is t_end (the same float). The truth
+    and RK4's first stage share one evaluation of the model: the same derivative at (t, x0)."""
     n = substeps(period_s, h_max_s)
     x0 = apply_input(x, u, p)
-    x_next, t_end, e_end = _integrate(t, x0, period_s / n, n, u, p, w, e)
-    return _truth_applied(t, x0, u, p, w, p_nominal, e), x_next, t_end, e_end
+    xdot = model_rhs_at(t, x0, u, p, w, e)
+    x_next, t_end, e_end = _integrate(t, x0, period_s / n, n, u, p, w, e, xdot)
+    return _truth_of(x0, xdot, p, p_nominal, e), x_next, t_end, e_end
 
 
 def initial_state(h0_m: float, mu0_rad: float, alpha0_rad: float, q0_rad_s: float,

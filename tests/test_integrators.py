@@ -123,3 +123,33 @@ def test_plant_integrator_is_the_classical_rk4_to_the_bit(scenario):
             ours, t_end, e_end = _integrate(t0, x, h, n, u, p, w, exogenous(t0, p, w))
             assert ours.tobytes() == classical(t0, x, h, n, u, p, w).tobytes()
             assert t_end == t0 + (n - 1) * h + h and e_end == exogenous(t_end, p, w)
+            # the first stage's derivative handed in (sitl.plant.advance shares it with the
+            # truth): the same floats; a different one is used, not recomputed
+            k0 = model_rhs(t0, x, u, p, w)
+            given, _, _ = _integrate(t0, x, h, n, u, p, w, exogenous(t0, p, w), k0)
+            assert given.tobytes() == ours.tobytes()
+            wrong, _, _ = _integrate(t0, x, h, n, u, p, w, exogenous(t0, p, w), k0 + 1.0)
+            assert wrong.tobytes() != ours.tobytes()
+
+
+@pytest.mark.parametrize("scenario", ["paper_section5.toml", "paper_section5_turbulence.toml"])
+def test_advance_shares_the_first_stage_with_the_truth_to_the_bit(scenario):
+    """sitl.plant.advance evaluates the model at (t, x0) once for the truth and RK4's first
+    stage: its truth and next state are truth_at's and plant_step's floats exactly."""
+    from importlib import resources
+
+    from sitl import plant
+    from sitl import scenario as scn
+    from sitl.plant import advance, exogenous, plant_step, truth_at
+
+    sc = scn.load(resources.files("sitl.scenarios").joinpath(scenario))
+    p, w = sc.aircraft.to_array(), sc.plant_w()
+    pn = sc.nominal.to_array()
+    x = plant.initial_state(sc.h0_m, 0.01, sc.alpha0_rad, 0.02)
+    u = np.array([-0.03, 0.01, 0.02, 0.5])
+    for t in (0.0, 0.003, 59.9995, 61.234):
+        for h_max in (1e-3, 4e-4):
+            e = exogenous(t, p, w)
+            tr, x_next, _, _ = advance(t, x, u, p, w, pn, 1e-3, h_max, e)
+            assert tr.tobytes() == truth_at(t, x, u, p, w, pn, e).tobytes()
+            assert x_next.tobytes() == plant_step(t, x, u, p, w, 1e-3, h_max).tobytes()
