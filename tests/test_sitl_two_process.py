@@ -103,9 +103,14 @@ def test_real_time_mode_follows_the_wall_clock(tmp_path):
     rep = summary["sim_report"]
     assert status == 0
     assert rep["mode"] == "realtime" and rep["steps"] == sc.steps
-    # held to the wall clock: all drift is counted slips (stalls over --max-catchup of a busy
-    # machine, each re-basing the clock by its length; none on an idle one)
-    assert abs(rep["drift_ms"] - rep["slipped_ms"]) < 10.0
+    # held to the wall clock: the drift at the end is the counted slips (stalls over
+    # --max-catchup of a busy machine, each re-basing the clock by its length; none on an idle
+    # one) plus how late the last tick ran when that was no slip (under --max-catchup, 20 ms: a
+    # busy machine makes it several ms, so the drift alone is not bounded by the slips)
+    last_ms = rep["lateness_ms"]["last"]
+    unslipped_ms = last_ms if last_ms <= rep["max_catchup_s"] * 1e3 else 0.0
+    assert last_ms >= 0.0, rep["lateness_ms"]
+    assert rep["drift_ms"] == pytest.approx(rep["slipped_ms"] + unslipped_ms, abs=3), rep
     assert rep["slips"] <= 10 and rep["slipped_ms"] < 500
     assert rep["lateness_ms"]["p50"] >= 0.0 and "p99" in rep["lateness_ms"]
     assert rep["wall_seconds"] == pytest.approx(sc.duration_s + rep["slipped_ms"] * 1e-3, abs=0.05)
