@@ -89,13 +89,11 @@ def rk4_integrator_exo(f, g):
             eh = g(th, p, w)
             t_end = t + h
             e1 = g(t_end, p, w)
-            if i > 0:                                   # x + (h/6)(k1 + 2 k2 + 2 k3 + k4), summed in that order
-                f(k, t, xs, u, p, w, e)
-            elif k0 is None:
-                f(k, t, xs, u, p, w, e)
-            else:
+            if i == 0 and k0 is not None:               # x + (h/6)(k1 + 2 k2 + 2 k3 + k4), summed in that order
                 for j in range(m):
                     k[j] = k0[j]
+            else:
+                f(k, t, xs, u, p, w, e)
             for j in range(m):
                 acc[j] = k[j]
                 y[j] = xs[j] + 0.5 * h * k[j]
