@@ -363,3 +363,42 @@ def test_real_time_table_passes_jitter_and_the_serial_line_to_the_relay(tmp_path
     # at least the fixed delay and a line time each way, in simulated ms
     assert min(row["measured_delay_ms"].values()) >= 0.5 + 68 * 10 / 2e6 * 1e3 - 0.01
     assert row["control_age_p50_ms"] >= 1.0 and row["control_age_p99_ms"] >= row["control_age_p50_ms"]
+
+
+# A signal landing at each point of the relay's stop loop, in turn: the handler run there by
+# a profile hook (a signal's handler runs in the main thread, between two of its steps), the
+# loop polling every millisecond. A handler that takes a lock the loop can hold deadlocks at
+# one of them (threading.Event.set while its wait holds the lock: the relay hung on SIGTERM).
+_SIGNAL_AT_EVERY_STEP = r"""
+import signal, sys
+from sitl.flight import relay as rl
+from sitl.flight.link_model import DOWN, UP
+
+class Quiet:
+    def close(self):
+        pass
+    def report(self):
+        return {"counts": {UP: {}, DOWN: {}}}
+
+rl.STOP_POLL_S = 0.001
+for k in range(1, 121):
+    stop = rl._stop_on_signals()
+    handler, events = signal.getsignal(signal.SIGTERM), [0]
+    def at_kth(frame, event, arg, k=k):
+        events[0] += 1
+        if events[0] == k:
+            handler(signal.SIGTERM, frame)
+    sys.setprofile(at_kth)
+    rl._serve(Quiet(), stop, 10.0, None)
+    sys.setprofile(None)
+    assert stop and events[0] >= k, (k, events[0])
+print("stopped at every step")
+"""
+
+
+def test_the_relay_stops_on_a_signal_landing_anywhere_in_its_wait():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _SIGNAL_AT_EVERY_STEP], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0 and "stopped at every step" in r.stdout, r.stderr[-2000:]

@@ -360,19 +360,27 @@ def run_pty_relay(up: LinkFaults, down: LinkFaults | None = None, seed: int = 0,
     return rep
 
 
-def _stop_on_signals() -> threading.Event:
-    """An event SIGTERM and SIGINT set (the relay's main thread waits on it)."""
-    stop = threading.Event()
+#: How often the relay's main thread looks at the stop flag [s] (a signal cuts the sleep short).
+STOP_POLL_S = 0.1
+
+
+def _stop_on_signals() -> list:
+    """A flag (a list, true once appended to) that SIGTERM and SIGINT set; the relay's main
+    thread polls it. Not a ``threading.Event``: its ``set()`` takes the lock its ``wait()``
+    holds between two waits, and a handler runs in the main thread, there when the signal
+    lands there, so the relay hung on the launcher's SIGTERM until the launcher killed it 30 s
+    later, writing no report (two tests of one CI run; tests/test_relay.py reproduces it)."""
+    stop: list = []
     for sig_ in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig_, lambda *_: stop.set())
+        signal.signal(sig_, lambda *_: stop.append(True))
     return stop
 
 
-def _serve(relay: Relay, stop: threading.Event, duration_s: float | None, report_path: str | None) -> dict:
+def _serve(relay: Relay, stop: list, duration_s: float | None, report_path: str | None) -> dict:
     """Relay until ``stop`` (or ``duration_s``), close, then write and return the report."""
     end = math.inf if duration_s is None else time.monotonic() + duration_s
-    while not stop.wait(0.2) and time.monotonic() < end:
-        pass
+    while not stop and time.monotonic() < end:
+        time.sleep(min(STOP_POLL_S, max(end - time.monotonic(), 0.0)))
     relay.close()
     rep = relay.report()
     if report_path:
