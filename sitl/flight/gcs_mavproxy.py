@@ -38,6 +38,10 @@ class MavProxy:
         self.lock = threading.Lock()
         threading.Thread(target=self._read, daemon=True).start()
         self.send("set requireexit True")          # so that "exit" ends it at once
+        # every packet on disk as it is logged: MAVProxy's log writer flushes only at exit
+        # otherwise, and an exit that hangs (seen in CI: killed 15 s after "exit") lost the
+        # tlog's last unflushed 8 KB, the flight's last seconds
+        self.send("set flushlogs True")
 
     def _read(self):
         for line in self.p.stdout:
