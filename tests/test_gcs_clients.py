@@ -385,7 +385,9 @@ def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
                            str(mp.tlog)], capture_output=True, text=True, timeout=60)
     assert dump.returncode == 0, dump.stderr
     lines = dump.stdout.splitlines()
-    assert sum("ATTITUDE {" in ln for ln in lines) > 20 and sum("HEARTBEAT {" in ln for ln in lines) >= 3
+    # (how many ATTITUDEs it holds is 10 Hz × the flight's wall time, which a fast moment of the
+    # machine makes 1 s: the lockstep flight ran at RTF 30 in one CI run, and 10 were there)
+    assert sum("ATTITUDE {" in ln for ln in lines) >= 5 and sum("HEARTBEAT {" in ln for ln in lines) >= 3
     assert any("PARAM_VALUE {param_id : BS_K2, param_value : 8.5" in ln for ln in lines)
     assert any("rejected" in ln for ln in lines if "STATUSTEXT" in ln)
     # wall-clock rates held while the lockstep loop ran flat out (no starvation by HIL callbacks)
@@ -396,7 +398,7 @@ def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
     # (how much faster than real time the lockstep ran depends on the machine's load: 0.35x was
     # seen beside a long flight at load 11; the rates below are what must hold either way)
     hb = wall_times(mp.tlog, "HEARTBEAT")[:, 0]
-    hb = hb[(hb >= t0 - 1.0) & (hb <= t1 + 1.0)]
+    hb = hb[(hb >= t0 - 2.0) & (hb <= t1 + 2.0)]      # at least 3 at 1 Hz, however short the flight
     assert len(hb) >= 3 and np.max(np.diff(hb)) < 2.0 and abs(np.median(np.diff(hb)) - 1.0) < 0.05
     assert 8.0 < (len(moving) - 1) / (t1 - t0) < 11.5                  # ATTITUDE at its default 10 Hz
     print(f"lockstep x{sim_s / (t1 - t0):.1f}: heartbeat gaps {np.round(np.diff(hb), 3).tolist()} s, "
