@@ -385,8 +385,8 @@ def test_mavproxy_status_params_changealt_and_tlog(tmp_path, procs, env):
                            str(mp.tlog)], capture_output=True, text=True, timeout=60)
     assert dump.returncode == 0, dump.stderr
     lines = dump.stdout.splitlines()
-    # (how many ATTITUDEs it holds is 10 Hz × the flight's wall time, which a fast moment of the
-    # machine makes 1 s: the lockstep flight ran at RTF 30 in one CI run, and 10 were there)
+    # (how many ATTITUDEs it holds is 10 Hz × the lockstep flight's wall time, 2-4 s here and
+    # shorter on a faster machine: the rate check below judges the stream, not a count)
     assert sum("ATTITUDE {" in ln for ln in lines) >= 5 and sum("HEARTBEAT {" in ln for ln in lines) >= 3
     assert any("PARAM_VALUE {param_id : BS_K2, param_value : 8.5" in ln for ln in lines)
     assert any("rejected" in ln for ln in lines if "STATUSTEXT" in ln)
