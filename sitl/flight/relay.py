@@ -367,9 +367,10 @@ STOP_POLL_S = 0.1
 def _stop_on_signals() -> list:
     """A flag (a list, true once appended to) that SIGTERM and SIGINT set; the relay's main
     thread polls it. Not a ``threading.Event``: its ``set()`` takes the lock its ``wait()``
-    holds between two waits, and a handler runs in the main thread, there when the signal
-    lands there, so the relay hung on the launcher's SIGTERM until the launcher killed it 30 s
-    later, writing no report (two tests of one CI run; tests/test_relay.py reproduces it)."""
+    holds between two waits, and a handler runs in the main thread at whatever step the
+    signal lands on, so a SIGTERM landing inside the wait deadlocked the relay until the
+    launcher killed it 30 s later, with no report written (two tests of one CI run;
+    tests/test_relay.py reproduces it)."""
     stop: list = []
     for sig_ in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig_, lambda *_: stop.append(True))
