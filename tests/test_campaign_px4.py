@@ -16,6 +16,34 @@ from sitl import campaign as cp
 from sitl.campaign.expansion import px4_params
 from sitl.px4 import instance as px4i
 
+
+def _held_by_a_live_flight(n: int, looks: int = 3, gap_s: float = 0.2) -> bool:
+    """PX4 instance ``n``'s claim lock (sitl.px4.instance) is held by a live process now, at
+    each of ``looks`` looks: the suite's other worker may fly PX4 on the instance a finished
+    case released. A lock these cases left behind is free (their processes are gone), and a
+    claimer opens the file just before it locks it, hence the looks."""
+    import fcntl
+    import os
+    import time
+
+    for k in range(looks):
+        try:
+            fd = os.open(f"/tmp/saucer-px4-{n}.lock", os.O_RDWR)
+        except FileNotFoundError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pass                                   # held
+        else:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return False
+        finally:
+            os.close(fd)
+        if k + 1 < looks:
+            time.sleep(gap_s)
+    return True
+
 PX4_DIR = px4i.default_px4_dir()
 BASE = {"campaign": {"name": "x"}, "grid": {"controller": ["eso"], "signs": [[1] * 6, [-1] * 6]}}
 
@@ -111,6 +139,8 @@ def test_two_workers_fly_two_px4_at_once_and_leave_nothing(tmp_path):
         assert not subprocess.run(["pgrep", "-f", f"saucer-case-{i}"], capture_output=True).stdout
         assert not list(Path("/tmp").glob(f"saucer-case-{i}-*"))
     for n in instances:
+        if _held_by_a_live_flight(n):   # another test's PX4, in the other worker, took it since
+            continue
         assert not any(p.exists() for p in px4i.instance_paths(n))
         assert not Path(f"/tmp/saucer-px4-{n}.lock").exists()
     # the report groups them as px4, and a case's history is a run directory `report` draws
